@@ -1,0 +1,93 @@
+//! Arrays in numpy's `.npy` and `.npz` formats, for the CLI's inputs and
+//! outputs, with the dtype conversions a user expects (float64 states for a
+//! float32 model; integer-valued floats for an int64 model).
+
+use std::path::Path;
+
+use candle_core::{DType, Tensor};
+
+use crate::error::{Error, Result};
+
+fn is_npz(path: &Path) -> bool {
+    path.extension()
+        .map(|e| e.eq_ignore_ascii_case("npz"))
+        .unwrap_or(false)
+}
+
+/// Read every array in a `.npy` (one array, named "") or `.npz` file.
+pub fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
+    if !path.exists() {
+        return Err(Error::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        });
+    }
+    let bad = |e: candle_core::Error| {
+        Error::argument(
+            &path.display().to_string(),
+            format!("not a readable numpy array file: {e}"),
+        )
+    };
+    if is_npz(path) {
+        let mut v = Tensor::read_npz(path).map_err(bad)?;
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(v)
+    } else {
+        Ok(vec![(String::new(), Tensor::read_npy(path).map_err(bad)?)])
+    }
+}
+
+/// Write arrays: one to `.npy`, any number (by name) to `.npz`.
+pub fn write(path: &Path, arrays: &[(String, Tensor)]) -> Result<()> {
+    let ctx = |e: candle_core::Error| Error::tensor(format!("writing {}", path.display()), e);
+    if is_npz(path) {
+        let named: Vec<(&str, &Tensor)> = arrays.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        Tensor::write_npz(&named, path).map_err(ctx)
+    } else {
+        match arrays {
+            [(_, t)] => t.write_npy(path).map_err(ctx),
+            _ => Err(Error::argument(
+                &path.display().to_string(),
+                format!("{} arrays to write: use a .npz output", arrays.len()),
+            )),
+        }
+    }
+}
+
+/// Convert `t` to the dtype a model input wants, when that loses nothing:
+/// float to float, integer to integer, or integer-valued floats to int64.
+pub fn coerce(name: &str, t: Tensor, want: DType) -> Result<Tensor> {
+    let have = t.dtype();
+    if have == want {
+        return Ok(t);
+    }
+    let err = |e: candle_core::Error| Error::input(name, e.to_string());
+    let is_float = |d: DType| d.is_float();
+    if is_float(have) && is_float(want) {
+        return t.to_dtype(want).map_err(err);
+    }
+    if !is_float(have) && !is_float(want) {
+        return t.to_dtype(want).map_err(err);
+    }
+    if is_float(have) && want == DType::I64 {
+        let f = t
+            .to_dtype(DType::F64)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1::<f64>())
+            .map_err(err)?;
+        if let Some(bad) = f.iter().find(|v| v.fract() != 0.0 || !v.is_finite()) {
+            return Err(Error::input(
+                name,
+                format!("the model takes integers (int64) but the array holds {have:?} values such as {bad}"),
+            ));
+        }
+        return t.to_dtype(DType::I64).map_err(err);
+    }
+    if !is_float(have) && is_float(want) {
+        return t.to_dtype(want).map_err(err);
+    }
+    Err(Error::input(
+        name,
+        format!("the model takes {want:?}, the array is {have:?}"),
+    ))
+}

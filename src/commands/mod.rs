@@ -1,0 +1,72 @@
+//! Subcommands. Each module parses nothing itself: clap derives the
+//! arguments here and the module does the work.
+
+mod bench;
+mod inspect;
+mod qvalues;
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "legible",
+    version,
+    about = "Serve pretrained RL policies legibly: ONNX import, batched Q-values, legibility head"
+)]
+pub struct Cli {
+    /// Device to run on: cpu, cuda or cuda:N (cuda needs the `cuda` feature).
+    #[arg(long, global = true, default_value = "cpu", env = "LEGIBLE_DEVICE")]
+    device: String,
+
+    /// Most threads one kernel may use (default: LEGIBLE_THREADS, else all cores).
+    #[arg(long, global = true, env = "LEGIBLE_THREADS")]
+    threads: Option<usize>,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Inputs, outputs, opset, op histogram, parameter count and unsupported ops of an ONNX model.
+    Inspect(inspect::Args),
+    /// One forward pass: read states from .npy/.npz, write Q-values.
+    Qvalues(qvalues::Args),
+    /// Median and p99 latency per call, and rows per second, after warm-up.
+    Bench(bench::Args),
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    if let Some(n) = cli.threads {
+        legible::engine::threads::set_max_threads(n);
+    }
+    let device = parse_device(&cli.device)?;
+    match cli.command {
+        Command::Inspect(a) => inspect::run(a, &device),
+        Command::Qvalues(a) => qvalues::run(a, &device),
+        Command::Bench(a) => bench::run(a, &device),
+    }
+}
+
+fn parse_device(s: &str) -> Result<Device, legible::Error> {
+    let bad = |reason: String| legible::Error::argument("--device", reason);
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        _ if s == "cuda" || s.starts_with("cuda:") => {
+            let ordinal = match s.strip_prefix("cuda:") {
+                Some(n) => n
+                    .parse::<usize>()
+                    .map_err(|_| bad(format!("'{s}' has no valid device number")))?,
+                None => 0,
+            };
+            Device::new_cuda(ordinal).map_err(|e| {
+                bad(format!(
+                    "cannot open {s}: {e} (built without the `cuda` feature?)"
+                ))
+            })
+        }
+        _ => Err(bad(format!("unknown device '{s}': expected cpu, cuda or cuda:N"))),
+    }
+}

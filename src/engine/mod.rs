@@ -1,0 +1,4 @@
+//! Engine-wide policies shared by the kernels.
+
+pub mod host;
+pub mod threads;

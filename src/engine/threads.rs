@@ -1,0 +1,91 @@
+//! The engine's thread policy.
+//!
+//! candle's CPU backend asks rayon for every thread on every op; on the tiny
+//! matrices of RL policies the synchronisation costs more than the work (a
+//! 4-120-84-2 MLP: 85 us per call at batch 1 with candle's default pool on 2
+//! cores, 5.7 us on one thread). So legible decides per kernel, from the
+//! amount of work, whether to split it across threads at all, and never uses
+//! more than `max_threads`.
+//!
+//! Knobs, in order of precedence:
+//! - `threads::set_max_threads(n)` (the CLI's `--threads`),
+//! - the `LEGIBLE_THREADS` environment variable,
+//! - otherwise all available cores.
+//!
+//! `LEGIBLE_MIN_WORK_PER_THREAD` (multiply-adds, default 2^18) sets how much
+//! work each extra thread must get. A server that runs many requests at once
+//! should set max threads to 1 so parallelism comes from batching across
+//! requests rather than from splitting tiny ops.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::OnceLock;
+
+static MAX_THREADS: AtomicUsize = AtomicUsize::new(0);
+static MIN_WORK: AtomicUsize = AtomicUsize::new(0);
+static POOL: OnceLock<()> = OnceLock::new();
+
+const DEFAULT_MIN_WORK_PER_THREAD: usize = 1 << 18;
+
+fn env_usize(name: &str) -> Option<usize> {
+    std::env::var(name).ok()?.trim().parse().ok().filter(|&n| n > 0)
+}
+
+/// Cap the threads any one kernel may use (0 restores the default).
+pub fn set_max_threads(n: usize) {
+    MAX_THREADS.store(n, Ordering::Relaxed);
+    init_pool();
+}
+
+/// The current cap.
+pub fn max_threads() -> usize {
+    match MAX_THREADS.load(Ordering::Relaxed) {
+        0 => {
+            let n = env_usize("LEGIBLE_THREADS")
+                .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            MAX_THREADS.store(n, Ordering::Relaxed);
+            n
+        }
+        n => n,
+    }
+}
+
+fn min_work_per_thread() -> usize {
+    match MIN_WORK.load(Ordering::Relaxed) {
+        0 => {
+            let n = env_usize("LEGIBLE_MIN_WORK_PER_THREAD").unwrap_or(DEFAULT_MIN_WORK_PER_THREAD);
+            MIN_WORK.store(n, Ordering::Relaxed);
+            n
+        }
+        n => n,
+    }
+}
+
+/// Size rayon's global pool (used by gemm and by candle's CPU ops) to the
+/// cap, once. Later calls only change the per-kernel cap.
+fn init_pool() {
+    POOL.get_or_init(|| {
+        let n = max_threads();
+        // Fails only if the pool was already built elsewhere; then we keep it.
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+    });
+}
+
+/// How many threads a kernel doing `work` multiply-adds should use.
+pub fn threads_for(work: usize) -> usize {
+    let max = max_threads();
+    if max <= 1 {
+        return 1;
+    }
+    (work / min_work_per_thread()).clamp(1, max)
+}
+
+/// The same decision in the `gemm` crate's terms.
+pub fn gemm_parallelism(work: usize) -> gemm::Parallelism {
+    match threads_for(work) {
+        1 => gemm::Parallelism::None,
+        n => {
+            init_pool();
+            gemm::Parallelism::Rayon(n)
+        }
+    }
+}

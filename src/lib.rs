@@ -1,0 +1,9 @@
+//! legible: serve pretrained reinforcement-learning policies legibly.
+
+pub mod arrays;
+pub mod bench;
+pub mod engine;
+pub mod error;
+pub mod onnx;
+
+pub use error::{Error, Result};

@@ -1,0 +1,137 @@
+//! ONNX import, in three stages (see ARCHITECTURE.md):
+//! protobuf with external data (`tensor_proto`) -> checked `model::Graph`
+//! -> prepared `plan::Plan` of candle kernels (`ops`, one file per family).
+
+pub mod attrs;
+pub mod fact;
+pub mod model;
+pub mod ops;
+pub mod plan;
+pub mod tensor_proto;
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::error::{Result, UnsupportedOp};
+use fact::{shape_string, Dim};
+use model::Graph;
+use ops::Registry;
+use plan::Plan;
+
+/// A loaded ONNX model: what `inspect` reports, and the plan that runs it.
+#[derive(Debug)]
+pub struct OnnxModel {
+    pub info: ModelInfo,
+    pub plan: Plan,
+}
+
+/// A value's declared name, dtype and (symbolic) shape.
+#[derive(Debug, Clone)]
+pub struct ValueSpec {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Option<Vec<Dim>>,
+}
+
+impl ValueSpec {
+    pub fn shape_string(&self) -> String {
+        self.shape
+            .as_deref()
+            .map(shape_string)
+            .unwrap_or_else(|| "[?]".to_string())
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ModelInfo {
+    pub path: std::path::PathBuf,
+    pub producer: String,
+    pub ir_version: i64,
+    pub opsets: Vec<(String, i64)>,
+    pub inputs: Vec<ValueSpec>,
+    /// Output shapes are those the planner inferred (empty before planning).
+    pub outputs: Vec<ValueSpec>,
+    pub op_histogram: Vec<(String, usize)>,
+    pub parameter_count: usize,
+    pub unsupported: Vec<UnsupportedOp>,
+    pub batch_dim_name: Option<String>,
+}
+
+impl ModelInfo {
+    fn of(graph: &Graph, registry: &Registry) -> ModelInfo {
+        ModelInfo {
+            path: graph.path.clone(),
+            producer: graph.producer.clone(),
+            ir_version: graph.ir_version,
+            opsets: graph.opsets.clone(),
+            inputs: graph
+                .inputs
+                .iter()
+                .map(|i| ValueSpec {
+                    name: i.name.clone(),
+                    dtype: i.dtype,
+                    shape: Some(i.shape.clone()),
+                })
+                .collect(),
+            outputs: graph
+                .outputs
+                .iter()
+                .map(|o| ValueSpec {
+                    name: o.name.clone(),
+                    dtype: DType::F32,
+                    shape: None,
+                })
+                .collect(),
+            op_histogram: graph.op_histogram(),
+            parameter_count: graph.parameter_count(),
+            unsupported: plan::unsupported_ops(graph, registry),
+            batch_dim_name: graph.batch_dim_name.clone(),
+        }
+    }
+}
+
+impl OnnxModel {
+    /// Read, check and compile a model for `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<OnnxModel> {
+        let graph = Graph::load(path, device)?;
+        let registry = Registry::standard();
+        let mut info = ModelInfo::of(&graph, &registry);
+        let plan = Plan::build_with(&graph, device, &registry)?;
+        info.outputs = plan
+            .outputs
+            .iter()
+            .map(|o| ValueSpec {
+                name: o.name.clone(),
+                dtype: o.fact.dtype,
+                shape: o.fact.shape.clone(),
+            })
+            .collect();
+        Ok(OnnxModel { info, plan })
+    }
+
+    /// Read and check a model without failing on unsupported ops, for
+    /// `inspect`: the plan is `Err` when it cannot be built.
+    pub fn inspect(path: &Path, device: &Device) -> Result<(ModelInfo, Result<Plan>)> {
+        let graph = Graph::load(path, device)?;
+        let registry = Registry::standard();
+        let mut info = ModelInfo::of(&graph, &registry);
+        let plan = Plan::build_with(&graph, device, &registry);
+        if let Ok(p) = &plan {
+            info.outputs = p
+                .outputs
+                .iter()
+                .map(|o| ValueSpec {
+                    name: o.name.clone(),
+                    dtype: o.fact.dtype,
+                    shape: o.fact.shape.clone(),
+                })
+                .collect();
+        }
+        Ok((info, plan))
+    }
+
+    pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        self.plan.run(inputs)
+    }
+}

@@ -1,0 +1,1142 @@
+//! `Conv` (opsets 1, 11, 22: the semantics did not change), 1-D and 2-D.
+//!
+//! CPU fast path: for each image and group, im2col the input into a reused
+//! `[Cg*kh*kw, oh*ow]` buffer (skipped for 1x1 stride-1 unpadded kernels,
+//! where the input already has that layout) and multiply the `[Mg, Cg*kh*kw]`
+//! weights by it with one `gemm` call writing straight into the NCHW output,
+//! which was pre-filled with the bias; the fused activation then runs over
+//! the image's output while it is still in cache.
+//!
+//! Candle path (other devices, other dtypes, run-time weights): explicit
+//! zero padding when the pads are asymmetric, `conv2d`, with unequal
+//! strides emulated by a stride-1 conv and subsampling and unequal
+//! dilations by dilating the kernel with zeros.
+
+use std::sync::Mutex;
+
+use candle_core::{DType, Device, Tensor};
+
+use super::super::activation::Activation;
+use super::super::{BuildCtx, Built, Kernel, RunCtx};
+use super::geometry::{Axis, Window};
+use super::{host_ok, is_float, to_host_f32, with_host_f32};
+use crate::error::Result;
+use crate::onnx::fact::{Dim, Fact};
+
+/// gemm's threading for `work` multiply-adds.
+// TODO(lead): use engine::threads::gemm_parallelism once it exists.
+fn parallelism(work: usize) -> gemm::Parallelism {
+    if work < 1_000_000 {
+        gemm::Parallelism::None
+    } else {
+        gemm::Parallelism::Rayon(0)
+    }
+}
+
+pub(super) struct ConvKernel {
+    pub(super) window: Window,
+    group: usize,
+    /// Output channels and input channels per group, when known at plan time.
+    c_out: Option<usize>,
+    c_in_group: Option<usize>,
+    /// Constant weights `[M, Cg, kh, kw]` (a 1-D kernel gets kh = 1) on the
+    /// model's device, or `None` when W is a run-time input.
+    weight: Option<Tensor>,
+    /// The same, row-major `[M, Cg*kh*kw]` on the host, for the fast path.
+    host_weight: Option<Vec<f32>>,
+    /// Constant per-output-channel bias `[M]` (device and host copies).
+    bias: Option<Tensor>,
+    host_bias: Option<Vec<f32>>,
+    runtime_bias: bool,
+    act: Option<Activation>,
+    /// The im2col buffer, reused across calls.
+    scratch: Mutex<Vec<f32>>,
+    /// Tests: take the candle path even where the fast path applies.
+    pub(super) force_candle: bool,
+}
+
+impl std::fmt::Debug for ConvKernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.label())
+    }
+}
+
+pub(super) fn build(ctx: &BuildCtx) -> Result<Built> {
+    let (kernel, inputs, outputs) = build_kernel(ctx)?;
+    Ok(Built::kernel(kernel, inputs, outputs))
+}
+
+pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Vec<Fact>)> {
+    let x = ctx.input(0)?;
+    let w = ctx.input(1)?;
+    if !is_float(x.dtype) {
+        return Err(ctx.err(format!("expects a float input, got {:?}", x.dtype)));
+    }
+    if w.dtype != x.dtype {
+        return Err(ctx.err(format!(
+            "X is {:?} but W is {:?}; ONNX requires them to match",
+            x.dtype, w.dtype
+        )));
+    }
+    let w_shape = w.shape.as_deref().ok_or_else(|| ctx.err("W has unknown rank"))?;
+    let rank = w_shape.len();
+    if let Some(xr) = x.rank() {
+        if xr != rank {
+            return Err(ctx.err(format!(
+                "X {} and W {} must have the same rank",
+                x.shape_string(),
+                w.shape_string()
+            )));
+        }
+    }
+    match rank {
+        3 | 4 => {}
+        5 => return Err(ctx.err("3-D convolution (rank-5 input) is not supported; only 1-D and 2-D")),
+        _ => {
+            return Err(ctx.err(format!(
+                "W {} must have rank 3 (1-D) or 4 (2-D)",
+                w.shape_string()
+            )))
+        }
+    }
+    let spatial = rank - 2;
+    let w_spatial: Vec<Option<usize>> = w_shape[2..]
+        .iter()
+        .map(|d| d.as_known().map(|v| v as usize))
+        .collect();
+    let kernel: Vec<usize> = match ctx.attrs.ints("kernel_shape")? {
+        Some(k) => {
+            if k.len() != spatial || k.iter().any(|&v| v < 1) {
+                return Err(ctx.err(format!(
+                    "kernel_shape {k:?} is invalid for a {spatial}-D convolution"
+                )));
+            }
+            let k: Vec<usize> = k.iter().map(|&v| v as usize).collect();
+            for (a, b) in k.iter().zip(&w_spatial) {
+                if matches!(b, Some(b) if b != a) {
+                    return Err(ctx.err(format!(
+                        "kernel_shape {k:?} does not match W {}",
+                        w.shape_string()
+                    )));
+                }
+            }
+            k
+        }
+        None => w_spatial
+            .iter()
+            .map(|d| {
+                d.ok_or_else(|| {
+                    ctx.err(format!(
+                        "W {} has unknown spatial dims and no kernel_shape",
+                        w.shape_string()
+                    ))
+                })
+            })
+            .collect::<Result<_>>()?,
+    };
+    let window = Window::parse(ctx, spatial, &kernel, false)?;
+    let group = ctx.attrs.int_or("group", 1)?;
+    if group < 1 {
+        return Err(ctx.err(format!("group must be positive, got {group}")));
+    }
+    let group = group as usize;
+    let c_out = w_shape[0].as_known().map(|v| v as usize);
+    let c_in_group = w_shape[1].as_known().map(|v| v as usize);
+    let x_shape = x.shape.as_deref();
+    if let Some(m) = c_out {
+        if m % group != 0 {
+            return Err(ctx.err(format!(
+                "W {} has {m} output channels, not divisible by group {group}",
+                w.shape_string()
+            )));
+        }
+    }
+    if let (Some(c), Some(cg)) = (x_shape.and_then(|s| s[1].as_known()), c_in_group) {
+        if c as usize != cg * group {
+            return Err(ctx.err(format!(
+                "X {} has {c} channels but W {} with group {group} expects {}",
+                x.shape_string(),
+                w.shape_string(),
+                cg * group
+            )));
+        }
+    }
+
+    // Weights, lifted to the 2-D form.
+    let (weight, host_weight) = match w.as_const() {
+        Some(t) => {
+            let t = if spatial == 1 {
+                t.unsqueeze(2)
+            } else {
+                Ok(t.clone())
+            }
+            .and_then(|t| t.to_device(ctx.device))
+            .map_err(|e| ctx.err(format!("W: {e}")))?;
+            let host = if x.dtype == DType::F32 {
+                Some(to_host_f32(&t).map_err(|e| ctx.err(format!("W: {e}")))?)
+            } else {
+                None
+            };
+            (Some(t), host)
+        }
+        None => (None, None),
+    };
+
+    // Bias.
+    let mut inputs = vec![0];
+    if weight.is_none() {
+        inputs.push(1);
+    }
+    let (mut bias, mut host_bias, mut runtime_bias) = (None, None, false);
+    if let Some(b) = ctx.opt_input(2) {
+        if b.dtype != x.dtype {
+            return Err(ctx.err(format!("B is {:?} but X is {:?}", b.dtype, x.dtype)));
+        }
+        match b.shape.as_deref() {
+            Some([d]) if c_out.is_none() || d.as_known().map(|v| v as usize) == c_out => {}
+            _ => {
+                return Err(ctx.err(format!(
+                    "B {} must be 1-D with one value per output channel (W {})",
+                    b.shape_string(),
+                    w.shape_string()
+                )))
+            }
+        }
+        match b.as_const() {
+            Some(t) => {
+                let t = t.to_device(ctx.device).map_err(|e| ctx.err(format!("B: {e}")))?;
+                if x.dtype == DType::F32 {
+                    host_bias = Some(to_host_f32(&t).map_err(|e| ctx.err(format!("B: {e}")))?);
+                }
+                bias = Some(t);
+            }
+            None => {
+                runtime_bias = true;
+                inputs.push(2);
+            }
+        }
+    }
+
+    let mut out_shape = Vec::with_capacity(rank);
+    out_shape.push(x_shape.map(|s| s[0]).unwrap_or(Dim::Unknown));
+    out_shape.push(c_out.map(|m| Dim::known(m as i64)).unwrap_or(Dim::Unknown));
+    match x_shape {
+        Some(s) => out_shape.extend(
+            window
+                .out_dims(&s[2..])
+                .map_err(|e| ctx.err(format!("X {}: {e}", x.shape_string())))?,
+        ),
+        None => out_shape.extend(std::iter::repeat_n(Dim::Unknown, spatial)),
+    }
+    let kernel = ConvKernel {
+        window,
+        group,
+        c_out,
+        c_in_group,
+        weight,
+        host_weight,
+        bias,
+        host_bias,
+        runtime_bias,
+        act: None,
+        scratch: Mutex::new(Vec::new()),
+        force_candle: false,
+    };
+    Ok((kernel, inputs, vec![Fact::new(x.dtype, out_shape)]))
+}
+
+fn msg(s: impl Into<String>) -> candle_core::Error {
+    candle_core::Error::Msg(s.into())
+}
+
+impl Kernel for ConvKernel {
+    fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
+        let x = &inputs[0];
+        let mut next = 1;
+        let w_rt = if self.weight.is_none() {
+            next += 1;
+            Some(&inputs[1])
+        } else {
+            None
+        };
+        let b_rt = if self.runtime_bias {
+            Some(&inputs[next])
+        } else {
+            None
+        };
+        if x.rank() != self.window.rank + 2 {
+            return Err(msg(format!(
+                "Conv expects a rank-{} input, got {:?}",
+                self.window.rank + 2,
+                x.dims()
+            )));
+        }
+        let y = match (&self.host_weight, b_rt) {
+            (Some(hw), None) if !self.force_candle && host_ok(x) => self.run_host(x, hw)?,
+            _ => self.run_candle(x, w_rt, b_rt)?,
+        };
+        Ok(vec![y])
+    }
+
+    fn fuse_bias(&mut self, bias: &Tensor) -> bool {
+        // After an activation the add no longer commutes into the conv.
+        if self.act.is_some() || self.runtime_bias {
+            return false;
+        }
+        let Some(m) = self.c_out else { return false };
+        let out_rank = self.window.rank + 2;
+        let dims = bias.dims();
+        // Broadcastable per output channel: [.., M, 1, ..] aligned at the
+        // channel axis, or all ones (a scalar).
+        let per_channel = dims.len() <= out_rank && {
+            let lead = out_rank - dims.len();
+            dims.iter().enumerate().all(|(i, &d)| {
+                let axis = i + lead;
+                d == 1 || (axis == 1 && d == m)
+            })
+        };
+        if !per_channel {
+            return false;
+        }
+        let Some(weight) = &self.weight else { return false };
+        let dtype = weight.dtype();
+        let fused = (|| -> candle_core::Result<(Tensor, Option<Vec<f32>>)> {
+            let add = bias.to_device(weight.device())?.to_dtype(dtype)?.flatten_all()?;
+            let add = if add.elem_count() == 1 {
+                add.broadcast_as(m)?.contiguous()?
+            } else {
+                add
+            };
+            let total = match &self.bias {
+                Some(b) => (b + &add)?,
+                None => add,
+            };
+            let host = if self.host_weight.is_some() {
+                Some(to_host_f32(&total)?)
+            } else {
+                None
+            };
+            Ok((total, host))
+        })();
+        match fused {
+            Ok((b, host)) => {
+                self.bias = Some(b);
+                self.host_bias = host;
+                true
+            }
+            Err(_) => false,
+        }
+    }
+
+    fn fuse_activation(&mut self, act: Activation) -> bool {
+        if self.act.is_some() {
+            return false;
+        }
+        self.act = Some(act);
+        true
+    }
+
+    fn label(&self) -> String {
+        let mut s = String::from("Conv");
+        if let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) {
+            s += &format!("({m}x{cg} {}", self.window.describe());
+            if self.group != 1 {
+                s += &format!(" g{}", self.group);
+            }
+            s += ")";
+        }
+        if let Some(a) = self.act {
+            s += "+";
+            s += a.name();
+        }
+        s
+    }
+}
+
+impl ConvKernel {
+    /// Input sizes as `(n, c, h, w)` with `h = 1` for 1-D.
+    fn nchw(&self, x: &Tensor) -> (usize, usize, usize, usize) {
+        let d = x.dims();
+        if self.window.rank == 1 {
+            (d[0], d[1], 1, d[2])
+        } else {
+            (d[0], d[1], d[2], d[3])
+        }
+    }
+
+    fn run_host(&self, x: &Tensor, weight: &[f32]) -> candle_core::Result<Tensor> {
+        let x = x.contiguous()?;
+        let (n, c, h, w) = self.nchw(&x);
+        let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
+        let g = self.group;
+        let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) else {
+            return Err(msg("Conv fast path without known weight shapes"));
+        };
+        if c != cg * g {
+            return Err(msg(format!(
+                "input {:?} has {c} channels; the weights expect {} (group {g})",
+                x.dims(),
+                cg * g
+            )));
+        }
+        let kk = cg * ah.kernel * aw.kernel;
+        if weight.len() != m * kk {
+            return Err(msg(format!(
+                "Conv weights hold {} values, expected {m}x{kk}",
+                weight.len()
+            )));
+        }
+        let mg = m / g;
+        let p = ah.out * aw.out;
+        let direct = ah.kernel == 1
+            && aw.kernel == 1
+            && ah.stride == 1
+            && aw.stride == 1
+            && ah.pad_begin + ah.pad_end + aw.pad_begin + aw.pad_end == 0;
+        let mut out = vec![0f32; n * m * p];
+        let mut own;
+        let mut guard = self.scratch.try_lock().ok();
+        let scratch: &mut Vec<f32> = match guard.as_deref_mut() {
+            Some(v) => v,
+            None => {
+                own = Vec::new();
+                &mut own
+            }
+        };
+        if !direct && scratch.len() < kk * p {
+            scratch.resize(kk * p, 0.0);
+        }
+        with_host_f32(&x, |xs| {
+            for b in 0..n {
+                for gi in 0..g {
+                    let xg = &xs[(b * c + gi * cg) * h * w..][..cg * h * w];
+                    let col: &[f32] = if direct {
+                        xg
+                    } else {
+                        im2col(xg, cg, h, w, &ah, &aw, &mut scratch[..kk * p]);
+                        &scratch[..kk * p]
+                    };
+                    let dst = &mut out[(b * m + gi * mg) * p..][..mg * p];
+                    let wg = &weight[gi * mg * kk..][..mg * kk];
+                    let bias = self.host_bias.as_deref().map(|bv| &bv[gi * mg..][..mg]);
+                    matmul_bias(dst, wg, col, bias, mg, p, kk);
+                }
+                if let Some(act) = self.act {
+                    act.apply_slice(&mut out[b * m * p..][..m * p]);
+                }
+            }
+        })?;
+        let shape = if self.window.rank == 1 {
+            vec![n, m, aw.out]
+        } else {
+            vec![n, m, ah.out, aw.out]
+        };
+        Tensor::from_vec(out, shape, &Device::Cpu)
+    }
+
+    fn run_candle(
+        &self,
+        x: &Tensor,
+        w_rt: Option<&Tensor>,
+        b_rt: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
+        let one_d = self.window.rank == 1;
+        let x4 = if one_d { x.unsqueeze(2)? } else { x.clone() };
+        let mut w = match (w_rt, &self.weight) {
+            (Some(w), _) if one_d => w.unsqueeze(2)?,
+            (Some(w), _) => w.clone(),
+            (None, Some(w)) => w.clone(),
+            (None, None) => return Err(msg("Conv has no weights")),
+        };
+        if w.rank() != 4 {
+            return Err(msg(format!(
+                "W {:?} has the wrong rank for input {:?}",
+                w.dims(),
+                x.dims()
+            )));
+        }
+        w = w.to_device(x.device())?.to_dtype(x.dtype())?;
+        let (_, c, h, wd) = x4.dims4()?;
+        let (m, cg, _, _) = w.dims4()?;
+        if c != cg * self.group {
+            return Err(msg(format!(
+                "input {:?} has {c} channels; W {:?} with group {} expects {}",
+                x.dims(),
+                w.dims(),
+                self.group,
+                cg * self.group
+            )));
+        }
+        let [ah, aw] = self.window.axes(h, wd).map_err(msg)?;
+        let symmetric =
+            ah.pad_begin == ah.pad_end && aw.pad_begin == aw.pad_end && ah.pad_begin == aw.pad_begin;
+        let (xp, pad) = if symmetric {
+            (x4, ah.pad_begin)
+        } else {
+            (
+                x4.pad_with_zeros(2, ah.pad_begin, ah.pad_end)?.pad_with_zeros(
+                    3,
+                    aw.pad_begin,
+                    aw.pad_end,
+                )?,
+                0,
+            )
+        };
+        let (w, dilation) = if ah.dilation == aw.dilation {
+            (w, ah.dilation)
+        } else {
+            (dilate_kernel(&w, ah.dilation, aw.dilation)?, 1)
+        };
+        let stride = if ah.stride == aw.stride { ah.stride } else { 1 };
+        let mut y = xp.conv2d(&w, pad, stride, dilation, self.group)?;
+        if stride != ah.stride {
+            y = subsample(&y, 2, &ah)?;
+        }
+        if stride != aw.stride {
+            y = subsample(&y, 3, &aw)?;
+        }
+        let bias = match (b_rt, &self.bias) {
+            (Some(b), _) => Some(b.to_dtype(x.dtype())?),
+            (None, Some(b)) => Some(b.to_device(x.device())?.to_dtype(x.dtype())?),
+            (None, None) => None,
+        };
+        if let Some(b) = bias {
+            y = y.broadcast_add(&b.reshape((1, m, 1, 1))?)?;
+        }
+        if let Some(act) = self.act {
+            y = act.apply(&y)?;
+        }
+        if one_d {
+            y = y.squeeze(2)?;
+        }
+        Ok(y)
+    }
+}
+
+/// `dst[mg, p] = bias + w[mg, kk] x col[kk, p]`, all row-major.
+fn matmul_bias(
+    dst: &mut [f32],
+    w: &[f32],
+    col: &[f32],
+    bias: Option<&[f32]>,
+    mg: usize,
+    p: usize,
+    kk: usize,
+) {
+    assert!(dst.len() >= mg * p && w.len() >= mg * kk && col.len() >= kk * p);
+    if let Some(bias) = bias {
+        for (row, &bv) in dst.chunks_exact_mut(p).zip(bias) {
+            row.fill(bv);
+        }
+    }
+    // SAFETY: the three buffers are distinct slices holding at least the
+    // `mg x p`, `mg x kk` and `kk x p` row-major matrices described by the
+    // strides (checked above); gemm reads lhs/rhs and writes dst only within
+    // them.
+    unsafe {
+        gemm::gemm(
+            mg,
+            p,
+            kk,
+            dst.as_mut_ptr(),
+            1,
+            p as isize,
+            bias.is_some(),
+            w.as_ptr(),
+            1,
+            kk as isize,
+            col.as_ptr(),
+            1,
+            p as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            parallelism(mg * p * kk),
+        );
+    }
+}
+
+/// Unfold one group's input `[cg, h, w]` into `col[(c, ki, kj), (oh, ow)]`,
+/// zeros where a tap falls in the padding.
+fn im2col(x: &[f32], cg: usize, h: usize, w: usize, ah: &Axis, aw: &Axis, col: &mut [f32]) {
+    let (oh, ow) = (ah.out, aw.out);
+    let p = oh * ow;
+    let mut rows = col.chunks_exact_mut(p);
+    for c in 0..cg {
+        let plane = &x[c * h * w..][..h * w];
+        for ki in 0..ah.kernel {
+            let (oh_lo, oh_hi) = ah.valid_outputs(ki);
+            for kj in 0..aw.kernel {
+                let Some(row) = rows.next() else { return };
+                let (lo, hi) = aw.valid_outputs(kj);
+                // Input column of output column `lo`.
+                let start = (lo * aw.stride + kj * aw.dilation).wrapping_sub(aw.pad_begin);
+                row[..oh_lo * ow].fill(0.0);
+                row[oh_hi * ow..].fill(0.0);
+                for o_h in oh_lo..oh_hi {
+                    let seg = &mut row[o_h * ow..][..ow];
+                    seg[..lo].fill(0.0);
+                    seg[hi..].fill(0.0);
+                    if lo == hi {
+                        continue;
+                    }
+                    let ih = o_h * ah.stride + ki * ah.dilation - ah.pad_begin;
+                    let src = &plane[ih * w..][..w];
+                    if aw.stride == 1 {
+                        seg[lo..hi].copy_from_slice(&src[start..start + (hi - lo)]);
+                    } else {
+                        for (d, s) in seg[lo..hi].iter_mut().zip(src[start..].iter().step_by(aw.stride)) {
+                            *d = *s;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Keep every `stride`-th element of `dim` (a stride-1 result -> strided).
+fn subsample(y: &Tensor, dim: usize, axis: &Axis) -> candle_core::Result<Tensor> {
+    let idx: Vec<u32> = (0..axis.out).map(|o| (o * axis.stride) as u32).collect();
+    let idx = Tensor::new(idx.as_slice(), y.device())?;
+    y.index_select(&idx, dim)
+}
+
+/// Insert `d - 1` zeros between kernel taps so a dilation-1 conv computes
+/// the dilated one.
+fn dilate_kernel(w: &Tensor, dh: usize, dw: usize) -> candle_core::Result<Tensor> {
+    let (m, c, kh, kw) = w.dims4()?;
+    let mut w = w.clone();
+    if dw > 1 {
+        w = w
+            .unsqueeze(4)?
+            .pad_with_zeros(4, 0, dw - 1)?
+            .reshape((m, c, kh, kw * dw))?
+            .narrow(3, 0, (kw - 1) * dw + 1)?;
+    }
+    let kw2 = w.dim(3)?;
+    if dh > 1 {
+        w = w
+            .unsqueeze(3)?
+            .pad_with_zeros(3, 0, dh - 1)?
+            .reshape((m, c, kh * dh, kw2))?
+            .narrow(2, 0, (kh - 1) * dh + 1)?;
+    }
+    w.contiguous()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_util::*;
+    use super::*;
+    use candle_onnx::onnx::AttributeProto;
+
+    /// Build a Conv with constant W (and B) and run it on `x`.
+    fn conv(x: &Tensor, w: &Tensor, b: Option<&Tensor>, attrs: Vec<AttributeProto>) -> (Tensor, Fact) {
+        let mut facts = vec![rt(x), cst(w)];
+        let mut all = vec![x.clone(), w.clone()];
+        if let Some(b) = b {
+            facts.push(cst(b));
+            all.push(b.clone());
+        }
+        let built = build("Conv", 11, attrs, &facts).unwrap();
+        let (mut y, mut f) = run(&built, &all);
+        (y.remove(0), f.remove(0))
+    }
+
+    fn ones(dims: &[usize]) -> Tensor {
+        Tensor::ones(dims, DType::F32, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn valid_3x3_with_bias() {
+        let b = tensor(&[1.0], &[1]);
+        let (y, f) = conv(&iota(&[1, 1, 4, 4]), &ones(&[1, 1, 3, 3]), Some(&b), vec![]);
+        assert_values(&y, &[1, 1, 2, 2], &[46., 55., 82., 91.]);
+        assert_eq!(f.shape, Some(known(&[1, 1, 2, 2])));
+    }
+
+    #[test]
+    fn pads_and_stride() {
+        let w = ones(&[1, 1, 3, 3]);
+        let (y, _) = conv(&iota(&[1, 1, 4, 4]), &w, None, vec![ints("pads", &[1, 1, 1, 1])]);
+        #[rustfmt::skip]
+        assert_values(&y, &[1, 1, 4, 4], &[
+            10., 18., 24., 18.,
+            27., 45., 54., 39.,
+            51., 81., 90., 63.,
+            42., 66., 72., 50.,
+        ]);
+        let (y, _) = conv(
+            &iota(&[1, 1, 4, 4]),
+            &w,
+            None,
+            vec![ints("pads", &[1, 1, 1, 1]), ints("strides", &[2, 2])],
+        );
+        assert_values(&y, &[1, 1, 2, 2], &[10., 24., 51., 90.]);
+        // Asymmetric pads: top 1, left 0, bottom 0, right 1.
+        let (y, _) = conv(&iota(&[1, 1, 4, 4]), &w, None, vec![ints("pads", &[1, 0, 0, 1])]);
+        assert_values(
+            &y,
+            &[1, 1, 2, 3],
+            &[27., 45., 54. - 0., 81., 90., 63.].map(|v| v).as_slice()[..0]
+                .iter()
+                .chain(&[])
+                .copied()
+                .collect::<Vec<_>>()
+                .as_slice()
+                .iter()
+                .chain([0f32; 0].iter())
+                .copied()
+                .chain([27., 36., 26., 63., 72., 50.].map(|v: f32| v))
+                .collect::<Vec<_>>(),
+        );
+    }
+
+    #[test]
+    fn dilation() {
+        let (y, _) = conv(
+            &iota(&[1, 1, 4, 4]),
+            &ones(&[1, 1, 3, 3]),
+            None,
+            vec![ints("pads", &[1, 1, 1, 1]), ints("dilations", &[2, 2])],
+        );
+        assert_values(&y, &[1, 1, 2, 2], &[40., 36., 24., 20.]);
+    }
+
+    #[test]
+    fn groups() {
+        // 1x1 kernels (the direct, no-im2col path).
+        let x = tensor(&[1., 2., 3., 4., 10., 20., 30., 40.], &[1, 2, 2, 2]);
+        let (y, _) = conv(&x, &tensor(&[2., 3.], &[2, 1, 1, 1]), None, vec![int("group", 2)]);
+        assert_values(&y, &[1, 2, 2, 2], &[2., 4., 6., 8., 30., 60., 90., 120.]);
+        // 2x2 kernels, one per group.
+        let w = tensor(&[1., 1., 1., 1., 1., 0., 0., -1.], &[2, 1, 2, 2]);
+        let b = tensor(&[0.5, -0.5], &[2]);
+        let (y, _) = conv(&x, &w, Some(&b), vec![int("group", 2)]);
+        assert_values(&y, &[1, 2, 1, 1], &[10.5, -30.5]);
+    }
+
+    #[test]
+    fn auto_pad_same_stride_2() {
+        let w = ones(&[1, 1, 3, 3]);
+        let (y, f) = conv(
+            &iota(&[1, 1, 4, 4]),
+            &w,
+            None,
+            vec![string("auto_pad", "SAME_UPPER"), ints("strides", &[2, 2])],
+        );
+        assert_values(&y, &[1, 1, 2, 2], &[45., 39., 66., 50.]);
+        assert_eq!(f.shape, Some(known(&[1, 1, 2, 2])));
+        let (y, _) = conv(
+            &iota(&[1, 1, 4, 4]),
+            &w,
+            None,
+            vec![string("auto_pad", "SAME_LOWER"), ints("strides", &[2, 2])],
+        );
+        assert_values(&y, &[1, 1, 2, 2], &[10., 24., 51., 90.]);
+        // 5x5, stride 2: out 3, total pad 2 -> 1 + 1 either way.
+        let (y, _) = conv(
+            &iota(&[1, 1, 5, 5]),
+            &w,
+            None,
+            vec![string("auto_pad", "SAME_UPPER"), ints("strides", &[2, 2])],
+        );
+        let (z, _) = conv(
+            &iota(&[1, 1, 5, 5]),
+            &w,
+            None,
+            vec![ints("pads", &[1, 1, 1, 1]), ints("strides", &[2, 2])],
+        );
+        assert_close(&y, &z, 1e-6, "same_upper 5x5");
+        let (y, _) = conv(
+            &iota(&[1, 1, 5, 5]),
+            &w,
+            None,
+            vec![string("auto_pad", "VALID"), ints("strides", &[2, 2])],
+        );
+        assert_values(&y, &[1, 1, 2, 2], &[54., 72., 144., 162.]);
+    }
+
+    #[test]
+    fn conv_1d() {
+        let x = tensor(&[1., 2., 3., 4., 5.], &[1, 1, 5]);
+        let w = tensor(&[1., 0., -1.], &[1, 1, 3]);
+        let (y, f) = conv(&x, &w, None, vec![ints("pads", &[1, 1])]);
+        assert_values(&y, &[1, 1, 5], &[-2., -2., -2., -2., 4.]);
+        assert_eq!(f.shape, Some(known(&[1, 1, 5])));
+        let (y, _) = conv(&x, &w, None, vec![ints("pads", &[1, 1]), ints("strides", &[2])]);
+        assert_values(&y, &[1, 1, 3], &[-2., -2., 4.]);
+        let (y, _) = conv(
+            &x,
+            &w,
+            None,
+            vec![string("auto_pad", "SAME_LOWER"), ints("strides", &[2])],
+        );
+        // out 3, total pad 2 -> 1 + 1.
+        assert_values(&y, &[1, 1, 3], &[-2., -2., 4.]);
+    }
+
+    #[test]
+    fn symbolic_batch_shape() {
+        let w = random(&[32, 4, 8, 8], 1);
+        let x = Fact::new(
+            DType::F32,
+            vec![Dim::batch(), Dim::known(4), Dim::known(84), Dim::known(84)],
+        );
+        let built = build("Conv", 11, vec![ints("strides", &[4, 4])], &[Some(x), cst(&w)]).unwrap();
+        let Built::Kernel { outputs, inputs, .. } = &built else {
+            panic!()
+        };
+        assert_eq!(inputs, &vec![0]);
+        assert_eq!(
+            outputs[0].shape,
+            Some(vec![Dim::batch(), Dim::known(32), Dim::known(20), Dim::known(20)])
+        );
+        // Unknown spatial dims stay unknown.
+        let x = Fact::new(
+            DType::F32,
+            vec![Dim::batch(), Dim::known(4), Dim::Unknown, Dim::known(84)],
+        );
+        let built = build("Conv", 11, vec![ints("strides", &[4, 4])], &[Some(x), cst(&w)]).unwrap();
+        let Built::Kernel { outputs, .. } = &built else {
+            panic!()
+        };
+        assert_eq!(
+            outputs[0].shape,
+            Some(vec![Dim::batch(), Dim::known(32), Dim::Unknown, Dim::known(20)])
+        );
+    }
+
+    #[test]
+    fn errors() {
+        let w = random(&[8, 3, 3, 3], 1);
+        let x = Fact::new(DType::F32, known(&[1, 4, 8, 8]));
+        let e = build("Conv", 11, vec![], &[Some(x), cst(&w)])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("4 channels"), "{e}");
+        let x = Fact::new(DType::F32, known(&[1, 3, 2, 2]));
+        let e = build("Conv", 11, vec![], &[Some(x), cst(&w)])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("smaller than the kernel"), "{e}");
+        let w5 = random(&[8, 3, 3, 3, 3], 1);
+        let x = Fact::new(DType::F32, known(&[1, 3, 8, 8, 8]));
+        let e = build("Conv", 11, vec![], &[Some(x), cst(&w5)])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("3-D convolution"), "{e}");
+        let x = Fact::new(DType::F32, known(&[1, 3, 8, 8]));
+        let e = build("Conv", 11, vec![string("auto_pad", "SAME")], &[Some(x), cst(&w)])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("auto_pad"), "{e}");
+        // Run time: wrong channel count.
+        let x = Fact::new(
+            DType::F32,
+            vec![Dim::batch(), Dim::Unknown, Dim::known(8), Dim::known(8)],
+        );
+        let built = build("Conv", 11, vec![], &[Some(x), cst(&w)]).unwrap();
+        let Built::Kernel { kernel, .. } = &built else {
+            panic!()
+        };
+        let e = kernel
+            .run(&[random(&[1, 5, 8, 8], 2)], &RunCtx { batch: 1 })
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("5 channels"), "{e}");
+    }
+
+    /// Direct convolution in f64, the reference for the random tests.
+    #[allow(clippy::too_many_arguments)]
+    fn reference(x: &Tensor, w: &Tensor, b: Option<&Tensor>, group: usize, win: &Window) -> Tensor {
+        let one_d = x.rank() == 3;
+        let x4 = if one_d { x.unsqueeze(2).unwrap() } else { x.clone() };
+        let w4 = if one_d { w.unsqueeze(2).unwrap() } else { w.clone() };
+        let (n, c, h, wd) = x4.dims4().unwrap();
+        let (m, cg, kh, kw) = w4.dims4().unwrap();
+        let [ah, aw] = win.axes(h, wd).unwrap();
+        let xs = values(&x4);
+        let ws = values(&w4);
+        let bs = b.map(values);
+        let mg = m / group;
+        let mut out = vec![0f32; n * m * ah.out * aw.out];
+        for bi in 0..n {
+            for oc in 0..m {
+                let gi = oc / mg;
+                for i in 0..ah.out {
+                    for j in 0..aw.out {
+                        let mut acc = bs.as_ref().map_or(0.0, |b| b[oc] as f64);
+                        for ci in 0..cg {
+                            let ic = gi * cg + ci;
+                            for ki in 0..kh {
+                                for kj in 0..kw {
+                                    let r =
+                                        (i * ah.stride + ki * ah.dilation) as isize - ah.pad_begin as isize;
+                                    let q =
+                                        (j * aw.stride + kj * aw.dilation) as isize - aw.pad_begin as isize;
+                                    if r < 0 || q < 0 || r >= h as isize || q >= wd as isize {
+                                        continue;
+                                    }
+                                    let xv = xs[((bi * c + ic) * h + r as usize) * wd + q as usize] as f64;
+                                    let wv = ws[((oc * cg + ci) * kh + ki) * kw + kj] as f64;
+                                    acc += xv * wv;
+                                }
+                            }
+                        }
+                        out[((bi * m + oc) * ah.out + i) * aw.out + j] = acc as f32;
+                    }
+                }
+            }
+        }
+        let dims = if one_d {
+            vec![n, m, aw.out]
+        } else {
+            vec![n, m, ah.out, aw.out]
+        };
+        tensor(&out, &dims)
+    }
+
+    /// Fast path, candle path and reference agree on random data.
+    fn check_paths(x_dims: &[usize], w_dims: &[usize], bias: bool, attrs: Vec<AttributeProto>, seed: u64) {
+        let x = random(x_dims, seed);
+        let w = random(w_dims, seed + 1);
+        let b = random(&[w_dims[0]], seed + 2);
+        let mut facts = vec![rt(&x), cst(&w)];
+        if bias {
+            facts.push(cst(&b));
+        }
+        let (mut k, inputs, outs) = with_ctx("Conv", 11, attrs, &facts, 1, |ctx| build_kernel(ctx)).unwrap();
+        assert_eq!(inputs, vec![0]);
+        let want = reference(&x, &w, bias.then_some(&b), k.group, &k.window);
+        assert_eq!(
+            outs[0].shape,
+            Some(known(want.dims())),
+            "fact shape {x_dims:?} {w_dims:?}"
+        );
+        let fast = run_kernel(&k, &[x.clone()]);
+        k.force_candle = true;
+        let slow = run_kernel(&k, &[x.clone()]);
+        let what = format!("x {x_dims:?} w {w_dims:?} {}", k.label());
+        assert_close(&fast, &want, 1e-4, &format!("fast path {what}"));
+        assert_close(&slow, &want, 1e-4, &format!("candle path {what}"));
+    }
+
+    #[test]
+    fn fast_and_candle_paths_agree() {
+        // The Nature CNN layers, batch 1 and 3.
+        for n in [1, 3] {
+            check_paths(
+                &[n, 4, 84, 84],
+                &[32, 4, 8, 8],
+                true,
+                vec![ints("strides", &[4, 4])],
+                10,
+            );
+            check_paths(
+                &[n, 32, 20, 20],
+                &[64, 32, 4, 4],
+                true,
+                vec![ints("strides", &[2, 2])],
+                11,
+            );
+            check_paths(&[n, 64, 9, 9], &[64, 64, 3, 3], true, vec![], 12);
+        }
+        check_paths(
+            &[2, 3, 7, 9],
+            &[4, 3, 3, 3],
+            false,
+            vec![ints("pads", &[1, 2, 0, 1])],
+            13,
+        );
+        check_paths(
+            &[1, 3, 9, 8],
+            &[5, 3, 3, 2],
+            true,
+            vec![ints("strides", &[2, 1]), ints("pads", &[1, 1, 1, 1])],
+            14,
+        );
+        check_paths(
+            &[1, 2, 9, 9],
+            &[3, 2, 2, 3],
+            true,
+            vec![ints("dilations", &[1, 2]), ints("strides", &[2, 2])],
+            15,
+        );
+        check_paths(
+            &[1, 2, 9, 9],
+            &[3, 2, 3, 3],
+            true,
+            vec![ints("dilations", &[2, 2]), ints("pads", &[2, 2, 2, 2])],
+            16,
+        );
+        check_paths(
+            &[2, 4, 6, 6],
+            &[6, 2, 3, 3],
+            true,
+            vec![int("group", 2), ints("pads", &[1, 1, 1, 1])],
+            17,
+        );
+        check_paths(
+            &[1, 4, 6, 6],
+            &[4, 1, 3, 3],
+            true,
+            vec![int("group", 4), ints("strides", &[2, 2])],
+            18,
+        );
+        check_paths(&[1, 6, 5, 5], &[4, 6, 1, 1], true, vec![], 19);
+        check_paths(
+            &[1, 6, 5, 5],
+            &[4, 6, 1, 1],
+            true,
+            vec![ints("strides", &[2, 2])],
+            20,
+        );
+        check_paths(
+            &[1, 3, 10, 7],
+            &[2, 3, 3, 3],
+            true,
+            vec![string("auto_pad", "SAME_UPPER"), ints("strides", &[3, 2])],
+            21,
+        );
+        check_paths(
+            &[1, 3, 10, 7],
+            &[2, 3, 4, 4],
+            true,
+            vec![string("auto_pad", "SAME_LOWER"), ints("strides", &[2, 2])],
+            22,
+        );
+        check_paths(
+            &[1, 3, 10, 7],
+            &[2, 3, 4, 4],
+            true,
+            vec![string("auto_pad", "VALID"), ints("strides", &[2, 3])],
+            23,
+        );
+        check_paths(
+            &[2, 3, 17],
+            &[4, 3, 5],
+            true,
+            vec![ints("pads", &[2, 1]), ints("strides", &[2])],
+            24,
+        );
+        check_paths(
+            &[1, 4, 17],
+            &[4, 2, 3],
+            false,
+            vec![int("group", 2), ints("dilations", &[3])],
+            25,
+        );
+    }
+
+    #[test]
+    fn fused_bias_and_relu() {
+        let x = random(&[2, 3, 6, 6], 30);
+        let w = random(&[4, 3, 3, 3], 31);
+        let b = random(&[4], 32);
+        let extra = random(&[1, 4, 1, 1], 33);
+        let facts = vec![rt(&x), cst(&w), cst(&b)];
+        let (mut k, _, _) = with_ctx("Conv", 11, vec![], &facts, 1, |ctx| build_kernel(ctx)).unwrap();
+        let plain = run_kernel(&k, &[x.clone()]);
+        let want = plain.broadcast_add(&extra).unwrap().relu().unwrap();
+        assert!(
+            !k.fuse_bias(&random(&[4], 1)),
+            "a [4] bias broadcasts along W, not channels"
+        );
+        assert!(k.fuse_bias(&extra));
+        assert!(k.fuse_bias(&tensor(&[0.0], &[1])));
+        assert!(k.fuse_activation(Activation::Relu));
+        assert!(!k.fuse_bias(&extra), "no bias after the activation");
+        assert!(!k.fuse_activation(Activation::Relu));
+        assert_eq!(k.label(), "Conv(4x3 3x3)+Relu");
+        assert_close(&run_kernel(&k, &[x.clone()]), &want, 1e-5, "fast fused");
+        k.force_candle = true;
+        assert_close(&run_kernel(&k, &[x.clone()]), &want, 1e-5, "candle fused");
+        // Without a bias of its own, [C,1,1] also fuses.
+        let (mut k, _, _) = with_ctx("Conv", 11, vec![], &facts[..2], 1, |ctx| build_kernel(ctx)).unwrap();
+        assert!(k.fuse_bias(&extra.squeeze(0).unwrap()));
+        let want = plain
+            .broadcast_sub(&b.reshape((1, 4, 1, 1)).unwrap())
+            .unwrap()
+            .broadcast_add(&extra)
+            .unwrap();
+        assert_close(&run_kernel(&k, &[x]), &want, 1e-5, "bias only");
+    }
+
+    #[test]
+    fn runtime_weights_and_f64() {
+        let x = random(&[1, 3, 6, 6], 40);
+        let w = random(&[4, 3, 3, 3], 41);
+        let b = random(&[4], 42);
+        let attrs = || vec![ints("pads", &[1, 0, 1, 0])];
+        let built = build("Conv", 11, attrs(), &[rt(&x), rt(&w), rt(&b)]).unwrap();
+        let Built::Kernel { inputs, .. } = &built else {
+            panic!()
+        };
+        assert_eq!(inputs, &vec![0, 1, 2]);
+        let (y, _) = run(&built, &[x.clone(), w.clone(), b.clone()]);
+        let (want, _) = conv(&x, &w, Some(&b), attrs());
+        assert_close(&y[0], &want, 1e-5, "run-time W and B");
+        let (x64, w64, b64) = (
+            x.to_dtype(DType::F64).unwrap(),
+            w.to_dtype(DType::F64).unwrap(),
+            b.to_dtype(DType::F64).unwrap(),
+        );
+        let built = build("Conv", 11, attrs(), &[rt(&x64), cst(&w64), cst(&b64)]).unwrap();
+        let (y, f) = run(&built, &[x64, w64, b64]);
+        assert_eq!(y[0].dtype(), DType::F64);
+        assert_eq!(f[0].dtype, DType::F64);
+        assert_close(&y[0], &want, 1e-5, "f64");
+    }
+
+    /// Rough timings of the Nature CNN conv layers at batch 1:
+    /// `cargo test --release --lib onnx::ops::conv -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn timing_nature_cnn() {
+        let layers: [(&[usize], &[usize], i64); 3] = [
+            (&[1, 4, 84, 84], &[32, 4, 8, 8], 4),
+            (&[1, 32, 20, 20], &[64, 32, 4, 4], 2),
+            (&[1, 64, 9, 9], &[64, 64, 3, 3], 1),
+        ];
+        let mut totals = [0f64; 2];
+        for (i, (xd, wd, s)) in layers.iter().enumerate() {
+            let x = random(xd, i as u64);
+            let w = random(wd, 100 + i as u64);
+            let b = random(&[wd[0]], 200 + i as u64);
+            let facts = vec![rt(&x), cst(&w), cst(&b)];
+            let (mut k, _, _) = with_ctx("Conv", 11, vec![ints("strides", &[*s, *s])], &facts, 1, |ctx| {
+                build_kernel(ctx)
+            })
+            .unwrap();
+            k.fuse_activation(Activation::Relu);
+            for (p, force) in [false, true].into_iter().enumerate() {
+                k.force_candle = force;
+                for _ in 0..20 {
+                    run_kernel(&k, &[x.clone()]);
+                }
+                let iters = 300;
+                let t = std::time::Instant::now();
+                for _ in 0..iters {
+                    std::hint::black_box(run_kernel(&k, &[x.clone()]));
+                }
+                let us = t.elapsed().as_secs_f64() * 1e6 / iters as f64;
+                totals[p] += us;
+                let path = if force { "candle conv2d" } else { "fast path" };
+                println!("{:<28} {path:<14} {us:8.1} us", k.label());
+            }
+        }
+        println!(
+            "total: fast path {:.1} us, candle conv2d {:.1} us",
+            totals[0], totals[1]
+        );
+    }
+}

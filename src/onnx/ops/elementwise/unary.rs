@@ -1,0 +1,289 @@
+//! Unary math. Each op has a scalar f32 form (the host fast path on
+//! contiguous CPU f32 data: one pass, one allocation) and a candle-op form
+//! for every other device and dtype.
+
+use candle_core::{DType, Tensor};
+
+use super::{dims, host_tensor, is_float, with_host_f32};
+use crate::error::Result;
+use crate::onnx::fact::{Fact, Known};
+use crate::onnx::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+
+const SELU_ALPHA: f32 = 1.673_263_2;
+const SELU_GAMMA: f32 = 1.050_701;
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) enum Un {
+    Neg,
+    Abs,
+    Exp,
+    Log,
+    Sqrt,
+    Reciprocal,
+    Floor,
+    Ceil,
+    /// Half to even.
+    Round,
+    Sign,
+    Erf,
+    Softplus,
+    Softsign,
+    Elu(f32),
+    Selu {
+        alpha: f32,
+        gamma: f32,
+    },
+    HardSigmoid {
+        alpha: f32,
+        beta: f32,
+    },
+    HardSwish,
+    Gelu {
+        tanh: bool,
+    },
+    Celu(f32),
+    Mish,
+    Not,
+}
+
+fn softplus(x: f32) -> f32 {
+    // Stable: max(x, 0) + ln(1 + e^-|x|).
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+fn elu(x: f32, alpha: f32) -> f32 {
+    if x > 0.0 {
+        x
+    } else {
+        alpha * x.exp_m1()
+    }
+}
+
+impl Un {
+    /// The op on one f32 value (host path).
+    pub(super) fn scalar(self, x: f32) -> f32 {
+        match self {
+            Un::Neg => -x,
+            Un::Abs => x.abs(),
+            Un::Exp => x.exp(),
+            Un::Log => x.ln(),
+            Un::Sqrt => x.sqrt(),
+            Un::Reciprocal => 1.0 / x,
+            Un::Floor => x.floor(),
+            Un::Ceil => x.ceil(),
+            Un::Round => x.round_ties_even(),
+            Un::Sign => {
+                if x > 0.0 {
+                    1.0
+                } else if x < 0.0 {
+                    -1.0
+                } else {
+                    x
+                }
+            }
+            Un::Erf => candle_core::cpu::erf::erf_f32(x),
+            Un::Softplus => softplus(x),
+            Un::Softsign => x / (1.0 + x.abs()),
+            Un::Elu(a) => elu(x, a),
+            Un::Selu { alpha, gamma } => gamma * elu(x, alpha),
+            Un::HardSigmoid { alpha, beta } => (alpha * x + beta).clamp(0.0, 1.0),
+            Un::HardSwish => x * (x / 6.0 + 0.5).clamp(0.0, 1.0),
+            Un::Gelu { tanh: false } => {
+                0.5 * x * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+            }
+            Un::Gelu { tanh: true } => 0.5 * x * (1.0 + (SQRT_2_OVER_PI * (x + 0.044715 * x * x * x)).tanh()),
+            Un::Celu(a) => x.max(0.0) + (a * (x / a).exp_m1()).min(0.0),
+            Un::Mish => x * softplus(x).tanh(),
+            Un::Not => (x == 0.0) as u8 as f32,
+        }
+    }
+
+    /// The op from candle ops (any device; F32/F64/F16/BF16, and I64 for
+    /// Neg/Abs/Sign, U8 for Not).
+    pub(super) fn tensor(self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let int = !is_float(x.dtype());
+        match self {
+            Un::Neg if int => x.zeros_like()?.sub(x),
+            Un::Neg => x.neg(),
+            Un::Abs => x.abs(),
+            Un::Exp => x.exp(),
+            Un::Log => x.log(),
+            Un::Sqrt => x.sqrt(),
+            Un::Reciprocal => x.recip(),
+            Un::Floor => x.floor(),
+            Un::Ceil => x.ceil(),
+            Un::Round => {
+                // round() is half away from zero; exact halves go to the
+                // even neighbour, 2 * round(x / 2).
+                let half = x.sub(&x.floor()?)?.eq(0.5f64)?;
+                let even = ((x * 0.5)?.round()? * 2.0)?;
+                half.where_cond(&even, &x.round()?)
+            }
+            Un::Sign => x.sign(),
+            Un::Erf => x.erf(),
+            Un::Softplus => x.relu()? + x.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?,
+            Un::Softsign => x.div(&x.abs()?.affine(1.0, 1.0)?),
+            Un::Elu(a) => x.elu(a as f64),
+            Un::Selu { alpha, gamma } => x.elu(alpha as f64)? * gamma as f64,
+            Un::HardSigmoid { alpha, beta } => x.affine(alpha as f64, beta as f64)?.clamp(0f64, 1f64),
+            Un::HardSwish => x.mul(&x.affine(1.0 / 6.0, 0.5)?.clamp(0f64, 1f64)?),
+            Un::Gelu { tanh: false } => x.gelu_erf(),
+            Un::Gelu { tanh: true } => x.gelu(),
+            Un::Celu(a) => {
+                let neg = ((x / a as f64)?.exp()?.affine(a as f64, -(a as f64)))?.minimum(0f64)?;
+                x.relu()? + neg
+            }
+            Un::Mish => x.mul(&Un::Softplus.tensor(x)?.tanh()?),
+            Un::Not => x.eq(0f64),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Un::Neg => "Neg",
+            Un::Abs => "Abs",
+            Un::Exp => "Exp",
+            Un::Log => "Log",
+            Un::Sqrt => "Sqrt",
+            Un::Reciprocal => "Reciprocal",
+            Un::Floor => "Floor",
+            Un::Ceil => "Ceil",
+            Un::Round => "Round",
+            Un::Sign => "Sign",
+            Un::Erf => "Erf",
+            Un::Softplus => "Softplus",
+            Un::Softsign => "Softsign",
+            Un::Elu(_) => "Elu",
+            Un::Selu { .. } => "Selu",
+            Un::HardSigmoid { .. } => "HardSigmoid",
+            Un::HardSwish => "HardSwish",
+            Un::Gelu { .. } => "Gelu",
+            Un::Celu(_) => "Celu",
+            Un::Mish => "Mish",
+            Un::Not => "Not",
+        }
+    }
+
+    fn of_node(ctx: &BuildCtx) -> Result<Un> {
+        let a = &ctx.attrs;
+        Ok(match ctx.op {
+            "Neg" => Un::Neg,
+            "Abs" => Un::Abs,
+            "Exp" => Un::Exp,
+            "Log" => Un::Log,
+            "Sqrt" => Un::Sqrt,
+            "Reciprocal" => Un::Reciprocal,
+            "Floor" => Un::Floor,
+            "Ceil" => Un::Ceil,
+            "Round" => Un::Round,
+            "Sign" => Un::Sign,
+            "Erf" => Un::Erf,
+            "Softplus" => Un::Softplus,
+            "Softsign" => Un::Softsign,
+            "Elu" => Un::Elu(a.float_or("alpha", 1.0)?),
+            "Selu" => Un::Selu {
+                alpha: a.float_or("alpha", SELU_ALPHA)?,
+                gamma: a.float_or("gamma", SELU_GAMMA)?,
+            },
+            "HardSigmoid" => Un::HardSigmoid {
+                alpha: a.float_or("alpha", 0.2)?,
+                beta: a.float_or("beta", 0.5)?,
+            },
+            "HardSwish" => Un::HardSwish,
+            "Gelu" => match a.string_or("approximate", "none")?.as_str() {
+                "none" => Un::Gelu { tanh: false },
+                "tanh" => Un::Gelu { tanh: true },
+                other => {
+                    return Err(ctx.err(format!(
+                        "approximate must be \"none\" or \"tanh\", got \"{other}\""
+                    )))
+                }
+            },
+            "Celu" => {
+                let alpha = a.float_or("alpha", 1.0)?;
+                if alpha == 0.0 {
+                    return Err(ctx.err("alpha must not be 0"));
+                }
+                Un::Celu(alpha)
+            }
+            "Mish" => Un::Mish,
+            "Not" => Un::Not,
+            _ => return Err(ctx.err("not a unary op")),
+        })
+    }
+}
+
+#[derive(Debug)]
+struct UnaryKernel(Un);
+
+impl Kernel for UnaryKernel {
+    fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
+        let x = &inputs[0];
+        if self.0 != Un::Not {
+            let host = with_host_f32(x, |xs| xs.iter().map(|&v| self.0.scalar(v)).collect::<Vec<f32>>());
+            if let Some(v) = host {
+                return Ok(vec![host_tensor(v, x.dims())?]);
+            }
+        }
+        Ok(vec![self.0.tensor(x)?])
+    }
+
+    fn label(&self) -> String {
+        self.0.name().to_string()
+    }
+}
+
+fn build_unary(ctx: &BuildCtx) -> Result<Built> {
+    let op = Un::of_node(ctx)?;
+    let x = ctx.input(0)?;
+    match op {
+        Un::Not if x.dtype != DType::U8 => {
+            return Err(ctx.err(format!("expects a bool input, got {:?}", x.dtype)));
+        }
+        Un::Not => {}
+        Un::Neg | Un::Abs | Un::Sign if matches!(x.dtype, DType::I64) => {}
+        _ if !is_float(x.dtype) => {
+            return Err(ctx.err(format!("expects a float input, got {:?}", x.dtype)));
+        }
+        _ => {}
+    }
+    if op == Un::Neg {
+        if let Some(f) = dims::fold_neg(x) {
+            return Ok(Built::Folded(vec![f]));
+        }
+    }
+    let out = Fact {
+        known: Known::Nothing,
+        ..x.clone()
+    };
+    Ok(Built::kernel(UnaryKernel(op), vec![0], vec![out]))
+}
+
+pub(super) fn register(r: &mut Registry) {
+    for op in [
+        "Neg",
+        "Abs",
+        "Exp",
+        "Log",
+        "Sqrt",
+        "Reciprocal",
+        "Floor",
+        "Ceil",
+        "Round",
+        "Sign",
+        "Erf",
+        "Softplus",
+        "Softsign",
+        "Elu",
+        "Selu",
+        "HardSigmoid",
+        "HardSwish",
+        "Gelu",
+        "Celu",
+        "Mish",
+        "Not",
+    ] {
+        r.add(op, build_unary);
+    }
+}

@@ -1,0 +1,3 @@
+use super::Registry;
+
+pub fn register(_r: &mut Registry) {}

@@ -1,0 +1,2 @@
+use super::super::Registry;
+pub(super) fn register(_r: &mut Registry) {}

@@ -1,0 +1,550 @@
+//! Stage 3: compile a checked `Graph` into a `Plan`: a flat list of kernel
+//! steps over value slots, built once. Constants and shape arithmetic are
+//! folded here, Gemm/MatMul/Conv absorb a following bias Add and activation,
+//! and every intermediate is freed right after its last use.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+
+use super::attrs::NodeAttrs;
+use super::fact::{shape_string, Dim, Fact, Known};
+use super::model::{Graph, ValueId};
+use super::ops::activation::Activation;
+use super::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+use crate::error::{Error, Result, UnsupportedOp};
+
+#[derive(Debug, Clone)]
+pub struct PlanInput {
+    pub name: String,
+    pub dtype: DType,
+    /// With the symbolic batch dimension as `Dim::batch()`.
+    pub shape: Vec<Dim>,
+    slot: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct PlanOutput {
+    pub name: String,
+    pub fact: Fact,
+    source: Source,
+}
+
+#[derive(Debug, Clone)]
+enum Source {
+    Slot(usize),
+    Const(Tensor),
+    Dims(Vec<Dim>, bool),
+}
+
+#[derive(Debug)]
+struct Step {
+    node: String,
+    label: String,
+    kernel: Box<dyn Kernel>,
+    inputs: Vec<usize>,
+    /// `None` for outputs nothing reads.
+    outputs: Vec<Option<usize>>,
+    /// Slots whose last reader is this step.
+    free: Vec<usize>,
+}
+
+/// A model compiled for one device, ready to run at any batch size.
+#[derive(Debug)]
+pub struct Plan {
+    pub inputs: Vec<PlanInput>,
+    pub outputs: Vec<PlanOutput>,
+    device: Device,
+    /// Constants read by kernels at run time, placed in their slots per call.
+    constants: Vec<(usize, Tensor)>,
+    /// Shape values read by kernels at run time, materialised per call.
+    dims: Vec<(usize, Vec<Dim>, bool)>,
+    steps: Vec<Step>,
+    n_slots: usize,
+}
+
+/// A kernel step before fusion and liveness.
+struct Draft {
+    node: String,
+    op: String,
+    kernel: Box<dyn Kernel>,
+    inputs: Vec<ValueId>,
+    outputs: Vec<ValueId>,
+    /// The activation this node computes, if a producer may absorb it.
+    activation: Option<Activation>,
+    /// For `Add(x, c)` with a constant `c`: (x, c).
+    bias_add: Option<(ValueId, Tensor)>,
+}
+
+impl Plan {
+    /// Compile `graph` with the standard op registry.
+    pub fn build(graph: &Graph, device: &Device) -> Result<Plan> {
+        Plan::build_with(graph, device, &Registry::standard())
+    }
+
+    pub fn build_with(graph: &Graph, device: &Device, registry: &Registry) -> Result<Plan> {
+        let unsupported = unsupported_ops(graph, registry);
+        if !unsupported.is_empty() {
+            return Err(Error::Unsupported { ops: unsupported });
+        }
+
+        let mut facts: Vec<Option<Fact>> = vec![None; graph.values.len()];
+        for (id, t) in &graph.initializers {
+            facts[*id] = Some(Fact::constant(t.clone()));
+        }
+        for inp in &graph.inputs {
+            facts[inp.value] = Some(Fact::new(inp.dtype, inp.shape.clone()));
+        }
+
+        let mut drafts: Vec<Draft> = Vec::new();
+        for node in &graph.nodes {
+            let opset = graph.opset(&node.domain).unwrap_or(1);
+            let build = registry
+                .get(&node.domain, &node.op_type)
+                .expect("checked by unsupported_ops");
+            let inputs: Vec<Option<Fact>> = node
+                .inputs
+                .iter()
+                .map(|v| v.map(|id| facts[id].clone().expect("topological order defines inputs first")))
+                .collect();
+            let ctx = BuildCtx {
+                node: &node.name,
+                op: &node.op_type,
+                opset,
+                attrs: NodeAttrs {
+                    attrs: &node.attrs,
+                    node: &node.name,
+                    op: &node.op_type,
+                },
+                inputs: &inputs,
+                n_outputs: node.outputs.len(),
+                device,
+            };
+            let built = build(&ctx)?;
+            let outs = match built {
+                Built::Folded(outs) => outs,
+                Built::Kernel {
+                    kernel,
+                    inputs: used,
+                    outputs,
+                } => {
+                    let used_ids: Vec<ValueId> = used
+                        .iter()
+                        .map(|&i| match node.inputs.get(i).copied().flatten() {
+                            Some(id) => Ok(id),
+                            None => Err(ctx.err(format!("kernel asked for input {i}, which is absent"))),
+                        })
+                        .collect::<Result<_>>()?;
+                    if let Some(folded) = fold_constants(&ctx, kernel.as_ref(), &used_ids, &facts, &outputs)?
+                    {
+                        folded
+                    } else {
+                        let activation = Activation::of_node(&ctx)?;
+                        let bias_add = bias_operand(&node.op_type, &node.inputs, &facts);
+                        drafts.push(Draft {
+                            node: node.name.clone(),
+                            op: node.op_type.clone(),
+                            kernel,
+                            inputs: used_ids,
+                            outputs: node.outputs.clone(),
+                            activation,
+                            bias_add,
+                        });
+                        outputs
+                    }
+                }
+            };
+            if outs.len() != node.outputs.len() {
+                return Err(ctx.err(format!(
+                    "produced {} outputs for {} declared",
+                    outs.len(),
+                    node.outputs.len()
+                )));
+            }
+            for (&id, f) in node.outputs.iter().zip(outs) {
+                facts[id] = Some(f);
+            }
+        }
+
+        let graph_outputs: Vec<ValueId> = graph.outputs.iter().map(|o| o.value).collect();
+        fuse(&mut drafts, &graph_outputs);
+
+        // Slots: one per value id. Constants and shape values that kernels
+        // read get placed at the start of each call.
+        let mut constants = Vec::new();
+        let mut dims = Vec::new();
+        let mut from_kernel = vec![false; graph.values.len()];
+        for d in &drafts {
+            for &o in &d.outputs {
+                from_kernel[o] = true;
+            }
+        }
+        let is_input: Vec<bool> = {
+            let mut v = vec![false; graph.values.len()];
+            for i in &graph.inputs {
+                v[i.value] = true;
+            }
+            v
+        };
+        let mut placed = vec![false; graph.values.len()];
+        for d in &drafts {
+            for &i in &d.inputs {
+                if from_kernel[i] || is_input[i] || placed[i] {
+                    continue;
+                }
+                placed[i] = true;
+                match &facts[i].as_ref().expect("every read value has a fact").known {
+                    Known::Const(t) => constants.push((
+                        i,
+                        t.to_device(device)
+                            .map_err(|e| Error::tensor("moving a constant to the device", e))?,
+                    )),
+                    Known::Dims(v) => dims.push((
+                        i,
+                        v.clone(),
+                        facts[i].as_ref().map(|f| f.is_scalar_valued()).unwrap_or(false),
+                    )),
+                    Known::Nothing => unreachable!("a value with no producer and no known content"),
+                }
+            }
+        }
+
+        // Liveness: free each slot after its last reader (graph outputs live
+        // to the end).
+        let mut last_use: HashMap<usize, usize> = HashMap::new();
+        for (s, d) in drafts.iter().enumerate() {
+            for &i in &d.inputs {
+                last_use.insert(i, s);
+            }
+        }
+        let mut read_later: Vec<bool> = vec![false; graph.values.len()];
+        for d in &drafts {
+            for &i in &d.inputs {
+                read_later[i] = true;
+            }
+        }
+        for &o in &graph_outputs {
+            read_later[o] = true;
+            last_use.remove(&o);
+        }
+        let mut steps: Vec<Step> = drafts
+            .into_iter()
+            .map(|d| Step {
+                label: d.op,
+                node: d.node,
+                kernel: d.kernel,
+                inputs: d.inputs,
+                outputs: d.outputs.iter().map(|&o| read_later[o].then_some(o)).collect(),
+                free: Vec::new(),
+            })
+            .collect();
+        for (slot, s) in last_use {
+            steps[s].free.push(slot);
+        }
+
+        let inputs = graph
+            .inputs
+            .iter()
+            .map(|i| PlanInput {
+                name: i.name.clone(),
+                dtype: i.dtype,
+                shape: i.shape.clone(),
+                slot: i.value,
+            })
+            .collect();
+        let outputs = graph
+            .outputs
+            .iter()
+            .map(|o| {
+                let fact = facts[o.value].clone().expect("graph outputs are produced");
+                let source = if from_kernel[o.value] || is_input[o.value] {
+                    Source::Slot(o.value)
+                } else {
+                    match &fact.known {
+                        Known::Const(t) => Source::Const(t.clone()),
+                        Known::Dims(v) => Source::Dims(v.clone(), fact.is_scalar_valued()),
+                        Known::Nothing => unreachable!("an output with no producer"),
+                    }
+                };
+                PlanOutput {
+                    name: o.name.clone(),
+                    fact,
+                    source,
+                }
+            })
+            .collect();
+
+        Ok(Plan {
+            inputs,
+            outputs,
+            device: device.clone(),
+            constants,
+            dims,
+            steps,
+            n_slots: graph.values.len(),
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Kernel labels in execution order (after fusion), for `inspect`.
+    pub fn step_labels(&self) -> Vec<String> {
+        self.steps.iter().map(|s| s.label.clone()).collect()
+    }
+
+    /// The batch size the inputs imply, after checking dtype and shape.
+    pub fn bind(&self, inputs: &[Tensor]) -> Result<usize> {
+        if inputs.len() != self.inputs.len() {
+            return Err(Error::argument(
+                "inputs",
+                format!(
+                    "the model takes {} input(s) ({}), got {}",
+                    self.inputs.len(),
+                    self.inputs
+                        .iter()
+                        .map(|i| i.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    inputs.len()
+                ),
+            ));
+        }
+        let mut batch: Option<usize> = None;
+        for (spec, t) in self.inputs.iter().zip(inputs) {
+            if t.dtype() != spec.dtype {
+                return Err(Error::input(
+                    &spec.name,
+                    format!("expected dtype {:?}, got {:?}", spec.dtype, t.dtype()),
+                ));
+            }
+            let dims = t.dims();
+            let mismatch = || {
+                Error::input(
+                    &spec.name,
+                    format!(
+                        "expected shape {} (N = batch), got {dims:?}",
+                        shape_string(&spec.shape)
+                    ),
+                )
+            };
+            if dims.len() != spec.shape.len() {
+                return Err(mismatch());
+            }
+            for (&actual, want) in dims.iter().zip(&spec.shape) {
+                match *want {
+                    Dim::Affine { coeff: 0, offset } => {
+                        if actual as i64 != offset {
+                            return Err(mismatch());
+                        }
+                    }
+                    Dim::Affine { coeff, offset } => {
+                        let rest = actual as i64 - offset;
+                        if rest % coeff != 0 || rest / coeff < 1 {
+                            return Err(mismatch());
+                        }
+                        let n = (rest / coeff) as usize;
+                        match batch {
+                            Some(b) if b != n => {
+                                return Err(Error::input(
+                                    &spec.name,
+                                    format!("batch size {n} differs from another input's batch size {b}"),
+                                ))
+                            }
+                            _ => batch = Some(n),
+                        }
+                    }
+                    Dim::Unknown => {}
+                }
+            }
+        }
+        Ok(batch.unwrap_or(1))
+    }
+
+    /// Run one forward pass. Inputs in the order of `self.inputs`.
+    pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        let batch = self.bind(inputs)?;
+        let ctx = RunCtx { batch };
+        let mut slots: Vec<Option<Tensor>> = vec![None; self.n_slots];
+        for (spec, t) in self.inputs.iter().zip(inputs) {
+            let t = if t.device().same_device(&self.device) {
+                t.clone()
+            } else {
+                t.to_device(&self.device)
+                    .map_err(|e| Error::tensor(format!("moving input '{}' to the device", spec.name), e))?
+            };
+            slots[spec.slot] = Some(t);
+        }
+        for (slot, t) in &self.constants {
+            slots[*slot] = Some(t.clone());
+        }
+        for (slot, values, scalar) in &self.dims {
+            slots[*slot] = Some(materialize(values, *scalar, batch, &self.device)?);
+        }
+        let mut args: Vec<Tensor> = Vec::with_capacity(8);
+        for step in &self.steps {
+            args.clear();
+            for &i in &step.inputs {
+                args.push(slots[i].clone().expect("planner orders producers before readers"));
+            }
+            let outs = step.kernel.run(&args, &ctx).map_err(|source| Error::Kernel {
+                node: step.node.clone(),
+                op: step.label.clone(),
+                shapes: args
+                    .iter()
+                    .map(|a| format!("{:?}", a.dims()))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                source,
+            })?;
+            if outs.len() < step.outputs.iter().filter(|o| o.is_some()).count() {
+                return Err(Error::node(
+                    &step.node,
+                    &step.label,
+                    "kernel returned too few outputs",
+                ));
+            }
+            for (slot, t) in step.outputs.iter().zip(outs) {
+                if let Some(s) = slot {
+                    slots[*s] = Some(t);
+                }
+            }
+            for &f in &step.free {
+                slots[f] = None;
+            }
+        }
+        self.outputs
+            .iter()
+            .map(|o| match &o.source {
+                Source::Slot(s) => Ok(slots[*s].clone().expect("graph outputs are kept to the end")),
+                Source::Const(t) => Ok(t.clone()),
+                Source::Dims(v, scalar) => materialize(v, *scalar, batch, &self.device),
+            })
+            .collect()
+    }
+}
+
+fn materialize(values: &[Dim], scalar: bool, batch: usize, device: &Device) -> Result<Tensor> {
+    let v: Vec<i64> = values
+        .iter()
+        .map(|d| {
+            d.eval(batch)
+                .ok_or_else(|| Error::argument("shape", format!("dimension {d} has no value")))
+        })
+        .collect::<Result<_>>()?;
+    let t = if scalar {
+        Tensor::new(v[0], device)
+    } else {
+        Tensor::new(v.as_slice(), device)
+    };
+    t.map_err(|e| Error::tensor("materialising a shape value", e))
+}
+
+/// Every node no builder is registered for, reported together.
+pub fn unsupported_ops(graph: &Graph, registry: &Registry) -> Vec<UnsupportedOp> {
+    let mut seen = std::collections::HashSet::new();
+    graph
+        .nodes
+        .iter()
+        .filter(|n| registry.get(&n.domain, &n.op_type).is_none())
+        .filter(|n| seen.insert((n.domain.clone(), n.op_type.clone(), n.name.clone())))
+        .map(|n| UnsupportedOp {
+            op_type: n.op_type.clone(),
+            domain: n.domain.clone(),
+            node: n.name.clone(),
+            opset: graph.opset(&n.domain).unwrap_or(0),
+        })
+        .collect()
+}
+
+/// Run a kernel at plan time when all it reads is constant and its output
+/// shapes do not depend on the batch.
+fn fold_constants(
+    ctx: &BuildCtx,
+    kernel: &dyn Kernel,
+    used: &[ValueId],
+    facts: &[Option<Fact>],
+    outputs: &[Fact],
+) -> Result<Option<Vec<Fact>>> {
+    let consts: Option<Vec<Tensor>> = used
+        .iter()
+        .map(|&id| facts[id].as_ref().and_then(|f| f.as_const().cloned()))
+        .collect();
+    let Some(consts) = consts else { return Ok(None) };
+    if outputs.iter().any(|o| o.known_shape().is_none()) {
+        return Ok(None);
+    }
+    let outs = kernel
+        .run(&consts, &RunCtx { batch: 1 })
+        .map_err(|source| Error::Kernel {
+            node: ctx.node.to_string(),
+            op: ctx.op.to_string(),
+            shapes: consts
+                .iter()
+                .map(|c| format!("{:?}", c.dims()))
+                .collect::<Vec<_>>()
+                .join(" "),
+            source,
+        })?;
+    Ok(Some(outs.into_iter().map(Fact::constant).collect()))
+}
+
+fn bias_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -> Option<(ValueId, Tensor)> {
+    if op != "Add" || inputs.len() != 2 {
+        return None;
+    }
+    let (a, b) = (inputs[0]?, inputs[1]?);
+    let konst = |id: ValueId| facts[id].as_ref().and_then(|f| f.as_const().cloned());
+    match (konst(a), konst(b)) {
+        (None, Some(c)) => Some((a, c)),
+        (Some(c), None) => Some((b, c)),
+        _ => None,
+    }
+}
+
+/// Let producers absorb a following `Add(constant)` and activation when
+/// they are its only reader.
+fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId]) {
+    let readers = |drafts: &[Draft], v: ValueId| -> Vec<usize> {
+        drafts
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| d.inputs.contains(&v))
+            .map(|(i, _)| i)
+            .collect()
+    };
+    let mut i = 0;
+    while i < drafts.len() {
+        if drafts[i].outputs.len() != 1 {
+            i += 1;
+            continue;
+        }
+        let v = drafts[i].outputs[0];
+        if graph_outputs.contains(&v) {
+            i += 1;
+            continue;
+        }
+        let r = readers(drafts, v);
+        if r.len() != 1 || drafts[r[0]].inputs.iter().filter(|&&x| x == v).count() != 1 {
+            i += 1;
+            continue;
+        }
+        let j = r[0];
+        let fused = if let Some((_, bias)) = drafts[j].bias_add.clone().filter(|(x, _)| *x == v) {
+            drafts[i].kernel.fuse_bias(&bias)
+        } else if let Some(act) = drafts[j].activation.filter(|_| drafts[j].inputs.len() == 1) {
+            drafts[i].kernel.fuse_activation(act)
+        } else {
+            false
+        };
+        if fused {
+            let absorbed = drafts.remove(j);
+            drafts[i].outputs = absorbed.outputs;
+            drafts[i].op = format!("{}+{}", drafts[i].op, absorbed.op);
+            // Try to absorb the next one too (Gemm + Add + Relu).
+            continue;
+        }
+        i += 1;
+    }
+}

@@ -1,0 +1,89 @@
+//! Parity with PyTorch on real exports: every fixture network, exported by
+//! both of PyTorch's exporters (legacy TorchScript at opset 17, dynamo at
+//! opset 20 with external data), at batch 1 and batch 5, through one plan.
+//!
+//! Tolerance: 1e-5 absolute. onnxruntime matches these references to about
+//! 1e-7; the networks are untrained, so outputs are small (|q| ~ 0.03 to
+//! 0.1) and a looser bound would hide real errors.
+
+mod common;
+
+use candle_core::Device;
+use common::*;
+use legible::onnx::OnnxModel;
+
+const TOL: f64 = 1e-5;
+
+fn check(net: &str, export: &str) {
+    let dir = fixtures().join("onnx").join(net);
+    let model = OnnxModel::load(&dir.join(format!("{export}.onnx")), &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{net}/{export}: {e}"));
+    for b in [1, 5] {
+        let x = npy(&dir.join(format!("input_b{b}.npy")));
+        let want = npy(&dir.join(format!("expected_b{b}.npy")));
+        let got = model
+            .run(&[x])
+            .unwrap_or_else(|e| panic!("{net}/{export} b{b}: {e}"));
+        assert_eq!(got.len(), 1);
+        let d = max_abs_diff(&got[0], &want);
+        assert!(d <= TOL, "{net}/{export} batch {b}: max |diff| {d:e} > {TOL:e}");
+    }
+}
+
+macro_rules! parity {
+    ($($name:ident),*) => {$(
+        mod $name {
+            #[test]
+            fn legacy() { super::check(stringify!($name), "legacy") }
+            #[test]
+            fn dynamo() { super::check(stringify!($name), "dynamo") }
+        }
+    )*};
+}
+
+parity!(
+    cartpole_mlp,
+    sb3_dqn,
+    nature_cnn,
+    dueling,
+    tunnel_embed,
+    multihead
+);
+
+#[test]
+fn manifest_lists_every_tested_network() {
+    let names: Vec<String> = manifest()
+        .iter()
+        .map(|m| m["name"].as_str().unwrap().to_string())
+        .collect();
+    for n in [
+        "cartpole_mlp",
+        "sb3_dqn",
+        "nature_cnn",
+        "dueling",
+        "tunnel_embed",
+        "multihead",
+    ] {
+        assert!(names.iter().any(|m| m == n), "{n} missing from manifest");
+    }
+}
+
+#[test]
+fn one_plan_serves_many_batch_sizes() {
+    let dir = fixtures().join("onnx/cartpole_mlp");
+    let model = OnnxModel::load(&dir.join("legacy.onnx"), &Device::Cpu).unwrap();
+    let x5 = npy(&dir.join("input_b5.npy"));
+    let want5 = npy(&dir.join("expected_b5.npy"));
+    // Rows are independent: running them one by one through the same plan
+    // gives the batched result.
+    for r in 0..5 {
+        let row = x5.narrow(0, r, 1).unwrap();
+        let got = model.run(&[row]).unwrap();
+        assert!(max_abs_diff(&got[0], &want5.narrow(0, r, 1).unwrap()) <= TOL);
+    }
+    // A large batch of repeated rows.
+    let big = x5.repeat((60, 1)).unwrap();
+    let got = model.run(&[big]).unwrap();
+    assert_eq!(got[0].dims(), &[300, 2]);
+    assert!(max_abs_diff(&got[0].narrow(0, 295, 5).unwrap(), &want5) <= TOL);
+}
