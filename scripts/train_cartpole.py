@@ -54,19 +54,24 @@ with PyTorch by more than 1e-5 on ``states.npy``.
 from __future__ import annotations
 
 import argparse
+import os
 import random
 import time
 import warnings
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
-import onnx
-import onnxruntime as ort
-import torch
-import torch.nn as nn
-import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+# Idle OpenMP workers must sleep, not spin: with 2 threads on 2 busy cores the
+# default spin-wait made each gradient step ~10x slower. Set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import onnx  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+from safetensors.torch import load_file, save_file  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 ENV_ID = "CartPole-v1"
