@@ -12,7 +12,7 @@ mod dims;
 pub(crate) mod test_util;
 mod unary;
 
-use candle_core::{DType, Device, Storage, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use super::{broadcast_shapes, BuildCtx, Registry};
 use crate::error::Result;
@@ -114,15 +114,10 @@ pub(crate) fn broadcast_dims(a: &[usize], b: &[usize]) -> candle_core::Result<Ve
 /// Run `f` on the elements of a contiguous f32 tensor in host memory; `None`
 /// for any other tensor (callers then use candle ops).
 pub(crate) fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-    if t.dtype() != DType::F32 || !t.device().is_cpu() {
+    if t.dtype() != DType::F32 || !crate::engine::host::is_host(t.device()) {
         return None;
     }
-    let (storage, layout) = t.storage_and_layout();
-    let (start, end) = layout.contiguous_offsets()?;
-    match &*storage {
-        Storage::Cpu(cpu) => cpu.as_slice::<f32>().ok().map(|s| f(&s[start..end])),
-        _ => None,
-    }
+    crate::engine::host::with_f32(t, f)
 }
 
 /// A host f32 buffer as a CPU tensor.

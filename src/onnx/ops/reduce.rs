@@ -1,3 +1,49 @@
-use super::Registry;
+//! Reductions over axes (`ReduceMean` & co., `ArgMax`/`ArgMin`), the
+//! softmax family, and normalisations (`LayerNormalization`,
+//! `InstanceNormalization`).
 
-pub fn register(_r: &mut Registry) {}
+mod norm;
+mod reductions;
+mod softmax;
+
+use super::Registry;
+use crate::onnx::fact::{Dim, Fact, Known};
+
+pub fn register(r: &mut Registry) {
+    reductions::register(r);
+    softmax::register(r);
+    norm::register(r);
+}
+
+/// The shape left after reducing `axes` (sorted, distinct) of `shape`.
+pub(crate) fn reduced_shape(shape: &[Dim], axes: &[usize], keepdims: bool) -> Vec<Dim> {
+    shape
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &d)| match (axes.contains(&i), keepdims) {
+            (false, _) => Some(d),
+            (true, true) => Some(Dim::known(1)),
+            (true, false) => None,
+        })
+        .collect()
+}
+
+/// Concrete version of `reduced_shape`.
+pub(crate) fn reduced_dims(dims: &[usize], axes: &[usize], keepdims: bool) -> Vec<usize> {
+    dims.iter()
+        .enumerate()
+        .filter_map(|(i, &d)| match (axes.contains(&i), keepdims) {
+            (false, _) => Some(d),
+            (true, true) => Some(1),
+            (true, false) => None,
+        })
+        .collect()
+}
+
+/// A fact with the same dtype and shape as `f` and no known value.
+pub(crate) fn like(f: &Fact) -> Fact {
+    Fact {
+        known: Known::Nothing,
+        ..f.clone()
+    }
+}

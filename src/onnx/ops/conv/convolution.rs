@@ -641,7 +641,7 @@ mod tests {
             facts.push(cst(b));
             all.push(b.clone());
         }
-        let built = build("Conv", 11, attrs, &facts).unwrap();
+        let built = build_node("Conv", 11, attrs, &facts).unwrap();
         let (mut y, mut f) = run(&built, &all);
         (y.remove(0), f.remove(0))
     }
@@ -678,21 +678,7 @@ mod tests {
         assert_values(&y, &[1, 1, 2, 2], &[10., 24., 51., 90.]);
         // Asymmetric pads: top 1, left 0, bottom 0, right 1.
         let (y, _) = conv(&iota(&[1, 1, 4, 4]), &w, None, vec![ints("pads", &[1, 0, 0, 1])]);
-        assert_values(
-            &y,
-            &[1, 1, 2, 3],
-            &[27., 45., 54. - 0., 81., 90., 63.].map(|v| v).as_slice()[..0]
-                .iter()
-                .chain(&[])
-                .copied()
-                .collect::<Vec<_>>()
-                .as_slice()
-                .iter()
-                .chain([0f32; 0].iter())
-                .copied()
-                .chain([27., 36., 26., 63., 72., 50.].map(|v: f32| v))
-                .collect::<Vec<_>>(),
-        );
+        assert_values(&y, &[1, 1, 3, 3], &[18., 24., 18., 45., 54., 39., 81., 90., 63.]);
     }
 
     #[test]
@@ -786,7 +772,7 @@ mod tests {
             DType::F32,
             vec![Dim::batch(), Dim::known(4), Dim::known(84), Dim::known(84)],
         );
-        let built = build("Conv", 11, vec![ints("strides", &[4, 4])], &[Some(x), cst(&w)]).unwrap();
+        let built = build_node("Conv", 11, vec![ints("strides", &[4, 4])], &[Some(x), cst(&w)]).unwrap();
         let Built::Kernel { outputs, inputs, .. } = &built else {
             panic!()
         };
@@ -800,7 +786,7 @@ mod tests {
             DType::F32,
             vec![Dim::batch(), Dim::known(4), Dim::Unknown, Dim::known(84)],
         );
-        let built = build("Conv", 11, vec![ints("strides", &[4, 4])], &[Some(x), cst(&w)]).unwrap();
+        let built = build_node("Conv", 11, vec![ints("strides", &[4, 4])], &[Some(x), cst(&w)]).unwrap();
         let Built::Kernel { outputs, .. } = &built else {
             panic!()
         };
@@ -814,26 +800,26 @@ mod tests {
     fn errors() {
         let w = random(&[8, 3, 3, 3], 1);
         let x = Fact::new(DType::F32, known(&[1, 4, 8, 8]));
-        let e = build("Conv", 11, vec![], &[Some(x), cst(&w)])
+        let e = build_node("Conv", 11, vec![], &[Some(x), cst(&w)])
             .err()
             .unwrap()
             .to_string();
         assert!(e.contains("4 channels"), "{e}");
         let x = Fact::new(DType::F32, known(&[1, 3, 2, 2]));
-        let e = build("Conv", 11, vec![], &[Some(x), cst(&w)])
+        let e = build_node("Conv", 11, vec![], &[Some(x), cst(&w)])
             .err()
             .unwrap()
             .to_string();
         assert!(e.contains("smaller than the kernel"), "{e}");
         let w5 = random(&[8, 3, 3, 3, 3], 1);
         let x = Fact::new(DType::F32, known(&[1, 3, 8, 8, 8]));
-        let e = build("Conv", 11, vec![], &[Some(x), cst(&w5)])
+        let e = build_node("Conv", 11, vec![], &[Some(x), cst(&w5)])
             .err()
             .unwrap()
             .to_string();
         assert!(e.contains("3-D convolution"), "{e}");
         let x = Fact::new(DType::F32, known(&[1, 3, 8, 8]));
-        let e = build("Conv", 11, vec![string("auto_pad", "SAME")], &[Some(x), cst(&w)])
+        let e = build_node("Conv", 11, vec![string("auto_pad", "SAME")], &[Some(x), cst(&w)])
             .err()
             .unwrap()
             .to_string();
@@ -843,7 +829,7 @@ mod tests {
             DType::F32,
             vec![Dim::batch(), Dim::Unknown, Dim::known(8), Dim::known(8)],
         );
-        let built = build("Conv", 11, vec![], &[Some(x), cst(&w)]).unwrap();
+        let built = build_node("Conv", 11, vec![], &[Some(x), cst(&w)]).unwrap();
         let Built::Kernel { kernel, .. } = &built else {
             panic!()
         };
@@ -1077,7 +1063,7 @@ mod tests {
         let w = random(&[4, 3, 3, 3], 41);
         let b = random(&[4], 42);
         let attrs = || vec![ints("pads", &[1, 0, 1, 0])];
-        let built = build("Conv", 11, attrs(), &[rt(&x), rt(&w), rt(&b)]).unwrap();
+        let built = build_node("Conv", 11, attrs(), &[rt(&x), rt(&w), rt(&b)]).unwrap();
         let Built::Kernel { inputs, .. } = &built else {
             panic!()
         };
@@ -1090,7 +1076,7 @@ mod tests {
             w.to_dtype(DType::F64).unwrap(),
             b.to_dtype(DType::F64).unwrap(),
         );
-        let built = build("Conv", 11, attrs(), &[rt(&x64), cst(&w64), cst(&b64)]).unwrap();
+        let built = build_node("Conv", 11, attrs(), &[rt(&x64), cst(&w64), cst(&b64)]).unwrap();
         let (y, f) = run(&built, &[x64, w64, b64]);
         assert_eq!(y[0].dtype(), DType::F64);
         assert_eq!(f[0].dtype, DType::F64);

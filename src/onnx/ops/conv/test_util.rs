@@ -112,7 +112,7 @@ pub fn with_ctx<R>(
 }
 
 /// Build `op` through the standard registry.
-pub fn build(op: &str, opset: i64, attrs: Vec<AttributeProto>, inputs: &[Option<Fact>]) -> Result<Built> {
+pub fn build_node(op: &str, opset: i64, attrs: Vec<AttributeProto>, inputs: &[Option<Fact>]) -> Result<Built> {
     let reg = Registry::standard();
     let f = reg
         .get("", op)

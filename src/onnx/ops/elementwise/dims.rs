@@ -72,12 +72,46 @@ fn trunc_div(ctx: &BuildCtx, a: i64, b: i64) -> Result<i64> {
     })
 }
 
+/// Which signs `d` takes over every batch size N >= 0: (negative, zero,
+/// positive). `None` for an unknown dim.
+fn signs(d: Dim) -> Option<[bool; 3]> {
+    let (k, m) = match d {
+        Dim::Affine { coeff, offset } => (coeff, offset),
+        Dim::Unknown => return None,
+    };
+    Some(match k.signum() {
+        0 => [m < 0, m == 0, m > 0],
+        // m, m + k, m + 2k, ...
+        1 => [m < 0, m <= 0 && (-m) % k == 0, true],
+        _ => [true, m >= 0 && m % (-k) == 0, m > 0],
+    })
+}
+
+/// Whether `pred(sign)` holds for every possible sign of `d` (`Some(true)`),
+/// for none (`Some(false)`), or depends on N (`None`).
+fn decide(d: Dim, pred: impl Fn(usize) -> bool) -> Option<bool> {
+    let s = signs(d)?;
+    let possible: Vec<bool> = (0..3).filter(|&i| s[i]).map(pred).collect();
+    if possible.iter().all(|&p| p) {
+        Some(true)
+    } else if possible.iter().all(|&p| !p) {
+        Some(false)
+    } else {
+        None
+    }
+}
+
+const NEG: usize = 0;
+const ZERO: usize = 1;
+const POS: usize = 2;
+
 /// One element of `a op b`, or `None` when it is not expressible.
+/// Comparisons and Max/Min are decided from the sign of `a - b` over every
+/// batch size (`N == -1` is false, `N + 1 > N` is true).
 fn elem(ctx: &BuildCtx, op: Bin, a: Dim, b: Dim) -> Result<Option<Elem>> {
     let known = |d: Dim| (d != Dim::Unknown).then_some(Elem::Dim(d));
-    // The difference decides comparisons and Max/Min whenever it does not
-    // depend on N (equal coefficients).
-    let diff = a.sub(b).as_known();
+    let diff = a.sub(b);
+    let cmp = |pred: fn(usize) -> bool| decide(diff, pred).map(Elem::Bool);
     Ok(match op {
         Bin::Add => known(a.add(b)),
         Bin::Sub => known(a.sub(b)),
@@ -88,13 +122,21 @@ fn elem(ctx: &BuildCtx, op: Bin, a: Dim, b: Dim) -> Result<Option<Elem>> {
             // Exact divisions only, where floor and truncation agree.
             _ => known(a.div(b)),
         },
-        Bin::Max => diff.map(|d| Elem::Dim(if d >= 0 { a } else { b })),
-        Bin::Min => diff.map(|d| Elem::Dim(if d <= 0 { a } else { b })),
-        Bin::Equal => diff.map(|d| Elem::Bool(d == 0)),
-        Bin::Less => diff.map(|d| Elem::Bool(d < 0)),
-        Bin::Greater => diff.map(|d| Elem::Bool(d > 0)),
-        Bin::LessOrEqual => diff.map(|d| Elem::Bool(d <= 0)),
-        Bin::GreaterOrEqual => diff.map(|d| Elem::Bool(d >= 0)),
+        Bin::Max => match (decide(diff, |s| s != NEG), decide(diff, |s| s != POS)) {
+            (Some(true), _) => Some(Elem::Dim(a)),
+            (_, Some(true)) => Some(Elem::Dim(b)),
+            _ => None,
+        },
+        Bin::Min => match (decide(diff, |s| s != POS), decide(diff, |s| s != NEG)) {
+            (Some(true), _) => Some(Elem::Dim(a)),
+            (_, Some(true)) => Some(Elem::Dim(b)),
+            _ => None,
+        },
+        Bin::Equal => cmp(|s| s == ZERO),
+        Bin::Less => cmp(|s| s == NEG),
+        Bin::Greater => cmp(|s| s == POS),
+        Bin::LessOrEqual => cmp(|s| s != POS),
+        Bin::GreaterOrEqual => cmp(|s| s != NEG),
         _ => None,
     })
 }
@@ -213,4 +255,208 @@ pub(super) fn fold_where(ctx: &BuildCtx, cond: &Fact, x: &Fact, y: &Fact) -> Res
         out.push(pick);
     }
     Ok(Some(Fact::dims(out, scalar)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_util::*;
+    use crate::onnx::fact::{Dim, Fact, Known};
+    use crate::onnx::ops::Built;
+    use candle_core::{Device, Tensor};
+
+    const N: Dim = Dim::batch();
+
+    fn aff(coeff: i64, offset: i64) -> Dim {
+        Dim::Affine { coeff, offset }
+    }
+
+    fn scalar(v: i64) -> In {
+        In::Const(Tensor::new(v, &Device::Cpu).unwrap())
+    }
+
+    fn folded(op: &str, inputs: &[In]) -> Fact {
+        match build(op, 14, vec![], inputs, 1).unwrap() {
+            Built::Folded(mut f) => f.remove(0),
+            Built::Kernel { .. } => panic!("{op} should fold"),
+        }
+    }
+
+    fn dims_of(f: &Fact) -> Vec<Dim> {
+        f.as_dims().expect("a shape value")
+    }
+
+    #[test]
+    fn mul_add_sub_fold_symbolically() {
+        // Shape [N, 64, 7, 7] times 2, elementwise with a broadcast scalar.
+        let shape = || In::Dims(vec![N, Dim::known(64), Dim::known(7), Dim::known(7)], false);
+        let f = folded("Mul", &[shape(), scalar(2)]);
+        assert!(matches!(f.known, Known::Dims(_)));
+        assert_eq!(
+            dims_of(&f),
+            [aff(2, 0), Dim::known(128), Dim::known(14), Dim::known(14)]
+        );
+        assert_eq!(f.shape.as_deref(), Some(&[Dim::known(4)][..]));
+        // N * 64 on 0-D values stays 0-D.
+        let f = folded("Mul", &[In::Dims(vec![N], true), scalar(64)]);
+        assert_eq!(f.rank(), Some(0));
+        assert_eq!(dims_of(&f), [aff(64, 0)]);
+        let f = folded(
+            "Add",
+            &[
+                In::Dims(vec![N], false),
+                In::Const(Tensor::new(&[1i64], &Device::Cpu).unwrap()),
+            ],
+        );
+        assert_eq!(dims_of(&f), [aff(1, 1)]);
+        let f = folded("Sub", &[In::Dims(vec![aff(3, 2)], true), In::Dims(vec![N], true)]);
+        assert_eq!(dims_of(&f), [aff(2, 2)]);
+        // Elementwise on equal lengths; all-known results become constants.
+        let f = folded(
+            "Sub",
+            &[
+                In::Dims(vec![N, Dim::known(5)], false),
+                In::Dims(vec![N, Dim::known(2)], false),
+            ],
+        );
+        assert!(matches!(f.known, Known::Const(_)));
+        assert_eq!(dims_of(&f), [Dim::known(0), Dim::known(3)]);
+        let f = folded("Neg", &[In::Dims(vec![N], true)]);
+        assert_eq!(dims_of(&f), [aff(-1, 0)]);
+        let f = folded(
+            "Sum",
+            &[In::Dims(vec![N], true), scalar(1), In::Dims(vec![N], true)],
+        );
+        assert_eq!(dims_of(&f), [aff(2, 1)]);
+    }
+
+    #[test]
+    fn div_folds_exactly_or_runs() {
+        let f = folded("Div", &[In::Dims(vec![aff(64, 0)], true), scalar(64)]);
+        assert_eq!(dims_of(&f), [N]);
+        let f = folded(
+            "Div",
+            &[In::Dims(vec![aff(2, 2), Dim::known(9)], false), scalar(2)],
+        );
+        assert_eq!(dims_of(&f), [aff(1, 1), Dim::known(4)]);
+        // Known elements truncate toward zero, as the ONNX kernel does.
+        let f = folded(
+            "Div",
+            &[
+                In::Dims(vec![aff(2, 0), Dim::known(-7)], false),
+                In::Dims(vec![Dim::known(2)], false),
+            ],
+        );
+        assert_eq!(dims_of(&f), [N, Dim::known(-3)]);
+        // N // 2 is not a Dim: a kernel that gets the shape value at run time.
+        let inputs = [In::Dims(vec![N], true), scalar(2)];
+        match build("Div", 14, vec![], &inputs, 1).unwrap() {
+            Built::Kernel {
+                inputs: idx, outputs, ..
+            } => {
+                assert_eq!(idx, vec![0, 1]);
+                assert_eq!(outputs[0].rank(), Some(0));
+            }
+            Built::Folded(_) => panic!("N / 2 cannot fold"),
+        }
+        let (out, _, _) = eval_full("Div", 14, vec![], &inputs, 1, 5).unwrap();
+        assert_eq!(i64s(&out[0]), [2]);
+        assert!(build("Div", 14, vec![], &[In::Dims(vec![N], true), scalar(0)], 1).is_err());
+    }
+
+    #[test]
+    fn symbolic_products_run_at_run_time() {
+        let inputs = [In::Dims(vec![N], true), In::Dims(vec![N], true)];
+        assert!(matches!(
+            build("Mul", 14, vec![], &inputs, 1).unwrap(),
+            Built::Kernel { .. }
+        ));
+        let (out, _, folded) = eval_full("Mul", 14, vec![], &inputs, 1, 3).unwrap();
+        assert!(!folded);
+        assert_eq!(i64s(&out[0]), [9]);
+    }
+
+    #[test]
+    fn max_min_fold_when_decided() {
+        let f = folded(
+            "Max",
+            &[
+                In::Dims(vec![aff(1, 1), Dim::known(3)], false),
+                In::Dims(vec![N, Dim::known(5)], false),
+            ],
+        );
+        assert_eq!(dims_of(&f), [aff(1, 1), Dim::known(5)]);
+        let f = folded(
+            "Min",
+            &[In::Dims(vec![aff(1, 1)], false), In::Dims(vec![N], false)],
+        );
+        assert_eq!(dims_of(&f), [N]);
+        // max(N, 2) depends on N.
+        let inputs = [In::Dims(vec![N], true), scalar(2)];
+        assert!(matches!(
+            build("Max", 14, vec![], &inputs, 1).unwrap(),
+            Built::Kernel { .. }
+        ));
+        let (out, _, _) = eval_full("Max", 14, vec![], &inputs, 1, 7).unwrap();
+        assert_eq!(i64s(&out[0]), [7]);
+    }
+
+    #[test]
+    fn equal_and_where_fold() {
+        // Equal([N, 64], [-1, 64]): N is never -1.
+        let shape = || In::Dims(vec![N, Dim::known(64)], false);
+        let f = folded(
+            "Equal",
+            &[
+                shape(),
+                In::Const(Tensor::new(&[-1i64, 64], &Device::Cpu).unwrap()),
+            ],
+        );
+        assert_eq!(f.as_const().unwrap().to_vec1::<u8>().unwrap(), [0, 1]);
+        let f = folded(
+            "Greater",
+            &[In::Dims(vec![aff(1, 1)], true), In::Dims(vec![N], true)],
+        );
+        assert_eq!(f.as_const().unwrap().to_vec0::<u8>().unwrap(), 1);
+        // N == 4 depends on N: run time.
+        let inputs = [In::Dims(vec![N], true), scalar(4)];
+        assert!(matches!(
+            build("Equal", 14, vec![], &inputs, 1).unwrap(),
+            Built::Kernel { .. }
+        ));
+        let (out, _, _) = eval_full("Equal", 14, vec![], &inputs, 1, 4).unwrap();
+        assert_eq!(out[0].to_vec0::<u8>().unwrap(), 1);
+        // Where(cond, ones, shape) with a constant condition keeps the symbols.
+        let cond = In::Const(Tensor::new(&[0u8, 1], &Device::Cpu).unwrap());
+        let f = folded(
+            "Where",
+            &[
+                cond,
+                In::Const(Tensor::new(&[1i64], &Device::Cpu).unwrap()),
+                shape(),
+            ],
+        );
+        assert_eq!(dims_of(&f), [N, Dim::known(1)]);
+        // A run-time condition is a kernel that gets the shape value.
+        let cond = In::Rt(Tensor::new(&[1u8, 0], &Device::Cpu).unwrap());
+        let inputs = [
+            cond,
+            In::Const(Tensor::new(&[1i64], &Device::Cpu).unwrap()),
+            shape(),
+        ];
+        let (out, _, folded) = eval_full("Where", 14, vec![], &inputs, 1, 6).unwrap();
+        assert!(!folded);
+        assert_eq!(i64s(&out[0]), [1, 64]);
+    }
+
+    #[test]
+    fn length_mismatch_is_an_error() {
+        let r = build(
+            "Add",
+            14,
+            vec![],
+            &[In::Dims(vec![N, N], false), In::Dims(vec![N, N, N], false)],
+            1,
+        );
+        assert!(r.is_err());
+    }
 }

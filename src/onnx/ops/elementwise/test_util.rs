@@ -1,6 +1,8 @@
 //! Test helpers shared by the elementwise and reduce tests: build a node
 //! through its registered builder and run the result.
 
+#![allow(dead_code)]
+
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto};
 

@@ -287,3 +287,162 @@ pub(super) fn register(r: &mut Registry) {
         r.add(op, build_unary);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_util::*;
+    use super::*;
+    use candle_core::Device;
+
+    fn un(op: &str, attrs: Vec<candle_onnx::onnx::AttributeProto>, v: &[f32]) -> Vec<f32> {
+        f32s(&eval(op, 20, attrs, &[In::Rt(t1(v))]))
+    }
+
+    const GRID: [f32; 13] = [
+        -20., -3.5, -2.5, -1.5, -1., -0.5, -0.1, 0., 0.1, 0.5, 1.5, 2.5, 20.,
+    ];
+
+    #[test]
+    fn simple_math() {
+        assert_eq!(un("Neg", vec![], &[1., -2.]), [-1., 2.]);
+        assert_eq!(un("Abs", vec![], &[-1.5, 2.]), [1.5, 2.]);
+        assert_close(&un("Exp", vec![], &[0., 1.]), &[1., std::f32::consts::E], 1e-6);
+        assert_close(&un("Log", vec![], &[1., std::f32::consts::E]), &[0., 1.], 1e-6);
+        assert_eq!(un("Sqrt", vec![], &[4., 9.]), [2., 3.]);
+        assert_eq!(un("Reciprocal", vec![], &[4., -0.5]), [0.25, -2.]);
+        assert_eq!(un("Floor", vec![], &[-1.5, 1.5]), [-2., 1.]);
+        assert_eq!(un("Ceil", vec![], &[-1.5, 1.5]), [-1., 2.]);
+        assert_eq!(un("Sign", vec![], &[-3., 0., 2.]), [-1., 0., 1.]);
+        assert_close(
+            &un("Erf", vec![], &[0., 1., -1.]),
+            &[0., 0.842_700_8, -0.842_700_8],
+            1e-6,
+        );
+    }
+
+    #[test]
+    fn round_half_to_even() {
+        let v = [0.5, 1.5, 2.5, -0.5, -1.5, -2.5, 2.4, 2.6, -2.6, 3.0];
+        let want = [0., 2., 2., -0., -2., -2., 2., 3., -3., 3.];
+        assert_eq!(un("Round", vec![], &v), want);
+        assert_eq!(f32s(&Un::Round.tensor(&t1(&v)).unwrap()), want);
+    }
+
+    #[test]
+    fn activations() {
+        assert_close(
+            &un("Softplus", vec![], &[0., 100., -100.]),
+            &[std::f32::consts::LN_2, 100., 0.],
+            1e-6,
+        );
+        assert_eq!(un("Softsign", vec![], &[1., -3.]), [0.5, -0.75]);
+        let e = (-1f32).exp_m1();
+        assert_close(&un("Elu", vec![], &[-1., 2.]), &[e, 2.], 1e-6);
+        assert_close(
+            &un("Elu", vec![attr_f("alpha", 0.5)], &[-1., 2.]),
+            &[0.5 * e, 2.],
+            1e-6,
+        );
+        assert_close(
+            &un("Selu", vec![], &[-1., 2.]),
+            &[1.050_701 * 1.673_263_2 * e, 2.101_402],
+            1e-6,
+        );
+        assert_close(
+            &un("HardSigmoid", vec![], &[-3., 0., 1., 3.]),
+            &[0., 0.5, 0.7, 1.],
+            1e-6,
+        );
+        let hs = vec![attr_f("alpha", 0.5), attr_f("beta", 0.25)];
+        assert_close(&un("HardSigmoid", hs, &[-1., 0., 1.]), &[0., 0.25, 0.75], 1e-6);
+        assert_close(
+            &un("HardSwish", vec![], &[-4., -1., 0., 1., 4.]),
+            &[0., -1. / 3., 0., 2. / 3., 4.],
+            1e-6,
+        );
+        assert_close(
+            &un("Gelu", vec![], &[-1., 0., 1.]),
+            &[-0.158_655_25, 0., 0.841_344_7],
+            1e-6,
+        );
+        let tanh = vec![attr_s("approximate", "tanh")];
+        assert_close(
+            &un("Gelu", tanh, &[-1., 0., 1.]),
+            &[-0.158_808, 0., 0.841_192],
+            1e-5,
+        );
+        assert!(build(
+            "Gelu",
+            20,
+            vec![attr_s("approximate", "fast")],
+            &[In::Rt(t1(&[1.]))],
+            1
+        )
+        .is_err());
+        assert_close(
+            &un("Celu", vec![attr_f("alpha", 2.)], &[-2., 3.]),
+            &[2. * (-1f32).exp_m1(), 3.],
+            1e-6,
+        );
+        // mish(1) = tanh(ln(1 + e)) = 0.865098...
+        assert_close(&un("Mish", vec![], &[0., 1.]), &[0., 0.865_098_4], 1e-6);
+    }
+
+    #[test]
+    fn candle_path_matches_host_path() {
+        let ops = [
+            Un::Neg,
+            Un::Abs,
+            Un::Exp,
+            Un::Floor,
+            Un::Ceil,
+            Un::Round,
+            Un::Sign,
+            Un::Erf,
+            Un::Softplus,
+            Un::Softsign,
+            Un::Elu(0.7),
+            Un::Selu {
+                alpha: SELU_ALPHA,
+                gamma: SELU_GAMMA,
+            },
+            Un::HardSigmoid {
+                alpha: 0.2,
+                beta: 0.5,
+            },
+            Un::HardSwish,
+            Un::Gelu { tanh: false },
+            Un::Gelu { tanh: true },
+            Un::Celu(1.5),
+            Un::Mish,
+        ];
+        let x = t1(&GRID);
+        for op in ops {
+            let host: Vec<f32> = GRID.iter().map(|&v| op.scalar(v)).collect();
+            let dev = f32s(&op.tensor(&x).unwrap());
+            assert_close(&dev, &host, 1e-5);
+            // F64 goes through candle ops too.
+            let d64 = f32s(&op.tensor(&x.to_dtype(DType::F64).unwrap()).unwrap());
+            assert_close(&d64, &host, 1e-5);
+        }
+    }
+
+    #[test]
+    fn integer_and_bool_inputs() {
+        let x = || In::Rt(ti(&[-3, 0, 5], &[3]));
+        assert_eq!(i64s(&eval("Neg", 13, vec![], &[x()])), [3, 0, -5]);
+        assert_eq!(i64s(&eval("Abs", 13, vec![], &[x()])), [3, 0, 5]);
+        assert_eq!(i64s(&eval("Sign", 13, vec![], &[x()])), [-1, 0, 1]);
+        assert!(build("Exp", 13, vec![], &[x()], 1).is_err());
+        let b = In::Rt(Tensor::new(&[0u8, 1], &Device::Cpu).unwrap());
+        assert_eq!(eval("Not", 1, vec![], &[b]).to_vec1::<u8>().unwrap(), [1, 0]);
+        assert!(build("Not", 1, vec![], &[In::Rt(t1(&[1.]))], 1).is_err());
+    }
+
+    #[test]
+    fn non_contiguous_input_uses_candle_path() {
+        let x = tn(&[1., -2., 3., -4.], &[2, 2]).t().unwrap();
+        let out = UnaryKernel(Un::Abs).run(&[x], &RunCtx { batch: 1 }).unwrap();
+        assert_eq!(f32s(&out[0]), [1., 3., 2., 4.]);
+    }
+}

@@ -57,7 +57,7 @@ fn normalize_index(i: i64, n: usize) -> candle_core::Result<i64> {
 
 /// Rows `idx` of a contiguous `[n, row]` buffer.
 fn gather_rows<T: WithDType>(src: &[T], n: usize, idx: &[i64]) -> candle_core::Result<Vec<T>> {
-    let row = if n == 0 { 0 } else { src.len() / n };
+    let row = src.len().checked_div(n).unwrap_or(0);
     let mut out = Vec::with_capacity(idx.len() * row);
     for &i in idx {
         let j = normalize_index(i, n)? as usize;

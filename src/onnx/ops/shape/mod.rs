@@ -6,11 +6,13 @@
 //! Concat -> Reshape` folds at load time into one Reshape whose target is a
 //! template like `[N, -1]`, resolved against the batch size at run time.
 //!
-//! Kernels never receive a `Known::Dims` or `Known::Const` input as a
-//! run-time input: they capture constants and dimension templates at build
-//! time (see [`Src`]) and list only the truly run-time values.
+//! Kernels capture constant inputs and shape templates (`Ints::Known`) at
+//! build time. A `Known::Dims` value used as *data* is listed as a run-time
+//! input, which the planner materialises for each call's batch size: were
+//! it captured, a kernel with no run-time input and a fully known output
+//! shape would look constant to the planner and be folded at batch 1.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 
 use super::{BuildCtx, Registry, RunCtx};
 use crate::error::Result;
@@ -41,41 +43,23 @@ pub(crate) enum Src {
     Input(usize),
     /// A constant captured at build time.
     Const(Tensor),
-    /// A shape-arithmetic value, materialised for the call's batch size.
-    Dims {
-        dims: Vec<Dim>,
-        scalar: bool,
-        device: Device,
-    },
 }
 
 impl Src {
     /// The operand as a tensor.
-    pub(crate) fn get(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Tensor> {
+    pub(crate) fn get(&self, inputs: &[Tensor], _rc: &RunCtx) -> candle_core::Result<Tensor> {
         match self {
             Src::Input(i) => inputs
                 .get(*i)
                 .cloned()
                 .ok_or_else(|| candle_core::Error::Msg(format!("kernel input {i} is missing"))),
             Src::Const(t) => Ok(t.clone()),
-            Src::Dims { dims, scalar, device } => {
-                let v = eval_dims(dims, rc)?;
-                if *scalar {
-                    Tensor::new(v.first().copied().unwrap_or(0), device)
-                } else {
-                    Tensor::new(v.as_slice(), device)
-                }
-            }
         }
     }
 
-    /// The operand as i64 values (any integer dtype), without building a
-    /// tensor for dimension templates.
+    /// The operand as i64 values (any integer dtype).
     pub(crate) fn ints(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<i64>> {
-        match self {
-            Src::Dims { dims, .. } => eval_dims(dims, rc),
-            _ => super::const_to_i64(&self.get(inputs, rc)?),
-        }
+        super::const_to_i64(&self.get(inputs, rc)?)
     }
 }
 
@@ -87,8 +71,8 @@ pub(crate) struct Operands {
 }
 
 impl Operands {
-    /// Capture input `i`: a constant or dimension template when known,
-    /// otherwise a run-time input.
+    /// Capture input `i` when it is a constant, otherwise make it a run-time
+    /// input (shape values included: see the module doc).
     pub(crate) fn take(&mut self, ctx: &BuildCtx, i: usize) -> Result<Src> {
         let f = ctx.input(i)?;
         Ok(match &f.known {
@@ -96,12 +80,7 @@ impl Operands {
                 t.to_device(ctx.device)
                     .map_err(|e| ctx.err(format!("moving constant input {i} to the device: {e}")))?,
             ),
-            Known::Dims(d) => Src::Dims {
-                dims: d.clone(),
-                scalar: f.rank() == Some(0),
-                device: ctx.device.clone(),
-            },
-            Known::Nothing => self.runtime_input(i),
+            Known::Dims(_) | Known::Nothing => self.runtime_input(i),
         })
     }
 

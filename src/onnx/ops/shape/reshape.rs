@@ -55,7 +55,7 @@ pub(super) fn reshape_target(
     let total: usize = input.iter().product();
     let known: usize = out.iter().product();
     if let Some(h) = hole {
-        if known == 0 || total % known != 0 {
+        if known == 0 || !total.is_multiple_of(known) {
             return Err(msg(format!(
                 "cannot reshape {input:?} to {spec:?}: {total} elements do not divide into {known}"
             )));
@@ -116,7 +116,18 @@ fn reshape_shape(
             ));
         }
         match hole {
-            Some(h) => out[h] = infer_dim(input, &others),
+            Some(h) => {
+                if let (Some(a), Some(b)) = (product(input).as_known(), product(&others).as_known()) {
+                    if a % b != 0 {
+                        return Err(format!(
+                            "cannot reshape {} to {}: {a} elements do not divide into {b}",
+                            shape_string(input),
+                            shape_string(spec)
+                        ));
+                    }
+                }
+                out[h] = infer_dim(input, &others)
+            }
             None => {
                 if let (Some(a), Some(b)) = (product(input).as_known(), product(&others).as_known()) {
                     if a != b {

@@ -259,7 +259,10 @@ fn build_split(ctx: &BuildCtx) -> Result<Built> {
         let mut at = 0;
         let mut outs = Vec::with_capacity(s.len());
         for &len in s {
-            outs.push(Fact::dims(v[at..at + len].to_vec(), false));
+            let part = v
+                .get(at..at + len)
+                .ok_or_else(|| ctx.err(format!("split {s:?} overruns {} dims", v.len())))?;
+            outs.push(Fact::dims(part.to_vec(), false));
             at += len;
         }
         return Ok(Built::Folded(outs));
