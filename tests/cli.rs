@@ -48,7 +48,8 @@ fn inspect_reports_inputs_outputs_opset_and_ops() {
     assert!(out.contains("[N, 4, 84, 84]"), "{out}");
     assert!(out.contains("[N, 6]"), "{out}");
     assert!(out.contains("Conv"), "{out}");
-    assert!(out.contains("parameters: 1687206"), "{out}");
+    // PyTorch counts 1687206 parameters; the export adds the /255 constant.
+    assert!(out.contains("parameters: 1687207"), "{out}");
 }
 
 #[test]

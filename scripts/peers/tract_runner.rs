@@ -269,6 +269,13 @@ fn json_str(s: &str) -> String {
     o
 }
 
+/// CPU time consumed by this process (all threads), in microseconds.
+fn process_cpu_us() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 * 1e6 + ts.tv_nsec as f64 / 1e3
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     // nearest-rank on [0, n-1] with linear interpolation (numpy's default).
     if sorted.len() == 1 {
@@ -318,18 +325,23 @@ fn bench(args: &Args) -> TractResult<()> {
         let per_call = w0.elapsed().as_secs_f64() / wn as f64;
         let iters = args.iters.unwrap_or_else(|| ((1.0 / per_call).ceil() as usize).clamp(20, 100_000));
         let mut samples = Vec::with_capacity(iters);
+        let (cpu0, wall0) = (process_cpu_us(), Instant::now());
         for _ in 0..iters {
             let s = Instant::now();
             run_all(&mut prepared)?;
             samples.push(s.elapsed().as_nanos() as f64 / 1e3);
         }
+        // Mean wall and process CPU time per call over the timed loop: their
+        // ratio shows how much of the time the process was actually running.
+        let mean_us = wall0.elapsed().as_nanos() as f64 / 1e3 / iters as f64;
+        let cpu_us = (process_cpu_us() - cpu0) / iters as f64;
         samples.sort_by(|a, b| a.partial_cmp(b).unwrap());
         let median = percentile(&samples, 0.5);
         let p99 = percentile(&samples, 0.99);
         let rows_per_s = batch as f64 / (median * 1e-6);
         if args.json {
             println!(
-                "{{\"model\": {}, \"engine\": \"tract\", \"batch\": {batch}, \"median_us\": {median:.3}, \"p99_us\": {p99:.3}, \"rows_per_s\": {rows_per_s:.1}, \"threads\": {}, \"iters\": {iters}, \"load_ms\": {load_ms:.1}, \"prepare_ms\": {prepare_ms:.1}}}",
+                "{{\"model\": {}, \"engine\": \"tract\", \"batch\": {batch}, \"median_us\": {median:.3}, \"p99_us\": {p99:.3}, \"rows_per_s\": {rows_per_s:.1}, \"threads\": {}, \"iters\": {iters}, \"mean_us\": {mean_us:.3}, \"cpu_us\": {cpu_us:.3}, \"load_ms\": {load_ms:.1}, \"prepare_ms\": {prepare_ms:.1}}}",
                 json_str(&model_label),
                 args.threads
             );

@@ -226,9 +226,14 @@ impl Graph {
         self.opsets.iter().find(|(d, _)| d == domain).map(|(_, v)| *v)
     }
 
-    /// Number of scalar parameters held in initializers.
+    /// Number of floating-point values held in initializers (weights;
+    /// integer initializers are shapes and indices, not parameters).
     pub fn parameter_count(&self) -> usize {
-        self.initializers.iter().map(|(_, t)| t.elem_count()).sum()
+        self.initializers
+            .iter()
+            .filter(|(_, t)| t.dtype().is_float())
+            .map(|(_, t)| t.elem_count())
+            .sum()
     }
 
     /// (op_type, count), most frequent first.

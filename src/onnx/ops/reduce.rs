@@ -47,3 +47,15 @@ pub(crate) fn like(f: &Fact) -> Fact {
         ..f.clone()
     }
 }
+
+/// Run-time guard: the input has at least `min_rank` dims (the planner
+/// checks shapes, but a kernel must not index past them).
+pub(crate) fn check_rank(x: &candle_core::Tensor, min_rank: usize) -> candle_core::Result<()> {
+    if x.rank() < min_rank {
+        return Err(candle_core::Error::Msg(format!(
+            "expected an input of rank >= {min_rank}, got shape {:?}",
+            x.dims()
+        )));
+    }
+    Ok(())
+}

@@ -90,6 +90,7 @@ impl Kernel for LayerNorm {
             .get(inputs, &mut next)?
             .ok_or_else(|| candle_core::Error::Msg("LayerNormalization needs a scale".into()))?;
         let bias = self.bias.get(inputs, &mut next)?;
+        super::check_rank(x, self.axis)?;
         let dims = x.dims();
         let outer: usize = dims[..self.axis].iter().product();
         let inner: usize = dims[self.axis..].iter().product();
@@ -235,6 +236,7 @@ impl Kernel for InstanceNorm {
         let missing = || candle_core::Error::Msg("InstanceNormalization needs scale and B".into());
         let scale = self.scale.get(inputs, &mut next)?.ok_or_else(missing)?;
         let bias = self.bias.get(inputs, &mut next)?.ok_or_else(missing)?;
+        super::check_rank(x, 2)?;
         let dims = x.dims();
         let (n, c) = (dims[0], dims[1]);
         let s: usize = dims[2..].iter().product();

@@ -174,6 +174,7 @@ impl Kernel for Reduce {
             };
             return Ok(vec![one.reduce(&x.reshape(1)?)?.reshape(())?]);
         }
+        super::check_rank(x, self.axes.last().map_or(0, |a| a + 1))?;
         if let Some(v) = self.host(x) {
             return Ok(vec![host_tensor(
                 v,

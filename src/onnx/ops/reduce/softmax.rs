@@ -97,6 +97,7 @@ impl SoftmaxKernel {
 impl Kernel for SoftmaxKernel {
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = &inputs[0];
+        super::check_rank(x, self.axis + usize::from(!self.coerce_2d))?;
         let split = self.split(x.dims());
         if split.1 == 0 || x.elem_count() == 0 {
             return Ok(vec![x.clone()]);
