@@ -7,7 +7,7 @@
 //! candle ops; everything else normalises the indices at run time and uses
 //! `index_select` on the flattened indices, then reshapes.
 
-use candle_core::{CpuStorage, DType, Device, Storage, Tensor, WithDType};
+use candle_core::{CpuStorage, DType, Device, Storage, StridedBlocks, Tensor, WithDType};
 
 use super::{msg, out_fact, Operands, Src};
 use crate::error::Result;
@@ -55,55 +55,95 @@ fn normalize_index(i: i64, n: usize) -> candle_core::Result<i64> {
     }
 }
 
-/// Rows `idx` of a contiguous `[n, row]` buffer.
-fn gather_rows<T: WithDType>(src: &[T], n: usize, idx: &[i64]) -> candle_core::Result<Vec<T>> {
+/// Rows `idx` of a contiguous `[n, row]` buffer; the indices come in
+/// blocks (the contiguous runs of a possibly strided tensor).
+fn gather_rows<T: WithDType>(src: &[T], n: usize, blocks: &[&[i64]]) -> candle_core::Result<Vec<T>> {
     let row = src.len().checked_div(n).unwrap_or(0);
-    let mut out = Vec::with_capacity(idx.len() * row);
-    for &i in idx {
+    let count: usize = blocks.iter().map(|b| b.len()).sum();
+    if row == 0 {
+        for &i in blocks.iter().flat_map(|b| b.iter()) {
+            normalize_index(i, n)?;
+        }
+        return Ok(Vec::new());
+    }
+    // Faster than `extend_from_slice` per row: fixed-size copies into a
+    // buffer allocated once.
+    let mut out = vec![T::zero(); count * row];
+    for (dst, &i) in out
+        .chunks_exact_mut(row)
+        .zip(blocks.iter().flat_map(|b| b.iter()))
+    {
         let j = normalize_index(i, n)? as usize;
-        out.extend_from_slice(&src[j * row..(j + 1) * row]);
+        dst.copy_from_slice(&src[j * row..(j + 1) * row]);
     }
     Ok(out)
 }
 
-/// Run-time indices as host i64 values.
-fn host_indices(idx: &Tensor) -> candle_core::Result<Vec<i64>> {
-    let idx = if idx.dtype() == DType::I64 {
-        idx.clone()
-    } else {
-        idx.to_dtype(DType::I64)?
-    };
-    idx.flatten_all()?.to_vec1::<i64>()
+/// Call `f` on the i64 values of a CPU tensor, read in place when it is
+/// i64 (contiguous or strided: `Gather(obs, c, axis=1)` hands over a view),
+/// copied otherwise.
+fn with_host_indices<R>(idx: &Tensor, f: impl FnOnce(&[&[i64]]) -> R) -> candle_core::Result<R> {
+    if idx.dtype() == DType::I64 {
+        let (storage, _) = idx.storage_and_layout();
+        if let Storage::Cpu(CpuStorage::I64(v)) = &*storage {
+            let blocks: Vec<&[i64]> = match idx.strided_blocks() {
+                StridedBlocks::SingleBlock { start_offset, len } => {
+                    vec![&v[start_offset..start_offset + len]]
+                }
+                StridedBlocks::UniformBlocks {
+                    start_offset,
+                    block_len,
+                    count,
+                    src_stride,
+                } => (0..count)
+                    .map(|i| &v[start_offset + i * src_stride..start_offset + i * src_stride + block_len])
+                    .collect(),
+                StridedBlocks::MultipleBlocks {
+                    block_start_index,
+                    block_len,
+                } => block_start_index.map(|s| &v[s..s + block_len]).collect(),
+            };
+            return Ok(f(&blocks));
+        }
+    }
+    let v = idx.to_dtype(DType::I64)?.flatten_all()?.to_vec1::<i64>()?;
+    Ok(f(&[v.as_slice()]))
 }
 
-impl GatherKernel {
-    fn host_gather(&self, table: &Tensor, idx: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let values = host_indices(idx)?;
-        let n = table.dims()[0];
-        let mut shape = idx.dims().to_vec();
-        shape.extend_from_slice(&table.dims()[1..]);
-        let (storage, layout) = table.storage_and_layout();
-        let (a, b) = match layout.contiguous_offsets() {
-            Some(o) => o,
-            None => return Ok(None),
-        };
-        let t = match &*storage {
-            Storage::Cpu(CpuStorage::F32(v)) => {
-                Tensor::from_vec(gather_rows(&v[a..b], n, &values)?, shape, &Device::Cpu)?
-            }
-            Storage::Cpu(CpuStorage::F64(v)) => {
-                Tensor::from_vec(gather_rows(&v[a..b], n, &values)?, shape, &Device::Cpu)?
-            }
-            Storage::Cpu(CpuStorage::I64(v)) => {
-                Tensor::from_vec(gather_rows(&v[a..b], n, &values)?, shape, &Device::Cpu)?
-            }
-            Storage::Cpu(CpuStorage::U8(v)) => {
-                Tensor::from_vec(gather_rows(&v[a..b], n, &values)?, shape, &Device::Cpu)?
-            }
-            _ => return Ok(None),
-        };
-        Ok(Some(t))
-    }
+/// Rows of a constant CPU table (`axis` 0) picked by host indices, or
+/// `None` when the table is not a contiguous CPU tensor of a handled dtype.
+fn host_gather(table: &Tensor, idx: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    let n = table.dims()[0];
+    let mut shape = idx.dims().to_vec();
+    shape.extend_from_slice(&table.dims()[1..]);
+    let (storage, layout) = table.storage_and_layout();
+    let Some((a, b)) = layout.contiguous_offsets() else {
+        return Ok(None);
+    };
+    let cpu = Device::Cpu;
+    let t = match &*storage {
+        Storage::Cpu(CpuStorage::F32(v)) => with_host_indices(idx, |i| gather_rows(&v[a..b], n, i))?
+            .and_then(|out| Tensor::from_vec(out, shape, &cpu))?,
+        Storage::Cpu(CpuStorage::F64(v)) => with_host_indices(idx, |i| gather_rows(&v[a..b], n, i))?
+            .and_then(|out| Tensor::from_vec(out, shape, &cpu))?,
+        Storage::Cpu(CpuStorage::I64(v)) => with_host_indices(idx, |i| gather_rows(&v[a..b], n, i))?
+            .and_then(|out| Tensor::from_vec(out, shape, &cpu))?,
+        Storage::Cpu(CpuStorage::U8(v)) => with_host_indices(idx, |i| gather_rows(&v[a..b], n, i))?
+            .and_then(|out| Tensor::from_vec(out, shape, &cpu))?,
+        _ => return Ok(None),
+    };
+    Ok(Some(t))
+}
+
+/// Normalised run-time indices as a host vector (the generic path).
+fn normalized_indices(idx: &Tensor, n: usize) -> candle_core::Result<Vec<i64>> {
+    with_host_indices(idx, |blocks| {
+        blocks
+            .iter()
+            .flat_map(|b| b.iter())
+            .map(|&i| normalize_index(i, n))
+            .collect()
+    })?
 }
 
 impl Kernel for GatherKernel {
@@ -126,16 +166,13 @@ impl Kernel for GatherKernel {
         }
         let idx = self.indices.get(inputs, rc)?;
         if self.host_table && idx.device().is_cpu() {
-            if let Some(t) = self.host_gather(&data, &idx)? {
+            if let Some(t) = host_gather(&data, &idx)? {
                 return Ok(vec![t]);
             }
         }
         let n = data.dims()[axis];
         let flat = if idx.device().is_cpu() {
-            let v: Vec<i64> = host_indices(&idx)?
-                .into_iter()
-                .map(|i| normalize_index(i, n))
-                .collect::<candle_core::Result<_>>()?;
+            let v = normalized_indices(&idx, n)?;
             let len = v.len();
             Tensor::from_vec(v, len, data.device())?
         } else {
@@ -192,7 +229,21 @@ fn build_gather(ctx: &BuildCtx) -> Result<Built> {
     // Shape arithmetic: picking entries of a dims vector.
     if let (Known::Dims(dims), Some((idx, idx_shape))) = (&data.known, &const_idx) {
         if idx_shape.len() <= 1 {
-            let picked: Vec<Dim> = idx.iter().map(|&i| dims[i as usize]).collect();
+            let picked: Vec<Dim> = idx
+                .iter()
+                .map(|&i| {
+                    let j = if i < 0 { i + dims.len() as i64 } else { i };
+                    usize::try_from(j)
+                        .ok()
+                        .and_then(|j| dims.get(j).copied())
+                        .ok_or_else(|| {
+                            ctx.err(format!(
+                                "index {i} is out of range for a shape value of {} dims",
+                                dims.len()
+                            ))
+                        })
+                })
+                .collect::<Result<_>>()?;
             return Ok(Built::Folded(vec![Fact::dims(picked, idx_shape.is_empty())]));
         }
     }

@@ -18,8 +18,10 @@ use super::{BuildCtx, Registry, RunCtx};
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact, Known};
 
+mod constant;
 mod gather;
 mod info;
+mod layout;
 mod pad;
 mod reshape;
 mod slice;
@@ -29,7 +31,9 @@ mod tests;
 
 pub fn register(r: &mut Registry) {
     info::register(r);
+    constant::register(r);
     reshape::register(r);
+    layout::register(r);
     gather::register(r);
     slice::register(r);
     split::register(r);

@@ -1,21 +1,18 @@
-//! Ops that change a tensor's shape or layout without looking at its
-//! values: Reshape, Flatten, Transpose, Squeeze, Unsqueeze, Expand, Tile.
+//! Ops that change a tensor's shape without moving its data: Reshape,
+//! Flatten, Squeeze, Unsqueeze.
 
 use candle_core::Tensor;
 
 use super::{infer_dim, msg, out_fact, product, Ints, Operands, Src};
 use crate::error::Result;
 use crate::onnx::fact::{shape_string, Dim, Fact, Known};
-use crate::onnx::ops::{broadcast_shapes, BuildCtx, Built, Kernel, Registry, RunCtx};
+use crate::onnx::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Reshape", build_reshape);
     r.add("Flatten", build_flatten);
-    r.add("Transpose", build_transpose);
     r.add("Squeeze", build_squeeze);
     r.add("Unsqueeze", build_unsqueeze);
-    r.add("Expand", build_expand);
-    r.add("Tile", build_tile);
 }
 
 // ---------------------------------------------------------------- Reshape
@@ -254,90 +251,6 @@ fn build_flatten(ctx: &BuildCtx) -> Result<Built> {
     ))
 }
 
-// ---------------------------------------------------------------- Transpose
-
-#[derive(Debug)]
-struct TransposeKernel {
-    x: Src,
-    /// `None`: reverse all axes.
-    perm: Option<Vec<usize>>,
-}
-
-impl Kernel for TransposeKernel {
-    fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
-        let x = self.x.get(inputs, rc)?;
-        let perm = match &self.perm {
-            Some(p) => p.clone(),
-            None => (0..x.rank()).rev().collect(),
-        };
-        if perm.len() != x.rank() {
-            return Err(msg(format!(
-                "perm {perm:?} does not match input shape {:?}",
-                x.dims()
-            )));
-        }
-        if perm.iter().enumerate().all(|(i, &p)| i == p) {
-            return Ok(vec![x]);
-        }
-        Ok(vec![x.permute(perm)?.contiguous()?])
-    }
-
-    fn label(&self) -> String {
-        match &self.perm {
-            Some(p) => format!("Transpose{p:?}"),
-            None => "Transpose".into(),
-        }
-    }
-}
-
-fn build_transpose(ctx: &BuildCtx) -> Result<Built> {
-    let x = ctx.input(0)?;
-    let perm = match ctx.attrs.ints("perm")? {
-        Some(p) => {
-            let r = p.len();
-            let mut seen = vec![false; r];
-            let mut out = Vec::with_capacity(r);
-            for &a in &p {
-                let i = super::super::normalize_axis(a, r)
-                    .ok_or_else(|| ctx.err(format!("perm {p:?} is not a permutation of 0..{r}")))?;
-                if std::mem::replace(&mut seen[i], true) {
-                    return Err(ctx.err(format!("perm {p:?} repeats axis {a}")));
-                }
-                out.push(i);
-            }
-            Some(out)
-        }
-        None => None,
-    };
-    let out_shape = match (&x.shape, &perm) {
-        (Some(s), Some(p)) => {
-            if p.len() != s.len() {
-                return Err(ctx.err(format!(
-                    "perm {p:?} has {} axes but the input {} has rank {}",
-                    p.len(),
-                    shape_string(s),
-                    s.len()
-                )));
-            }
-            Some(p.iter().map(|&i| s[i]).collect())
-        }
-        (Some(s), None) => Some(s.iter().rev().copied().collect()),
-        (None, Some(p)) => Some(vec![Dim::Unknown; p.len()]),
-        (None, None) => None,
-    };
-    // A 0-D/1-D shape value is its own transpose.
-    if matches!(x.known, Known::Dims(_)) {
-        return Ok(Built::Folded(vec![x.clone()]));
-    }
-    let mut ops = Operands::default();
-    let xs = ops.take(ctx, 0)?;
-    Ok(Built::kernel(
-        TransposeKernel { x: xs, perm },
-        ops.runtime,
-        vec![out_fact(x.dtype, out_shape)],
-    ))
-}
-
 // ---------------------------------------------------------------- Squeeze / Unsqueeze
 
 /// The axes of Squeeze/Unsqueeze: an attribute before opset 13, an input
@@ -507,142 +420,6 @@ fn build_unsqueeze(ctx: &BuildCtx) -> Result<Built> {
     let xs = ops.take(ctx, 0)?;
     Ok(Built::kernel(
         UnsqueezeKernel { x: xs, axes },
-        ops.runtime,
-        vec![out_fact(x.dtype, out_shape)],
-    ))
-}
-
-// ---------------------------------------------------------------- Expand
-
-/// Numpy broadcasting of concrete sizes (Expand's target may hold 1 where
-/// the input is larger).
-fn broadcast_sizes(a: &[usize], b: &[usize]) -> candle_core::Result<Vec<usize>> {
-    let r = a.len().max(b.len());
-    (0..r)
-        .map(|i| {
-            let da = if i + a.len() >= r { a[i + a.len() - r] } else { 1 };
-            let db = if i + b.len() >= r { b[i + b.len() - r] } else { 1 };
-            match (da, db) {
-                (x, y) if x == y => Ok(x),
-                (1, y) => Ok(y),
-                (x, 1) => Ok(x),
-                _ => Err(msg(format!("cannot expand shape {a:?} to {b:?}"))),
-            }
-        })
-        .collect()
-}
-
-#[derive(Debug)]
-struct ExpandKernel {
-    x: Src,
-    shape: Ints,
-}
-
-impl Kernel for ExpandKernel {
-    fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
-        let x = self.x.get(inputs, rc)?;
-        let spec = self.shape.eval(inputs, rc)?;
-        let spec: Vec<usize> = spec
-            .iter()
-            .map(|&d| {
-                usize::try_from(d).map_err(|_| msg(format!("Expand shape {spec:?} has a negative dim")))
-            })
-            .collect::<candle_core::Result<_>>()?;
-        let out = broadcast_sizes(x.dims(), &spec)?;
-        if out == x.dims() {
-            return Ok(vec![x]);
-        }
-        let lifted = x.reshape(unsqueeze_front(x.dims(), out.len()))?;
-        Ok(vec![lifted.broadcast_as(out)?.contiguous()?])
-    }
-
-    fn label(&self) -> String {
-        "Expand".into()
-    }
-}
-
-fn unsqueeze_front(dims: &[usize], rank: usize) -> Vec<usize> {
-    let mut v = vec![1; rank.saturating_sub(dims.len())];
-    v.extend_from_slice(dims);
-    v
-}
-
-fn build_expand(ctx: &BuildCtx) -> Result<Built> {
-    let x = ctx.input(0)?;
-    let mut ops = Operands::default();
-    let shape = Ints::take(&mut ops, ctx, 1, "shape")?;
-    let out_shape = match (&x.shape, shape.known()) {
-        (Some(s), Some(spec)) => Some(broadcast_shapes(s, spec).map_err(|e| ctx.err(e))?),
-        (_, _) => match ctx.input(1)?.shape.as_deref() {
-            Some([n]) => n.as_known().map(|n| {
-                let n = (n.max(0) as usize).max(x.rank().unwrap_or(0));
-                vec![Dim::Unknown; n]
-            }),
-            _ => None,
-        },
-    };
-    let xs = ops.take(ctx, 0)?;
-    Ok(Built::kernel(
-        ExpandKernel { x: xs, shape },
-        ops.runtime,
-        vec![out_fact(x.dtype, out_shape)],
-    ))
-}
-
-// ---------------------------------------------------------------- Tile
-
-#[derive(Debug)]
-struct TileKernel {
-    x: Src,
-    repeats: Vec<usize>,
-}
-
-impl Kernel for TileKernel {
-    fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
-        let x = self.x.get(inputs, rc)?;
-        if self.repeats.len() != x.rank() {
-            return Err(msg(format!(
-                "Tile repeats {:?} do not match input shape {:?}",
-                self.repeats,
-                x.dims()
-            )));
-        }
-        if self.repeats.iter().all(|&r| r == 1) {
-            return Ok(vec![x]);
-        }
-        Ok(vec![x.repeat(self.repeats.as_slice())?])
-    }
-
-    fn label(&self) -> String {
-        format!("Tile{:?}", self.repeats)
-    }
-}
-
-fn build_tile(ctx: &BuildCtx) -> Result<Built> {
-    let x = ctx.input(0)?;
-    let reps = ctx.const_ints(1, "repeats")?;
-    let repeats: Vec<usize> = reps
-        .iter()
-        .map(|&r| usize::try_from(r).map_err(|_| ctx.err(format!("repeats {reps:?} has a negative value"))))
-        .collect::<Result<_>>()?;
-    let out_shape = match &x.shape {
-        Some(s) => {
-            if s.len() != repeats.len() {
-                return Err(ctx.err(format!(
-                    "repeats {reps:?} has {} values but the input {} has rank {}",
-                    reps.len(),
-                    shape_string(s),
-                    s.len()
-                )));
-            }
-            Some(s.iter().zip(&reps).map(|(&d, &r)| d.mul(Dim::known(r))).collect())
-        }
-        None => Some(vec![Dim::Unknown; repeats.len()]),
-    };
-    let mut ops = Operands::default();
-    let xs = ops.take(ctx, 0)?;
-    Ok(Built::kernel(
-        TileKernel { x: xs, repeats },
         ops.runtime,
         vec![out_fact(x.dtype, out_shape)],
     ))

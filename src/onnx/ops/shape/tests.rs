@@ -984,6 +984,34 @@ fn gather_embedding_lookup() {
     assert_eq!(f32s(&generic.values[0]), want);
 }
 
+/// Strided run-time indices (views) are read in place, block by block.
+#[test]
+fn gather_strided_indices() {
+    let table = iota(&[3, 2]);
+    let base = ti(&[0, 1, 2, 2, 1, 0, 0, 2, 1, 1, 0, 2])
+        .reshape((2, 3, 2))
+        .unwrap();
+    let views = [
+        base.transpose(0, 2).unwrap(),
+        base.narrow(1, 1, 2).unwrap(),
+        base.narrow(2, 1, 1).unwrap(),
+    ];
+    for idx in views {
+        assert!(!idx.is_contiguous());
+        let want: Vec<f32> = i64s(&idx)
+            .iter()
+            .flat_map(|&r| [2. * r as f32, 2. * r as f32 + 1.])
+            .collect();
+        for table_in in [In::Const(table.clone()), In::Rt(table.clone())] {
+            let o = exec("Gather", 13, vec![], &[table_in, In::Rt(idx.clone())], 1);
+            let mut shape = idx.dims().to_vec();
+            shape.push(2);
+            assert_eq!(o.values[0].dims(), shape.as_slice());
+            assert_eq!(f32s(&o.values[0]), want);
+        }
+    }
+}
+
 #[test]
 fn gather_on_dims_values() {
     let d = In::Dims(vec![N, k(64), k(7), k(7)], false);
