@@ -39,8 +39,9 @@ enum Command {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
-    if let Some(n) = cli.threads {
-        legible::engine::threads::set_max_threads(n);
+    match cli.threads {
+        Some(n) => legible::engine::threads::set_max_threads(n),
+        None => legible::engine::threads::init(),
     }
     let device = parse_device(&cli.device)?;
     match cli.command {

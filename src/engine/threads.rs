@@ -30,10 +30,12 @@ fn env_usize(name: &str) -> Option<usize> {
     std::env::var(name).ok()?.trim().parse().ok().filter(|&n| n > 0)
 }
 
-/// Cap the threads any one kernel may use (0 restores the default).
+/// Cap the threads any one kernel may use (0 restores the default). Call
+/// it at start-up, before other threads exist: it also sets
+/// `RAYON_NUM_THREADS` (if unset) so that candle's own pools follow the cap.
 pub fn set_max_threads(n: usize) {
     MAX_THREADS.store(n, Ordering::Relaxed);
-    init_pool();
+    init();
 }
 
 /// The current cap.
@@ -62,9 +64,14 @@ fn min_work_per_thread() -> usize {
 
 /// Size rayon's global pool (used by gemm and by candle's CPU ops) to the
 /// cap, once. Later calls only change the per-kernel cap.
-fn init_pool() {
+pub fn init() {
     POOL.get_or_init(|| {
         let n = max_threads();
+        // candle sizes its own CPU pools from RAYON_NUM_THREADS; keep them
+        // within the cap too. Set once, before the pools start.
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        }
         // Fails only if the pool was already built elsewhere; then we keep it.
         let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
     });
@@ -84,7 +91,7 @@ pub fn gemm_parallelism(work: usize) -> gemm::Parallelism {
     match threads_for(work) {
         1 => gemm::Parallelism::None,
         n => {
-            init_pool();
+            init();
             gemm::Parallelism::Rayon(n)
         }
     }

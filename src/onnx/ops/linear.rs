@@ -79,12 +79,17 @@ impl Linear {
 
     fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
         let (k, m) = (self.k, self.m);
-        let mut out = vec![0f32; rows * m];
-        if let Some(b) = &self.bias_host {
-            for row in out.chunks_exact_mut(m) {
-                row.copy_from_slice(b);
+        // Start from the bias (or zeros): gemm then accumulates into it.
+        let mut out = match &self.bias_host {
+            Some(b) => {
+                let mut out = Vec::with_capacity(rows * m);
+                for _ in 0..rows {
+                    out.extend_from_slice(b);
+                }
+                out
             }
-        }
+            None => vec![0f32; rows * m],
+        };
         if rows <= SMALL_ROWS {
             for (r, row) in out.chunks_exact_mut(m).enumerate() {
                 gemv_accumulate(&x[r * k..(r + 1) * k], w, row);

@@ -70,6 +70,9 @@ impl Bin {
             let r = self.apply(&a.to_dtype(DType::I64)?, &b.to_dtype(DType::I64)?)?;
             return r.to_dtype(DType::U8);
         }
+        if let Some(t) = self.host_f32(a, b) {
+            return t;
+        }
         match self {
             Bin::Add => a.broadcast_add(b),
             Bin::Sub => a.broadcast_sub(b),
@@ -92,6 +95,87 @@ impl Bin {
             Bin::PRelu => a.relu()?.broadcast_add(&a.minimum(0f64)?.broadcast_mul(b)?),
         }
     }
+}
+
+impl Bin {
+    /// Host fast path for contiguous f32 CPU operands whose broadcast is
+    /// a repetition of one operand's whole block: same shape, a scalar
+    /// (`x / 255`), or a trailing block (`[N, A] - [A]`). candle's CPU
+    /// binary ops hand even tiny tensors to a spinning thread pool, which
+    /// costs more than the arithmetic on RL-sized tensors.
+    fn host_f32(self, a: &Tensor, b: &Tensor) -> Option<candle_core::Result<Tensor>> {
+        if !matches!(
+            self,
+            Bin::Add | Bin::Sub | Bin::Mul | Bin::Div | Bin::Max | Bin::Min
+        ) {
+            return None;
+        }
+        if a.dtype() != DType::F32 || b.dtype() != DType::F32 || !a.device().is_cpu() {
+            return None;
+        }
+        let shape = broadcast_dims(a.dims(), b.dims()).ok()?;
+        let n: usize = shape.iter().product();
+        let (na, nb) = (a.elem_count(), b.elem_count());
+        let trailing = |t: &Tensor| {
+            let d = t.dims();
+            let skip = d.iter().take_while(|&&x| x == 1).count();
+            let d = &d[skip..];
+            d.len() <= shape.len() && shape[shape.len() - d.len()..] == *d
+        };
+        // One operand is the full result, the other a repeated block.
+        let ok = (na == n && (nb == n || nb == 1 || trailing(b))) || (nb == n && (na == 1 || trailing(a)));
+        if !ok || n == 0 {
+            return None;
+        }
+        let out = crate::engine::host::with_f32(a, |xa| {
+            crate::engine::host::with_f32(b, |xb| match self {
+                Bin::Add => map2(xa, xb, n, |x, y| x + y),
+                Bin::Sub => map2(xa, xb, n, |x, y| x - y),
+                Bin::Mul => map2(xa, xb, n, |x, y| x * y),
+                Bin::Div => map2(xa, xb, n, |x, y| x / y),
+                Bin::Max => map2(xa, xb, n, |x, y| {
+                    if x.is_nan() || y.is_nan() {
+                        f32::NAN
+                    } else {
+                        x.max(y)
+                    }
+                }),
+                _ => map2(xa, xb, n, |x, y| {
+                    if x.is_nan() || y.is_nan() {
+                        f32::NAN
+                    } else {
+                        x.min(y)
+                    }
+                }),
+            })
+        })??;
+        Some(Tensor::from_vec(out, shape, a.device()))
+    }
+}
+
+/// `f` over two operands, one of `n` elements and the other a block that
+/// repeats to fill it. Generic so that `f` inlines and the loops vectorise.
+#[inline(always)]
+fn map2(xa: &[f32], xb: &[f32], n: usize, f: impl Fn(f32, f32) -> f32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n);
+    if xa.len() == n {
+        if xb.len() == 1 {
+            let y = xb[0];
+            out.extend(xa.iter().map(|&x| f(x, y)));
+        } else {
+            for block in xa.chunks_exact(xb.len()) {
+                out.extend(block.iter().zip(xb).map(|(&x, &y)| f(x, y)));
+            }
+        }
+    } else if xa.len() == 1 {
+        let x = xa[0];
+        out.extend(xb.iter().map(|&y| f(x, y)));
+    } else {
+        for block in xb.chunks_exact(xa.len()) {
+            out.extend(xa.iter().zip(block).map(|(&x, &y)| f(x, y)));
+        }
+    }
+    out
 }
 
 /// Both operands broadcast to their common shape, as host i64 values.
