@@ -62,7 +62,7 @@ pub enum Error {
         op: String,
         shapes: String,
         #[source]
-        source: candle_core::Error,
+        source: Box<candle_core::Error>,
     },
 
     #[error("input '{name}': {reason}")]
@@ -75,7 +75,7 @@ pub enum Error {
     Tensor {
         context: String,
         #[source]
-        source: candle_core::Error,
+        source: Box<candle_core::Error>,
     },
 }
 
@@ -84,6 +84,10 @@ fn list_ops(ops: &[UnsupportedOp]) -> String {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+// Results travel through every builder and kernel call: keep the error
+// small (candle's own error is boxed inside it).
+const _: () = assert!(std::mem::size_of::<Error>() <= 96);
 
 impl Error {
     pub fn node(node: &str, op: &str, reason: impl Into<String>) -> Self {
@@ -111,7 +115,7 @@ impl Error {
     pub fn tensor(context: impl Into<String>, source: candle_core::Error) -> Self {
         Error::Tensor {
             context: context.into(),
-            source,
+            source: Box::new(source),
         }
     }
 

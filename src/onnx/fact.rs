@@ -16,6 +16,9 @@ pub enum Dim {
     Unknown,
 }
 
+// Named methods rather than `std::ops` impls: the arithmetic is partial
+// (anything non-affine becomes `Unknown`), which operators would hide.
+#[allow(clippy::should_implement_trait)]
 impl Dim {
     pub const fn known(n: i64) -> Self {
         Dim::Affine { coeff: 0, offset: n }

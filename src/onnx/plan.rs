@@ -396,7 +396,7 @@ impl Plan {
                     .map(|a| format!("{:?}", a.dims()))
                     .collect::<Vec<_>>()
                     .join(" "),
-                source,
+                source: Box::new(source),
             })?;
             if outs.len() < step.outputs.iter().filter(|o| o.is_some()).count() {
                 return Err(Error::node(
@@ -485,7 +485,7 @@ fn fold_constants(
                 .map(|c| format!("{:?}", c.dims()))
                 .collect::<Vec<_>>()
                 .join(" "),
-            source,
+            source: Box::new(source),
         })?;
     Ok(Some(outs.into_iter().map(Fact::constant).collect()))
 }
