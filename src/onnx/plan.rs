@@ -167,7 +167,7 @@ impl Plan {
         }
 
         let graph_outputs: Vec<ValueId> = graph.outputs.iter().map(|o| o.value).collect();
-        fuse(&mut drafts, &graph_outputs);
+        fuse(&mut drafts, &graph_outputs, &facts);
 
         // Slots: one per value id. Constants and shape values that kernels
         // read get placed at the start of each call.
@@ -505,7 +505,7 @@ fn bias_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) ->
 
 /// Let producers absorb a following `Add(constant)` and activation when
 /// they are its only reader.
-fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId]) {
+fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
     let readers = |drafts: &[Draft], v: ValueId| -> Vec<usize> {
         drafts
             .iter()
@@ -531,6 +531,13 @@ fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId]) {
             continue;
         }
         let j = r[0];
+        // Only absorb what keeps the output's shape: `[N, M] + [1, 1, M]`
+        // broadcasts to rank 3 and must stay a separate Add.
+        let shape = |id: ValueId| facts[id].as_ref().and_then(|f| f.shape.clone());
+        if drafts[j].outputs.len() != 1 || shape(v).is_none() || shape(v) != shape(drafts[j].outputs[0]) {
+            i += 1;
+            continue;
+        }
         let fused = if let Some((_, bias)) = drafts[j].bias_add.clone().filter(|(x, _)| *x == v) {
             drafts[i].kernel.fuse_bias(&bias)
         } else if let Some(act) = drafts[j].activation.filter(|_| drafts[j].inputs.len() == 1) {
