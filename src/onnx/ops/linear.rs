@@ -92,7 +92,7 @@ impl Linear {
         };
         if rows <= SMALL_ROWS {
             for (r, row) in out.chunks_exact_mut(m).enumerate() {
-                gemv_accumulate(&x[r * k..(r + 1) * k], w, row);
+                gemv_row(&x[r * k..(r + 1) * k], w, m, row);
             }
         } else {
             let parallelism = threads::gemm_parallelism(rows * k * m);
@@ -132,25 +132,51 @@ impl Linear {
 /// Below this many rows a GEMV loop beats gemm's packing.
 const SMALL_ROWS: usize = 4;
 
-/// `out += x · W` for one row, W row-major [K, M]: an axpy per input
-/// element, which the compiler vectorises over M.
-fn gemv_accumulate(x: &[f32], w: &[f32], out: &mut [f32]) {
+/// `out += x · W[:, col0..col0 + out.len()]` for one row, W row-major
+/// [K, stride]. Four rows of W per pass over `out`, so the accumulator is
+/// loaded and stored a quarter as often. The loop is bound by memory
+/// traffic (a 3136 x 512 layer streams 6.4 MB of weights per call, ~25 GB/s
+/// on one core here), which is why large layers split columns across
+/// threads: each core brings its own bandwidth.
+fn gemv_accumulate(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
+    debug_assert!(col0 + out.len() <= stride && w.len() >= x.len() * stride);
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports the features the function is built for.
-            unsafe { gemv_accumulate_avx2(x, w, out) };
+            unsafe { gemv_accumulate_avx512(x, w, stride, col0, out) };
+            return;
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            unsafe { gemv_accumulate_avx2(x, w, stride, col0, out) };
             return;
         }
     }
-    gemv_accumulate_portable(x, w, out);
+    gemv_accumulate_portable(x, w, stride, col0, out);
 }
 
 #[inline(always)]
-fn gemv_accumulate_portable(x: &[f32], w: &[f32], out: &mut [f32]) {
+fn gemv_accumulate_portable(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
     let m = out.len();
-    for (&a, wrow) in x.iter().zip(w.chunks_exact(m)) {
-        for (o, &wv) in out.iter_mut().zip(wrow) {
+    let k = x.len();
+    let k4 = k - k % 4;
+    let row = |r: usize| &w[r * stride + col0..r * stride + col0 + m];
+    let mut r = 0;
+    while r < k4 {
+        let (a0, a1, a2, a3) = (x[r], x[r + 1], x[r + 2], x[r + 3]);
+        let (w0, w1, w2, w3) = (row(r), row(r + 1), row(r + 2), row(r + 3));
+        for j in 0..m {
+            let acc = a0.mul_add(w0[j], out[j]);
+            let acc = a1.mul_add(w1[j], acc);
+            let acc = a2.mul_add(w2[j], acc);
+            out[j] = a3.mul_add(w3[j], acc);
+        }
+        r += 4;
+    }
+    for r in k4..k {
+        let a = x[r];
+        for (o, &wv) in out.iter_mut().zip(row(r)) {
             *o = a.mul_add(wv, *o);
         }
     }
@@ -158,8 +184,31 @@ fn gemv_accumulate_portable(x: &[f32], w: &[f32], out: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn gemv_accumulate_avx2(x: &[f32], w: &[f32], out: &mut [f32]) {
-    gemv_accumulate_portable(x, w, out)
+unsafe fn gemv_accumulate_avx2(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
+    gemv_accumulate_portable(x, w, stride, col0, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn gemv_accumulate_avx512(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
+    gemv_accumulate_portable(x, w, stride, col0, out)
+}
+
+/// One row of output, with the columns split across threads when the
+/// layer is large enough to pay for it.
+fn gemv_row(x: &[f32], w: &[f32], m: usize, out: &mut [f32]) {
+    let threads = threads::threads_for(x.len() * m);
+    // Column chunks are multiples of 16 floats (a cache line).
+    let chunk = (m.div_ceil(threads)).div_ceil(16) * 16;
+    if threads <= 1 || chunk >= m {
+        gemv_accumulate(x, w, m, 0, out);
+        return;
+    }
+    rayon::scope(|s| {
+        for (i, part) in out.chunks_mut(chunk).enumerate() {
+            s.spawn(move |_| gemv_accumulate(x, w, m, i * chunk, part));
+        }
+    });
 }
 
 impl Kernel for Linear {
@@ -389,4 +438,63 @@ fn build_gemm(ctx: &BuildCtx) -> Result<Built> {
 pub fn register(r: &mut Registry) {
     r.add("MatMul", build_matmul);
     r.add("Gemm", build_gemm);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn reference(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+        x.matmul(w).unwrap().broadcast_add(b).unwrap().relu().unwrap()
+    }
+
+    /// Host GEMV (few rows), host gemm (many rows), threaded column split
+    /// and the candle-op path all compute `relu(x W + b)`.
+    #[test]
+    fn host_paths_match_candle() {
+        crate::engine::threads::set_max_threads(2);
+        for (rows, k, m) in [
+            (1, 4, 120),
+            (3, 120, 84),
+            (1, 3136, 512),
+            (7, 5, 3),
+            (64, 84, 2),
+            (1, 1, 1),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (rows, k), &Device::Cpu).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (k, m), &Device::Cpu).unwrap();
+            let b = Tensor::randn(0f32, 1.0, m, &Device::Cpu).unwrap();
+            let mut lin = Linear::new(w.clone(), false).unwrap();
+            assert!(lin.fuse_bias(&b));
+            assert!(lin.fuse_activation(Activation::Relu));
+            let ctx = RunCtx { batch: rows };
+            let host = lin.run(std::slice::from_ref(&x), &ctx).unwrap().remove(0);
+            lin.weight_host = None;
+            let candle = lin.run(std::slice::from_ref(&x), &ctx).unwrap().remove(0);
+            let want = reference(&x, &w, &b);
+            for got in [host, candle] {
+                let d = (got - &want)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(d < 1e-3 * (k as f32).sqrt(), "{rows}x{k}x{m}: {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn bias_after_activation_is_not_absorbed() {
+        let w = Tensor::ones((2, 3), DType::F32, &Device::Cpu).unwrap();
+        let mut lin = Linear::new(w, false).unwrap();
+        assert!(lin.fuse_activation(Activation::Relu));
+        assert!(!lin.fuse_bias(&Tensor::ones(3, DType::F32, &Device::Cpu).unwrap()));
+        // A bias that does not run along the output axis is refused.
+        let mut lin = Linear::new(Tensor::ones((2, 3), DType::F32, &Device::Cpu).unwrap(), false).unwrap();
+        assert!(!lin.fuse_bias(&Tensor::ones((4, 1), DType::F32, &Device::Cpu).unwrap()));
+    }
 }
