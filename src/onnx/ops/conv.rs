@@ -13,6 +13,7 @@
 mod batchnorm;
 mod convolution;
 mod geometry;
+mod im2col;
 mod pool;
 #[cfg(test)]
 mod test_util;

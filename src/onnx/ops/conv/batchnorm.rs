@@ -137,10 +137,10 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<Option<(BatchNormKernel, Ve
     let n = vals[0].len();
     let mut a = Vec::with_capacity(n);
     let mut b = Vec::with_capacity(n);
-    for i in 0..n {
-        let ai = vals[0][i] / (vals[3][i] + eps).sqrt();
+    for (((scale, bias), mean), var) in vals[0].iter().zip(&vals[1]).zip(&vals[2]).zip(&vals[3]) {
+        let ai = scale / (var + eps).sqrt();
         a.push(ai);
-        b.push(vals[1][i] - vals[2][i] * ai);
+        b.push(bias - mean * ai);
     }
     let host = (spatial && x.dtype == DType::F32).then(|| {
         (
@@ -337,4 +337,157 @@ fn build_dynamic(ctx: &BuildCtx) -> Result<Built> {
         vec![0, 1, 2, 3, 4],
         vec![out],
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_util::*;
+    use super::*;
+
+    fn params() -> [Tensor; 4] {
+        [
+            tensor(&[1., 2.], &[2]),
+            tensor(&[0., 1.], &[2]),
+            tensor(&[1., 2.], &[2]),
+            tensor(&[1., 4.], &[2]),
+        ]
+    }
+
+    fn facts(x: &Tensor, p: &[Tensor], constant: bool) -> Vec<Option<Fact>> {
+        let mut f = vec![rt(x)];
+        f.extend(p.iter().map(|t| if constant { cst(t) } else { rt(t) }));
+        f
+    }
+
+    #[test]
+    fn folded_affine() {
+        let x = tensor(&[1., 2., 3., 4.], &[1, 2, 1, 2]);
+        let p = params();
+        let mut all = vec![x.clone()];
+        all.extend(p.iter().cloned());
+        let built = build_node(
+            "BatchNormalization",
+            15,
+            vec![float("epsilon", 0.0)],
+            &facts(&x, &p, true),
+        )
+        .unwrap();
+        let Built::Kernel { inputs, .. } = &built else {
+            panic!()
+        };
+        assert_eq!(inputs, &vec![0]);
+        let (y, f) = run(&built, &all);
+        // ch0: (x - 1) / 1 * 1 + 0; ch1: (x - 2) / 2 * 2 + 1.
+        assert_values(&y[0], &[1, 2, 1, 2], &[0., 1., 2., 3.]);
+        assert_eq!(f[0].shape, Some(known(&[1, 2, 1, 2])));
+        // Default epsilon 1e-5, run-time parameters, old opsets: all agree.
+        let want = run(
+            &build_node("BatchNormalization", 15, vec![], &facts(&x, &p, true)).unwrap(),
+            &all,
+        )
+        .0;
+        for (opset, constant) in [(15, false), (9, true), (7, true), (6, true), (1, true)] {
+            let attrs = if opset < 7 {
+                vec![int("is_test", 1)]
+            } else {
+                vec![]
+            };
+            let built = build_node("BatchNormalization", opset, attrs, &facts(&x, &p, constant)).unwrap();
+            assert_close(
+                &run(&built, &all).0[0],
+                &want[0],
+                1e-6,
+                &format!("opset {opset} const {constant}"),
+            );
+        }
+        assert!((values(&want[0])[1] - 1.0 / (1.0f32 + 1e-5).sqrt()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn host_and_candle_paths_agree() {
+        let x = random(&[3, 4, 5, 6], 1);
+        let p = [
+            random(&[4], 2),
+            random(&[4], 3),
+            random(&[4], 4),
+            (random(&[4], 5).abs().unwrap() + 0.1).unwrap(),
+        ];
+        for (x, bias) in [
+            (x.clone(), random(&[1, 4, 1, 1], 6)),
+            (x.flatten_from(2).unwrap(), random(&[4, 1], 7)),
+            (random(&[5, 4], 8), random(&[4], 9)),
+        ] {
+            let (mut k, _) = with_ctx("BatchNormalization", 15, vec![], &facts(&x, &p, true), 1, |ctx| {
+                build_kernel(ctx)
+            })
+            .unwrap()
+            .unwrap();
+            let mut all = vec![x.clone()];
+            all.extend(p.iter().cloned());
+            let dynamic = run(
+                &build_node("BatchNormalization", 15, vec![], &facts(&x, &p, false)).unwrap(),
+                &all,
+            )
+            .0;
+            let host = run1(&k, &x);
+            assert_close(&host, &dynamic[0], 1e-5, "host vs dynamic");
+            let want = host.broadcast_add(&bias).unwrap().relu().unwrap();
+            assert!(k.fuse_bias(&bias), "{:?} onto {:?}", bias.dims(), x.dims());
+            assert!(k.fuse_activation(Activation::Relu));
+            assert!(!k.fuse_bias(&bias));
+            assert_close(&run1(&k, &x), &want, 1e-5, "host fused");
+            k.force_candle = true;
+            assert_close(&run1(&k, &x), &want, 1e-5, "candle fused");
+        }
+    }
+
+    #[test]
+    fn spatial_zero_and_errors() {
+        // opset 7, spatial = 0: parameters per (channel, position).
+        let x = tensor(&[1., 2., 3., 4.], &[1, 2, 2]);
+        let p = [
+            tensor(&[1., 1., 2., 2.], &[2, 2]),
+            tensor(&[0., 0., 1., 1.], &[2, 2]),
+            tensor(&[1., 0., 2., 0.], &[2, 2]),
+            tensor(&[1., 1., 4., 4.], &[2, 2]),
+        ];
+        let mut all = vec![x.clone()];
+        all.extend(p.iter().cloned());
+        let attrs = || vec![int("spatial", 0), float("epsilon", 0.0)];
+        let (y, _) = run(
+            &build_node("BatchNormalization", 7, attrs(), &facts(&x, &p, true)).unwrap(),
+            &all,
+        );
+        assert_values(&y[0], &[1, 2, 2], &[0., 2., 2., 5.]);
+        let (y, _) = run(
+            &build_node("BatchNormalization", 7, attrs(), &facts(&x, &p, false)).unwrap(),
+            &all,
+        );
+        assert_values(&y[0], &[1, 2, 2], &[0., 2., 2., 5.]);
+
+        let x = random(&[1, 2, 3, 3], 1);
+        let p = params();
+        let e = build_node(
+            "BatchNormalization",
+            14,
+            vec![int("training_mode", 1)],
+            &facts(&x, &p, true),
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("training_mode"), "{e}");
+        let e = with_ctx("BatchNormalization", 9, vec![], &facts(&x, &p, true), 5, |ctx| {
+            build(ctx).err()
+        })
+        .unwrap()
+        .to_string();
+        assert!(e.contains("only Y"), "{e}");
+        let x3 = random(&[1, 3, 3, 3], 1);
+        let e = build_node("BatchNormalization", 15, vec![], &facts(&x3, &p, true))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("one value per channel"), "{e}");
+    }
 }

@@ -19,18 +19,18 @@ use candle_core::{DType, Device, Tensor};
 use super::super::activation::Activation;
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
 use super::geometry::{Axis, Window};
+use super::im2col::im2col;
 use super::{host_ok, is_float, to_host_f32, with_host_f32};
+use crate::engine::threads;
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
 
-/// gemm's threading for `work` multiply-adds.
-// TODO(lead): use engine::threads::gemm_parallelism once it exists.
-fn parallelism(work: usize) -> gemm::Parallelism {
-    if work < 1_000_000 {
-        gemm::Parallelism::None
-    } else {
-        gemm::Parallelism::Rayon(0)
-    }
+#[derive(Default)]
+struct Scratch {
+    /// im2col output, `[Cg*kh*kw, oh*ow]`.
+    col: Vec<f32>,
+    /// The input split into horizontal-stride phases.
+    phases: Vec<f32>,
 }
 
 pub(super) struct ConvKernel {
@@ -49,10 +49,12 @@ pub(super) struct ConvKernel {
     host_bias: Option<Vec<f32>>,
     runtime_bias: bool,
     act: Option<Activation>,
-    /// The im2col buffer, reused across calls.
-    scratch: Mutex<Vec<f32>>,
+    /// The im2col buffers, reused across calls.
+    scratch: Mutex<Scratch>,
     /// Tests: take the candle path even where the fast path applies.
     pub(super) force_candle: bool,
+    /// Timing: run gemm on this thread only.
+    pub(super) single_thread: bool,
 }
 
 impl std::fmt::Debug for ConvKernel {
@@ -239,8 +241,9 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Ve
         host_bias,
         runtime_bias,
         act: None,
-        scratch: Mutex::new(Vec::new()),
+        scratch: Mutex::new(Scratch::default()),
         force_candle: false,
+        single_thread: false,
     };
     Ok((kernel, inputs, vec![Fact::new(x.dtype, out_shape)]))
 }
@@ -394,17 +397,18 @@ impl ConvKernel {
             && aw.stride == 1
             && ah.pad_begin + ah.pad_end + aw.pad_begin + aw.pad_end == 0;
         let mut out = vec![0f32; n * m * p];
+        // The reused buffers; a concurrent call gets its own.
         let mut own;
         let mut guard = self.scratch.try_lock().ok();
-        let scratch: &mut Vec<f32> = match guard.as_deref_mut() {
+        let scratch: &mut Scratch = match guard.as_deref_mut() {
             Some(v) => v,
             None => {
-                own = Vec::new();
+                own = Scratch::default();
                 &mut own
             }
         };
-        if !direct && scratch.len() < kk * p {
-            scratch.resize(kk * p, 0.0);
+        if !direct && scratch.col.len() < kk * p {
+            scratch.col.resize(kk * p, 0.0);
         }
         with_host_f32(&x, |xs| {
             for b in 0..n {
@@ -413,13 +417,19 @@ impl ConvKernel {
                     let col: &[f32] = if direct {
                         xg
                     } else {
-                        im2col(xg, cg, h, w, &ah, &aw, &mut scratch[..kk * p]);
-                        &scratch[..kk * p]
+                        let Scratch { col, phases } = &mut *scratch;
+                        im2col(xg, cg, &ah, &aw, &mut col[..kk * p], phases);
+                        &col[..kk * p]
                     };
                     let dst = &mut out[(b * m + gi * mg) * p..][..mg * p];
                     let wg = &weight[gi * mg * kk..][..mg * kk];
                     let bias = self.host_bias.as_deref().map(|bv| &bv[gi * mg..][..mg]);
-                    matmul_bias(dst, wg, col, bias, mg, p, kk);
+                    let par = if self.single_thread {
+                        gemm::Parallelism::None
+                    } else {
+                        threads::gemm_parallelism(mg * p * kk)
+                    };
+                    matmul_bias(dst, wg, col, bias, (mg, p, kk), par);
                 }
                 if let Some(act) = self.act {
                     act.apply_slice(&mut out[b * m * p..][..m * p]);
@@ -519,9 +529,8 @@ fn matmul_bias(
     w: &[f32],
     col: &[f32],
     bias: Option<&[f32]>,
-    mg: usize,
-    p: usize,
-    kk: usize,
+    (mg, p, kk): (usize, usize, usize),
+    par: gemm::Parallelism,
 ) {
     assert!(dst.len() >= mg * p && w.len() >= mg * kk && col.len() >= kk * p);
     if let Some(bias) = bias {
@@ -553,47 +562,8 @@ fn matmul_bias(
             false,
             false,
             false,
-            parallelism(mg * p * kk),
+            par,
         );
-    }
-}
-
-/// Unfold one group's input `[cg, h, w]` into `col[(c, ki, kj), (oh, ow)]`,
-/// zeros where a tap falls in the padding.
-fn im2col(x: &[f32], cg: usize, h: usize, w: usize, ah: &Axis, aw: &Axis, col: &mut [f32]) {
-    let (oh, ow) = (ah.out, aw.out);
-    let p = oh * ow;
-    let mut rows = col.chunks_exact_mut(p);
-    for c in 0..cg {
-        let plane = &x[c * h * w..][..h * w];
-        for ki in 0..ah.kernel {
-            let (oh_lo, oh_hi) = ah.valid_outputs(ki);
-            for kj in 0..aw.kernel {
-                let Some(row) = rows.next() else { return };
-                let (lo, hi) = aw.valid_outputs(kj);
-                // Input column of output column `lo`.
-                let start = (lo * aw.stride + kj * aw.dilation).wrapping_sub(aw.pad_begin);
-                row[..oh_lo * ow].fill(0.0);
-                row[oh_hi * ow..].fill(0.0);
-                for o_h in oh_lo..oh_hi {
-                    let seg = &mut row[o_h * ow..][..ow];
-                    seg[..lo].fill(0.0);
-                    seg[hi..].fill(0.0);
-                    if lo == hi {
-                        continue;
-                    }
-                    let ih = o_h * ah.stride + ki * ah.dilation - ah.pad_begin;
-                    let src = &plane[ih * w..][..w];
-                    if aw.stride == 1 {
-                        seg[lo..hi].copy_from_slice(&src[start..start + (hi - lo)]);
-                    } else {
-                        for (d, s) in seg[lo..hi].iter_mut().zip(src[start..].iter().step_by(aw.stride)) {
-                            *d = *s;
-                        }
-                    }
-                }
-            }
-        }
     }
 }
 
@@ -900,7 +870,7 @@ mod tests {
         if bias {
             facts.push(cst(&b));
         }
-        let (mut k, inputs, outs) = with_ctx("Conv", 11, attrs, &facts, 1, |ctx| build_kernel(ctx)).unwrap();
+        let (mut k, inputs, outs) = with_ctx("Conv", 11, attrs, &facts, 1, build_kernel).unwrap();
         assert_eq!(inputs, vec![0]);
         let want = reference(&x, &w, bias.then_some(&b), k.group, &k.window);
         assert_eq!(
@@ -908,9 +878,9 @@ mod tests {
             Some(known(want.dims())),
             "fact shape {x_dims:?} {w_dims:?}"
         );
-        let fast = run_kernel(&k, &[x.clone()]);
+        let fast = run1(&k, &x);
         k.force_candle = true;
-        let slow = run_kernel(&k, &[x.clone()]);
+        let slow = run1(&k, &x);
         let what = format!("x {x_dims:?} w {w_dims:?} {}", k.label());
         assert_close(&fast, &want, 1e-4, &format!("fast path {what}"));
         assert_close(&slow, &want, 1e-4, &format!("candle path {what}"));
@@ -1030,8 +1000,8 @@ mod tests {
         let b = random(&[4], 32);
         let extra = random(&[1, 4, 1, 1], 33);
         let facts = vec![rt(&x), cst(&w), cst(&b)];
-        let (mut k, _, _) = with_ctx("Conv", 11, vec![], &facts, 1, |ctx| build_kernel(ctx)).unwrap();
-        let plain = run_kernel(&k, &[x.clone()]);
+        let (mut k, _, _) = with_ctx("Conv", 11, vec![], &facts, 1, build_kernel).unwrap();
+        let plain = run1(&k, &x);
         let want = plain.broadcast_add(&extra).unwrap().relu().unwrap();
         assert!(
             !k.fuse_bias(&random(&[4], 1)),
@@ -1043,11 +1013,11 @@ mod tests {
         assert!(!k.fuse_bias(&extra), "no bias after the activation");
         assert!(!k.fuse_activation(Activation::Relu));
         assert_eq!(k.label(), "Conv(4x3 3x3)+Relu");
-        assert_close(&run_kernel(&k, &[x.clone()]), &want, 1e-5, "fast fused");
+        assert_close(&run1(&k, &x), &want, 1e-5, "fast fused");
         k.force_candle = true;
-        assert_close(&run_kernel(&k, &[x.clone()]), &want, 1e-5, "candle fused");
+        assert_close(&run1(&k, &x), &want, 1e-5, "candle fused");
         // Without a bias of its own, [C,1,1] also fuses.
-        let (mut k, _, _) = with_ctx("Conv", 11, vec![], &facts[..2], 1, |ctx| build_kernel(ctx)).unwrap();
+        let (mut k, _, _) = with_ctx("Conv", 11, vec![], &facts[..2], 1, build_kernel).unwrap();
         assert!(k.fuse_bias(&extra.squeeze(0).unwrap()));
         let want = plain
             .broadcast_sub(&b.reshape((1, 4, 1, 1)).unwrap())
@@ -1093,36 +1063,48 @@ mod tests {
             (&[1, 32, 20, 20], &[64, 32, 4, 4], 2),
             (&[1, 64, 9, 9], &[64, 64, 3, 3], 1),
         ];
-        let mut totals = [0f64; 2];
+        // Best of 7 rounds of 200 calls: the machine may be shared.
+        let time = |k: &ConvKernel, x: &Tensor| {
+            for _ in 0..20 {
+                run1(k, x);
+            }
+            (0..7)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    for _ in 0..200 {
+                        std::hint::black_box(run1(k, x));
+                    }
+                    t.elapsed().as_secs_f64() * 1e6 / 200.0
+                })
+                .fold(f64::MAX, f64::min)
+        };
+        let paths = ["fast, gemm threads", "fast, 1 thread", "candle conv2d"];
+        let mut totals = [0f64; 3];
         for (i, (xd, wd, s)) in layers.iter().enumerate() {
             let x = random(xd, i as u64);
             let w = random(wd, 100 + i as u64);
             let b = random(&[wd[0]], 200 + i as u64);
             let facts = vec![rt(&x), cst(&w), cst(&b)];
-            let (mut k, _, _) = with_ctx("Conv", 11, vec![ints("strides", &[*s, *s])], &facts, 1, |ctx| {
-                build_kernel(ctx)
-            })
+            let (mut k, _, _) = with_ctx(
+                "Conv",
+                11,
+                vec![ints("strides", &[*s, *s])],
+                &facts,
+                1,
+                build_kernel,
+            )
             .unwrap();
             k.fuse_activation(Activation::Relu);
-            for (p, force) in [false, true].into_iter().enumerate() {
-                k.force_candle = force;
-                for _ in 0..20 {
-                    run_kernel(&k, &[x.clone()]);
-                }
-                let iters = 300;
-                let t = std::time::Instant::now();
-                for _ in 0..iters {
-                    std::hint::black_box(run_kernel(&k, &[x.clone()]));
-                }
-                let us = t.elapsed().as_secs_f64() * 1e6 / iters as f64;
+            for (p, path) in paths.iter().enumerate() {
+                k.single_thread = p == 1;
+                k.force_candle = p == 2;
+                let us = time(&k, &x);
                 totals[p] += us;
-                let path = if force { "candle conv2d" } else { "fast path" };
-                println!("{:<28} {path:<14} {us:8.1} us", k.label());
+                println!("{:<28} {path:<20} {us:8.1} us", k.label());
             }
         }
-        println!(
-            "total: fast path {:.1} us, candle conv2d {:.1} us",
-            totals[0], totals[1]
-        );
+        for (path, t) in paths.iter().zip(totals) {
+            println!("total {path:<20} {t:8.1} us");
+        }
     }
 }

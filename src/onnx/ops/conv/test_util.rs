@@ -112,12 +112,17 @@ pub fn with_ctx<R>(
 }
 
 /// Build `op` through the standard registry.
-pub fn build_node(op: &str, opset: i64, attrs: Vec<AttributeProto>, inputs: &[Option<Fact>]) -> Result<Built> {
+pub fn build_node(
+    op: &str,
+    opset: i64,
+    attrs: Vec<AttributeProto>,
+    inputs: &[Option<Fact>],
+) -> Result<Built> {
     let reg = Registry::standard();
     let f = reg
         .get("", op)
         .unwrap_or_else(|| panic!("{op} is not registered"));
-    with_ctx(op, opset, attrs, inputs, 1, |ctx| f(ctx))
+    with_ctx(op, opset, attrs, inputs, 1, f)
 }
 
 /// Run a built kernel on the node's inputs (all of them, in node order;
@@ -155,6 +160,10 @@ pub fn run_kernel(k: &dyn Kernel, ins: &[Tensor]) -> Tensor {
     )
     .unwrap()
     .remove(0)
+}
+
+pub fn run1(k: &dyn Kernel, x: &Tensor) -> Tensor {
+    run_kernel(k, std::slice::from_ref(x))
 }
 
 pub fn values(t: &Tensor) -> Vec<f32> {
