@@ -89,6 +89,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
                     "batch": batch,
                     "median_us": round3(stats.median_us),
                     "p99_us": round3(stats.p99_us),
+                    "mean_us": round3(stats.mean_us),
                     "rows_per_s": rows_per_s.round(),
                     "iters": stats.iters,
                     "threads": legible::engine::threads::max_threads(),

@@ -36,6 +36,8 @@ enum Command {
     Qvalues(qvalues::Args),
     /// Median and p99 latency per call, and rows per second, after warm-up.
     Bench(bench::Args),
+    /// List the ONNX op types the importer supports.
+    Ops,
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -48,6 +50,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Inspect(a) => inspect::run(a, &device),
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
+        Command::Ops => {
+            let ops = legible::onnx::ops::Registry::standard().op_types();
+            println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());
+            for chunk in ops.chunks(8) {
+                println!("  {}", chunk.join(", "));
+            }
+            Ok(())
+        }
     }
 }
 
