@@ -555,3 +555,9 @@ fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact
         i += 1;
     }
 }
+
+// A plan is shared by the threads that serve requests.
+const _: fn() = || {
+    fn shared<T: Send + Sync>() {}
+    shared::<Plan>();
+};
