@@ -4,6 +4,7 @@ pub mod arrays;
 pub mod bench;
 pub mod engine;
 pub mod error;
+pub mod legibility;
 pub mod onnx;
 
 pub use error::{Error, Result};
