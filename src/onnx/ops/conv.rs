@@ -2,9 +2,9 @@
 //! `GlobalAveragePool`, `GlobalMaxPool`, and `BatchNormalization` in
 //! inference mode.
 //!
-//! Conv has a CPU fast path (im2col into a reused buffer and one `gemm`
-//! call per image and group, writing NCHW directly, with bias and a fused
-//! activation applied in the same pass); pooling and batch normalisation have
+//! Conv has a CPU fast path (im2col of a chunk of images into a reused
+//! buffer and one `gemm` call per chunk and group, then bias, a fused
+//! activation and the copy into NCHW); pooling and batch normalisation have
 //! host loops on contiguous f32 data. Every op keeps a candle-op path for
 //! other devices and dtypes, and the tests check the two paths agree.
 //!

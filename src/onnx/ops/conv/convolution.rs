@@ -1,11 +1,16 @@
 //! `Conv` (opsets 1, 11, 22: the semantics did not change), 1-D and 2-D.
 //!
-//! CPU fast path: for each image and group, im2col the input into a reused
-//! `[Cg*kh*kw, oh*ow]` buffer (skipped for 1x1 stride-1 unpadded kernels,
-//! where the input already has that layout) and multiply the `[Mg, Cg*kh*kw]`
-//! weights by it with one `gemm` call writing straight into the NCHW output,
-//! which was pre-filled with the bias; the fused activation then runs over
-//! the image's output while it is still in cache.
+//! CPU fast path: the batch is cut into chunks of a few images, as many as
+//! keep the col buffer within [`COL_CHUNK`] floats. For each chunk and
+//! group, im2col the images side by side into a reused
+//! `[Cg*kh*kw, images*oh*ow]` buffer (skipped for 1x1 stride-1 unpadded
+//! kernels, one image at a time, where the input already has that layout)
+//! and multiply the `[Mg, Cg*kh*kw]` weights by it with one `gemm` call into
+//! a reused `[Mg, images*oh*ow]` buffer pre-filled with the bias; the fused
+//! activation runs over it while it is still in cache, and it is then
+//! copied into the (uninitialised, freshly allocated) NCHW output. Putting
+//! several images in one gemm gives it enough positions to fill its
+//! microkernel tiles (one image of the Nature CNN's last conv has 49).
 //!
 //! Candle path (other devices, other dtypes, run-time weights): explicit
 //! zero padding when the pads are asymmetric, `conv2d`, with unequal
@@ -31,6 +36,8 @@ struct Scratch {
     col: Vec<f32>,
     /// The input split into horizontal-stride phases.
     phases: Vec<f32>,
+    /// gemm output for a chunk of images, `[Mg, images * oh*ow]`.
+    tmp: Vec<f32>,
 }
 
 pub(super) struct ConvKernel {
@@ -396,7 +403,10 @@ impl ConvKernel {
             && ah.stride == 1
             && aw.stride == 1
             && ah.pad_begin + ah.pad_end + aw.pad_begin + aw.pad_end == 0;
-        let mut out = vec![0f32; n * m * p];
+        // Images per gemm: enough that the positions fill gemm's tiles, few
+        // enough that the col buffer stays in L2.
+        let nb = if direct { 1 } else { images_per_chunk(n, kk * p) };
+        let ld = nb * p;
         // The reused buffers; a concurrent call gets its own.
         let mut own;
         let mut guard = self.scratch.try_lock().ok();
@@ -407,35 +417,63 @@ impl ConvKernel {
                 &mut own
             }
         };
-        if !direct && scratch.col.len() < kk * p {
-            scratch.col.resize(kk * p, 0.0);
+        if !direct && scratch.col.len() < kk * ld {
+            scratch.col.resize(kk * ld, 0.0);
         }
+        if scratch.tmp.len() < mg * ld {
+            scratch.tmp.resize(mg * ld, 0.0);
+        }
+        let total = n * m * p;
+        let mut out: Vec<f32> = Vec::with_capacity(total);
+        let dst_base = out.spare_capacity_mut().as_mut_ptr().cast::<f32>();
         with_host_f32(&x, |xs| {
-            for b in 0..n {
+            let mut b0 = 0;
+            while b0 < n {
+                let nbc = nb.min(n - b0);
+                let ldc = nbc * p;
                 for gi in 0..g {
-                    let xg = &xs[(b * c + gi * cg) * h * w..][..cg * h * w];
-                    let col: &[f32] = if direct {
-                        xg
+                    let Scratch { col, phases, tmp } = &mut *scratch;
+                    let cols: &[f32] = if direct {
+                        &xs[(b0 * c + gi * cg) * h * w..][..cg * h * w]
                     } else {
-                        let Scratch { col, phases } = &mut *scratch;
-                        im2col(xg, cg, &ah, &aw, &mut col[..kk * p], phases);
-                        &col[..kk * p]
+                        for bi in 0..nbc {
+                            let xg = &xs[((b0 + bi) * c + gi * cg) * h * w..][..cg * h * w];
+                            let span = (kk - 1) * ldc + p;
+                            im2col(xg, cg, &ah, &aw, &mut col[bi * p..][..span], ldc, phases);
+                        }
+                        &col[..kk * ldc]
                     };
-                    let dst = &mut out[(b * m + gi * mg) * p..][..mg * p];
+                    let tmp = &mut tmp[..mg * ldc];
                     let wg = &weight[gi * mg * kk..][..mg * kk];
                     let bias = self.host_bias.as_deref().map(|bv| &bv[gi * mg..][..mg]);
                     let par = if self.single_thread {
                         gemm::Parallelism::None
                     } else {
-                        threads::gemm_parallelism(mg * p * kk)
+                        threads::gemm_parallelism(mg * ldc * kk)
                     };
-                    matmul_bias(dst, wg, col, bias, (mg, p, kk), par);
+                    matmul_bias(tmp, wg, cols, bias, (mg, ldc, kk), par);
+                    if let Some(act) = self.act {
+                        act.apply_slice(tmp);
+                    }
+                    // Scatter `[mg, nbc, p]` into the NCHW output.
+                    for (ch, row) in tmp.chunks_exact(ldc).enumerate() {
+                        for (bi, seg) in row.chunks_exact(p).enumerate() {
+                            let at = ((b0 + bi) * m + gi * mg + ch) * p;
+                            assert!(at + p <= total);
+                            // SAFETY: `at + p <= total`, the capacity of
+                            // `out`, and `seg` is scratch, not `out`.
+                            unsafe {
+                                std::ptr::copy_nonoverlapping(seg.as_ptr(), dst_base.add(at), p);
+                            }
+                        }
+                    }
                 }
-                if let Some(act) = self.act {
-                    act.apply_slice(&mut out[b * m * p..][..m * p]);
-                }
+                b0 += nbc;
             }
         })?;
+        // SAFETY: the loops above wrote every `(image, channel, position)`
+        // of the `n x m x p` output exactly once.
+        unsafe { out.set_len(total) };
         let shape = if self.window.rank == 1 {
             vec![n, m, aw.out]
         } else {
@@ -521,6 +559,18 @@ impl ConvKernel {
         }
         Ok(y)
     }
+}
+
+/// The col buffer size, in floats, that the images of one gemm may fill.
+const COL_CHUNK: usize = 128 * 1024;
+
+/// How many of `n` images to im2col into one buffer and multiply with one
+/// gemm, each image's col taking `per_image` floats: as many as fit
+/// [`COL_CHUNK`], spread evenly over the chunks.
+fn images_per_chunk(n: usize, per_image: usize) -> usize {
+    let most = (COL_CHUNK / per_image.max(1)).clamp(1, n.max(1));
+    let chunks = n.div_ceil(most).max(1);
+    n.div_ceil(chunks).max(1)
 }
 
 /// `dst[mg, p] = bias + w[mg, kk] x col[kk, p]`, all row-major.
@@ -906,6 +956,15 @@ mod tests {
             );
             check_paths(&[n, 64, 9, 9], &[64, 64, 3, 3], true, vec![], 12);
         }
+        // Several gemm chunks of images (3 + 2 here), with uneven splits.
+        check_paths(&[5, 64, 9, 9], &[64, 64, 3, 3], true, vec![], 26);
+        check_paths(
+            &[5, 32, 20, 20],
+            &[64, 32, 4, 4],
+            false,
+            vec![ints("strides", &[2, 2])],
+            27,
+        );
         check_paths(
             &[2, 3, 7, 9],
             &[4, 3, 3, 3],
@@ -1105,6 +1164,85 @@ mod tests {
         }
         for (path, t) in paths.iter().zip(totals) {
             println!("total {path:<20} {t:8.1} us");
+        }
+    }
+}
+
+#[cfg(test)]
+mod timing_batch {
+    use super::super::test_util::*;
+    use super::*;
+
+    /// Single-thread timings of the Nature CNN convs at several batch sizes
+    /// (and of their im2col alone, at batch 1):
+    /// `cargo test --release --lib timing_batch -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn timing_nature_cnn_batches() {
+        let layers: [(&[usize], &[usize], i64); 3] = [
+            (&[4, 84, 84], &[32, 4, 8, 8], 4),
+            (&[32, 20, 20], &[64, 32, 4, 4], 2),
+            (&[64, 9, 9], &[64, 64, 3, 3], 1),
+        ];
+        for n in [1usize, 8, 64] {
+            let mut total = 0.0;
+            for (i, (xd, wd, s)) in layers.iter().enumerate() {
+                let mut dims = vec![n];
+                dims.extend_from_slice(xd);
+                let x = random(&dims, i as u64);
+                let w = random(wd, 100 + i as u64);
+                let b = random(&[wd[0]], 200 + i as u64);
+                let facts = vec![rt(&x), cst(&w), cst(&b)];
+                let (mut k, _, _) = with_ctx(
+                    "Conv",
+                    11,
+                    vec![ints("strides", &[*s, *s])],
+                    &facts,
+                    1,
+                    build_kernel,
+                )
+                .unwrap();
+                k.fuse_activation(Activation::Relu);
+                k.single_thread = true;
+                let reps = (400 / n).max(4);
+                for _ in 0..3 {
+                    run1(&k, &x);
+                }
+                let us = (0..7)
+                    .map(|_| {
+                        let t = std::time::Instant::now();
+                        for _ in 0..reps {
+                            std::hint::black_box(run1(&k, &x));
+                        }
+                        t.elapsed().as_secs_f64() * 1e6 / reps as f64
+                    })
+                    .fold(f64::MAX, f64::min);
+                total += us;
+                if n == 1 {
+                    let xs = values(&x);
+                    let [ah, aw] = k.window.axes(xd[1], xd[2]).unwrap();
+                    let kk = xd[0] * ah.kernel * aw.kernel;
+                    let mut col = vec![0f32; kk * ah.out * aw.out];
+                    let mut ph = Vec::new();
+                    let us = (0..9)
+                        .map(|_| {
+                            let t = std::time::Instant::now();
+                            for _ in 0..200 {
+                                im2col(&xs, xd[0], &ah, &aw, &mut col, ah.out * aw.out, &mut ph);
+                                std::hint::black_box(&col);
+                            }
+                            t.elapsed().as_secs_f64() * 1e6 / 200.0
+                        })
+                        .fold(f64::MAX, f64::min);
+                    println!("im2col {us:8.1} us");
+                }
+                println!(
+                    "n={n:<4} {:<24} {us:10.1} us  {:8.1} us/img",
+                    k.label(),
+                    us / n as f64
+                );
+            }
+            println!("n={n:<4} total {total:10.1} us  {:8.1} us/img", total / n as f64);
         }
     }
 }

@@ -16,14 +16,17 @@ use super::geometry::Axis;
 fn copy_short(dst: &mut [f32], src: &[f32]) {
     let n = dst.len().min(src.len());
     let (dst, src) = (&mut dst[..n], &src[..n]);
-    if n >= 8 {
-        for (d, s) in dst.chunks_exact_mut(8).zip(src.chunks_exact(8)) {
+    if n >= 16 {
+        for (d, s) in dst.chunks_exact_mut(16).zip(src.chunks_exact(16)) {
             d.copy_from_slice(s);
         }
-        if !n.is_multiple_of(8) {
-            // The last 8, overlapping what was already copied.
-            dst[n - 8..].copy_from_slice(&src[n - 8..]);
+        if !n.is_multiple_of(16) {
+            // The last 16, overlapping what was already copied.
+            dst[n - 16..].copy_from_slice(&src[n - 16..]);
         }
+    } else if n >= 8 {
+        dst[..8].copy_from_slice(&src[..8]);
+        dst[n - 8..].copy_from_slice(&src[n - 8..]);
     } else if n >= 4 {
         dst[..4].copy_from_slice(&src[..4]);
         dst[n - 4..].copy_from_slice(&src[n - 4..]);
@@ -37,6 +40,7 @@ fn copy_short(dst: &mut [f32], src: &[f32]) {
 /// Split each of the `rows` rows of width `w` into `s` phases: the output
 /// row `r` is `[s, pw]` with `pw = ceil(w / s)`, phase `q` holding
 /// `x[r][q], x[r][q + s], ...` (a short phase's last slot is left as is).
+#[inline(always)]
 fn deinterleave(x: &[f32], w: usize, s: usize, out: &mut [f32]) {
     let pw = w.div_ceil(s);
     for (src, dst) in x.chunks_exact(w).zip(out.chunks_exact_mut(s * pw)) {
@@ -81,10 +85,72 @@ fn deinterleave(x: &[f32], w: usize, s: usize, out: &mut [f32]) {
     }
 }
 
-/// Unfold `x` (`[cg, h, w]`, `h`/`w` the axes' input sizes) into `col` (`[cg*kh*kw, oh*ow]`). `phases` is
+/// Unfold `x` (`[cg, h, w]`, `h`/`w` the axes' input sizes) into `col`
+/// (`cg*kh*kw` rows of `oh*ow` values, row `r` at `col[r * ld..]`, so
+/// several images can share one buffer side by side). `phases` is
 /// scratch space for the deinterleaved input when the horizontal stride is
 /// above 1.
-pub(super) fn im2col(x: &[f32], cg: usize, ah: &Axis, aw: &Axis, col: &mut [f32], phases: &mut Vec<f32>) {
+pub(super) fn im2col(
+    x: &[f32],
+    cg: usize,
+    ah: &Axis,
+    aw: &Axis,
+    col: &mut [f32],
+    ld: usize,
+    phases: &mut Vec<f32>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports the features `im2col_avx512` is compiled for.
+        return unsafe { im2col_avx512(x, cg, ah, aw, col, ld, phases) };
+    } else if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: as above.
+        return unsafe { im2col_avx2(x, cg, ah, aw, col, ld, phases) };
+    }
+    im2col_impl(x, cg, ah, aw, col, ld, phases)
+}
+
+/// [`im2col_impl`] compiled with AVX-512, so that the short copies use wide
+/// moves (the crate is otherwise built for baseline x86-64).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn im2col_avx512(
+    x: &[f32],
+    cg: usize,
+    ah: &Axis,
+    aw: &Axis,
+    col: &mut [f32],
+    ld: usize,
+    phases: &mut Vec<f32>,
+) {
+    im2col_impl(x, cg, ah, aw, col, ld, phases)
+}
+
+/// [`im2col_impl`] compiled with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn im2col_avx2(
+    x: &[f32],
+    cg: usize,
+    ah: &Axis,
+    aw: &Axis,
+    col: &mut [f32],
+    ld: usize,
+    phases: &mut Vec<f32>,
+) {
+    im2col_impl(x, cg, ah, aw, col, ld, phases)
+}
+
+#[inline(always)]
+fn im2col_impl(
+    x: &[f32],
+    cg: usize,
+    ah: &Axis,
+    aw: &Axis,
+    col: &mut [f32],
+    ld: usize,
+    phases: &mut Vec<f32>,
+) {
     let (h, w) = (ah.input, aw.input);
     let s = aw.stride;
     // Source rows of width `rw`: the input itself, or its phases.
@@ -100,7 +166,7 @@ pub(super) fn im2col(x: &[f32], cg: usize, ah: &Axis, aw: &Axis, col: &mut [f32]
     };
     let pw = rw / s;
     let (oh, ow) = (ah.out, aw.out);
-    let mut rows = col.chunks_exact_mut(oh * ow);
+    let mut rows = col.chunks_mut(ld).map(|r| &mut r[..oh * ow]);
     for c in 0..cg {
         let plane = &src[c * h * rw..][..h * rw];
         for ki in 0..ah.kernel {
@@ -217,8 +283,27 @@ mod tests {
                             let cg = 2;
                             let x: Vec<f32> = (0..cg * h * w).map(|v| v as f32 + 1.0).collect();
                             let mut col = vec![f32::NAN; cg * ah.kernel * aw.kernel * ah.out * aw.out];
-                            im2col(&x, cg, &ah, &aw, &mut col, &mut phases);
-                            assert_eq!(col, naive(&x, cg, h, w, &ah, &aw), "{ah:?} {aw:?}");
+                            let ld = ah.out * aw.out;
+                            im2col(&x, cg, &ah, &aw, &mut col, ld, &mut phases);
+                            let want = naive(&x, cg, h, w, &ah, &aw);
+                            assert_eq!(col, want, "{ah:?} {aw:?}");
+                            // Rows further apart, as when images share a buffer.
+                            let wide = ld + 3;
+                            let rows = cg * ah.kernel * aw.kernel;
+                            let mut col = vec![f32::NAN; rows * wide];
+                            im2col(
+                                &x,
+                                cg,
+                                &ah,
+                                &aw,
+                                &mut col[..(rows - 1) * wide + ld],
+                                wide,
+                                &mut phases,
+                            );
+                            for (r, got) in col.chunks(wide).enumerate() {
+                                assert_eq!(&got[..ld], &want[r * ld..][..ld], "ld {wide} {ah:?} {aw:?}");
+                                assert!(got[ld..].iter().all(|v| v.is_nan()), "wrote past row {r}");
+                            }
                             cases += 1;
                         }
                     }
