@@ -10,8 +10,9 @@
 
 use std::cell::RefCell;
 
-use super::math::{exp_neg, ln_pos, madd};
-use super::observer::{eps_greedy_masses, ObserverModel};
+use super::math::{ln_pos, madd};
+use super::observer::ObserverModel;
+use super::probs::{fill_weights, observer_probs};
 use super::rare::Rare;
 use super::select::argmax_lowest;
 
@@ -199,7 +200,11 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
     // a uniform prior.
     let joint: &[f64] = if weighted {
         let jp = &mut s.jp[..n];
-        for ((jrow, prow), wrow) in jp.chunks_exact_mut(c * a).zip(p.chunks_exact(c * a)).zip(s.w.chunks_exact(c)) {
+        for ((jrow, prow), wrow) in jp
+            .chunks_exact_mut(c * a)
+            .zip(p.chunks_exact(c * a))
+            .zip(s.w.chunks_exact(c))
+        {
             for ((jk, pk), &wk) in jrow.chunks_exact_mut(a).zip(prow.chunks_exact(a)).zip(wrow) {
                 for (x, &y) in jk.iter_mut().zip(pk) {
                     *x = y * wk;
@@ -211,39 +216,41 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
         p
     };
 
-    // 1 / sum over policies, [B, A] (inf where the sum is 0: fixed below),
-    // and the posterior columns.
-    let inv = &mut s.inv[..b * a];
-    for (t, jrow) in inv.chunks_exact_mut(a).zip(joint.chunks_exact(c * a)) {
-        t.copy_from_slice(&jrow[..a]);
+    // Per row: 1 / sum over policies (inf where the sum is 0: fixed below),
+    // the posterior columns, and P(pi_R | s, a) in linear space; the rare
+    // entries where linear space underflows are listed and redone in log
+    // space. (No closures in the hot loops: they would not inherit the
+    // target features.)
+    let zero_ok = zeros_are_exact(inp);
+    s.rare.clear();
+    let per_row = posterior
+        .chunks_exact_mut(c * a)
+        .zip(joint.chunks_exact(c * a))
+        .zip(
+            s.inv[..b * a]
+                .chunks_exact_mut(a)
+                .zip(s.lpost[..b * a].chunks_exact_mut(a)),
+        )
+        .zip(inp.pursued);
+    for (row, (((post, jrow), (iv, l)), &r)) in per_row.enumerate() {
+        iv.copy_from_slice(&jrow[..a]);
         for jk in jrow[a..].chunks_exact(a) {
-            for (t, &x) in t.iter_mut().zip(jk) {
+            for (t, &x) in iv.iter_mut().zip(jk) {
                 *t += x;
             }
         }
-    }
-    for t in inv.iter_mut() {
-        *t = 1.0 / *t;
-    }
-    // (No closures in the hot loops: they would not inherit the target features.)
-    for ((post, jrow), iv) in posterior.chunks_exact_mut(c * a).zip(joint.chunks_exact(c * a)).zip(inv.chunks_exact(a)) {
+        for t in iv.iter_mut() {
+            *t = 1.0 / *t;
+        }
         for (pk, jk) in post.chunks_exact_mut(a).zip(jrow.chunks_exact(a)) {
-            for ((o, &x), &iv) in pk.iter_mut().zip(jk).zip(iv) {
-                *o = (x * iv) as f32;
+            for ((o, &x), &v) in pk.iter_mut().zip(jk).zip(iv.iter()) {
+                *o = (x * v) as f32;
             }
         }
-    }
-
-    // P(pi_R | s, a) per (row, action), in linear space; then the rare
-    // entries where that underflows are redone in log space.
-    let lpost = &mut s.lpost[..b * a];
-    let zero_ok = zeros_are_exact(inp);
-    s.rare.clear();
-    for (row, ((l, iv), &r)) in lpost.chunks_exact_mut(a).zip(inv.chunks_exact(a)).zip(inp.pursued).enumerate() {
-        let jr = &joint[(row * c + r) * a..(row * c + r + 1) * a];
-        for (j, ((l, &iv), &x)) in l.iter_mut().zip(iv).zip(jr).enumerate() {
-            *l = x * iv;
-            if !linear_ok(iv, x, zero_ok) {
+        let jr = &jrow[r * a..(r + 1) * a];
+        for (j, ((l, &v), &x)) in l.iter_mut().zip(iv.iter()).zip(jr).enumerate() {
+            *l = x * v;
+            if !linear_ok(v, x, zero_ok) {
                 s.rare.push(row * a + j);
             }
         }
@@ -255,7 +262,14 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
             w: if weighted { &s.w[..b * c] } else { &[] },
             inv: &s.inv[..b * a],
         };
-        ctx.fix(&s.rare, &mut posterior, &mut s.lpost[..b * a], &mut s.side, &mut s.lp, &mut s.lj);
+        ctx.fix(
+            &s.rare,
+            &mut posterior,
+            &mut s.lpost[..b * a],
+            &mut s.side,
+            &mut s.lp,
+            &mut s.lj,
+        );
     }
 
     // One flat, vectorizable pass of logs (0 -> -inf: P(a | pi_R, s) is
@@ -275,7 +289,12 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
     // Q_leg and the two argmaxes.
     let alpha = inp.alpha;
     let lim = f32::MAX as f64;
-    for (row, ((ql, lp), &r)) in q_leg.chunks_exact_mut(a).zip(lpost.chunks_exact(a)).zip(inp.pursued).enumerate() {
+    for (row, ((ql, lp), &r)) in q_leg
+        .chunks_exact_mut(a)
+        .zip(lpost.chunks_exact(a))
+        .zip(inp.pursued)
+        .enumerate()
+    {
         let qr = &inp.q_r[(row * c + r) * a..(row * c + r + 1) * a];
         if alpha == 0.0 {
             ql.copy_from_slice(qr);
@@ -288,9 +307,17 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
                 };
             }
         }
-        let g = argmax_lowest(qr).unwrap_or(0);
+        let (g, l) = if A_FIXED == 2 {
+            // The same rule, branch-free: the second wins only if strictly larger.
+            let g = (qr[1] > qr[0]) as usize;
+            let none = ql[0] == f32::NEG_INFINITY && ql[1] == f32::NEG_INFINITY;
+            (g, if none { g } else { (ql[1] > ql[0]) as usize })
+        } else {
+            let g = argmax_lowest(qr).unwrap_or(0);
+            (g, argmax_lowest(ql).unwrap_or(g))
+        };
         greedy.push(g as u32);
-        legible.push(argmax_lowest(ql).unwrap_or(g) as u32);
+        legible.push(l as u32);
     }
 
     HostOutputs {
@@ -318,124 +345,6 @@ pub(crate) fn linear_ok(inv: f64, x: f64, zero_ok: bool) -> bool {
     inv <= 1.0 / TINY && (x >= TINY || (zero_ok && x == 0.0))
 }
 
-/// `P(a | pi, s)` for every row into `p` (f64) and `out` (f32).
-#[inline(always)]
-fn observer_probs<const FMA: bool>(inp: &HostInputs<'_>, a: usize, p: &mut [f64], e: &mut Vec<f64>, out: &mut [f32]) {
-    match inp.model {
-        ObserverModel::Boltzmann { tau } if a == 2 => {
-            // softmax of two: the larger gets 1 / (1 + e), the other e / (1 + e),
-            // e = exp(-|q0 - q1| / tau): one exp per row.
-            let inv_tau = 1.0 / tau;
-            let rows = inp.q_h.len() / 2;
-            let (q, p, out) = (&inp.q_h[..2 * rows], &mut p[..2 * rows], &mut out[..2 * rows]);
-            if e.len() < rows {
-                e.resize(rows, 0.0);
-            }
-            let e = &mut e[..rows];
-            // Index loops over exact-length slices: these vectorize, zipped chunks don't.
-            for r in 0..rows {
-                e[r] = exp_neg::<FMA>(-((q[2 * r] as f64 - q[2 * r + 1] as f64) * inv_tau).abs());
-            }
-            for r in 0..rows {
-                let hi = 1.0 / (1.0 + e[r]);
-                let lo = e[r] * hi;
-                let first = q[2 * r] >= q[2 * r + 1];
-                let (p0, p1) = if first { (hi, lo) } else { (lo, hi) };
-                p[2 * r] = p0;
-                p[2 * r + 1] = p1;
-                out[2 * r] = p0 as f32;
-                out[2 * r + 1] = p1 as f32;
-            }
-        }
-        ObserverModel::Boltzmann { tau } => {
-            let inv_tau = 1.0 / tau;
-            for (q, z) in inp.q_h.chunks_exact(a).zip(p.chunks_exact_mut(a)) {
-                let m = max_f32(q) as f64;
-                for (z, &x) in z.iter_mut().zip(q) {
-                    *z = (x as f64 - m) * inv_tau;
-                }
-            }
-            for z in p.iter_mut() {
-                *z = exp_neg::<FMA>(*z);
-            }
-            for (e, o) in p.chunks_exact_mut(a).zip(out.chunks_exact_mut(a)) {
-                // The argmax contributes exp(0) = 1, so sum >= 1.
-                let mut sum = 0.0;
-                for &x in e.iter() {
-                    sum += x;
-                }
-                let inv = 1.0 / sum;
-                for (e, o) in e.iter_mut().zip(o) {
-                    *e *= inv;
-                    *o = *e as f32;
-                }
-            }
-        }
-        ObserverModel::EpsilonGreedy { .. } | ObserverModel::Greedy if a == 2 => {
-            let eps = inp.model.eps().unwrap_or(0.0);
-            let (hi1, lo) = eps_greedy_masses(eps, 1, 2);
-            let (hi2, _) = eps_greedy_masses(eps, 2, 2);
-            let rows = inp.q_h.len() / 2;
-            let (q, p, out) = (&inp.q_h[..2 * rows], &mut p[..2 * rows], &mut out[..2 * rows]);
-            for r in 0..rows {
-                let (q0, q1) = (q[2 * r], q[2 * r + 1]);
-                let p0 = if q0 > q1 { hi1 } else if q0 == q1 { hi2 } else { lo };
-                let p1 = if q1 > q0 { hi1 } else if q0 == q1 { hi2 } else { lo };
-                p[2 * r] = p0;
-                p[2 * r + 1] = p1;
-                out[2 * r] = p0 as f32;
-                out[2 * r + 1] = p1 as f32;
-            }
-        }
-        ObserverModel::EpsilonGreedy { .. } | ObserverModel::Greedy => {
-            let eps = inp.model.eps().unwrap_or(0.0);
-            let (hi1, lo) = eps_greedy_masses(eps, 1, a);
-            for ((q, pr), o) in inp.q_h.chunks_exact(a).zip(p.chunks_exact_mut(a)).zip(out.chunks_exact_mut(a)) {
-                let m = max_f32(q);
-                let mut k = 0usize;
-                for &x in q {
-                    k += (x == m) as usize;
-                }
-                let hi = if k == 1 { hi1 } else { eps_greedy_masses(eps, k, a).0 };
-                for ((pr, o), &x) in pr.iter_mut().zip(o).zip(q) {
-                    *pr = if x == m { hi } else { lo };
-                    *o = *pr as f32;
-                }
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn max_f32(q: &[f32]) -> f32 {
-    let mut m = f32::NEG_INFINITY;
-    for &x in q {
-        m = if x > m { x } else { m };
-    }
-    m
-}
-
-/// The prior weights `[B, C]` into `w` (each row on any positive scale);
-/// `false` for a uniform prior, which needs none.
-#[inline(always)]
-fn fill_weights<const FMA: bool>(prior: HostPrior<'_>, b: usize, c: usize, w: &mut Vec<f64>) -> bool {
-    w.clear();
-    match prior {
-        HostPrior::Uniform => return false,
-        HostPrior::Probs(p) => w.extend(p.iter().map(|&x| x as f64)),
-        HostPrior::Log(l) => {
-            for row in l.chunks_exact(c).take(b) {
-                let mut m = f64::NEG_INFINITY;
-                for &x in row {
-                    m = if x > m { x } else { m };
-                }
-                // exp_neg maps -inf (a zero belief) to 0.
-                for &x in row {
-                    w.push(exp_neg::<FMA>(x - m));
-                }
-            }
-        }
-    }
-    true
-}
-
+#[cfg(test)]
+#[path = "fused_tests.rs"]
+mod tests;

@@ -148,6 +148,25 @@ impl LegibilityHead {
         if inp.q_h.is_some() {
             check_finite_tensor(chk.q_h, "q_h")?;
         }
+        let log_prior = match inp.prior {
+            Prior::Uniform => None,
+            Prior::Probs(t) => {
+                prior_values(t, b, c)?;
+                Some(
+                    t.to_device(dev)
+                        .and_then(|t| t.to_dtype(ops::work_dtype(dev))?.log())
+                        .map_err(ctx)?,
+                )
+            }
+            Prior::Beliefs(bs) => {
+                let l = belief_values(bs, b, c)?;
+                Some(
+                    Tensor::from_vec(l, (b, c), &Device::Cpu)
+                        .and_then(|t| t.to_device(dev))
+                        .map_err(ctx)?,
+                )
+            }
+        };
         if b == 0 {
             let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, dev).map_err(ctx);
             return Ok(LegibilityOutput {
@@ -159,19 +178,15 @@ impl LegibilityHead {
                 pursued: vec![],
             });
         }
-        let log_prior = match inp.prior {
-            Prior::Uniform => None,
-            Prior::Probs(t) => {
-                prior_values(t, b, c)?;
-                Some(t.to_device(dev).and_then(|t| t.to_dtype(DType::F32)?.log()).map_err(ctx)?)
-            }
-            Prior::Beliefs(bs) => {
-                let l = belief_values(bs, b, c)?;
-                Some(Tensor::from_vec(l, (b, c), &Device::Cpu).and_then(|t| t.to_device(dev)).map_err(ctx)?)
-            }
-        };
-        let out = ops::run(inp.q_r, chk.q_h, &chk.pursued, log_prior.as_ref(), self.observer, self.alpha)
-            .map_err(ctx)?;
+        let out = ops::run(
+            inp.q_r,
+            chk.q_h,
+            &chk.pursued,
+            log_prior.as_ref(),
+            self.observer,
+            self.alpha,
+        )
+        .map_err(ctx)?;
         Ok(LegibilityOutput {
             action_probs: out.action_probs,
             posterior: out.posterior,
@@ -209,17 +224,26 @@ fn q_dims(t: &Tensor, name: &str) -> Result<(usize, usize, usize)> {
     let (b, c, a) = t.dims3().map_err(|_| {
         Error::argument(
             name,
-            format!("expected a [B, C, A] tensor (batch, policies, actions), got shape {:?}", t.dims()),
+            format!(
+                "expected a [B, C, A] tensor (batch, policies, actions), got shape {:?}",
+                t.dims()
+            ),
         )
     })?;
     if c == 0 || a == 0 {
         return Err(Error::argument(
             name,
-            format!("needs at least one policy and one action, got shape {:?}", t.dims()),
+            format!(
+                "needs at least one policy and one action, got shape {:?}",
+                t.dims()
+            ),
         ));
     }
     if !t.dtype().is_float() {
-        return Err(Error::argument(name, format!("expected a float tensor, got {:?}", t.dtype())));
+        return Err(Error::argument(
+            name,
+            format!("expected a float tensor, got {:?}", t.dtype()),
+        ));
     }
     Ok((b, c, a))
 }
@@ -228,8 +252,15 @@ fn check_finite_slice(q: &[f32], name: &str) -> Result<()> {
     if fused::all_finite(q) {
         return Ok(());
     }
-    let (i, x) = q.iter().enumerate().find(|(_, x)| !x.is_finite()).unwrap_or((0, &f32::NAN));
-    Err(Error::argument(name, format!("Q-values must be finite, element {i} is {x}")))
+    let (i, x) = q
+        .iter()
+        .enumerate()
+        .find(|(_, x)| !x.is_finite())
+        .unwrap_or((0, &f32::NAN));
+    Err(Error::argument(
+        name,
+        format!("Q-values must be finite, element {i} is {x}"),
+    ))
 }
 
 fn check_finite_tensor(t: &Tensor, name: &str) -> Result<()> {
@@ -239,7 +270,10 @@ fn check_finite_tensor(t: &Tensor, name: &str) -> Result<()> {
         .and_then(|d| d.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>())
         .map_err(|e| Error::tensor(format!("checking {name}"), e))?;
     if s.is_nan() {
-        return Err(Error::argument(name, "Q-values must be finite (found NaN or inf)"));
+        return Err(Error::argument(
+            name,
+            "Q-values must be finite (found NaN or inf)",
+        ));
     }
     Ok(())
 }

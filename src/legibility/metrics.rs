@@ -33,7 +33,10 @@ impl LegibilityAccumulator {
     /// probability (`[0, 1]`, with `1e-6` of slack for f32 rounding).
     pub fn record(&mut self, p: f64) -> Result<()> {
         if !(-1e-6..=1.0 + 1e-6).contains(&p) {
-            return Err(Error::argument("p", format!("must be a probability in [0, 1], got {p}")));
+            return Err(Error::argument(
+                "p",
+                format!("must be a probability in [0, 1], got {p}"),
+            ));
         }
         self.step_sum += p.clamp(0.0, 1.0);
         self.steps += 1;
@@ -97,7 +100,10 @@ impl LegibilityAccumulator {
 /// `L_gain = l_alpha / l_0`: both probabilities, `l_0 > 0`.
 pub fn legibility_gain(l_alpha: f64, l_0: f64) -> Result<f64> {
     if !(0.0..=1.0).contains(&l_alpha) {
-        return Err(Error::argument("l_alpha", format!("must be in [0, 1], got {l_alpha}")));
+        return Err(Error::argument(
+            "l_alpha",
+            format!("must be in [0, 1], got {l_alpha}"),
+        ));
     }
     if !(l_0 > 0.0 && l_0 <= 1.0) {
         return Err(Error::argument("l_0", format!("must be in (0, 1], got {l_0}")));

@@ -23,7 +23,21 @@
 //! space (log-softmax, logsumexp), so for finite inputs every output is
 //! finite unless a probability is exactly zero: a Boltzmann observer with
 //! Q gaps of `1e4` at `tau = 0.01` gives log-probabilities near `-1e6`, not
-//! `NaN`.
+//! `NaN`. (Log-probabilities below `-f64::MAX` clamp there, and `Q_leg`
+//! clamps to the f32 range.)
+//!
+//! ```
+//! use candle_core::{Device, Tensor};
+//! use legible::legibility::{LegibilityHead, LegibilityInputs, ObserverModel};
+//!
+//! // One state, two policies, two actions; the agent pursues policy 0.
+//! let q = Tensor::new(&[[[1.0f32, 0.9], [2.0, 0.0]]], &Device::Cpu).unwrap();
+//! let head = LegibilityHead::new(ObserverModel::Boltzmann { tau: 1.0 }, 1.0)?;
+//! let out = head.compute(&LegibilityInputs::new(&q, &[0]))?;
+//! // Policy 1 also favours action 0, so action 1 tells the observer more.
+//! assert_eq!((out.greedy_action[0], out.legible_action[0]), (0, 1));
+//! # Ok::<(), legible::Error>(())
+//! ```
 //!
 //! # Zero probabilities
 //!
@@ -42,11 +56,15 @@
 //!
 //! # Paths
 //!
-//! Contiguous f32 CPU tensors take a fused host kernel (one pass over the
-//! rows, no candle ops, one allocation per output); anything else takes a
-//! chain of candle ops on the tensors' device (f64 where the device has it).
-//! [`LegibilityHead::compute_ops`] forces the second; both agree with the
-//! f64 [`reference`] implementation to well under `1e-5`.
+//! Contiguous f32 CPU tensors take a fused host kernel: a few flat passes
+//! over the batch in f64 with inlined, vectorizable `exp`/`ln` (built for
+//! AVX-512 or AVX2+FMA where the CPU has them), linear space where that is
+//! exact and log space for the entries that would underflow, no candle ops
+//! and one allocation per output. Anything else (another device, another
+//! dtype, a strided view) takes a chain of candle ops on the tensors'
+//! device, in f64 where the device has it. [`LegibilityHead::compute_ops`]
+//! forces the second. Both agree with the f64 [`reference`] implementation
+//! within `1e-5` (relative, for values beyond 1 in magnitude).
 //!
 //! The [`sequential`] observer keeps a belief over `Pi` across an episode
 //! and uses it as the prior; [`metrics`] accumulates the paper's `L` and
@@ -62,6 +80,7 @@ mod math;
 pub mod metrics;
 pub mod observer;
 mod ops;
+mod probs;
 mod rare;
 pub mod reference;
 mod select;

@@ -26,11 +26,13 @@ pub enum ObserverModel {
 }
 
 impl ObserverModel {
-    /// Checks the parameters: `tau` finite and `> 0`, `eps` in `[0, 1]`.
+    /// Checks the parameters: `tau` finite and `> 0` (and not subnormal),
+    /// `eps` in `[0, 1]`.
     pub fn validate(&self) -> Result<()> {
         match *self {
             ObserverModel::Boltzmann { tau } => {
-                if !(tau.is_finite() && tau > 0.0) {
+                // Normal, so that 1 / tau is finite.
+                if !(tau.is_finite() && tau >= f64::MIN_POSITIVE) {
                     return Err(Error::argument(
                         "tau",
                         format!("the Boltzmann observer's temperature must be finite and > 0, got {tau}"),
@@ -79,7 +81,8 @@ impl ObserverModel {
             ObserverModel::Boltzmann { tau } => {
                 let mut sum = 0.0f64;
                 for (o, &x) in out.iter_mut().zip(q) {
-                    let z = (x as f64 - m as f64) / tau;
+                    // Clamped: a log-probability below -f64::MAX is not -inf.
+                    let z = ((x as f64 - m as f64) / tau).max(f64::MIN);
                     *o = z;
                     sum += z.exp();
                 }

@@ -25,7 +25,7 @@ pub(crate) fn run(
     alpha: f64,
 ) -> Result<OpsOutputs> {
     let dev = q_r.device();
-    let dt = if dev.is_metal() { DType::F32 } else { DType::F64 };
+    let dt = work_dtype(dev);
     let lowest = if dt == DType::F64 {
         f64::MIN
     } else {
@@ -38,7 +38,7 @@ pub(crate) fn run(
     let m = qh.max_keepdim(2)?;
     let lp = match model {
         ObserverModel::Boltzmann { tau } => {
-            let z = qh.broadcast_sub(&m)?.affine(1.0 / tau, 0.0)?;
+            let z = qh.broadcast_sub(&m)?.affine(1.0 / tau, 0.0)?.maximum(lowest)?;
             let lse = z.exp()?.sum_keepdim(2)?.log()?;
             z.broadcast_sub(&lse)?
         }
@@ -98,11 +98,24 @@ pub(crate) fn run(
     })
 }
 
+/// The dtype the path computes in: f64 where the device has it.
+pub(crate) fn work_dtype(dev: &Device) -> DType {
+    if dev.is_metal() {
+        DType::F32
+    } else {
+        DType::F64
+    }
+}
+
 /// `log sum exp` over `dim`, keeping it; `-inf` where every entry is `-inf`
 /// (`lowest` is the dtype's most negative finite value).
 fn logsumexp_keepdim(x: &Tensor, dim: usize, lowest: f64) -> Result<Tensor> {
     let m = x.max_keepdim(dim)?.maximum(lowest)?;
-    x.broadcast_sub(&m)?.exp()?.sum_keepdim(dim)?.log()?.broadcast_add(&m)
+    x.broadcast_sub(&m)?
+        .exp()?
+        .sum_keepdim(dim)?
+        .log()?
+        .broadcast_add(&m)
 }
 
 /// Per row of a `[B, A]` f32 tensor: the lowest index of the maximum, and

@@ -47,7 +47,13 @@ impl Rare<'_, '_> {
                 };
             } else if has_zeros && (0..c).all(|k| self.p[(row * c + k) * a + j] == 0.0) {
                 // No policy could take this action: the posterior is the prior.
-                let w = |k: usize| if self.w.is_empty() { 1.0 } else { self.w[row * c + k] };
+                let w = |k: usize| {
+                    if self.w.is_empty() {
+                        1.0
+                    } else {
+                        self.w[row * c + k]
+                    }
+                };
                 let sum_w: f64 = (0..c).map(w).sum();
                 for k in 0..c {
                     post_row[k * a + j] = (w(k) / sum_w) as f32;

@@ -19,7 +19,7 @@ pub fn log_action_probs(model: ObserverModel, q: &[f64]) -> Vec<f64> {
     let max = q.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     match model {
         ObserverModel::Boltzmann { tau } => {
-            let z: Vec<f64> = q.iter().map(|&x| (x - max) / tau).collect();
+            let z: Vec<f64> = q.iter().map(|&x| ((x - max) / tau).max(f64::MIN)).collect();
             let lse = z.iter().map(|v| v.exp()).sum::<f64>().ln();
             z.iter().map(|v| v - lse).collect()
         }
@@ -32,7 +32,11 @@ pub fn log_action_probs(model: ObserverModel, q: &[f64]) -> Vec<f64> {
             let k = q.iter().filter(|&&x| x == max).count() as f64;
             q.iter()
                 .map(|&x| {
-                    let p = if x == max { (1.0 - eps) / k + eps / n } else { eps / n };
+                    let p = if x == max {
+                        (1.0 - eps) / k + eps / n
+                    } else {
+                        eps / n
+                    };
                     p.ln()
                 })
                 .collect()

@@ -17,8 +17,8 @@
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
-use super::rare::logsumexp;
 use super::head::PRIOR_TOLERANCE;
+use super::rare::logsumexp;
 use super::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior, Pursued};
 use crate::{Error, Result};
 
@@ -55,7 +55,10 @@ impl Belief {
         }
         let sum: f64 = p.iter().sum();
         if (sum - 1.0).abs() > PRIOR_TOLERANCE {
-            return Err(Error::argument("belief", format!("probabilities sum to {sum}, not 1")));
+            return Err(Error::argument(
+                "belief",
+                format!("probabilities sum to {sum}, not 1"),
+            ));
         }
         Ok(Belief {
             log_p: p.iter().map(|&x| (x / sum).ln()).collect(),
@@ -156,7 +159,10 @@ impl SequentialObserver {
         }
         belief.validate(c)?;
         if let Some(x) = q_h.iter().find(|x| !x.is_finite()) {
-            return Err(Error::argument("q_h", format!("Q-values must be finite, got {x}")));
+            return Err(Error::argument(
+                "q_h",
+                format!("Q-values must be finite, got {x}"),
+            ));
         }
         if action >= n_actions {
             return Err(Error::argument(
@@ -172,27 +178,35 @@ impl SequentialObserver {
     /// one belief and one action per row. All-or-nothing on error.
     pub fn observe_batch(&self, beliefs: &mut [Belief], q_h: &Tensor, actions: &[usize]) -> Result<()> {
         let (b, c, a) = q_h.dims3().map_err(|_| {
-            Error::argument("q_h", format!("expected a [B, C, A] tensor, got shape {:?}", q_h.dims()))
+            Error::argument(
+                "q_h",
+                format!("expected a [B, C, A] tensor, got shape {:?}", q_h.dims()),
+            )
         })?;
-        if beliefs.len() != b || actions.len() != b {
+        if c == 0 || a == 0 {
+            return Err(Error::argument("q_h", "needs at least one policy and one action"));
+        }
+        if beliefs.len() != b {
             return Err(Error::argument(
                 "belief",
-                format!(
-                    "{} beliefs and {} actions for {b} rows of Q-values",
-                    beliefs.len(),
-                    actions.len()
-                ),
+                format!("{} beliefs for {b} rows of Q-values", beliefs.len()),
+            ));
+        }
+        if actions.len() != b {
+            return Err(Error::argument(
+                "actions",
+                format!("{} actions for {b} rows of Q-values", actions.len()),
             ));
         }
         let q = crate::engine::host::with_f32(q_h, |s| s.to_vec())
             .map(Ok)
             .unwrap_or_else(|| crate::engine::host::to_f32_vec(q_h))
             .map_err(|e| Error::tensor("q_h", e))?;
-        if c == 0 || a == 0 {
-            return Err(Error::argument("q_h", "needs at least one policy and one action"));
-        }
         if let Some(x) = q.iter().find(|x| !x.is_finite()) {
-            return Err(Error::argument("q_h", format!("Q-values must be finite, got {x}")));
+            return Err(Error::argument(
+                "q_h",
+                format!("Q-values must be finite, got {x}"),
+            ));
         }
         for (row, (belief, &act)) in beliefs.iter().zip(actions).enumerate() {
             if let Some(why) = belief.problem(c) {
@@ -200,7 +214,7 @@ impl SequentialObserver {
             }
             if act >= a {
                 return Err(Error::argument(
-                    "action",
+                    "actions",
                     format!("row {row}: action {act} out of range for {a} actions"),
                 ));
             }
@@ -242,7 +256,10 @@ mod neg_inf_as_null {
     use serde::{Deserialize, Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
-        s.collect_seq(v.iter().map(|&x| if x == f64::NEG_INFINITY { None } else { Some(x) }))
+        s.collect_seq(
+            v.iter()
+                .map(|&x| if x == f64::NEG_INFINITY { None } else { Some(x) }),
+        )
     }
 
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {

@@ -74,6 +74,8 @@ struct Draft {
     activation: Option<Activation>,
     /// For `Add(x, c)` with a constant `c`: (x, c).
     bias_add: Option<(ValueId, Tensor)>,
+    /// For `Mul(x, s)` / `Div(x, 1/s)` with a constant float scalar: (x, s).
+    input_scale: Option<(ValueId, f32)>,
 }
 
 impl Plan {
@@ -141,6 +143,7 @@ impl Plan {
                     } else {
                         let activation = Activation::of_node(&ctx)?;
                         let bias_add = bias_operand(&node.op_type, &node.inputs, &facts);
+                        let input_scale = scale_operand(&node.op_type, &node.inputs, &facts);
                         drafts.push(Draft {
                             node: node.name.clone(),
                             op: node.op_type.clone(),
@@ -149,6 +152,7 @@ impl Plan {
                             outputs: node.outputs.clone(),
                             activation,
                             bias_add,
+                            input_scale,
                         });
                         outputs
                     }
@@ -167,6 +171,7 @@ impl Plan {
         }
 
         let graph_outputs: Vec<ValueId> = graph.outputs.iter().map(|o| o.value).collect();
+        fuse_input_scales(&mut drafts, &graph_outputs, &facts);
         fuse(&mut drafts, &graph_outputs, &facts);
 
         // Slots: one per value id. Constants and shape values that kernels
@@ -500,6 +505,72 @@ fn bias_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) ->
         (None, Some(c)) => Some((a, c)),
         (Some(c), None) => Some((b, c)),
         _ => None,
+    }
+}
+
+/// For `Mul(x, s)`, `Mul(s, x)` or `Div(x, d)` with a constant float scalar:
+/// (x, s) (`s = 1 / d` for Div). Only when the result keeps x's shape.
+fn scale_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -> Option<(ValueId, f32)> {
+    if inputs.len() != 2 {
+        return None;
+    }
+    let (a, b) = (inputs[0]?, inputs[1]?);
+    let scalar = |id: ValueId| -> Option<f32> {
+        let t = facts[id].as_ref()?.as_const()?;
+        if t.elem_count() != 1 || !t.dtype().is_float() {
+            return None;
+        }
+        t.flatten_all()
+            .ok()?
+            .to_dtype(DType::F32)
+            .ok()?
+            .to_vec1::<f32>()
+            .ok()?
+            .first()
+            .copied()
+    };
+    let (x, s) = match op {
+        "Mul" => match (scalar(a), scalar(b)) {
+            (None, Some(s)) => (a, s),
+            (Some(s), None) => (b, s),
+            _ => return None,
+        },
+        "Div" => (a, 1.0 / scalar(b).filter(|d| *d != 0.0)?),
+        _ => return None,
+    };
+    let fx = facts[x].as_ref()?;
+    (fx.dtype == DType::F32 && s.is_finite()).then_some((x, s))
+}
+
+/// Let a kernel absorb a constant scale of its input (`x / 255` into the
+/// first Conv's weights) when it is the scaled value's only reader.
+fn fuse_input_scales(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
+    let mut i = 0;
+    while i < drafts.len() {
+        let Some((x, scale)) = drafts[i].input_scale else {
+            i += 1;
+            continue;
+        };
+        let v = drafts[i].outputs[0];
+        let same_shape = facts[v].as_ref().and_then(|f| f.shape.clone()).is_some()
+            && facts[v].as_ref().and_then(|f| f.shape.clone())
+                == facts[x].as_ref().and_then(|f| f.shape.clone());
+        let readers: Vec<usize> = (0..drafts.len())
+            .filter(|&j| drafts[j].inputs.contains(&v))
+            .collect();
+        let fusable = same_shape
+            && !graph_outputs.contains(&v)
+            && readers.len() == 1
+            && drafts[readers[0]].inputs.first() == Some(&v)
+            && drafts[readers[0]].inputs.iter().filter(|&&u| u == v).count() == 1;
+        if fusable && drafts[readers[0]].kernel.fuse_input_scale(scale) {
+            let j = readers[0];
+            drafts[j].inputs[0] = x;
+            drafts[j].op = format!("{}*{}", drafts[i].op, drafts[j].op);
+            drafts.remove(i);
+            continue;
+        }
+        i += 1;
     }
 }
 

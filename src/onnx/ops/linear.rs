@@ -257,6 +257,18 @@ impl Kernel for Linear {
         self.act = Some(act);
         true
     }
+
+    fn fuse_input_scale(&mut self, scale: f32) -> bool {
+        // (s x) W + b = x (s W) + b.
+        let Ok(w) = (&self.weight * scale as f64) else {
+            return false;
+        };
+        if let Some(h) = &mut self.weight_host {
+            h.iter_mut().for_each(|v| *v *= scale);
+        }
+        self.weight = w;
+        true
+    }
 }
 
 /// Gemm or MatMul with a non-constant right-hand side.

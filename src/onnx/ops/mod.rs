@@ -57,6 +57,13 @@ pub trait Kernel: Send + Sync + Debug {
         false
     }
 
+    /// Absorb a multiplication of input 0 by a constant scalar (`x / 255`
+    /// before the first layer of an Atari network): linear kernels scale
+    /// their weights once instead of the input on every call.
+    fn fuse_input_scale(&mut self, _scale: f32) -> bool {
+        false
+    }
+
     /// Absorb an elementwise activation applied to this kernel's only output.
     fn fuse_activation(&mut self, _act: activation::Activation) -> bool {
         false

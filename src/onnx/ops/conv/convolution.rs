@@ -338,6 +338,17 @@ impl Kernel for ConvKernel {
         }
     }
 
+    fn fuse_input_scale(&mut self, scale: f32) -> bool {
+        // conv(s x) = conv(x) with s W: zero padding stays zero.
+        let Some(w) = &self.weight else { return false };
+        let Ok(w) = w * scale as f64 else { return false };
+        if let Some(h) = &mut self.host_weight {
+            h.iter_mut().for_each(|v| *v *= scale);
+        }
+        self.weight = Some(w);
+        true
+    }
+
     fn fuse_activation(&mut self, act: Activation) -> bool {
         if self.act.is_some() {
             return false;
