@@ -13,10 +13,14 @@ use legible::legibility::{LegibilityHead, LegibilityInputs, ObserverModel};
 
 /// Deterministic Q-values in [-5, 5).
 fn q_values(n: usize, seed: u64) -> Vec<f32> {
-    let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut x = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((x >> 40) as f32 / (1u64 << 24) as f32) * 10.0 - 5.0
         })
         .collect()
@@ -36,10 +40,16 @@ fn bench_head(cr: &mut Criterion) {
             let pursued: Vec<usize> = (0..b).map(|i| i % c).collect();
             let id = format!("B{b}_C{c}_A{a}");
             group.bench_with_input(BenchmarkId::new("fused", &id), &q, |bn, q| {
-                bn.iter(|| head.compute(&LegibilityInputs::new(black_box(q), &pursued)).unwrap())
+                bn.iter(|| {
+                    head.compute(&LegibilityInputs::new(black_box(q), &pursued))
+                        .unwrap()
+                })
             });
             group.bench_with_input(BenchmarkId::new("candle_ops", &id), &q, |bn, q| {
-                bn.iter(|| head.compute_ops(&LegibilityInputs::new(black_box(q), &pursued)).unwrap())
+                bn.iter(|| {
+                    head.compute_ops(&LegibilityInputs::new(black_box(q), &pursued))
+                        .unwrap()
+                })
             });
         }
         group.finish();

@@ -107,7 +107,15 @@ impl Case {
             PriorKind::Probs(p) => Some(p.iter().map(|&x| (x as f64).ln()).collect()),
             PriorKind::Beliefs(bs) => Some(bs.iter().flat_map(|b| b.log_p.clone()).collect()),
         };
-        reference(&q_r, &q_h, self.dims, &self.pursued, log_prior.as_deref(), self.model, self.alpha)
+        reference(
+            &q_r,
+            &q_h,
+            self.dims,
+            &self.pursued,
+            log_prior.as_deref(),
+            self.model,
+            self.alpha,
+        )
     }
 }
 
@@ -150,8 +158,14 @@ fn prior_rows(w: &[f64], c: usize) -> Vec<Vec<f64>> {
 }
 
 fn case_with(model: BoxedStrategy<ObserverModel>, q: BoxedStrategy<f32>) -> impl Strategy<Value = Case> {
-    ((1usize..5, 1usize..6, 1usize..5), model, 0.0f64..5.0, any::<bool>(), 0u8..3).prop_flat_map(
-        move |((b, c, a), model, alpha, separate, prior_kind)| {
+    (
+        (1usize..5, 1usize..6, 1usize..5),
+        model,
+        0.0f64..5.0,
+        any::<bool>(),
+        0u8..3,
+    )
+        .prop_flat_map(move |((b, c, a), model, alpha, separate, prior_kind)| {
             let n = b * c * a;
             let weight = prop_oneof![1 => Just(0.0f64), 3 => 0.01f64..1.0];
             (
@@ -165,7 +179,9 @@ fn case_with(model: BoxedStrategy<ObserverModel>, q: BoxedStrategy<f32>) -> impl
                     let prior = match prior_kind {
                         0 => PriorKind::Uniform,
                         1 => PriorKind::Probs(rows.iter().flatten().map(|&x| x as f32).collect()),
-                        _ => PriorKind::Beliefs(rows.iter().map(|r| Belief::from_probs(r).unwrap()).collect()),
+                        _ => {
+                            PriorKind::Beliefs(rows.iter().map(|r| Belief::from_probs(r).unwrap()).collect())
+                        }
                     };
                     Case {
                         dims: (b, c, a),
@@ -177,8 +193,7 @@ fn case_with(model: BoxedStrategy<ObserverModel>, q: BoxedStrategy<f32>) -> impl
                         alpha,
                     }
                 })
-        },
-    )
+        })
 }
 
 fn case() -> impl Strategy<Value = Case> {
@@ -380,13 +395,17 @@ fn boltzmann_hand_worked() {
 #[test]
 fn boltzmann_legibility_changes_the_action() {
     let q = t3(&[1.0, 0.9, 2.0, 0.0], 1, 2, 2);
-    let out = head(BOLTZ1, 1.0).compute(&LegibilityInputs::new(&q, &[0])).unwrap();
+    let out = head(BOLTZ1, 1.0)
+        .compute(&LegibilityInputs::new(&q, &[0]))
+        .unwrap();
     assert_all_close(&vals(&out.q_leg), &[0.015_013_7, 0.676_102_7], 1e-6, "Q_leg");
     assert_eq!(vals(&out.posterior)[..2].len(), 2);
     assert!((vals(&out.posterior)[0] - 0.373_444_3).abs() < 1e-6);
     assert_eq!((out.legible_action[0], out.greedy_action[0]), (1, 0));
     // With alpha = 0.1 the Q gap wins: 1 + 0.1 ln 0.3734 = 0.9015 > 0.9 + 0.1 ln 0.7994 = 0.8776.
-    let out = head(BOLTZ1, 0.1).compute(&LegibilityInputs::new(&q, &[0])).unwrap();
+    let out = head(BOLTZ1, 0.1)
+        .compute(&LegibilityInputs::new(&q, &[0]))
+        .unwrap();
     assert_eq!(out.legible_action[0], 0);
 }
 
@@ -404,10 +423,20 @@ fn epsilon_greedy_hand_worked() {
         let inp = LegibilityInputs::new(&q, &[0]);
         let out = if ops { h.compute_ops(&inp) } else { h.compute(&inp) }.unwrap();
         let (e, hi0, hi1) = (0.2 / 3.0, 0.8 + 0.2 / 3.0, 0.4 + 0.2 / 3.0);
-        assert_all_close(&vals(&out.action_probs), &[hi0, e, e, e, hi1, hi1], 1e-6, "P(a|pi)");
+        assert_all_close(
+            &vals(&out.action_probs),
+            &[hi0, e, e, e, hi1, hi1],
+            1e-6,
+            "P(a|pi)",
+        );
         let p = vals(&out.posterior);
         assert!((p[0] as f64 - 13.0 / 14.0).abs() < 1e-6 && (p[1] as f64 - 0.125).abs() < 1e-6);
-        assert_all_close(&vals(&out.q_leg), &[2.851_784_1, -3.158_883_1, -3.158_883_1], 1e-6, "Q_leg");
+        assert_all_close(
+            &vals(&out.q_leg),
+            &[2.851_784_1, -3.158_883_1, -3.158_883_1],
+            1e-6,
+            "Q_leg",
+        );
         assert_eq!(out.legible_action[0], 0);
     }
 }
@@ -419,7 +448,12 @@ fn epsilon_greedy_hand_worked() {
 ///   pi_R = 0: Q_leg = [1, -inf, -inf] -> action 0
 #[test]
 fn greedy_zero_probability_actions_are_minus_inf_and_never_chosen() {
-    let q = t3(&[1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0], 2, 2, 3);
+    let q = t3(
+        &[1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0],
+        2,
+        2,
+        3,
+    );
     let h = head(ObserverModel::Greedy, 1.0);
     for ops in [false, true] {
         let inp = LegibilityInputs::new(&q, &[1, 0]);
@@ -464,13 +498,20 @@ fn greedy_zero_probability_actions_are_minus_inf_and_never_chosen() {
 #[test]
 fn huge_gaps_stay_finite() {
     let model = ObserverModel::Boltzmann { tau: 0.01 };
-    let cases: [(&[f32], usize, usize, usize, Vec<usize>); 3] = [
+    type Gap<'a> = (&'a [f32], usize, usize, usize, Vec<usize>);
+    let cases: [Gap; 3] = [
         // Policies disagree: P(pi_0|a_1) = e^-1e6 / (e^-1e6 + 1), log = -1e6.
         (&[1e4, 0.0, 0.0, 1e4], 1, 2, 2, vec![0]),
         // Both prefer a_0: a_1's column is all-underflow in linear space.
         (&[1e4, 0.0, 1e4, 0.0], 1, 2, 2, vec![0]),
         // Mixed: a third policy keeps the total normal while pi_R's joint underflows.
-        (&[1e4, 0.0, -1e4, 0.0, 1e4, 0.0, 2e4, 0.0, 0.0, 1.0, 3.0, -1e4], 2, 2, 3, vec![1, 0]),
+        (
+            &[1e4, 0.0, -1e4, 0.0, 1e4, 0.0, 2e4, 0.0, 0.0, 1.0, 3.0, -1e4],
+            2,
+            2,
+            3,
+            vec![1, 0],
+        ),
     ];
     for (q, b, c, a, pursued) in cases {
         let qt = t3(q, b, c, a);
@@ -487,13 +528,27 @@ fn huge_gaps_stay_finite() {
             assert_all_close(&vals(&out.posterior), &rf.posterior, 1e-6, "posterior");
         }
     }
+    // Gaps beyond f64 range (6e38 / 1e-300): log-probabilities clamp at -f64::MAX and
+    // Q_leg at -f32::MAX; still nothing NaN or -inf.
+    let q = t3(&[3e38, -3e38, -3e38, 3e38], 1, 2, 2);
+    for ops in [false, true] {
+        let h = head(ObserverModel::Boltzmann { tau: 1e-300 }, 2.0);
+        let inp = LegibilityInputs::new(&q, &[0]);
+        let out = if ops { h.compute_ops(&inp) } else { h.compute(&inp) }.unwrap();
+        assert_eq!(vals(&out.q_leg), [3e38, -f32::MAX], "ops: {ops}");
+        assert!(vals(&out.posterior).iter().all(|x| x.is_finite()));
+    }
     // The first case by hand: Q_leg = [1e4 + ln(1 / (1 + e^-1e6)), 0 + ln(e^-1e6 / (1 + e^-1e6))]
     //                                = [1e4, -1e6]; the second: a_1's posterior is [1/2, 1/2].
     let q = t3(&[1e4, 0.0, 0.0, 1e4], 1, 2, 2);
-    let out = head(model, 1.0).compute(&LegibilityInputs::new(&q, &[0])).unwrap();
+    let out = head(model, 1.0)
+        .compute(&LegibilityInputs::new(&q, &[0]))
+        .unwrap();
     assert_eq!(vals(&out.q_leg), [1e4, -1e6]);
     let q = t3(&[1e4, 0.0, 1e4, 0.0], 1, 2, 2);
-    let out = head(model, 1.0).compute(&LegibilityInputs::new(&q, &[0])).unwrap();
+    let out = head(model, 1.0)
+        .compute(&LegibilityInputs::new(&q, &[0]))
+        .unwrap();
     assert_eq!(vals(&out.posterior), [0.5, 0.5, 0.5, 0.5]);
     assert!((vals(&out.q_leg)[1] - 0.5f32.ln()).abs() < 1e-6);
 }
@@ -511,7 +566,13 @@ fn pursued_tensor_non_contiguous_and_empty_inputs() {
         assert_eq!(vals(&out.q_leg), vals(&base.q_leg));
     }
     // A transposed (non-contiguous) Q takes the candle-ops path and agrees.
-    let qt = q.transpose(1, 2).unwrap().contiguous().unwrap().transpose(1, 2).unwrap();
+    let qt = q
+        .transpose(1, 2)
+        .unwrap()
+        .contiguous()
+        .unwrap()
+        .transpose(1, 2)
+        .unwrap();
     assert!(!qt.is_contiguous());
     let out = h.compute(&LegibilityInputs::new(&qt, &[0, 1])).unwrap();
     assert_all_close(
@@ -540,7 +601,9 @@ fn sampling_follows_the_softmax() {
     // Q_leg from the first hand-worked case: [0.6867383, -1.3132617]; at tau = 1,
     // P(a_0) = s(2) = 0.8807971.
     let q = t3(&[1.0, 0.0, 0.0, 1.0], 1, 2, 2);
-    let out = head(BOLTZ1, 1.0).compute(&LegibilityInputs::new(&q, &[0])).unwrap();
+    let out = head(BOLTZ1, 1.0)
+        .compute(&LegibilityInputs::new(&q, &[0]))
+        .unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     let n = 4000;
     let zeros = (0..n)
@@ -586,7 +649,10 @@ fn sequential_belief_update_hand_worked() {
         let inp = LegibilityInputs::new(&qt, &[0]).prior(Prior::Beliefs(&beliefs));
         let out = if ops { h.compute_ops(&inp) } else { h.compute(&inp) }.unwrap();
         let post = vals(&out.posterior);
-        assert!((post[0] - 0.952_574_1).abs() < 1e-6 && (post[1] - 0.731_058_6).abs() < 1e-6, "{post:?}");
+        assert!(
+            (post[0] - 0.952_574_1).abs() < 1e-6 && (post[1] - 0.731_058_6).abs() < 1e-6,
+            "{post:?}"
+        );
     }
     let out = obs.legibility(&qt, None, &[0], &beliefs).unwrap();
     assert!((vals(&out.posterior)[1] - 0.731_058_6).abs() < 1e-6);
@@ -640,7 +706,9 @@ fn legibility_metrics() {
 
     // From a head's output: P(pi_R | s, a) of the taken actions.
     let q = t3(&[1.0, 0.0, 0.0, 1.0], 1, 2, 2);
-    let out = head(BOLTZ1, 1.0).compute(&LegibilityInputs::new(&q, &[0])).unwrap();
+    let out = head(BOLTZ1, 1.0)
+        .compute(&LegibilityInputs::new(&q, &[0]))
+        .unwrap();
     let p = out.pursued_posterior(&[1]).unwrap();
     assert!((p[0] - 0.268_941_4).abs() < 1e-6);
 
@@ -669,7 +737,9 @@ fn observer_model_config() {
     let h: LegibilityHead =
         serde_json::from_str(r#"{"observer": {"kind": "greedy"}, "alpha": 2.0}"#).unwrap();
     assert_eq!((h.observer(), h.alpha()), (ObserverModel::Greedy, 2.0));
-    let bad = serde_json::from_str::<LegibilityHead>(r#"{"observer": {"kind": "boltzmann", "tau": 0}, "alpha": 1}"#);
+    let bad = serde_json::from_str::<LegibilityHead>(
+        r#"{"observer": {"kind": "boltzmann", "tau": 0}, "alpha": 1}"#,
+    );
     assert!(bad.unwrap_err().to_string().contains("tau"));
 }
 
@@ -683,12 +753,29 @@ fn bad_inputs_are_typed_errors() {
     assert_eq!(arg_of(LegibilityHead::new(BOLTZ1, f64::INFINITY)), "alpha");
     assert_eq!(arg_of(LegibilityHead::new(Boltzmann { tau: 0.0 }, 1.0)), "tau");
     assert_eq!(arg_of(LegibilityHead::new(Boltzmann { tau: -1.0 }, 1.0)), "tau");
-    assert_eq!(arg_of(LegibilityHead::new(Boltzmann { tau: f64::NAN }, 1.0)), "tau");
-    assert_eq!(arg_of(LegibilityHead::new(EpsilonGreedy { eps: -0.01 }, 1.0)), "eps");
-    assert_eq!(arg_of(LegibilityHead::new(EpsilonGreedy { eps: 1.01 }, 1.0)), "eps");
-    assert_eq!(arg_of(LegibilityHead::new(EpsilonGreedy { eps: f64::NAN }, 1.0)), "eps");
+    assert_eq!(
+        arg_of(LegibilityHead::new(Boltzmann { tau: f64::NAN }, 1.0)),
+        "tau"
+    );
+    // Subnormal: 1 / tau would be inf.
+    assert_eq!(arg_of(LegibilityHead::new(Boltzmann { tau: 1e-310 }, 1.0)), "tau");
+    assert_eq!(
+        arg_of(LegibilityHead::new(EpsilonGreedy { eps: -0.01 }, 1.0)),
+        "eps"
+    );
+    assert_eq!(
+        arg_of(LegibilityHead::new(EpsilonGreedy { eps: 1.01 }, 1.0)),
+        "eps"
+    );
+    assert_eq!(
+        arg_of(LegibilityHead::new(EpsilonGreedy { eps: f64::NAN }, 1.0)),
+        "eps"
+    );
     assert_eq!(arg_of(SequentialObserver::new(head(BOLTZ1, 1.0), 1.5)), "lambda");
-    assert_eq!(arg_of(SequentialObserver::new(head(BOLTZ1, 1.0), f64::NAN)), "lambda");
+    assert_eq!(
+        arg_of(SequentialObserver::new(head(BOLTZ1, 1.0), f64::NAN)),
+        "lambda"
+    );
 
     let h = head(BOLTZ1, 1.0);
     let good = t3(&[1.0, 0.0, 0.0, 1.0], 1, 2, 2);
@@ -708,7 +795,9 @@ fn bad_inputs_are_typed_errors() {
     let big_pi = Tensor::new(&[2u32], &Device::Cpu).unwrap();
     let neg_pi = Tensor::new(&[-1i64], &Device::Cpu).unwrap();
     let float_pi = Tensor::new(&[0.0f32], &Device::Cpu).unwrap();
-    let bad_belief = [Belief { log_p: vec![0.0, 0.0] }];
+    let bad_belief = [Belief {
+        log_p: vec![0.0, 0.0],
+    }];
     let short_belief = [Belief::uniform(3)];
     let two_beliefs = [Belief::uniform(2), Belief::uniform(2)];
     let cases: Vec<(LegibilityInputs, &str)> = vec![
@@ -725,13 +814,34 @@ fn bad_inputs_are_typed_errors() {
         (LegibilityInputs::new(&good, &big_pi), "pi_r"),
         (LegibilityInputs::new(&good, &neg_pi), "pi_r"),
         (LegibilityInputs::new(&good, &float_pi), "pi_r"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&neg)), "prior"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&off)), "prior"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&shape)), "prior"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&nanp)), "prior"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Beliefs(&bad_belief)), "belief"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Beliefs(&short_belief)), "belief"),
-        (LegibilityInputs::new(&good, &[0]).prior(Prior::Beliefs(&two_beliefs)), "belief"),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&neg)),
+            "prior",
+        ),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&off)),
+            "prior",
+        ),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&shape)),
+            "prior",
+        ),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&nanp)),
+            "prior",
+        ),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Beliefs(&bad_belief)),
+            "belief",
+        ),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Beliefs(&short_belief)),
+            "belief",
+        ),
+        (
+            LegibilityInputs::new(&good, &[0]).prior(Prior::Beliefs(&two_beliefs)),
+            "belief",
+        ),
     ];
     for (inp, want) in &cases {
         assert_eq!(arg_of(h.compute(inp)), *want, "compute: {inp:?}");
@@ -739,7 +849,9 @@ fn bad_inputs_are_typed_errors() {
     }
     // A prior off by less than the tolerance is accepted.
     let near = prior(&[0.5, 0.49995], 1, 2);
-    assert!(h.compute(&LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&near))).is_ok());
+    assert!(h
+        .compute(&LegibilityInputs::new(&good, &[0]).prior(Prior::Probs(&near)))
+        .is_ok());
 
     // Sampling temperature.
     let out = h.compute(&LegibilityInputs::new(&good, &[0])).unwrap();
@@ -751,13 +863,23 @@ fn bad_inputs_are_typed_errors() {
     let obs = SequentialObserver::new(h, 1.0).unwrap();
     let mut b = Belief::uniform(2);
     assert_eq!(arg_of(obs.observe(&mut b, &[1.0, 0.0, 0.0], 2, 0)), "q_h");
-    assert_eq!(arg_of(obs.observe(&mut b, &[1.0, f32::NAN, 0.0, 0.0], 2, 0)), "q_h");
+    assert_eq!(
+        arg_of(obs.observe(&mut b, &[1.0, f32::NAN, 0.0, 0.0], 2, 0)),
+        "q_h"
+    );
     assert_eq!(arg_of(obs.observe(&mut b, &[1.0, 0.0, 0.0, 1.0], 2, 2)), "action");
-    let mut bad = Belief { log_p: vec![0.0, 0.0] };
-    assert_eq!(arg_of(obs.observe(&mut bad, &[1.0, 0.0, 0.0, 1.0], 2, 0)), "belief");
+    let mut bad = Belief {
+        log_p: vec![0.0, 0.0],
+    };
+    assert_eq!(
+        arg_of(obs.observe(&mut bad, &[1.0, 0.0, 0.0, 1.0], 2, 0)),
+        "belief"
+    );
     let mut bs = vec![Belief::uniform(2)];
-    assert_eq!(arg_of(obs.observe_batch(&mut bs, &good, &[5])), "action");
-    assert_eq!(arg_of(obs.observe_batch(&mut bs, &good, &[0, 0])), "belief");
+    assert_eq!(arg_of(obs.observe_batch(&mut bs, &good, &[5])), "actions");
+    assert_eq!(arg_of(obs.observe_batch(&mut bs, &good, &[0, 0])), "actions");
+    let mut two = vec![Belief::uniform(2); 2];
+    assert_eq!(arg_of(obs.observe_batch(&mut two, &good, &[0])), "belief");
     assert_eq!(arg_of(obs.observe_batch(&mut bs, &nan, &[0])), "q_h");
     assert_eq!(bs[0], Belief::uniform(2));
     assert_eq!(b, Belief::uniform(2));

@@ -64,8 +64,8 @@ struct Scratch {
     inv: Vec<f64>,
     /// Ratios `P(pi_R | s, a)`, then their logs, `[B, A]`.
     lpost: Vec<f64>,
-    /// `(row, action)` entries (as `row * A + action`) that linear space got wrong.
-    rare: Vec<usize>,
+    /// `(row, action)` entries that linear space got wrong.
+    rare: Vec<(usize, usize)>,
     /// Log-space overrides of `lpost`: `(index, log P(pi_R | s, a))`.
     side: Vec<(usize, f64)>,
     /// Log-probabilities of one row for the log-space fallback, `[C, A]`.
@@ -251,7 +251,20 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
         for (j, ((l, &v), &x)) in l.iter_mut().zip(iv.iter()).zip(jr).enumerate() {
             *l = x * v;
             if !linear_ok(v, x, zero_ok) {
-                s.rare.push(row * a + j);
+                if zero_ok && v == f64::INFINITY {
+                    // Every joint exactly zero (a greedy observer whose policies all
+                    // take another action): the posterior is the prior, and
+                    // P(a | pi_R, s) = 0.
+                    let w = if weighted {
+                        &s.w[row * c..(row + 1) * c]
+                    } else {
+                        &[][..]
+                    };
+                    prior_column(w, c, a, j, post);
+                    *l = 0.0;
+                } else {
+                    s.rare.push((row, j));
+                }
             }
         }
     }
@@ -326,6 +339,24 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
         q_leg,
         legible,
         greedy,
+    }
+}
+
+/// Writes the prior (`w` normalised, uniform if empty) into column `j` of
+/// one row `[C, A]` of the posterior.
+pub(crate) fn prior_column(w: &[f64], c: usize, a: usize, j: usize, post_row: &mut [f32]) {
+    if w.is_empty() {
+        for k in 0..c {
+            post_row[k * a + j] = 1.0 / c as f32;
+        }
+    } else {
+        let mut sum_w = 0.0;
+        for &x in w {
+            sum_w += x;
+        }
+        for (k, &wk) in w.iter().enumerate() {
+            post_row[k * a + j] = (wk / sum_w) as f32;
+        }
     }
 }
 

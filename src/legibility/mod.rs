@@ -72,7 +72,6 @@
 
 // `crate::Error` is large (its `Kernel` variant carries a candle error) and
 // every `Result` in the crate trips this lint; boxing belongs in error.rs.
-#![allow(clippy::result_large_err)]
 
 mod fused;
 mod head;

@@ -2,7 +2,7 @@
 //! space underflows (huge Q gaps over a small `tau`, tiny beliefs) or a
 //! probability is exactly zero. Each is redone exactly in log space.
 
-use super::fused::{HostInputs, HostPrior, TINY};
+use super::fused::{prior_column, HostInputs, HostPrior, TINY};
 
 /// What the fix-up reads: the kernel's linear-space intermediates.
 pub(crate) struct Rare<'a, 'b> {
@@ -18,10 +18,10 @@ pub(crate) struct Rare<'a, 'b> {
 impl Rare<'_, '_> {
     /// Rewrites the posterior column and `lpost` (the linear ratio, `0` for
     /// an exact zero, `1` plus a `side` entry with the log-space value) of
-    /// each listed entry (`row * A + action`).
+    /// each listed `(row, action)`.
     pub fn fix(
         &self,
-        entries: &[usize],
+        entries: &[(usize, usize)],
         posterior: &mut [f32],
         lpost: &mut [f64],
         side: &mut Vec<(usize, f64)>,
@@ -31,12 +31,12 @@ impl Rare<'_, '_> {
         let inp = self.inp;
         let (_, c, a) = inp.dims;
         let has_zeros = inp.model.has_zeros();
-        for &i in entries {
-            let (row, j) = (i / a, i % a);
+        for &(row, j) in entries {
+            let i = row * a + j;
+            let post_row = &mut posterior[row * c * a..(row + 1) * c * a];
             let r = inp.pursued[row];
             let exact_zero_r =
                 (has_zeros && self.p[(row * c + r) * a + j] == 0.0) || prior_is_zero(inp.prior, row, c, r);
-            let post_row = &mut posterior[row * c * a..(row + 1) * c * a];
             if self.inv[i] <= 1.0 / TINY {
                 // The column is fine in linear space; only pi_R's entry is tiny.
                 lpost[i] = if exact_zero_r {
@@ -47,17 +47,7 @@ impl Rare<'_, '_> {
                 };
             } else if has_zeros && (0..c).all(|k| self.p[(row * c + k) * a + j] == 0.0) {
                 // No policy could take this action: the posterior is the prior.
-                let w = |k: usize| {
-                    if self.w.is_empty() {
-                        1.0
-                    } else {
-                        self.w[row * c + k]
-                    }
-                };
-                let sum_w: f64 = (0..c).map(w).sum();
-                for k in 0..c {
-                    post_row[k * a + j] = (w(k) / sum_w) as f32;
-                }
+                self.prior_column(row, j, post_row);
                 lpost[i] = 0.0;
             } else {
                 let l = log_space_column(inp, row, j, Some(post_row), lp, lj);
@@ -69,6 +59,17 @@ impl Rare<'_, '_> {
                 };
             }
         }
+    }
+
+    /// Writes the prior into column `j` of one row of the posterior.
+    fn prior_column(&self, row: usize, j: usize, post_row: &mut [f32]) {
+        let (_, c, a) = self.inp.dims;
+        let w = if self.w.is_empty() {
+            &[][..]
+        } else {
+            &self.w[row * c..(row + 1) * c]
+        };
+        prior_column(w, c, a, j, post_row);
     }
 }
 

@@ -174,8 +174,7 @@ fn gemv_accumulate_portable(x: &[f32], w: &[f32], stride: usize, col0: usize, ou
         }
         r += 4;
     }
-    for r in k4..k {
-        let a = x[r];
+    for (r, &a) in x.iter().enumerate().skip(k4) {
         for (o, &wv) in out.iter_mut().zip(row(r)) {
             *o = a.mul_add(wv, *o);
         }
@@ -260,7 +259,7 @@ impl Kernel for Linear {
 
     fn fuse_input_scale(&mut self, scale: f32) -> bool {
         // (s x) W + b = x (s W) + b.
-        let Ok(w) = (&self.weight * scale as f64) else {
+        let Ok(w) = &self.weight * scale as f64 else {
             return false;
         };
         if let Some(h) = &mut self.weight_host {
