@@ -87,3 +87,15 @@ fn one_plan_serves_many_batch_sizes() {
     assert_eq!(got[0].dims(), &[300, 2]);
     assert!(max_abs_diff(&got[0].narrow(0, 295, 5).unwrap(), &want5) <= TOL);
 }
+
+/// The trained policy shipped in models/ (the README's main command)
+/// reproduces the Q-values PyTorch computed for its 64 real states.
+#[test]
+fn shipped_cartpole_policy_matches_pytorch() {
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/cartpole");
+    let model = OnnxModel::load(&dir.join("cartpole.onnx"), &Device::Cpu).unwrap();
+    let got = model.run(&[npy(&dir.join("states.npy"))]).unwrap();
+    let want = npy(&dir.join("qvalues.npy"));
+    let d = max_abs_diff(&got[0], &want);
+    assert!(d <= TOL, "max |diff| {d:e}");
+}
