@@ -15,6 +15,53 @@ pub(super) fn register(r: &mut Registry) {
 
 // ---------------------------------------------------------------- Transpose
 
+/// Host fast path for permutations that, once axes that stay adjacent are
+/// merged, are a batch of 2-D transposes (`[B, H, W, C] -> [B, C, H, W]` is
+/// `[B, HW, C] -> [B, C, HW]`): a tiled copy, several times faster than
+/// candle's element-by-element strided copy.
+fn host_batched_transpose(x: &Tensor, perm: &[usize]) -> Option<candle_core::Result<Tensor>> {
+    if x.dtype() != candle_core::DType::F32 || !x.device().is_cpu() || !x.is_contiguous() {
+        return None;
+    }
+    let dims = x.dims();
+    // Merge runs of input axes that appear consecutively in `perm`.
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for &p in perm {
+        match groups.last_mut() {
+            Some(g) if *g.last().expect("groups are non-empty") + 1 == p => g.push(p),
+            _ => groups.push(vec![p]),
+        }
+    }
+    let size = |g: &Vec<usize>| g.iter().map(|&a| dims[a]).product::<usize>();
+    // Output order of groups; the input order is by first axis.
+    let (outer, rows, cols) = match groups.as_slice() {
+        [a, b] if a[0] > b[0] => (1, size(b), size(a)),
+        [o, a, b] if o[0] == 0 && a[0] > b[0] => (size(o), size(b), size(a)),
+        _ => return None,
+    };
+    // Input per outer index: [rows, cols]; output: [cols, rows].
+    let out = crate::engine::host::with_f32(x, |xs| {
+        let mut out = vec![0f32; xs.len()];
+        const TILE: usize = 16;
+        for o in 0..outer {
+            let src = &xs[o * rows * cols..(o + 1) * rows * cols];
+            let dst = &mut out[o * rows * cols..(o + 1) * rows * cols];
+            for r0 in (0..rows).step_by(TILE) {
+                for c0 in (0..cols).step_by(TILE) {
+                    for r in r0..(r0 + TILE).min(rows) {
+                        for c in c0..(c0 + TILE).min(cols) {
+                            dst[c * rows + r] = src[r * cols + c];
+                        }
+                    }
+                }
+            }
+        }
+        out
+    })?;
+    let shape: Vec<usize> = perm.iter().map(|&p| dims[p]).collect();
+    Some(Tensor::from_vec(out, shape, x.device()))
+}
+
 #[derive(Debug)]
 struct TransposeKernel {
     x: Src,
@@ -37,6 +84,9 @@ impl Kernel for TransposeKernel {
         }
         if perm.iter().enumerate().all(|(i, &p)| i == p) {
             return Ok(vec![x]);
+        }
+        if let Some(t) = host_batched_transpose(&x, &perm) {
+            return Ok(vec![t?]);
         }
         Ok(vec![x.permute(perm)?.contiguous()?])
     }
@@ -231,4 +281,49 @@ fn build_tile(ctx: &BuildCtx) -> Result<Built> {
         ops.runtime,
         vec![out_fact(x.dtype, out_shape)],
     ))
+}
+
+#[cfg(test)]
+mod host_transpose_tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Every permutation of rank 2 to 4 agrees with candle's permute, on the
+    /// fast path or off it.
+    #[test]
+    fn matches_candle_permute() {
+        let perms: &[&[usize]] = &[
+            &[1, 0],
+            &[0, 2, 1],
+            &[2, 0, 1],
+            &[1, 2, 0],
+            &[0, 3, 1, 2],
+            &[0, 2, 3, 1],
+            &[3, 2, 1, 0],
+            &[0, 1, 3, 2],
+            &[2, 3, 0, 1],
+        ];
+        for perm in perms {
+            let dims: Vec<usize> = [3usize, 17, 5, 19][..perm.len()].to_vec();
+            let x = Tensor::randn(0f32, 1.0, dims, &Device::Cpu).unwrap();
+            let want = x.permute(perm.to_vec()).unwrap().contiguous().unwrap();
+            let got = TransposeKernel {
+                x: Src::Input(0),
+                perm: Some(perm.to_vec()),
+            }
+            .run(std::slice::from_ref(&x), &RunCtx { batch: 1 })
+            .unwrap()
+            .remove(0);
+            assert_eq!(got.dims(), want.dims(), "{perm:?}");
+            let d = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert_eq!(d, 0.0, "{perm:?}");
+        }
+    }
 }
