@@ -10,7 +10,15 @@
 //! Knobs, in order of precedence:
 //! - `threads::set_max_threads(n)` (the CLI's `--threads`),
 //! - the `LEGIBLE_THREADS` environment variable,
-//! - otherwise all available cores.
+//! - otherwise 1.
+//!
+//! The default is one thread because that is what measured fastest here:
+//! on the 2-core CI machine, splitting kernels across both cores (gemm's
+//! rayon mode, or the GEMV column split) made the Nature CNN 1.5-2x slower
+//! (B=1: 676 us against 455; B=256: 105 ms against 54) and the CartPole MLP
+//! at B=256 1.6x slower, while onnxruntime gains from its second thread.
+//! Until kernels parallelise at a coarser grain (images, batch rows) and on
+//! a pool that does not pay a wake-up per call, more threads are opt-in.
 //!
 //! `LEGIBLE_MIN_WORK_PER_THREAD` (multiply-adds, default 2^18) sets how much
 //! work each extra thread must get. A server that runs many requests at once
@@ -42,8 +50,7 @@ pub fn set_max_threads(n: usize) {
 pub fn max_threads() -> usize {
     match MAX_THREADS.load(Ordering::Relaxed) {
         0 => {
-            let n = env_usize("LEGIBLE_THREADS")
-                .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let n = env_usize("LEGIBLE_THREADS").unwrap_or(1);
             MAX_THREADS.store(n, Ordering::Relaxed);
             n
         }
