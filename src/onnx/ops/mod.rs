@@ -267,3 +267,31 @@ pub fn fold_with(kernel: &dyn Kernel, inputs: &[Tensor]) -> candle_core::Result<
     let outs = kernel.run(inputs, &RunCtx { batch: 0 })?;
     Ok(Built::Folded(outs.into_iter().map(Fact::constant).collect()))
 }
+
+/// Tests of every op family: call `f` with a `BuildCtx` for a node named
+/// "n" of type `op` on the CPU.
+#[cfg(test)]
+pub(crate) fn with_test_ctx<R>(
+    op: &str,
+    opset: i64,
+    attrs: Vec<candle_onnx::onnx::AttributeProto>,
+    inputs: &[Option<Fact>],
+    n_outputs: usize,
+    f: impl FnOnce(&BuildCtx) -> R,
+) -> R {
+    let attrs = super::attrs::Attrs::new(attrs);
+    let ctx = BuildCtx {
+        node: "n",
+        op,
+        opset,
+        attrs: NodeAttrs {
+            attrs: &attrs,
+            node: "n",
+            op,
+        },
+        inputs,
+        n_outputs,
+        device: &Device::Cpu,
+    };
+    f(&ctx)
+}

@@ -5,7 +5,6 @@ use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto};
 
 use crate::error::Result;
-use crate::onnx::attrs::{Attrs, NodeAttrs};
 use crate::onnx::fact::{Dim, Fact};
 use crate::onnx::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 
@@ -94,21 +93,7 @@ pub fn with_ctx<R>(
     n_outputs: usize,
     f: impl FnOnce(&BuildCtx) -> R,
 ) -> R {
-    let attrs = Attrs::new(attrs);
-    let ctx = BuildCtx {
-        node: "n",
-        op,
-        opset,
-        attrs: NodeAttrs {
-            attrs: &attrs,
-            node: "n",
-            op,
-        },
-        inputs,
-        n_outputs,
-        device: &Device::Cpu,
-    };
-    f(&ctx)
+    crate::onnx::ops::with_test_ctx(op, opset, attrs, inputs, n_outputs, f)
 }
 
 /// Build `op` through the standard registry.

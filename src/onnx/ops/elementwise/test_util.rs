@@ -7,9 +7,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto};
 
 use crate::error::Result;
-use crate::onnx::attrs::{Attrs, NodeAttrs};
 use crate::onnx::fact::{Dim, Fact, Known};
-use crate::onnx::ops::{BuildCtx, Built, Registry, RunCtx};
+use crate::onnx::ops::{Built, Registry, RunCtx};
 
 pub fn attr_i(name: &str, i: i64) -> AttributeProto {
     AttributeProto {
@@ -97,22 +96,8 @@ pub fn build(
     let f = reg
         .get("", op)
         .unwrap_or_else(|| panic!("{op} is not registered"));
-    let attrs = Attrs::new(attrs);
     let facts: Vec<Option<Fact>> = inputs.iter().map(fact_of).collect();
-    let ctx = BuildCtx {
-        node: "n",
-        op,
-        opset,
-        attrs: NodeAttrs {
-            attrs: &attrs,
-            node: "n",
-            op,
-        },
-        inputs: &facts,
-        n_outputs,
-        device: &Device::Cpu,
-    };
-    f(&ctx)
+    crate::onnx::ops::with_test_ctx(op, opset, attrs, &facts, n_outputs, f)
 }
 
 /// The value a test input stands for at run time (Dims evaluated at `batch`).

@@ -10,9 +10,8 @@ use candle_onnx::onnx::{
     attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, TensorProto,
 };
 
-use crate::onnx::attrs::{Attrs, NodeAttrs};
 use crate::onnx::fact::{Dim, Fact, Known};
-use crate::onnx::ops::{BuildCtx, Built, Registry, RunCtx};
+use crate::onnx::ops::{Built, Registry, RunCtx};
 
 const N: Dim = Dim::batch();
 const fn k(v: i64) -> Dim {
@@ -137,22 +136,8 @@ fn build(op: &str, opset: i64, attrs: Vec<AttributeProto>, ins: &[In], n_out: us
     let f = reg
         .get("", op)
         .unwrap_or_else(|| panic!("{op} is not registered"));
-    let attrs = Attrs::new(attrs);
     let facts: Vec<Option<Fact>> = ins.iter().map(|i| i.fact()).collect();
-    let ctx = BuildCtx {
-        node: "n",
-        op,
-        opset,
-        attrs: NodeAttrs {
-            attrs: &attrs,
-            node: "n",
-            op,
-        },
-        inputs: &facts,
-        n_outputs: n_out,
-        device: &Device::Cpu,
-    };
-    f(&ctx)
+    crate::onnx::ops::with_test_ctx(op, opset, attrs, &facts, n_out, f)
 }
 
 /// What a node produced: its output facts, values at `batch`, and whether
