@@ -71,6 +71,16 @@ pub enum Error {
     #[error("invalid argument '{arg}': {reason}")]
     Argument { arg: String, reason: String },
 
+    #[error("policy set {file}: {reason}")]
+    Config { file: PathBuf, reason: String },
+
+    #[error("policy '{policy}' ({file}): {reason}")]
+    Policy {
+        policy: String,
+        file: PathBuf,
+        reason: String,
+    },
+
     #[error("{context}: {source}")]
     Tensor {
         context: String,
@@ -108,6 +118,21 @@ impl Error {
     pub fn argument(arg: &str, reason: impl Into<String>) -> Self {
         Error::Argument {
             arg: arg.to_string(),
+            reason: reason.into(),
+        }
+    }
+
+    pub fn config(file: &std::path::Path, reason: impl Into<String>) -> Self {
+        Error::Config {
+            file: file.to_path_buf(),
+            reason: reason.into(),
+        }
+    }
+
+    pub fn policy(policy: &str, file: &std::path::Path, reason: impl Into<String>) -> Self {
+        Error::Policy {
+            policy: policy.to_string(),
+            file: file.to_path_buf(),
             reason: reason.into(),
         }
     }

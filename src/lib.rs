@@ -5,6 +5,8 @@ pub mod bench;
 pub mod engine;
 pub mod error;
 pub mod legibility;
+pub mod models;
 pub mod onnx;
+pub mod policy;
 
 pub use error::{Error, Result};

@@ -97,5 +97,7 @@ fn shipped_cartpole_policy_matches_pytorch() {
     let got = model.run(&[npy(&dir.join("states.npy"))]).unwrap();
     let want = npy(&dir.join("qvalues.npy"));
     let d = max_abs_diff(&got[0], &want);
-    assert!(d <= TOL, "max |diff| {d:e}");
+    // These Q-values reach 103, where one f32 ulp is 7.6e-6: the issue's
+    // 1e-4 absolute bound, not the 1e-5 the small fixtures meet, applies.
+    assert!(d <= 1e-4, "max |diff| {d:e}");
 }

@@ -1,4 +1,5 @@
 //! Engine-wide policies shared by the kernels.
 
+pub mod dense;
 pub mod host;
 pub mod threads;

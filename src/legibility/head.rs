@@ -11,7 +11,7 @@ use crate::engine::host::{to_f32_vec, with_f32};
 use crate::{Error, Result};
 
 /// How far a prior row's sum may be from 1.
-pub(crate) const PRIOR_TOLERANCE: f64 = 1e-4;
+pub const PRIOR_TOLERANCE: f64 = 1e-4;
 
 /// The observer model `g` and the regularisation strength `alpha`: maps the
 /// Q-values of a policy set to legible actions (see the [module docs](super)).

@@ -87,7 +87,7 @@ pub mod sequential;
 
 use candle_core::Tensor;
 
-pub use head::LegibilityHead;
+pub use head::{LegibilityHead, PRIOR_TOLERANCE};
 pub use metrics::{legibility_gain, LegibilityAccumulator};
 pub use observer::ObserverModel;
 pub use select::{argmax_lowest, sample_softmax};

@@ -299,6 +299,38 @@ impl Plan {
         self.steps.iter().map(|s| s.label.clone()).collect()
     }
 
+    /// The plan as a chain of dense layers (one f32 input `[N, K]`, each
+    /// step a `Linear` reading the previous step's output, the last one
+    /// the only output), or `None` when it is anything else.
+    pub fn dense_chain(&self) -> Option<Vec<crate::engine::dense::DenseLayer>> {
+        let [input] = self.inputs.as_slice() else {
+            return None;
+        };
+        let [output] = self.outputs.as_slice() else {
+            return None;
+        };
+        let plain_rows = input.dtype == DType::F32
+            && input.shape.len() == 2
+            && input.shape[0] == Dim::batch()
+            && input.shape[1].as_known().is_some();
+        if !plain_rows || !self.constants.is_empty() || !self.dims.is_empty() || self.steps.is_empty() {
+            return None;
+        }
+        let mut current = input.slot;
+        let mut layers = Vec::with_capacity(self.steps.len());
+        for step in &self.steps {
+            if step.inputs != [current] || step.outputs.len() != 1 {
+                return None;
+            }
+            layers.push(step.kernel.as_dense()?);
+            current = step.outputs[0]?;
+        }
+        match output.source {
+            Source::Slot(s) if s == current => Some(layers),
+            _ => None,
+        }
+    }
+
     /// The batch size the inputs imply, after checking dtype and shape.
     pub fn bind(&self, inputs: &[Tensor]) -> Result<usize> {
         if inputs.len() != self.inputs.len() {

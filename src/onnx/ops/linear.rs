@@ -8,6 +8,7 @@ use candle_core::{DType, Tensor};
 
 use super::activation::Activation;
 use super::{broadcast_shapes, BuildCtx, Built, Kernel, Registry, RunCtx};
+use crate::engine::dense::{self, DenseLayer, PackedDense};
 use crate::engine::{host, threads};
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
@@ -25,6 +26,10 @@ pub struct Linear {
     act: Option<Activation>,
     /// Gemm's transA: the input is [K, N].
     trans_a: bool,
+    /// The host weights packed for `PackedDense`, built on the first call
+    /// with more than a few rows (after fusion has settled bias and
+    /// activation).
+    packed: std::sync::OnceLock<PackedDense>,
 }
 
 impl Linear {
@@ -47,6 +52,7 @@ impl Linear {
             bias_host: None,
             act: None,
             trans_a,
+            packed: std::sync::OnceLock::new(),
         })
     }
 
@@ -79,6 +85,14 @@ impl Linear {
 
     fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
         let (k, m) = (self.k, self.m);
+        if rows > SMALL_ROWS && threads::max_threads() <= 1 && dense::has_packed_kernel() {
+            let packed = self.packed.get_or_init(|| {
+                PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act)
+            });
+            let mut out = vec![0f32; rows * m];
+            packed.run(x, k, rows, &mut out, m);
+            return out;
+        }
         // Start from the bias (or zeros): gemm then accumulates into it.
         let mut out = match &self.bias_host {
             Some(b) => {
@@ -255,6 +269,14 @@ impl Kernel for Linear {
         }
         self.act = Some(act);
         true
+    }
+
+    fn as_dense(&self) -> Option<DenseLayer> {
+        (!self.trans_a).then(|| DenseLayer {
+            weight: self.weight.clone(),
+            bias: self.bias.clone(),
+            activation: self.act,
+        })
     }
 
     fn fuse_input_scale(&mut self, scale: f32) -> bool {

@@ -70,6 +70,12 @@ pub trait Kernel: Send + Sync + Debug {
     }
 
     /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
+    /// The kernel as a dense layer `act(x W + b)`, if that is what it is:
+    /// lets a policy set stack the layers of several models.
+    fn as_dense(&self) -> Option<crate::engine::dense::DenseLayer> {
+        None
+    }
+
     fn label(&self) -> String {
         format!("{self:?}")
     }

@@ -1,0 +1,315 @@
+//! Dense layers `act(x W + b)` on the host, with the weights packed once at
+//! load time into 16-column panels so that the inner loop is a register
+//! tile of up to 6 rows x 64 columns: per step of K, four weight vectors
+//! loaded, six inputs broadcast, 24 FMAs, and no per-call packing. The
+//! Q-networks of RL policies are small (K and M of tens to hundreds, a few
+//! hundred rows per call), where a general GEMM's packing and dispatch cost
+//! as much as the arithmetic. Strided rows let a policy set run one
+//! policy's layer on its block of columns of a shared buffer (see
+//! `policy::stacked`) without copies.
+//!
+//! AVX-512 only; elsewhere (or without the CPU feature) the same call goes
+//! through the `gemm` crate.
+
+use candle_core::Tensor;
+
+use crate::onnx::ops::activation::Activation;
+
+/// One dense layer as the importer or a safetensors architecture found it.
+#[derive(Debug, Clone)]
+pub struct DenseLayer {
+    /// `[K, M]`, f32.
+    pub weight: Tensor,
+    /// `[M]`, f32.
+    pub bias: Option<Tensor>,
+    pub activation: Option<Activation>,
+}
+
+impl DenseLayer {
+    pub fn in_features(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    pub fn out_features(&self) -> usize {
+        self.weight.dims()[1]
+    }
+}
+
+/// Whether [`PackedDense::run`] has its vectorised kernel on this CPU
+/// (otherwise it is the `gemm` crate with an extra copy of the weights).
+pub fn has_packed_kernel() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+const LANES: usize = 16;
+const TILE_ROWS: usize = 6;
+const TILE_PANELS: usize = 4;
+
+/// A dense layer with host weights, ready for [`PackedDense::run`].
+#[derive(Debug, Clone)]
+pub struct PackedDense {
+    k: usize,
+    m: usize,
+    /// Row-major `[K, M]`, for the portable path.
+    weight: Vec<f32>,
+    /// `ceil(M / 16)` panels, each `[K, 16]` (zero-padded).
+    panels: Vec<f32>,
+    /// `[ceil(M / 16) * 16]`, zero-padded (zeros when there is no bias).
+    bias: Vec<f32>,
+    has_bias: bool,
+    act: Option<Activation>,
+}
+
+impl PackedDense {
+    /// `weight` row-major `[k, m]`; `bias` of length `m`.
+    pub fn new(weight: Vec<f32>, k: usize, m: usize, bias: Option<&[f32]>, act: Option<Activation>) -> Self {
+        assert_eq!(weight.len(), k * m, "weight is not [k, m]");
+        let n_panels = m.div_ceil(LANES);
+        let mut panels = vec![0f32; n_panels * k * LANES];
+        for kk in 0..k {
+            for j in 0..m {
+                let (p, lane) = (j / LANES, j % LANES);
+                panels[p * k * LANES + kk * LANES + lane] = weight[kk * m + j];
+            }
+        }
+        let mut padded = vec![0f32; n_panels * LANES];
+        if let Some(b) = bias {
+            assert_eq!(b.len(), m, "bias is not [m]");
+            padded[..m].copy_from_slice(b);
+        }
+        PackedDense {
+            k,
+            m,
+            weight,
+            panels,
+            bias: padded,
+            has_bias: bias.is_some(),
+            act,
+        }
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn m(&self) -> usize {
+        self.m
+    }
+
+    /// `out[r * out_stride + j] = act(sum_i x[r * x_stride + i] W[i, j] + b[j])`
+    /// for `r < rows`, `j < m`. The rest of `out` is left alone.
+    pub fn run(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
+        if rows == 0 {
+            return;
+        }
+        assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
+        assert!(out.len() >= (rows - 1) * out_stride + self.m, "out is too short");
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F; the asserts above bound every
+            // row read and written.
+            unsafe { self.run_avx512(x, x_stride, rows, out, out_stride) };
+            return;
+        }
+        self.run_portable(x, x_stride, rows, out, out_stride);
+    }
+
+    fn run_portable(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
+        for r in 0..rows {
+            out[r * out_stride..r * out_stride + self.m].copy_from_slice(&self.bias[..self.m]);
+        }
+        // SAFETY: dst is rows x m with row stride out_stride, lhs rows x k
+        // with row stride x_stride, rhs k x m: all in bounds (asserted by
+        // `run`) and non-overlapping.
+        unsafe {
+            gemm::gemm(
+                rows,
+                self.m,
+                self.k,
+                out.as_mut_ptr(),
+                1,
+                out_stride as isize,
+                self.has_bias,
+                x.as_ptr(),
+                1,
+                x_stride as isize,
+                self.weight.as_ptr(),
+                1,
+                self.m as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        if let Some(act) = &self.act {
+            for r in 0..rows {
+                act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
+        let n_panels = self.m.div_ceil(LANES);
+        let relu = matches!(self.act, Some(Activation::Relu));
+        let mut p0 = 0;
+        while p0 < n_panels {
+            let p = (n_panels - p0).min(TILE_PANELS);
+            let cols = (self.m - p0 * LANES).min(p * LANES);
+            let t = Tile {
+                k: self.k,
+                w: self.panels.as_ptr().add(p0 * self.k * LANES),
+                bias: self.bias.as_ptr().add(p0 * LANES),
+                cols,
+                relu,
+            };
+            let mut r0 = 0;
+            while r0 < rows {
+                let r = (rows - r0).min(TILE_ROWS);
+                let xp = x.as_ptr().add(r0 * x_stride);
+                let op = out.as_mut_ptr().add(r0 * out_stride + p0 * LANES);
+                tile_dispatch(r, p, &t, xp, x_stride, op, out_stride);
+                r0 += r;
+            }
+            p0 += p;
+        }
+        if let Some(act) = self.act.filter(|a| *a != Activation::Relu) {
+            for r in 0..rows {
+                act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
+            }
+        }
+    }
+}
+
+/// One column tile: up to 4 panels starting at `w`.
+#[cfg(target_arch = "x86_64")]
+struct Tile {
+    k: usize,
+    w: *const f32,
+    bias: *const f32,
+    /// Valid output columns in this tile (the panels are zero-padded).
+    cols: usize,
+    relu: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_dispatch(r: usize, p: usize, t: &Tile, x: *const f32, xs: usize, out: *mut f32, os: usize) {
+    macro_rules! go {
+        ($($r:literal, $p:literal);*) => {
+            match (r, p) {
+                $(($r, $p) => tile::<$r, $p>(t, x, xs, out, os),)*
+                _ => unreachable!("tile sizes are bounded by TILE_ROWS and TILE_PANELS"),
+            }
+        };
+    }
+    go!(1,1; 1,2; 1,3; 1,4; 2,1; 2,2; 2,3; 2,4; 3,1; 3,2; 3,3; 3,4;
+        4,1; 4,2; 4,3; 4,4; 5,1; 5,2; 5,3; 5,4; 6,1; 6,2; 6,3; 6,4)
+}
+
+/// `R` rows x `P` panels of output, accumulated in registers over all of K.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn tile<const R: usize, const P: usize>(t: &Tile, x: *const f32, xs: usize, out: *mut f32, os: usize) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); P]; R];
+    for p in 0..P {
+        let b = _mm512_loadu_ps(t.bias.add(p * LANES));
+        for row in acc.iter_mut() {
+            row[p] = b;
+        }
+    }
+    let panel = t.k * LANES;
+    for kk in 0..t.k {
+        let mut w = [_mm512_setzero_ps(); P];
+        for (p, wp) in w.iter_mut().enumerate() {
+            *wp = _mm512_loadu_ps(t.w.add(p * panel + kk * LANES));
+        }
+        for (r, row) in acc.iter_mut().enumerate() {
+            let xv = _mm512_set1_ps(*x.add(r * xs + kk));
+            for p in 0..P {
+                row[p] = _mm512_fmadd_ps(xv, w[p], row[p]);
+            }
+        }
+    }
+    let zero = _mm512_setzero_ps();
+    for (r, row) in acc.iter().enumerate() {
+        for (p, &v) in row.iter().enumerate() {
+            let v = if t.relu { _mm512_max_ps(v, zero) } else { v };
+            let c0 = p * LANES;
+            let dst = out.add(r * os + c0);
+            let n = t.cols - c0;
+            if n >= LANES {
+                _mm512_storeu_ps(dst, v);
+            } else {
+                _mm512_mask_storeu_ps(dst, ((1u32 << n) - 1) as u16, v);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: &[f32], k: usize, w: &[f32], m: usize, b: &[f32], rows: usize) -> Vec<f32> {
+        let mut out = vec![0f32; rows * m];
+        for r in 0..rows {
+            for j in 0..m {
+                let mut s = b[j] as f64;
+                for i in 0..k {
+                    s += x[r * k + i] as f64 * w[i * m + j] as f64;
+                }
+                out[r * m + j] = (s as f32).max(0.0);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn matches_reference_over_tile_edges() {
+        let mut seed = 1u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(k, m) in &[(4, 120), (120, 84), (84, 2), (1, 1), (17, 65), (64, 64), (33, 130)] {
+            for rows in [1, 5, 6, 7, 13, 64] {
+                let x: Vec<f32> = (0..rows * k).map(|_| next()).collect();
+                let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
+                let b: Vec<f32> = (0..m).map(|_| next()).collect();
+                let layer = PackedDense::new(w.clone(), k, m, Some(&b), Some(Activation::Relu));
+                // Strided output with a sentinel column that must survive.
+                let os = m + 1;
+                let mut out = vec![7f32; rows * os];
+                layer.run(&x, k, rows, &mut out, os);
+                let want = reference(&x, k, &w, m, &b, rows);
+                for r in 0..rows {
+                    for j in 0..m {
+                        let (g, e) = (out[r * os + j], want[r * m + j]);
+                        assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()), "k={k} m={m} rows={rows}: {g} vs {e}");
+                    }
+                    assert_eq!(out[r * os + m], 7.0, "wrote past the row");
+                }
+                // The portable path agrees.
+                let mut port = vec![7f32; rows * os];
+                layer.run_portable(&x, k, rows, &mut port, os);
+                for (g, e) in port.iter().zip(&out) {
+                    assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()));
+                }
+            }
+        }
+    }
+}

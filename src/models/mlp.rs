@@ -1,0 +1,121 @@
+//! A multi-layer perceptron `input -> hidden... -> actions`, as CleanRL's
+//! `QNetwork` (`network.0/2/4`) and SB3's `q_net` (`q_net.q_net.0/2/4`)
+//! write it: an `nn.Sequential` of Linear layers with an activation after
+//! every one but the last, so the Linear layers sit at even indices.
+
+use candle_core::{Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use serde::Deserialize;
+
+use crate::engine::dense::DenseLayer;
+use crate::onnx::ops::activation::Activation;
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpConfig {
+    /// Observation size.
+    pub input: usize,
+    #[serde(default = "default_hidden")]
+    pub hidden: Vec<usize>,
+    pub actions: usize,
+    #[serde(default)]
+    pub activation: MlpActivation,
+    /// Key prefix of the `nn.Sequential`: "network" (CleanRL, the default),
+    /// "q_net.q_net" (SB3's DQN policy).
+    #[serde(default = "default_prefix")]
+    pub prefix: String,
+    /// Explicit key prefixes of the Linear layers, first to last, for
+    /// models that do not follow the Sequential numbering.
+    pub layers: Option<Vec<String>>,
+}
+
+fn default_hidden() -> Vec<usize> {
+    vec![64, 64]
+}
+
+fn default_prefix() -> String {
+    "network".to_string()
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MlpActivation {
+    #[default]
+    Relu,
+    Tanh,
+    Sigmoid,
+}
+
+impl MlpActivation {
+    fn as_activation(self) -> Activation {
+        match self {
+            MlpActivation::Relu => Activation::Relu,
+            MlpActivation::Tanh => Activation::Tanh,
+            MlpActivation::Sigmoid => Activation::Sigmoid,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    activation: Activation,
+}
+
+impl Mlp {
+    pub fn new(cfg: &MlpConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let sizes: Vec<usize> = std::iter::once(cfg.input)
+            .chain(cfg.hidden.iter().copied())
+            .chain(std::iter::once(cfg.actions))
+            .collect();
+        let n = sizes.len() - 1;
+        let keys: Vec<String> = match &cfg.layers {
+            Some(keys) if keys.len() == n => keys.clone(),
+            Some(keys) => candle_core::bail!(
+                "the spec lists {} layer keys for {n} Linear layers (hidden {:?})",
+                keys.len(),
+                cfg.hidden
+            ),
+            None => (0..n).map(|i| format!("{}.{}", cfg.prefix, 2 * i)).collect(),
+        };
+        let layers = keys
+            .iter()
+            .zip(sizes.windows(2))
+            .map(|(key, io)| candle_nn::linear(io[0], io[1], vb.pp(key)))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Mlp {
+            layers,
+            activation: cfg.activation.as_activation(),
+        })
+    }
+
+    /// The layers as `[K, M]` weights for stacking across policies.
+    pub fn dense_layers(&self) -> candle_core::Result<Vec<DenseLayer>> {
+        let last = self.layers.len() - 1;
+        self.layers
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                Ok(DenseLayer {
+                    weight: l.weight().t()?.contiguous()?,
+                    bias: l.bias().cloned(),
+                    activation: (i < last).then_some(self.activation),
+                })
+            })
+            .collect()
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let last = self.layers.len() - 1;
+        let mut x = xs.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(&x)?;
+            if i < last {
+                x = self.activation.apply(&x)?;
+            }
+        }
+        Ok(x)
+    }
+}
