@@ -135,13 +135,13 @@ def greedy_action(q_network: nn.Module, obs: np.ndarray) -> int:
         return int(q_network(torch.from_numpy(obs).unsqueeze(0)).argmax(dim=1).item())
 
 
-def train(args: argparse.Namespace) -> tuple[QNetwork, float]:
+def train(args: argparse.Namespace, make_env=lambda: gym.make(ENV_ID)) -> tuple[QNetwork, float]:
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True)
 
-    env = gym.make(ENV_ID)
+    env = make_env()
     env.action_space.seed(args.seed)
     obs_dim = env.observation_space.shape[0]
     n_actions = env.action_space.n
@@ -208,9 +208,10 @@ def train(args: argparse.Namespace) -> tuple[QNetwork, float]:
     return q_network, time.perf_counter() - start
 
 
-def evaluate(q_network: nn.Module, episodes: int, seed: int) -> tuple[list[float], list[np.ndarray]]:
+def evaluate(q_network: nn.Module, episodes: int, seed: int,
+             make_env=lambda: gym.make(ENV_ID)) -> tuple[list[float], list[np.ndarray]]:
     """Greedy rollouts; episode i is reset with seed `seed + i`. Returns returns and visited states."""
-    env = gym.make(ENV_ID)
+    env = make_env()
     returns, trajectories = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)

@@ -51,6 +51,34 @@ pub fn measure<E>(cfg: &BenchConfig, mut f: impl FnMut() -> Result<(), E>) -> Re
     Ok(stats(&mut samples))
 }
 
+/// Time `f` and `g` in alternation, call for call, so that both see the
+/// same machine load (what a comparison on a shared box needs).
+pub fn measure_pair<E>(
+    cfg: &BenchConfig,
+    mut f: impl FnMut() -> Result<(), E>,
+    mut g: impl FnMut() -> Result<(), E>,
+) -> Result<(Stats, Stats), E> {
+    let start = Instant::now();
+    f()?;
+    g()?;
+    while start.elapsed() < cfg.warmup {
+        f()?;
+        g()?;
+    }
+    let mut a: Vec<f64> = Vec::with_capacity(cfg.min_iters.max(1024));
+    let mut b: Vec<f64> = Vec::with_capacity(cfg.min_iters.max(1024));
+    let timing = Instant::now();
+    while a.len() < cfg.max_iters && (a.len() < cfg.min_iters || timing.elapsed() < 2 * cfg.min_time) {
+        let t = Instant::now();
+        f()?;
+        a.push(t.elapsed().as_secs_f64() * 1e6);
+        let t = Instant::now();
+        g()?;
+        b.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    Ok((stats(&mut a), stats(&mut b)))
+}
+
 /// Order statistics of samples in microseconds (sorts them).
 pub fn stats(samples: &mut [f64]) -> Stats {
     samples.sort_by(|a, b| a.total_cmp(b));

@@ -169,3 +169,152 @@ fn missing_model_file_is_status_2() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("/nonexistent/model.onnx"));
 }
+
+fn set_file(name: &str) -> PathBuf {
+    fixtures().join("sets").join(name)
+}
+
+#[test]
+fn act_json_gives_one_object_per_state_with_posteriors() {
+    let o = legible(&[
+        "act",
+        "--policies",
+        s(&set_file("tunnel_views.toml")),
+        "--policy",
+        "green",
+        "--input",
+        s(&set_file("tunnel_states.npy")),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    assert_eq!(lines.len(), 5);
+    for v in &lines {
+        for key in ["posterior_greedy", "posterior_legible"] {
+            let p: Vec<f64> = serde_json::from_value(v[key].clone()).unwrap();
+            assert_eq!(p.len(), 4);
+            assert!((p.iter().sum::<f64>() - 1.0).abs() < 1e-5, "{v}");
+        }
+        assert!(v["greedy_action"].as_u64().unwrap() < 3);
+        // The legible action never makes the pursued policy less likely.
+        let g = v["posterior_greedy"][1].as_f64().unwrap();
+        let l = v["posterior_legible"][1].as_f64().unwrap();
+        assert!(l >= g - 1e-6, "{v}");
+    }
+    // alpha = 0 switches the regulariser off: legible = greedy.
+    let o = legible(&[
+        "act",
+        "--policies",
+        s(&set_file("tunnel_views.toml")),
+        "--policy",
+        "green",
+        "--alpha",
+        "0",
+        "--input",
+        s(&set_file("tunnel_states.npy")),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for l in stdout(&o).lines() {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap();
+        assert_eq!(v["greedy_action"], v["legible_action"]);
+    }
+}
+
+#[test]
+fn act_writes_npz_and_explains() {
+    let out = tmp("act.npz");
+    let o = legible(&[
+        "act",
+        "--policies",
+        s(&set_file("tabular.toml")),
+        "--policy",
+        "t1",
+        "--input",
+        s(&tmp_states()),
+        "--output",
+        s(&out),
+        "--explain",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("posterior"), "{}", stdout(&o));
+    let arrays = legible::arrays::read(&out).unwrap();
+    let names: Vec<&str> = arrays.iter().map(|(n, _)| n.as_str()).collect();
+    for want in ["legible_action", "greedy_action", "q_values", "posterior_greedy", "posterior_legible"] {
+        assert!(names.contains(&want), "{names:?}");
+    }
+}
+
+fn tmp_states() -> PathBuf {
+    let p = tmp("tabular_states.npy");
+    let t = candle_core::Tensor::new(&[0i64, 4, 8], &candle_core::Device::Cpu).unwrap();
+    legible::arrays::write(&p, &[(String::new(), t)]).unwrap();
+    p
+}
+
+#[test]
+fn act_errors_are_status_2_and_named() {
+    let o = legible(&[
+        "act",
+        "--policies",
+        s(&set_file("tunnel_views.toml")),
+        "--policy",
+        "purple",
+        "--input",
+        s(&set_file("tunnel_states.npy")),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("purple") && stderr(&o).contains("red, green"), "{}", stderr(&o));
+    let o = legible(&[
+        "act",
+        "--policies",
+        s(&set_file("tunnel_views.toml")),
+        "--policy",
+        "red",
+        "--input",
+        s(&fixture("cartpole_mlp", "input_b5.npy")),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("states"), "{}", stderr(&o));
+    let o = legible(&[
+        "act",
+        "--policies",
+        s(&set_file("missing.toml")),
+        "--policy",
+        "red",
+        "--input",
+        s(&set_file("tunnel_states.npy")),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
+#[test]
+fn bench_policies_json_reports_batched_and_sequential() {
+    let o = legible(&[
+        "bench",
+        "--policies",
+        s(&set_file("multihead.toml")),
+        "--batch",
+        "1,8",
+        "--json",
+        "--warmup-ms",
+        "10",
+        "--iters",
+        "5",
+        "--min-time-ms",
+        "10",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 2);
+    for (v, b) in lines.iter().zip([1, 8]) {
+        assert_eq!(v["batch"], b);
+        assert_eq!(v["n_policies"], 4);
+        for key in ["median_us", "sequential_median_us", "head_median_us"] {
+            assert!(v[key].as_f64().unwrap() > 0.0, "{v}");
+        }
+    }
+}

@@ -3,14 +3,20 @@ use std::time::Duration;
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
-use legible::bench::{measure, BenchConfig};
+use legible::bench::{measure, measure_pair, BenchConfig};
 use legible::onnx::OnnxModel;
+use legible::policy::PolicySet;
 use legible::Error;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// ONNX model file.
-    model: PathBuf,
+    /// ONNX model file (or --policies SET.toml).
+    #[arg(required_unless_present = "policies", conflicts_with = "policies")]
+    model: Option<PathBuf>,
+    /// A policy set file: time the Q-values of all its policies per call,
+    /// batched, against the same policies run one after another.
+    #[arg(long)]
+    policies: Option<PathBuf>,
     /// Batch sizes, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,32,256")]
     batch: Vec<usize>,
@@ -44,13 +50,20 @@ pub fn random_input(dtype: DType, dims: &[usize], device: &Device) -> Result<Ten
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
-    let model = OnnxModel::load(&args.model, device)?;
     let cfg = BenchConfig {
         warmup: Duration::from_millis(args.warmup_ms),
         min_iters: args.iters.max(1),
         min_time: Duration::from_millis(args.min_time_ms),
         ..BenchConfig::default()
     };
+    if let Some(set) = &args.policies {
+        return run_set(&args, set, &cfg, device);
+    }
+    let path = args
+        .model
+        .clone()
+        .expect("clap requires a model without --policies");
+    let model = OnnxModel::load(&path, device)?;
     if !args.json {
         println!(
             "{:>6} {:>12} {:>12} {:>14} {:>8}",
@@ -84,7 +97,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             println!(
                 "{}",
                 serde_json::json!({
-                    "model": args.model.display().to_string(),
+                    "model": path.display().to_string(),
                     "engine": "legible",
                     "batch": batch,
                     "median_us": round3(stats.median_us),
@@ -103,6 +116,93 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `bench --policies`: for each batch size, the batched pass and the
+/// one-policy-after-another baseline, measured alternately in the same run.
+fn run_set(args: &Args, path: &std::path::Path, cfg: &BenchConfig, device: &Device) -> Result<()> {
+    let set = PolicySet::load(path, device)?;
+    if !args.json {
+        println!(
+            "{} ({} policies, {} actions): {}",
+            set.name(),
+            set.n_policies(),
+            set.n_actions(),
+            set.form().describe()
+        );
+        println!(
+            "{:>6} {:>12} {:>12} {:>14} {:>15} {:>8} {:>9} {:>7}",
+            "batch", "median_us", "p99_us", "rows_per_s", "sequential_us", "speedup", "head_us", "head_%"
+        );
+    }
+    for &batch in &args.batch {
+        if batch == 0 {
+            return Err(Error::argument("--batch", "batch sizes must be at least 1").into());
+        }
+        let states = example_states(&set, batch, device)?;
+        let (batched, sequential) = measure_pair(
+            cfg,
+            || set.q_values(&states).map(|_| ()),
+            || set.q_values_sequential(&states).map(|_| ()),
+        )?;
+        // The legibility head on these Q-values, with the set's settings,
+        // pursuing policy 0 in every row.
+        let q = set.q_values(&states)?;
+        let head = set.head(None)?;
+        let pursued = vec![0usize; batch];
+        let head_stats = measure(cfg, || set.legibility(&q, &pursued, &head).map(|_| ()))?;
+        let rows_per_s = batch as f64 / (batched.median_us * 1e-6);
+        let speedup = sequential.median_us / batched.median_us;
+        let head_pct = 100.0 * head_stats.median_us / batched.median_us;
+        if args.json {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "policies": path.display().to_string(),
+                    "set": set.name(),
+                    "form": set.form().describe(),
+                    "n_policies": set.n_policies(),
+                    "engine": "legible",
+                    "batch": batch,
+                    "median_us": round3(batched.median_us),
+                    "p99_us": round3(batched.p99_us),
+                    "mean_us": round3(batched.mean_us),
+                    "rows_per_s": rows_per_s.round(),
+                    "iters": batched.iters,
+                    "sequential_median_us": round3(sequential.median_us),
+                    "sequential_p99_us": round3(sequential.p99_us),
+                    "speedup_vs_sequential": round3(speedup),
+                    "head_median_us": round3(head_stats.median_us),
+                    "head_pct_of_q": round3(head_pct),
+                    "threads": legible::engine::threads::max_threads(),
+                })
+            );
+        } else {
+            println!(
+                "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>15.2} {:>7.2}x {:>9.2} {:>6.1}%",
+                batched.median_us,
+                batched.p99_us,
+                rows_per_s,
+                sequential.median_us,
+                speedup,
+                head_stats.median_us,
+                head_pct
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Random states a set accepts: as `random_input`, or state indices for
+/// Q-tables.
+pub fn example_states(set: &PolicySet, batch: usize, device: &Device) -> Result<Tensor, Error> {
+    if let legible::policy::SetForm::Tabular(t) = set.form() {
+        let idx: Vec<i64> = (0..batch).map(|i| (i % t.n_states()) as i64).collect();
+        return Tensor::new(idx.as_slice(), device).map_err(|e| Error::tensor("state indices", e));
+    }
+    let mut dims = vec![batch];
+    dims.extend_from_slice(&set.state().dims);
+    random_input(set.state().dtype, &dims, device)
 }
 
 fn round3(x: f64) -> f64 {

@@ -1,6 +1,7 @@
 //! Subcommands. Each module parses nothing itself: clap derives the
 //! arguments here and the module does the work.
 
+mod act;
 mod bench;
 mod inspect;
 mod qvalues;
@@ -38,6 +39,8 @@ enum Command {
     Bench(bench::Args),
     /// List the ONNX op types the importer supports.
     Ops,
+    /// Legible actions for states under a policy set: greedy vs legible and the observer's posterior.
+    Act(act::Args),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -50,6 +53,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Inspect(a) => inspect::run(a, &device),
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
+        Command::Act(a) => act::run(a, &device),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());

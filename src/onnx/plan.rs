@@ -61,6 +61,7 @@ pub struct Plan {
     dims: Vec<(usize, Vec<Dim>, bool)>,
     steps: Vec<Step>,
     n_slots: usize,
+    row_bytes: Option<usize>,
 }
 
 /// A kernel step before fusion and liveness.
@@ -232,6 +233,12 @@ impl Plan {
             read_later[o] = true;
             last_use.remove(&o);
         }
+        let row_bytes = drafts
+            .iter()
+            .flat_map(|d| d.outputs.iter())
+            .filter_map(|&o| facts[o].as_ref())
+            .map(batch_row_bytes)
+            .try_fold(0usize, |acc, b| b.map(|b| acc.max(b)));
         let mut steps: Vec<Step> = drafts
             .into_iter()
             .map(|d| Step {
@@ -287,7 +294,15 @@ impl Plan {
             dims,
             steps,
             n_slots: graph.values.len(),
+            row_bytes,
         })
+    }
+
+    /// The largest intermediate value of one batch row, in bytes, when every
+    /// value's size is `N x` a known per-row size (`None` otherwise): what
+    /// a caller splitting a large batch into cache-sized chunks needs.
+    pub fn row_bytes(&self) -> Option<usize> {
+        self.row_bytes
     }
 
     pub fn device(&self) -> &Device {
@@ -460,6 +475,23 @@ impl Plan {
             })
             .collect()
     }
+}
+
+/// Bytes per batch row of a value shaped `[N, known...]`; 0 for a value
+/// without the batch axis (a constant's size does not grow with N); `None`
+/// when the size is unknown or the batch is folded into another axis.
+fn batch_row_bytes(f: &Fact) -> Option<usize> {
+    let shape = f.shape.as_ref()?;
+    let mut per_row = f.dtype.size_in_bytes();
+    let mut batched = false;
+    for (i, d) in shape.iter().enumerate() {
+        match *d {
+            Dim::Affine { coeff: 0, offset } => per_row *= offset.max(0) as usize,
+            Dim::Affine { coeff: 1, offset: 0 } if i == 0 => batched = true,
+            _ => return None,
+        }
+    }
+    Some(if batched { per_row } else { 0 })
 }
 
 fn materialize(values: &[Dim], scalar: bool, batch: usize, device: &Device) -> Result<Tensor> {

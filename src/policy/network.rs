@@ -44,6 +44,28 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     }
 }
 
+/// Bytes of the largest per-batch intermediate that a chunk of rows may
+/// take (an eighth of a 2 MiB L2: the layer's own buffers, im2col for a
+/// convolution, need the rest), but never fewer than `MIN_CHUNK_ROWS`
+/// rows, below which per-call costs dominate. `LEGIBLE_CHUNK_BYTES`
+/// overrides it (0: never split a batch).
+const CHUNK_BYTES: usize = 256 << 10;
+const MIN_CHUNK_ROWS: usize = 16;
+
+fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
+    static BUDGET: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let budget = *BUDGET.get_or_init(|| {
+        std::env::var("LEGIBLE_CHUNK_BYTES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(CHUNK_BYTES)
+    });
+    match row_bytes {
+        Some(b) if b > 0 && budget > 0 && device.is_cpu() => (budget / b).max(MIN_CHUNK_ROWS),
+        _ => usize::MAX,
+    }
+}
+
 /// An ONNX model with one input and one output.
 #[derive(Debug)]
 pub struct OnnxNetwork {
@@ -116,12 +138,31 @@ impl QNetwork for OnnxNetwork {
 
     fn output_dims(&self) -> Option<Vec<usize>> {
         let shape = self.model.info.outputs[0].shape.as_ref()?;
-        shape[1..].iter().map(|d| d.as_known().map(|v| v as usize)).collect()
+        shape[1..]
+            .iter()
+            .map(|d| d.as_known().map(|v| v as usize))
+            .collect()
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
-        let mut out = self.model.run(std::slice::from_ref(states))?;
-        Ok(out.swap_remove(0))
+        let rows = states.dims().first().copied().unwrap_or(0);
+        let chunk = chunk_rows(self.model.plan.row_bytes(), states.device());
+        if rows <= chunk {
+            let mut out = self.model.run(std::slice::from_ref(states))?;
+            return Ok(out.swap_remove(0));
+        }
+        // Rows of a Q-network are independent: run cache-sized chunks so
+        // that each layer's output is still in L2 when the next reads it.
+        let n_chunks = rows.div_ceil(chunk);
+        let size = rows.div_ceil(n_chunks);
+        let mut parts = Vec::with_capacity(n_chunks);
+        for start in (0..rows).step_by(size) {
+            let part = states
+                .narrow(0, start, size.min(rows - start))
+                .map_err(|e| Error::tensor("splitting the batch", e))?;
+            parts.push(self.model.run(&[part])?.swap_remove(0));
+        }
+        Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
     }
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {

@@ -11,7 +11,7 @@ use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
 use crate::error::{Error, Result};
-use crate::legibility::{LegibilityHead, PRIOR_TOLERANCE};
+use crate::legibility::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior, PRIOR_TOLERANCE};
 use crate::models::SafetensorsNetwork;
 
 /// How the set computes its Q-values (the four forms of the set file).
@@ -165,7 +165,10 @@ impl PolicySet {
             SetForm::Stacked { stacked, .. } => stacked.forward(&states)?,
             SetForm::Separate(nets) => run_each(nets, &states)?,
             SetForm::Shared { network, views } => {
-                let viewed = views.iter().map(|v| v.apply(&states)).collect::<Result<Vec<_>>>()?;
+                let viewed = views
+                    .iter()
+                    .map(|v| v.apply(&states))
+                    .collect::<Result<Vec<_>>>()?;
                 let rows = Tensor::stack(&viewed, 1)
                     .and_then(|t| t.flatten_to(1))
                     .map_err(|e| Error::tensor("stacking the policies' views", e))?;
@@ -215,6 +218,38 @@ impl PolicySet {
         }
     }
 
+    /// The set's legibility head, with `alpha` overridden when given.
+    pub fn head(&self, alpha: Option<f64>) -> Result<LegibilityHead> {
+        match alpha {
+            Some(a) => LegibilityHead::new(self.settings.head.observer(), a),
+            None => Ok(self.settings.head),
+        }
+    }
+
+    /// Run `head` on Q-values `q` `[B, C, A]` from this set for the pursued
+    /// policies, with the observer's prior from the set file.
+    pub fn legibility(
+        &self,
+        q: &Tensor,
+        pursued: &[usize],
+        head: &LegibilityHead,
+    ) -> Result<LegibilityOutput> {
+        let inputs = LegibilityInputs::new(q, pursued);
+        match &self.settings.prior {
+            None => head.compute(&inputs),
+            Some(p) => {
+                let b = q.dims().first().copied().unwrap_or(0);
+                let prior = Tensor::new(
+                    p.iter().map(|&x| x as f32).collect::<Vec<_>>().as_slice(),
+                    q.device(),
+                )
+                .and_then(|t| t.unsqueeze(0)?.repeat((b, 1)))
+                .map_err(|e| Error::tensor("the set's prior", e))?;
+                head.compute(&inputs.prior(Prior::Probs(&prior)))
+            }
+        }
+    }
+
     /// Check dtype and shape of a batch of states and move it to the device.
     fn check(&self, states: &Tensor) -> Result<Tensor> {
         let want = &self.state;
@@ -241,7 +276,10 @@ impl PolicySet {
 }
 
 fn run_each(nets: &[Box<dyn QNetwork>], states: &Tensor) -> Result<Tensor> {
-    let qs = nets.iter().map(|n| n.forward(states)).collect::<Result<Vec<_>>>()?;
+    let qs = nets
+        .iter()
+        .map(|n| n.forward(states))
+        .collect::<Result<Vec<_>>>()?;
     Tensor::stack(&qs, 1).map_err(|e| Error::tensor("stacking Q-values", e))
 }
 
@@ -257,7 +295,10 @@ fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
             ));
         }
         if p.iter().any(|&x| !(x.is_finite() && x >= 0.0)) {
-            return Err(Error::config(path, format!("the prior {p:?} has a negative or non-finite entry")));
+            return Err(Error::config(
+                path,
+                format!("the prior {p:?} has a negative or non-finite entry"),
+            ));
         }
         let sum: f64 = p.iter().sum();
         if (sum - 1.0).abs() > PRIOR_TOLERANCE {
@@ -266,7 +307,10 @@ fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
     }
     let forgetting = cfg.legibility.forgetting;
     if !(forgetting > 0.0 && forgetting <= 1.0) {
-        return Err(Error::config(path, format!("forgetting must be in (0, 1], got {forgetting}")));
+        return Err(Error::config(
+            path,
+            format!("forgetting must be in (0, 1], got {forgetting}"),
+        ));
     }
     Ok(SetSettings {
         head,
@@ -303,7 +347,11 @@ pub fn load_network(
         e @ Error::Policy { .. } => e,
         e => Error::policy(policy, file, format!("{e:#}")),
     };
-    let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = file
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     match (ext.as_str(), arch) {
         ("onnx", None) => Ok(Box::new(OnnxNetwork::load(file, device).map_err(named)?)),
         ("onnx", Some(_)) => Err(Error::policy(
@@ -311,7 +359,9 @@ pub fn load_network(
             file,
             "an ONNX model carries its own architecture: remove `arch`",
         )),
-        ("safetensors", Some(spec)) => Ok(Box::new(SafetensorsNetwork::load(file, spec, device).map_err(named)?)),
+        ("safetensors", Some(spec)) => Ok(Box::new(
+            SafetensorsNetwork::load(file, spec, device).map_err(named)?,
+        )),
         ("safetensors", None) => Err(Error::policy(
             policy,
             file,
@@ -344,7 +394,10 @@ fn own_form(
         if p.view.is_some() || p.head.is_some() {
             return Err(Error::config(
                 path,
-                format!("policy '{}' has a view or head but the set has no [network]", p.name),
+                format!(
+                    "policy '{}' has a view or head but the set has no [network]",
+                    p.name
+                ),
             ));
         }
         if p.model.is_some() == p.table.is_some() {
@@ -356,13 +409,21 @@ fn own_form(
     }
     let tables = cfg.policies.iter().filter(|p| p.table.is_some()).count();
     if tables > 0 && tables < cfg.policies.len() {
-        return Err(Error::config(path, "a set is either all Q-tables or all networks"));
+        return Err(Error::config(
+            path,
+            "a set is either all Q-tables or all networks",
+        ));
     }
     if tables > 0 {
         let files: Vec<(String, PathBuf)> = cfg
             .policies
             .iter()
-            .map(|p| (p.name.clone(), base.join(p.table.as_ref().expect("checked above"))))
+            .map(|p| {
+                (
+                    p.name.clone(),
+                    base.join(p.table.as_ref().expect("checked above")),
+                )
+            })
             .collect();
         let t = Tables::load(&files, device)?;
         let state = declared.unwrap_or(StateSpec {
@@ -377,18 +438,6 @@ fn own_form(
     for p in &cfg.policies {
         let file = base.join(p.model.as_ref().expect("checked above"));
         let net = load_network(&p.name, &file, p.arch.as_ref(), device)?;
-        let a = single_head_actions(p, &file, net.as_ref())?;
-        if let Some((a0, first)) = &actions {
-            if *a0 != a {
-                return Err(Error::policy(
-                    &p.name,
-                    &file,
-                    format!("has {a} actions but policy '{first}' has {a0}"),
-                ));
-            }
-        } else {
-            actions = Some((a, p.name.clone()));
-        }
         if let Some(first) = networks.first() {
             if first.input() != net.input() {
                 return Err(Error::policy(
@@ -402,6 +451,18 @@ fn own_form(
                     ),
                 ));
             }
+        }
+        let a = single_head_actions(p, &file, net.as_ref())?;
+        if let Some((a0, first)) = &actions {
+            if *a0 != a {
+                return Err(Error::policy(
+                    &p.name,
+                    &file,
+                    format!("has {a} actions but policy '{first}' has {a0}"),
+                ));
+            }
+        } else {
+            actions = Some((a, p.name.clone()));
         }
         networks.push(net);
     }
@@ -436,7 +497,11 @@ fn single_head_actions(p: &PolicyConfig, file: &Path, net: &dyn QNetwork) -> Res
             file,
             format!("a policy's network gives Q-values [N, A], this one gives [N, {dims:?}]"),
         )),
-        None => Err(Error::policy(&p.name, file, "the network's output shape is not known at load time")),
+        None => Err(Error::policy(
+            &p.name,
+            file,
+            "the network's output shape is not known at load time",
+        )),
     }
 }
 
@@ -454,7 +519,10 @@ fn shared_form(
         if p.model.is_some() || p.table.is_some() || p.arch.is_some() {
             return Err(Error::config(
                 path,
-                format!("policy '{}' names its own model but the set has a shared [network]", p.name),
+                format!(
+                    "policy '{}' names its own model but the set has a shared [network]",
+                    p.name
+                ),
             ));
         }
     }
@@ -471,14 +539,18 @@ fn shared_form(
             (Some([flat]), None) => {
                 return Err(Error::config(
                     path,
-                    format!("the network gives [N, {flat}]: say how many heads with `heads = H` in [network]"),
+                    format!(
+                        "the network gives [N, {flat}]: say how many heads with `heads = H` in [network]"
+                    ),
                 ))
             }
             (dims, n) => {
                 return Err(Error::policy(
                     "(shared network)",
                     &file,
-                    format!("output {dims:?} does not split into heads {n:?}: expected [N, H, A] or [N, H*A]"),
+                    format!(
+                        "output {dims:?} does not split into heads {n:?}: expected [N, H, A] or [N, H*A]"
+                    ),
                 ))
             }
         };
@@ -496,7 +568,10 @@ fn shared_form(
         }
         let state = network.input().clone();
         if let Some(d) = declared.filter(|d| *d != state) {
-            return Err(Error::config(path, format!("[state] declares {d} but the network takes {state}")));
+            return Err(Error::config(
+                path,
+                format!("[state] declares {d} but the network takes {state}"),
+            ));
         }
         let form = SetForm::MultiHead {
             network,
@@ -544,5 +619,12 @@ fn shared_form(
         }
         built.push(view);
     }
-    Ok((SetForm::Shared { network, views: built }, state, actions))
+    Ok((
+        SetForm::Shared {
+            network,
+            views: built,
+        },
+        state,
+        actions,
+    ))
 }
