@@ -56,7 +56,13 @@ def main() -> None:
     p.add_argument("--total-timesteps", type=int, default=500_000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--out", type=Path, default=tc.REPO / "models" / "cartpole-targets")
+    p.add_argument("--only", nargs="*", default=list(TARGETS), choices=list(TARGETS),
+                   help="retrain only these policies (the others are read back from --out)")
+    p.add_argument("--seed", action="append", default=[], metavar="NAME=SEED",
+                   help="training seed of a policy (default: 1 + its index)")
     cli = p.parse_args()
+    seeds = {name: 1 + i for i, name in enumerate(TARGETS)}
+    seeds.update({k: int(v) for k, v in (s.split("=") for s in cli.seed)})
     torch.set_num_threads(cli.threads)
     out: Path = cli.out
     out.mkdir(parents=True, exist_ok=True)
@@ -66,17 +72,26 @@ def main() -> None:
         tau=1.0, target_network_frequency=500, batch_size=128, start_e=1.0, end_e=0.05,
         exploration_fraction=0.5, learning_starts=10_000, train_frequency=10,
     )
-    report, visited = {}, []
-    for i, (name, target) in enumerate(TARGETS.items()):
-        args = argparse.Namespace(seed=1 + i, **defaults)
+    report_path = out / "training.json"
+    report = json.loads(report_path.read_text()) if report_path.exists() else {}
+    visited = []
+    for name, target in TARGETS.items():
         make_env = lambda t=target: TargetPosition(gym.make(tc.ENV_ID), t)  # noqa: E731
+        if name not in cli.only:
+            net = tc.QNetwork()
+            net.load_state_dict(torch.load(out / f"{name}.pt", weights_only=True))
+            net.eval()
+            _, trajs = tc.evaluate(net, cli.eval_episodes, 1000, make_env)
+            visited.append(tc.pick_states(trajs, n=16, episodes=2))
+            continue
+        args = argparse.Namespace(seed=seeds[name], **defaults)
         net, seconds = tc.train(args, make_env)
         net.eval()
         returns, trajs = tc.evaluate(net, cli.eval_episodes, 1000, make_env)
         lengths = [len(t) for t in trajs]
         # Distance to the target over the second half of each episode.
         dist = float(np.mean([np.abs(t[len(t) // 2:, 0] - target).mean() for t in trajs]))
-        report[name] = dict(target=target, seed=1 + i, train_seconds=round(seconds, 1),
+        report[name] = dict(target=target, seed=seeds[name], train_seconds=round(seconds, 1),
                             mean_length=float(np.mean(lengths)), mean_return=float(np.mean(returns)),
                             mean_abs_distance_second_half=dist)
         print(name, report[name], flush=True)
@@ -86,7 +101,8 @@ def main() -> None:
         tc.export_onnx(net, out / f"{name}.onnx")
         visited.append(tc.pick_states(trajs, n=16, episodes=2))
     np.save(out / "states.npy", np.ascontiguousarray(np.concatenate(visited), dtype=np.float32))
-    (out / "training.json").write_text(json.dumps(report, indent=2) + "\n")
+    report = {k: report[k] for k in TARGETS if k in report}
+    report_path.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -3,9 +3,11 @@
 //! and every configuration mistake is a load-time error naming the policy
 //! and file.
 //!
-//! Tolerance: 1e-5 absolute between two runs of the same weights (the
-//! stacked and the per-model paths sum in different orders; the Q-values
-//! here are below 100, where one f32 ulp is under 1e-5).
+//! Tolerance: two runs of the same weights (the stacked, per-model and
+//! candle-nn paths sum in different orders) agree within 1e-6 of the
+//! larger of 10 and the largest |Q|: 1e-5 absolute for small Q-values,
+//! 1e-4 for the CartPole policies' Q-values near 100 (where one f32 ulp is
+//! 7.6e-6).
 
 use std::path::{Path, PathBuf};
 
@@ -13,7 +15,7 @@ use candle_core::{DType, Device, Tensor};
 use legible::onnx::OnnxModel;
 use legible::policy::{PolicySet, PolicySetConfig, SetForm};
 
-const TOL: f32 = 1e-5;
+const REL: f32 = 1e-6;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -43,6 +45,16 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
         .to_scalar::<f32>()
         .unwrap()
+}
+
+fn close(a: &Tensor, b: &Tensor) -> bool {
+    let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let d = max_abs_diff(a, b);
+    let ok = d <= REL * scale.max(10.0);
+    if !ok {
+        eprintln!("max |diff| {d:e} at max |Q| {scale}");
+    }
+    ok
 }
 
 /// Load a set written inline, as if it were a file in `dir`.
@@ -80,10 +92,10 @@ fn same_architecture_onnx_policies_are_stacked_and_match_each_model() {
             let model = OnnxModel::load(&targets().join(format!("{name}.onnx")), &Device::Cpu).unwrap();
             let want = model.run(std::slice::from_ref(&x)).unwrap().remove(0);
             let got = q.narrow(1, c, 1).unwrap().squeeze(1).unwrap();
-            assert!(max_abs_diff(&got, &want) <= TOL, "policy {name}, batch {b}");
+            assert!(close(&got, &want), "policy {name}, batch {b}");
         }
         let seq = set.q_values_sequential(&x).unwrap();
-        assert!(max_abs_diff(&q, &seq) <= TOL);
+        assert!(close(&q, &seq));
     }
 }
 
@@ -95,10 +107,10 @@ fn safetensors_and_onnx_give_the_same_q_values() {
     let states = npy(&targets().join("states.npy"));
     let a = onnx.q_values(&states).unwrap();
     let b = st.q_values(&states).unwrap();
-    assert!(max_abs_diff(&a, &b) <= TOL);
+    assert!(close(&a, &b));
     // The safetensors networks run one by one (candle-nn modules) agree too.
     let seq = st.q_values_sequential(&states).unwrap();
-    assert!(max_abs_diff(&a, &seq) <= TOL);
+    assert!(close(&a, &seq));
 }
 
 #[test]
@@ -120,7 +132,7 @@ fn mixed_formats_in_one_set() {
         .unwrap()
         .q_values(&x)
         .unwrap();
-    assert!(max_abs_diff(&q, &full.narrow(1, 0, 2).unwrap()) <= TOL);
+    assert!(close(&q, &full.narrow(1, 0, 2).unwrap()));
 }
 
 #[test]
@@ -169,12 +181,12 @@ fn shared_network_over_views_equals_each_view_run_alone() {
         let view = states.index_select(&idx, 1).unwrap();
         let want = model.run(&[view]).unwrap().remove(0);
         let got = q.narrow(1, c as usize, 1).unwrap().squeeze(1).unwrap();
-        assert!(max_abs_diff(&got, &want) <= TOL, "colour {c}");
+        assert!(close(&got, &want), "colour {c}");
     }
     // A batch large enough to be split into cache-sized chunks.
     let big = states.repeat((40, 1, 1, 1)).unwrap();
     let qb = set.q_values(&big).unwrap();
-    assert!(max_abs_diff(&qb.narrow(0, 195, 5).unwrap(), &q) <= TOL);
+    assert!(close(&qb.narrow(0, 195, 5).unwrap(), &q));
 }
 
 #[test]
@@ -215,7 +227,7 @@ fn remap_views_rewrite_integer_codes() {
         let view = Tensor::from_vec(seen, (2, 3, 12, 20), &Device::Cpu).unwrap();
         let want = model.run(&[view]).unwrap().remove(0);
         let got = q.narrow(1, c, 1).unwrap().squeeze(1).unwrap();
-        assert!(max_abs_diff(&got, &want) <= TOL);
+        assert!(close(&got, &want));
     }
 }
 
