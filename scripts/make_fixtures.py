@@ -7,7 +7,7 @@ committed to the repository, so the Rust crate builds and tests without Python.
 Setup (any recent Python 3):
 
     python -m venv /work/venv
-    /work/venv/bin/pip install torch onnx onnxruntime onnxscript numpy stable-baselines3
+    /work/venv/bin/pip install torch onnx onnxruntime onnxscript numpy safetensors stable-baselines3
 
 (CPU-only torch is enough; nothing here uses a GPU.) Then, from the repo root:
 
@@ -23,6 +23,11 @@ What it writes (the whole ``tests/fixtures/onnx`` directory is regenerated):
                               onnx_ir's threshold, so both paths get exercised).
 * ``<net>/input_b{1,5}.npy``     inputs for batch 1 and batch 5.
 * ``<net>/expected_b{1,5}.npy``  PyTorch outputs (float32) for those inputs.
+* ``<net>/state_dict.safetensors`` the same weights as a PyTorch state dict
+                              (f32), with the key names the library that
+                              trains such a net writes (see
+                              ``safetensors_state_dict``); read by
+                              ``legible::models`` and ``tests/models_parity.rs``.
 * ``manifest.json``           one entry per network.
 * ``ops/<case>.onnx`` + ``ops/<case>.npz`` + ``ops/cases.json``: tiny models
   built with onnx.helper that pin op semantics; the .npz holds the inputs under
@@ -215,6 +220,52 @@ NETWORKS = {
 
 
 # --------------------------------------------------------------------------
+# State dicts as safetensors
+# --------------------------------------------------------------------------
+
+# NatureCNN above names its layers conv1..out; CleanRL's dqn_atari.py
+# QNetwork is the same network as one nn.Sequential (Conv, ReLU, Conv, ReLU,
+# Conv, ReLU, Flatten, Linear, ReLU, Linear), so its keys are these indices.
+NATURE_CNN_CLEANRL_KEYS = {
+    "conv1": "network.0",
+    "conv2": "network.2",
+    "conv3": "network.4",
+    "fc": "network.7",
+    "out": "network.9",
+}
+
+
+def safetensors_state_dict(name: str, model: nn.Module) -> dict[str, torch.Tensor]:
+    """The state dict written as ``<net>/state_dict.safetensors``.
+
+    Key names are what the library that trains such a network writes:
+    CleanRL's ``network.N`` for the Nature CNN (renamed from NatureCNN's
+    attribute names, same tensors); for SB3's DQN the whole policy's state
+    dict, ``q_net.*`` and ``q_net_target.*`` (at construction DQNPolicy
+    loads q_net_target from q_net, so both hold q_net's weights); every
+    other net as its own ``state_dict()``. Tensors are contiguous f32 copies.
+    """
+    sd = model.state_dict()
+    if name == "nature_cnn":
+        out = {}
+        for key, value in sd.items():
+            layer, param = key.split(".", 1)
+            out[f"{NATURE_CNN_CLEANRL_KEYS[layer]}.{param}"] = value
+        sd = out
+    elif name == "sb3_dqn":
+        sd = {f"{net}.{key}": value for net in ("q_net", "q_net_target") for key, value in sd.items()}
+    return {key: value.detach().to(torch.float32).contiguous().clone() for key, value in sd.items()}
+
+
+def write_state_dict(name: str, model: nn.Module, out: Path) -> Path:
+    from safetensors.torch import save_file
+
+    path = out / "state_dict.safetensors"
+    save_file(safetensors_state_dict(name, model), str(path), metadata={"format": "pt"})
+    return path
+
+
+# --------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------
 
@@ -336,6 +387,7 @@ def make_network_fixture(index: int, name: str) -> dict:
     dynamo_path = out / "dynamo.onnx"
     export_legacy(model, example, legacy_path)
     export_dynamo(model, example, dynamo_path)
+    write_state_dict(name, model, out)
 
     print(f"\n=== {name} ===")
     opsets = {}
