@@ -1,13 +1,13 @@
 //! Policy sets: C pretrained policies behind one call that turns B states
 //! into the Q tensor `[B, C, A]` the legibility head reads.
 //!
-//! - [`config`]: the policy set file (TOML);
-//! - [`network`]: the [`network::QNetwork`] trait every format implements
+//! - [`config`] — the policy set file (TOML);
+//! - [`network`] — the [`network::QNetwork`] trait every format implements
 //!   (ONNX plans here, safetensors architectures in `crate::models`);
-//! - [`stacked`]: same-architecture MLPs run as one pass;
-//! - [`view`]: per-policy views of the state for a shared network;
-//! - [`tabular`]: Q-tables;
-//! - [`set`]: [`PolicySet`], which loads a file into one of the four forms.
+//! - [`stacked`] — same-architecture MLPs run as one pass;
+//! - [`view`] — per-policy views of the state for a shared network;
+//! - [`tabular`] — Q-tables;
+//! - [`set`] — [`PolicySet`], which loads a file into one of the four forms.
 
 pub mod config;
 pub mod network;
