@@ -47,7 +47,7 @@ pub enum MlpActivation {
 }
 
 impl MlpActivation {
-    fn as_activation(self) -> Activation {
+    pub(crate) fn as_activation(self) -> Activation {
         match self {
             MlpActivation::Relu => Activation::Relu,
             MlpActivation::Tanh => Activation::Tanh,
@@ -76,15 +76,10 @@ impl Mlp {
                 keys.len(),
                 cfg.hidden
             ),
-            None => (0..n).map(|i| format!("{}.{}", cfg.prefix, 2 * i)).collect(),
+            None => sequential_keys(&cfg.prefix, n),
         };
-        let layers = keys
-            .iter()
-            .zip(sizes.windows(2))
-            .map(|(key, io)| candle_nn::linear(io[0], io[1], vb.pp(key)))
-            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Mlp {
-            layers,
+            layers: linear_layers(&sizes, &keys, &vb)?,
             activation: cfg.activation.as_activation(),
         })
     }
@@ -108,14 +103,42 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let last = self.layers.len() - 1;
-        let mut x = xs.clone();
-        for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x)?;
-            if i < last {
-                x = self.activation.apply(&x)?;
-            }
-        }
-        Ok(x)
+        chain(&self.layers, self.activation, xs, false)
     }
+}
+
+/// Keys of the Linear layers of an `nn.Sequential` that alternates Linear
+/// and activation modules: `prefix.0`, `prefix.2`, ...
+pub(crate) fn sequential_keys(prefix: &str, n: usize) -> Vec<String> {
+    (0..n).map(|i| format!("{prefix}.{}", 2 * i)).collect()
+}
+
+/// Linear layers `sizes[i] -> sizes[i + 1]` at `keys[i]`.
+pub(crate) fn linear_layers(
+    sizes: &[usize],
+    keys: &[String],
+    vb: &VarBuilder,
+) -> candle_core::Result<Vec<Linear>> {
+    keys.iter()
+        .zip(sizes.windows(2))
+        .map(|(key, io)| candle_nn::linear(io[0], io[1], vb.pp(key)))
+        .collect()
+}
+
+/// `layers` in order with `activation` between them, and after the last
+/// one too when `act_last`.
+pub(crate) fn chain(
+    layers: &[Linear],
+    activation: Activation,
+    xs: &Tensor,
+    act_last: bool,
+) -> candle_core::Result<Tensor> {
+    let mut x = xs.clone();
+    for (i, layer) in layers.iter().enumerate() {
+        x = layer.forward(&x)?;
+        if act_last || i + 1 < layers.len() {
+            x = activation.apply(&x)?;
+        }
+    }
+    Ok(x)
 }

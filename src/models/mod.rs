@@ -3,13 +3,31 @@
 //! per architecture, candle-nn modules built with `new(cfg, vb)`, and the
 //! state-dict key names PyTorch writes (`network.0.weight`, ...).
 //!
-//! The spec sits in the policy set file as `arch = { kind = "mlp", ... }`.
+//! The spec sits in the policy set file as `arch = { kind = "mlp", ... }`:
+//!
+//! | `kind` | module | input | keys (defaults) |
+//! |---|---|---|---|
+//! | `mlp` | [`mlp`] | f32 `[N, input]` | `network.0/2/4` (CleanRL), `prefix = "q_net.q_net"` for SB3 |
+//! | `nature_cnn` | [`nature_cnn`] | f32 `[N, 4, 84, 84]` | `network.0/2/4/7/9` (CleanRL) or `layout = "sb3"` |
+//! | `dueling` | [`dueling`] | f32 `[N, input]` | `trunk.0`, `value`, `advantage` |
+//! | `tunnel` | [`tunnel`] | i64 `[N, 3, 12, 20]` | `row_emb`, `col_emb`, `type_emb.k`, `phi.*`, `psi.*` |
+//!
+//! Weights may be f32, f16 or bf16 in the file; they are converted to f32
+//! on load. A tensor the spec needs that the file lacks, or that has
+//! another shape, is an error naming the key (and both shapes); extra
+//! tensors in the file (an SB3 target network, optimiser state) are
+//! ignored.
 
+pub mod dueling;
 pub mod mlp;
+pub mod nature_cnn;
+pub mod tunnel;
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::safetensors::MmapedSafetensors;
+use candle_core::{DType, Device, Module, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use serde::Deserialize;
 
@@ -22,23 +40,102 @@ use crate::policy::network::{QNetwork, StateSpec};
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ArchSpec {
     Mlp(mlp::MlpConfig),
+    NatureCnn(nature_cnn::NatureCnnConfig),
+    Dueling(dueling::DuelingConfig),
+    Tunnel(tunnel::TunnelConfig),
 }
 
 impl ArchSpec {
     /// The per-row input the architecture takes.
     pub fn input(&self) -> StateSpec {
-        match self {
-            ArchSpec::Mlp(c) => StateSpec {
-                dtype: DType::F32,
-                dims: vec![c.input],
-            },
-        }
+        let (dtype, dims) = match self {
+            ArchSpec::Mlp(c) => (DType::F32, vec![c.input]),
+            ArchSpec::NatureCnn(c) => (DType::F32, vec![c.channels, c.height, c.width]),
+            ArchSpec::Dueling(c) => (DType::F32, vec![c.input]),
+            ArchSpec::Tunnel(c) => (DType::I64, vec![c.matrices, c.rows, c.cols]),
+        };
+        StateSpec { dtype, dims }
     }
 
     pub fn actions(&self) -> usize {
         match self {
             ArchSpec::Mlp(c) => c.actions,
+            ArchSpec::NatureCnn(c) => c.actions,
+            ArchSpec::Dueling(c) => c.actions,
+            ArchSpec::Tunnel(c) => c.actions,
         }
+    }
+}
+
+/// The file's tensors behind candle's `VarBuilder`, with errors that name
+/// the key and, for a shape mismatch, both shapes.
+struct Weights {
+    file: MmapedSafetensors,
+    /// Sorted, for the missing-key message.
+    keys: Vec<String>,
+}
+
+impl Weights {
+    fn missing(&self, name: &str) -> candle_core::Error {
+        const SHOWN: usize = 8;
+        let mut list = self
+            .keys
+            .iter()
+            .take(SHOWN)
+            .cloned()
+            .collect::<Vec<_>>()
+            .join(", ");
+        if self.keys.len() > SHOWN {
+            list.push_str(", ...");
+        }
+        candle_core::Error::Msg(format!(
+            "tensor `{name}` is not in the file (check the spec's prefix or layout); \
+             the file holds {} tensors: {list}",
+            self.keys.len()
+        ))
+    }
+}
+
+impl SimpleBackend for Weights {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let view = self.file.get(name).map_err(|_| self.missing(name))?;
+        if view.shape() != s.dims() {
+            return Err(candle_core::Error::Msg(format!(
+                "tensor `{name}` has shape {:?} in the file but the spec needs {:?}",
+                view.shape(),
+                s.dims()
+            )));
+        }
+        self.file.load(name, dev)?.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        if !self.contains_tensor(name) {
+            return Err(self.missing(name));
+        }
+        self.file.load(name, dev)?.to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.file.get(name).is_ok()
+    }
+}
+
+/// A candle error's message without the backtrace `RUST_BACKTRACE` adds
+/// or the path our own error names already.
+fn message(e: candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } | candle_core::Error::WithPath { inner, .. } => {
+            message(*inner)
+        }
+        e => e.to_string(),
     }
 }
 
@@ -74,14 +171,21 @@ impl SafetensorsNetwork {
         })?;
         // SAFETY: the file is mapped read-only; like every mmap it must not
         // be truncated while the network is alive, which the README says.
-        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[path], DType::F32, device) }
-            .map_err(|e| invalid(format!("not a readable safetensors file: {e}")))?;
+        let file = unsafe { MmapedSafetensors::new(path) }
+            .map_err(|e| invalid(format!("not a readable safetensors file: {}", message(e))))?;
+        let mut keys: Vec<String> = file.tensors().into_iter().map(|(k, _)| k).collect();
+        keys.sort();
+        let vb = VarBuilder::from_backend(Box::new(Weights { file, keys }), DType::F32, device.clone());
+        let bad = |e| invalid(message(e));
         let (module, dense): (Box<dyn Module + Send + Sync>, _) = match spec {
             ArchSpec::Mlp(cfg) => {
-                let mlp = mlp::Mlp::new(cfg, vb).map_err(|e| invalid(e.to_string()))?;
-                let dense = Some(mlp.dense_layers().map_err(|e| invalid(e.to_string()))?);
+                let mlp = mlp::Mlp::new(cfg, vb).map_err(bad)?;
+                let dense = Some(mlp.dense_layers().map_err(bad)?);
                 (Box::new(mlp), dense)
             }
+            ArchSpec::NatureCnn(cfg) => (Box::new(nature_cnn::NatureCnn::new(cfg, vb).map_err(bad)?), None),
+            ArchSpec::Dueling(cfg) => (Box::new(dueling::Dueling::new(cfg, vb).map_err(bad)?), None),
+            ArchSpec::Tunnel(cfg) => (Box::new(tunnel::Tunnel::new(cfg, vb).map_err(bad)?), None),
         };
         Ok(SafetensorsNetwork {
             path: path.to_path_buf(),
@@ -121,5 +225,78 @@ impl QNetwork for SafetensorsNetwork {
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
         self.dense.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(arch: &str) -> std::result::Result<ArchSpec, toml::de::Error> {
+        #[derive(Deserialize)]
+        struct Entry {
+            arch: ArchSpec,
+        }
+        toml::from_str::<Entry>(&format!("arch = {arch}")).map(|e| e.arch)
+    }
+
+    #[test]
+    fn specs_take_the_fixture_defaults() {
+        let cnn = parse(r#"{ kind = "nature_cnn", actions = 6 }"#).unwrap();
+        assert_eq!(
+            cnn.input(),
+            StateSpec {
+                dtype: DType::F32,
+                dims: vec![4, 84, 84]
+            }
+        );
+        assert_eq!(cnn.actions(), 6);
+        let tunnel = parse(r#"{ kind = "tunnel" }"#).unwrap();
+        assert_eq!(
+            tunnel.input(),
+            StateSpec {
+                dtype: DType::I64,
+                dims: vec![3, 12, 20]
+            }
+        );
+        assert_eq!(tunnel.actions(), 3);
+        let ArchSpec::Tunnel(t) = &tunnel else {
+            unreachable!()
+        };
+        assert_eq!(t.phi_output().unwrap(), [8, 6, 10]);
+        let dueling = parse(r#"{ kind = "dueling", input = 6, actions = 3 }"#).unwrap();
+        assert_eq!(
+            dueling.input(),
+            StateSpec {
+                dtype: DType::F32,
+                dims: vec![6]
+            }
+        );
+    }
+
+    #[test]
+    fn nature_cnn_keys_per_layout() {
+        let ArchSpec::NatureCnn(c) = parse(r#"{ kind = "nature_cnn", actions = 6 }"#).unwrap() else {
+            unreachable!()
+        };
+        assert_eq!(c.keys()[3], "network.7");
+        assert_eq!(c.conv_output().unwrap(), [64, 7, 7]);
+        let sb3 = r#"{ kind = "nature_cnn", actions = 6, layout = "sb3", prefix = "q_net_target" }"#;
+        let ArchSpec::NatureCnn(c) = parse(sb3).unwrap() else {
+            unreachable!()
+        };
+        assert_eq!(c.keys()[0], "q_net_target.features_extractor.cnn.0");
+        assert_eq!(c.keys()[4], "q_net_target.q_net.0");
+    }
+
+    #[test]
+    fn unknown_fields_and_kinds_are_refused() {
+        assert!(parse(r#"{ kind = "nature_cnn", actions = 6, chanels = 3 }"#).is_err());
+        assert!(parse(r#"{ kind = "nature_cnn", actions = 6, layout = "rllib" }"#).is_err());
+        assert!(parse(r#"{ kind = "transformer" }"#).is_err());
+        assert!(
+            parse(r#"{ kind = "dueling", actions = 3 }"#).is_err(),
+            "input is required"
+        );
     }
 }
