@@ -81,6 +81,9 @@ pub enum Error {
         reason: String,
     },
 
+    #[error("cannot convert {path}: {reason}")]
+    Convert { path: PathBuf, reason: String },
+
     #[error("{context}: {source}")]
     Tensor {
         context: String,

@@ -2,6 +2,7 @@
 
 pub mod arrays;
 pub mod bench;
+pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod legibility;
