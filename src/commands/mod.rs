@@ -2,6 +2,7 @@
 //! arguments here and the module does the work.
 
 mod bench;
+mod convert;
 mod inspect;
 mod qvalues;
 
@@ -38,6 +39,8 @@ enum Command {
     Bench(bench::Args),
     /// List the ONNX op types the importer supports.
     Ops,
+    /// Convert a PyTorch torch.save state dict or checkpoint to safetensors (no Python needed).
+    Convert(convert::Args),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -50,6 +53,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Inspect(a) => inspect::run(a, &device),
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
+        Command::Convert(a) => convert::run(a),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());

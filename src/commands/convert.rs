@@ -1,0 +1,65 @@
+use std::path::PathBuf;
+
+use anyhow::Result;
+use legible::convert::{self, Options};
+use legible::Error;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// A torch.save file (.pt / .pth): a state dict, or a checkpoint holding one.
+    model: PathBuf,
+    /// The safetensors file to write (default: MODEL with a .safetensors extension).
+    #[arg(long, short)]
+    out: Option<PathBuf>,
+    /// Dotted key of the state dict in a checkpoint (`model`, `policy.q_net`); by default
+    /// the top level, else the one dict of tensors found (preferring state_dict, model, ...).
+    #[arg(long)]
+    key: Option<String>,
+    /// Cast float tensors to this dtype: f32, f16, bf16 or f64 (integers are kept).
+    #[arg(long)]
+    dtype: Option<String>,
+    /// Keep only the tensors named under this key prefix (`q_net` keeps `q_net.*`).
+    #[arg(long)]
+    prefix: Option<String>,
+    /// With --prefix: drop the prefix from the names written.
+    #[arg(long)]
+    strip_prefix: bool,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let dtype = match &args.dtype {
+        Some(s) => Some(
+            convert::parse_float_dtype(s)
+                .ok_or_else(|| Error::argument("--dtype", format!("'{s}' is not f32, f16, bf16 or f64")))?,
+        ),
+        None => None,
+    };
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| args.model.with_extension("safetensors"));
+    let opts = Options {
+        key: args.key,
+        dtype,
+        prefix: args.prefix,
+        strip_prefix: args.strip_prefix,
+    };
+    let s = convert::convert(&args.model, &out, &opts)?;
+    for note in &s.notes {
+        eprintln!("note: {note}");
+    }
+    let dtypes: Vec<String> = s.dtypes.iter().map(|(d, n)| format!("{d} x{n}")).collect();
+    let from = match &s.key {
+        Some(k) => format!("key '{k}' of "),
+        None => String::new(),
+    };
+    println!("read {from}{} ({})", args.model.display(), s.format);
+    println!(
+        "wrote {}: {} tensors, {} parameters, dtypes {}",
+        s.out.display(),
+        s.tensors,
+        s.parameters,
+        dtypes.join(", ")
+    );
+    Ok(())
+}
