@@ -391,4 +391,17 @@ fn cli_exit_status_is_0_on_success_and_2_on_refusal() {
         assert!(stderr.contains(want), "{args:?}: {stderr}");
     }
     assert!(!Path::new(PWNED).exists());
+
+    // Without --out: MODEL.safetensors, never over an existing file.
+    let copy = tmp("default-out.pt");
+    std::fs::copy(pt("qnet.pt"), &copy).unwrap();
+    let _ = std::fs::remove_file(copy.with_extension("safetensors"));
+    assert_eq!(
+        legible(&["convert", copy.to_str().unwrap()]).status.code(),
+        Some(0)
+    );
+    assert_same(&copy.with_extension("safetensors"), &pt("qnet.safetensors"));
+    let o = legible(&["convert", copy.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("exists: name it with --out"));
 }

@@ -8,7 +8,8 @@ use legible::Error;
 pub struct Args {
     /// A torch.save file (.pt / .pth): a state dict, or a checkpoint holding one.
     model: PathBuf,
-    /// The safetensors file to write (default: MODEL with a .safetensors extension).
+    /// The safetensors file to write, overwritten if it exists (default: MODEL with a
+    /// .safetensors extension, if no such file exists).
     #[arg(long, short)]
     out: Option<PathBuf>,
     /// Dotted key of the state dict in a checkpoint (`model`, `policy.q_net`); by default
@@ -34,10 +35,20 @@ pub fn run(args: Args) -> Result<()> {
         ),
         None => None,
     };
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| args.model.with_extension("safetensors"));
+    let out = match &args.out {
+        Some(out) => out.clone(),
+        None => {
+            let out = args.model.with_extension("safetensors");
+            if out.exists() {
+                return Err(Error::argument(
+                    "--out",
+                    format!("{} exists: name it with --out to overwrite it", out.display()),
+                )
+                .into());
+            }
+            out
+        }
+    };
     let opts = Options {
         key: args.key,
         dtype,
