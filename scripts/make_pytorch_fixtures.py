@@ -104,6 +104,18 @@ def main() -> None:
     save("dqn_pair", {"q_network": sd, "target_network": target, "global_step": 1000},
          '{"q_network": sd, "target_network": sd2, "global_step": 1000}')
     reference("dqn_target", target)
+    # stable-baselines3's DQN: model.zip holds policy.pth, the policy's flat
+    # state dict with the online and target nets side by side.
+    layers = {k[len("network."):]: v for k, v in sd.items()}
+    sb3 = {**{f"q_net.q_net.{k}": v for k, v in layers.items()},
+           **{f"q_net_target.q_net.{k}": v for k, v in layers.items()}}
+    save("sb3_policy", sb3, "SB3 DQN policy.pth: q_net.q_net.* and q_net_target.q_net.*")
+    reference("sb3_q_net", {f"q_net.{k}": v for k, v in layers.items()})
+    with zipfile.ZipFile(OUT / "sb3_model.zip", "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("data", json.dumps({"policy_class": "DQNPolicy"}))
+        z.write(OUT / "sb3_policy.pt", "policy.pth")
+        z.writestr("_stable_baselines3_version", "2.x")
+    manifest["sb3_model.zip"] = "an SB3 model.zip (deflated) with policy.pth inside"
     save("no_candidate", {"actor": sd, "critic": target}, '{"actor": sd, "critic": sd2}: ambiguous, needs --key')
 
     # 4. dtypes: f16 (and its f32 cast), then every dtype legible reads.

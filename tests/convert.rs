@@ -167,6 +167,21 @@ fn a_dqn_pair_prefers_the_online_network_and_says_so() {
 }
 
 #[test]
+fn an_sb3_policy_gives_its_online_network_under_a_prefix() {
+    let o = Options {
+        prefix: Some("q_net".into()),
+        strip_prefix: true,
+        ..Options::default()
+    };
+    converts_to(&pt("sb3_policy.pt"), &o, &pt("sb3_q_net.safetensors"));
+    let e = error(&pt("sb3_model.zip"), &opts(None));
+    assert!(
+        e.contains("a stable-baselines3 model archive") && e.contains("policy.pth"),
+        "{e}"
+    );
+}
+
+#[test]
 fn several_unnamed_state_dicts_need_a_key() {
     let e = error(&pt("no_candidate.pt"), &opts(None));
     assert!(
@@ -328,6 +343,42 @@ fn unreadable_files_say_what_they_are() {
         let e = error(&pt(file), &opts(None));
         assert!(e.contains(want), "{file}: {e}");
     }
+}
+
+#[test]
+fn mutated_files_are_errors_not_panics() {
+    // Legacy files have no checksums, so byte flips, cuts and insertions
+    // reach the pickle scan, candle's interpreter and the storage reader.
+    let mut seed = 0x2545_f491_4f6c_dd1du64;
+    let mut next = |n: usize| {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 33) as usize) % n.max(1)
+    };
+    let (mut ok, mut refused) = (0, 0);
+    for round in 0..400 {
+        let src = ["legacy.pt", "malicious_legacy.pt", "qnet.pt", "views.pt"][round % 4];
+        let mut b = std::fs::read(pt(src)).unwrap();
+        for _ in 0..1 + next(4) {
+            let i = next(b.len());
+            match next(3) {
+                0 => b[i] = next(256) as u8,
+                1 => drop(b.drain(i..(i + 1 + next(8)).min(b.len()))),
+                _ => b.insert(i, next(256) as u8),
+            }
+        }
+        let path = tmp(&format!("mutated-{round}.pt"));
+        std::fs::write(&path, &b).unwrap();
+        match convert::read_state_dict(&path, None) {
+            Ok(_) => ok += 1,
+            Err(legible::Error::Convert { .. }) => refused += 1,
+            Err(e) => panic!("round {round} ({src}): not a Convert error: {e}"),
+        }
+        std::fs::remove_file(&path).unwrap();
+    }
+    assert!(refused > 300, "{ok} read, {refused} refused");
+    assert!(!Path::new(PWNED).exists());
 }
 
 fn legible(args: &[&str]) -> Output {

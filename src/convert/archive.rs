@@ -144,6 +144,13 @@ impl Archive {
         let pkls: Vec<&String> = names.iter().filter(|n| n.ends_with("data.pkl")).collect();
         let pkl = match pkls.as_slice() {
             [one] => (*one).clone(),
+            [] if names.iter().any(|n| n == "policy.pth") => {
+                return Err(bad(
+                    path,
+                    "a stable-baselines3 model archive, not a torch.save file: unzip it and convert \
+                     its policy.pth (a DQN's online network is under --prefix q_net)",
+                ))
+            }
             [] => {
                 let some: Vec<&str> = names.iter().take(6).map(|s| s.as_str()).collect();
                 return Err(bad(
