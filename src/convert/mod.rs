@@ -15,8 +15,9 @@
 //! yields the name "posix.system", which is refused inside a state dict and
 //! ignored outside it.
 //!
-//! What it refuses, with the reason: TorchScript archives, pickle protocol
-//! 3+ opcodes (`pickle_protocol=4`), whole pickled modules (`torch.save(model)`),
+//! What it refuses, with the reason: TorchScript archives, opcodes beyond
+//! protocol 2 (`pickle_protocol=4`; protocol 3's BINBYTES), whole pickled
+//! modules (`torch.save(model)`), stable-baselines3 `model.zip` archives,
 //! quantized / sparse / meta tensors, big-endian files, and anything truncated.
 
 mod archive;
