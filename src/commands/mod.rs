@@ -3,6 +3,7 @@
 
 mod act;
 mod bench;
+mod convert;
 mod inspect;
 mod qvalues;
 
@@ -41,6 +42,8 @@ enum Command {
     Ops,
     /// Legible actions for states under a policy set: greedy vs legible and the observer's posterior.
     Act(act::Args),
+    /// Convert a PyTorch torch.save state dict or checkpoint to safetensors (no Python needed).
+    Convert(convert::Args),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -54,6 +57,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
         Command::Act(a) => act::run(a, &device),
+        Command::Convert(a) => convert::run(a),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());
