@@ -8,5 +8,6 @@ pub mod legibility;
 pub mod models;
 pub mod onnx;
 pub mod policy;
+pub mod server;
 
 pub use error::{Error, Result};

@@ -4,6 +4,7 @@
 mod bench;
 mod inspect;
 mod qvalues;
+mod serve;
 
 use anyhow::Result;
 use candle_core::Device;
@@ -38,6 +39,8 @@ enum Command {
     Bench(bench::Args),
     /// List the ONNX op types the importer supports.
     Ops,
+    /// Serve a policy set over HTTP (KServe v2 and /v1/act) with dynamic batching.
+    Serve(serve::Args),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -50,6 +53,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Inspect(a) => inspect::run(a, &device),
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
+        Command::Serve(a) => serve::run(a, &device),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());

@@ -285,7 +285,15 @@ mod tests {
             seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
             (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
         };
-        for &(k, m) in &[(4, 120), (120, 84), (84, 2), (1, 1), (17, 65), (64, 64), (33, 130)] {
+        for &(k, m) in &[
+            (4, 120),
+            (120, 84),
+            (84, 2),
+            (1, 1),
+            (17, 65),
+            (64, 64),
+            (33, 130),
+        ] {
             for rows in [1, 5, 6, 7, 13, 64] {
                 let x: Vec<f32> = (0..rows * k).map(|_| next()).collect();
                 let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
@@ -299,7 +307,10 @@ mod tests {
                 for r in 0..rows {
                     for j in 0..m {
                         let (g, e) = (out[r * os + j], want[r * m + j]);
-                        assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()), "k={k} m={m} rows={rows}: {g} vs {e}");
+                        assert!(
+                            (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                            "k={k} m={m} rows={rows}: {g} vs {e}"
+                        );
                     }
                     assert_eq!(out[r * os + m], 7.0, "wrote past the row");
                 }

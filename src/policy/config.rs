@@ -157,7 +157,10 @@ impl PolicySetConfig {
                 return Err(Error::config(path, "a policy has an empty name"));
             }
             if !seen.insert(p.name.as_str()) {
-                return Err(Error::config(path, format!("policy '{}' is listed twice", p.name)));
+                return Err(Error::config(
+                    path,
+                    format!("policy '{}' is listed twice", p.name),
+                ));
             }
         }
         Ok(cfg)

@@ -116,7 +116,10 @@ impl QNetwork for OnnxNetwork {
 
     fn output_dims(&self) -> Option<Vec<usize>> {
         let shape = self.model.info.outputs[0].shape.as_ref()?;
-        shape[1..].iter().map(|d| d.as_known().map(|v| v as usize)).collect()
+        shape[1..]
+            .iter()
+            .map(|d| d.as_known().map(|v| v as usize))
+            .collect()
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {

@@ -165,7 +165,10 @@ impl PolicySet {
             SetForm::Stacked { stacked, .. } => stacked.forward(&states)?,
             SetForm::Separate(nets) => run_each(nets, &states)?,
             SetForm::Shared { network, views } => {
-                let viewed = views.iter().map(|v| v.apply(&states)).collect::<Result<Vec<_>>>()?;
+                let viewed = views
+                    .iter()
+                    .map(|v| v.apply(&states))
+                    .collect::<Result<Vec<_>>>()?;
                 let rows = Tensor::stack(&viewed, 1)
                     .and_then(|t| t.flatten_to(1))
                     .map_err(|e| Error::tensor("stacking the policies' views", e))?;
@@ -241,7 +244,10 @@ impl PolicySet {
 }
 
 fn run_each(nets: &[Box<dyn QNetwork>], states: &Tensor) -> Result<Tensor> {
-    let qs = nets.iter().map(|n| n.forward(states)).collect::<Result<Vec<_>>>()?;
+    let qs = nets
+        .iter()
+        .map(|n| n.forward(states))
+        .collect::<Result<Vec<_>>>()?;
     Tensor::stack(&qs, 1).map_err(|e| Error::tensor("stacking Q-values", e))
 }
 
@@ -257,7 +263,10 @@ fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
             ));
         }
         if p.iter().any(|&x| !(x.is_finite() && x >= 0.0)) {
-            return Err(Error::config(path, format!("the prior {p:?} has a negative or non-finite entry")));
+            return Err(Error::config(
+                path,
+                format!("the prior {p:?} has a negative or non-finite entry"),
+            ));
         }
         let sum: f64 = p.iter().sum();
         if (sum - 1.0).abs() > PRIOR_TOLERANCE {
@@ -266,7 +275,10 @@ fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
     }
     let forgetting = cfg.legibility.forgetting;
     if !(forgetting > 0.0 && forgetting <= 1.0) {
-        return Err(Error::config(path, format!("forgetting must be in (0, 1], got {forgetting}")));
+        return Err(Error::config(
+            path,
+            format!("forgetting must be in (0, 1], got {forgetting}"),
+        ));
     }
     Ok(SetSettings {
         head,
@@ -303,7 +315,11 @@ pub fn load_network(
         e @ Error::Policy { .. } => e,
         e => Error::policy(policy, file, format!("{e:#}")),
     };
-    let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = file
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     match (ext.as_str(), arch) {
         ("onnx", None) => Ok(Box::new(OnnxNetwork::load(file, device).map_err(named)?)),
         ("onnx", Some(_)) => Err(Error::policy(
@@ -311,7 +327,9 @@ pub fn load_network(
             file,
             "an ONNX model carries its own architecture: remove `arch`",
         )),
-        ("safetensors", Some(spec)) => Ok(Box::new(SafetensorsNetwork::load(file, spec, device).map_err(named)?)),
+        ("safetensors", Some(spec)) => Ok(Box::new(
+            SafetensorsNetwork::load(file, spec, device).map_err(named)?,
+        )),
         ("safetensors", None) => Err(Error::policy(
             policy,
             file,
@@ -344,7 +362,10 @@ fn own_form(
         if p.view.is_some() || p.head.is_some() {
             return Err(Error::config(
                 path,
-                format!("policy '{}' has a view or head but the set has no [network]", p.name),
+                format!(
+                    "policy '{}' has a view or head but the set has no [network]",
+                    p.name
+                ),
             ));
         }
         if p.model.is_some() == p.table.is_some() {
@@ -356,13 +377,21 @@ fn own_form(
     }
     let tables = cfg.policies.iter().filter(|p| p.table.is_some()).count();
     if tables > 0 && tables < cfg.policies.len() {
-        return Err(Error::config(path, "a set is either all Q-tables or all networks"));
+        return Err(Error::config(
+            path,
+            "a set is either all Q-tables or all networks",
+        ));
     }
     if tables > 0 {
         let files: Vec<(String, PathBuf)> = cfg
             .policies
             .iter()
-            .map(|p| (p.name.clone(), base.join(p.table.as_ref().expect("checked above"))))
+            .map(|p| {
+                (
+                    p.name.clone(),
+                    base.join(p.table.as_ref().expect("checked above")),
+                )
+            })
             .collect();
         let t = Tables::load(&files, device)?;
         let state = declared.unwrap_or(StateSpec {
@@ -436,7 +465,11 @@ fn single_head_actions(p: &PolicyConfig, file: &Path, net: &dyn QNetwork) -> Res
             file,
             format!("a policy's network gives Q-values [N, A], this one gives [N, {dims:?}]"),
         )),
-        None => Err(Error::policy(&p.name, file, "the network's output shape is not known at load time")),
+        None => Err(Error::policy(
+            &p.name,
+            file,
+            "the network's output shape is not known at load time",
+        )),
     }
 }
 
@@ -454,7 +487,10 @@ fn shared_form(
         if p.model.is_some() || p.table.is_some() || p.arch.is_some() {
             return Err(Error::config(
                 path,
-                format!("policy '{}' names its own model but the set has a shared [network]", p.name),
+                format!(
+                    "policy '{}' names its own model but the set has a shared [network]",
+                    p.name
+                ),
             ));
         }
     }
@@ -471,14 +507,18 @@ fn shared_form(
             (Some([flat]), None) => {
                 return Err(Error::config(
                     path,
-                    format!("the network gives [N, {flat}]: say how many heads with `heads = H` in [network]"),
+                    format!(
+                        "the network gives [N, {flat}]: say how many heads with `heads = H` in [network]"
+                    ),
                 ))
             }
             (dims, n) => {
                 return Err(Error::policy(
                     "(shared network)",
                     &file,
-                    format!("output {dims:?} does not split into heads {n:?}: expected [N, H, A] or [N, H*A]"),
+                    format!(
+                        "output {dims:?} does not split into heads {n:?}: expected [N, H, A] or [N, H*A]"
+                    ),
                 ))
             }
         };
@@ -496,7 +536,10 @@ fn shared_form(
         }
         let state = network.input().clone();
         if let Some(d) = declared.filter(|d| *d != state) {
-            return Err(Error::config(path, format!("[state] declares {d} but the network takes {state}")));
+            return Err(Error::config(
+                path,
+                format!("[state] declares {d} but the network takes {state}"),
+            ));
         }
         let form = SetForm::MultiHead {
             network,
@@ -544,5 +587,12 @@ fn shared_form(
         }
         built.push(view);
     }
-    Ok((SetForm::Shared { network, views: built }, state, actions))
+    Ok((
+        SetForm::Shared {
+            network,
+            views: built,
+        },
+        state,
+        actions,
+    ))
 }

@@ -72,7 +72,10 @@ impl StackedMlp {
             .map(|d| d.weight.to_device(device))
             .collect::<candle_core::Result<_>>()
             .map_err(ctx)?;
-        let b0: Vec<Tensor> = layer(0).map(bias_of).collect::<candle_core::Result<_>>().map_err(ctx)?;
+        let b0: Vec<Tensor> = layer(0)
+            .map(bias_of)
+            .collect::<candle_core::Result<_>>()
+            .map_err(ctx)?;
         let first_dev = (
             Tensor::cat(&w0, 1).map_err(ctx)?,
             Tensor::cat(&b0, 0).map_err(ctx)?,
@@ -137,7 +140,8 @@ impl StackedMlp {
         if let (Some(h), DType::F32) = (&self.host, states.dtype()) {
             let x = states.contiguous().map_err(ctx)?;
             if let Some(q) = host::with_f32(&x, |xs| self.run_host(h, xs, rows)) {
-                return Tensor::from_vec(q, (rows, self.policies, self.actions), states.device()).map_err(ctx);
+                return Tensor::from_vec(q, (rows, self.policies, self.actions), states.device())
+                    .map_err(ctx);
             }
         }
         self.run_device(states).map_err(ctx)
@@ -171,7 +175,10 @@ impl StackedMlp {
         }
         // [B, C*M] -> [C, B, M]
         let m = x.dims()[1] / self.policies;
-        let mut x = x.reshape((rows, self.policies, m))?.transpose(0, 1)?.contiguous()?;
+        let mut x = x
+            .reshape((rows, self.policies, m))?
+            .transpose(0, 1)?
+            .contiguous()?;
         for (w, b, act) in &self.device.rest {
             x = x.matmul(w)?.broadcast_add(b)?;
             if let Some(a) = act {

@@ -64,7 +64,10 @@ impl Tables {
         if !ok_shape {
             return Err(Error::input(
                 "states",
-                format!("tabular policies take integer states [N] or [N, 1], got {:?}", states.dims()),
+                format!(
+                    "tabular policies take integer states [N] or [N, 1], got {:?}",
+                    states.dims()
+                ),
             ));
         }
         let idx = index_of(states)?;
@@ -74,10 +77,14 @@ impl Tables {
         if let Some((row, &bad)) = idx.iter().enumerate().find(|(_, &s)| s as usize >= self.states) {
             return Err(Error::input(
                 "states",
-                format!("state {bad} (row {row}) is outside the table's {} states", self.states),
+                format!(
+                    "state {bad} (row {row}) is outside the table's {} states",
+                    self.states
+                ),
             ));
         }
-        let idx = Tensor::new(idx.as_slice(), self.q.device()).map_err(|e| Error::tensor("state indices", e))?;
+        let idx =
+            Tensor::new(idx.as_slice(), self.q.device()).map_err(|e| Error::tensor("state indices", e))?;
         self.q
             .index_select(&idx, 0)
             .map_err(|e| Error::tensor("Q-table lookup", e))
@@ -87,15 +94,27 @@ impl Tables {
 fn read_table(name: &str, path: &Path) -> Result<Tensor> {
     let arrays = arrays::read(path).map_err(|e| Error::policy(name, path, e.to_string()))?;
     let [(_, t)] = arrays.as_slice() else {
-        return Err(Error::policy(name, path, "expected one array (a .npy file) holding the Q-table"));
+        return Err(Error::policy(
+            name,
+            path,
+            "expected one array (a .npy file) holding the Q-table",
+        ));
     };
     if t.rank() != 2 {
-        return Err(Error::policy(name, path, format!("a Q-table is [S, A], got {:?}", t.dims())));
+        return Err(Error::policy(
+            name,
+            path,
+            format!("a Q-table is [S, A], got {:?}", t.dims()),
+        ));
     }
     let t = t.to_dtype(DType::F32).map_err(|e| Error::tensor("Q-table", e))?;
     let v = host::to_f32_vec(&t).map_err(|e| Error::tensor("Q-table", e))?;
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        return Err(Error::policy(name, path, format!("entry {i} of the Q-table is not finite")));
+        return Err(Error::policy(
+            name,
+            path,
+            format!("entry {i} of the Q-table is not finite"),
+        ));
     }
     Ok(t)
 }
@@ -105,9 +124,15 @@ fn index_of(states: &Tensor) -> Result<Vec<u32>> {
     let bad = |reason: String| Error::input("states", reason);
     let flat = states.flatten_all().map_err(|e| Error::tensor("states", e))?;
     let values: Vec<f64> = match states.dtype() {
-        DType::I64 => flat.to_vec1::<i64>().map(|v| v.into_iter().map(|x| x as f64).collect()),
-        DType::U32 => flat.to_vec1::<u32>().map(|v| v.into_iter().map(f64::from).collect()),
-        DType::U8 => flat.to_vec1::<u8>().map(|v| v.into_iter().map(f64::from).collect()),
+        DType::I64 => flat
+            .to_vec1::<i64>()
+            .map(|v| v.into_iter().map(|x| x as f64).collect()),
+        DType::U32 => flat
+            .to_vec1::<u32>()
+            .map(|v| v.into_iter().map(f64::from).collect()),
+        DType::U8 => flat
+            .to_vec1::<u8>()
+            .map(|v| v.into_iter().map(f64::from).collect()),
         _ => flat.to_dtype(DType::F64).and_then(|t| t.to_vec1::<f64>()),
     }
     .map_err(|e| Error::tensor("states", e))?;

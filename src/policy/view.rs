@@ -21,14 +21,21 @@ pub struct View {
 impl View {
     /// Check `cfg` against the state it will see; `Ok((view, dims the view
     /// gives per row))`, or the reason it does not fit.
-    pub fn new(cfg: &ViewConfig, state: &StateSpec, device: &Device) -> std::result::Result<(View, Vec<usize>), String> {
+    pub fn new(
+        cfg: &ViewConfig,
+        state: &StateSpec,
+        device: &Device,
+    ) -> std::result::Result<(View, Vec<usize>), String> {
         let mut dims = state.dims.clone();
         let remap = cfg.remap.clone().unwrap_or_default();
         if !remap.is_empty() && state.dtype.is_float() {
             for [from, to] in &remap {
                 let exact = |v: i64| (v as f32) as i64 == v;
                 if !exact(*from) || !exact(*to) {
-                    return Err(format!("remap value {from} or {to} is not exact in {:?}", state.dtype));
+                    return Err(format!(
+                        "remap value {from} or {to} is not exact in {:?}",
+                        state.dtype
+                    ));
                 }
             }
         }
@@ -44,7 +51,9 @@ impl View {
                 }
                 let size = dims[axis - 1];
                 if let Some(bad) = indices.iter().find(|&&i| i >= size) {
-                    return Err(format!("select index {bad} is out of range for axis {axis} of size {size}"));
+                    return Err(format!(
+                        "select index {bad} is out of range for axis {axis} of size {size}"
+                    ));
                 }
                 if indices.is_empty() {
                     return Err("`select` is empty".to_string());

@@ -86,9 +86,9 @@ impl Linear {
     fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
         let (k, m) = (self.k, self.m);
         if rows > SMALL_ROWS && threads::max_threads() <= 1 && dense::has_packed_kernel() {
-            let packed = self.packed.get_or_init(|| {
-                PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act)
-            });
+            let packed = self
+                .packed
+                .get_or_init(|| PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act));
             let mut out = vec![0f32; rows * m];
             packed.run(x, k, rows, &mut out, m);
             return out;

@@ -1,0 +1,268 @@
+//! The server's metrics, rendered in the Prometheus text format (0.0.4) at
+//! `GET /metrics`. Counters and histograms are atomics: recording costs a
+//! few uncontended atomic adds (the per-route request counter takes a
+//! short lock).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Duration;
+
+/// Latency buckets, seconds: 50 us to 10 s.
+const LATENCY_BUCKETS: &[f64] = &[
+    0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0,
+    10.0,
+];
+
+/// Batch-size buckets, rows.
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0];
+
+/// A cumulative histogram with fixed bucket bounds.
+#[derive(Debug)]
+pub struct Histogram {
+    bounds: &'static [f64],
+    /// Per-bucket (not cumulative) counts, plus one for `+Inf`.
+    counts: Vec<AtomicU64>,
+    count: AtomicU64,
+    /// The sum of observations, as f64 bits.
+    sum: AtomicU64,
+}
+
+impl Histogram {
+    fn new(bounds: &'static [f64]) -> Self {
+        Histogram {
+            bounds,
+            counts: (0..=bounds.len()).map(|_| AtomicU64::new(0)).collect(),
+            count: AtomicU64::new(0),
+            sum: AtomicU64::new(0f64.to_bits()),
+        }
+    }
+
+    pub fn observe(&self, v: f64) {
+        let i = self
+            .bounds
+            .iter()
+            .position(|&b| v <= b)
+            .unwrap_or(self.bounds.len());
+        self.counts[i].fetch_add(1, Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+        let _ = self
+            .sum
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |bits| {
+                Some((f64::from_bits(bits) + v).to_bits())
+            });
+    }
+
+    pub fn observe_duration(&self, d: Duration) {
+        self.observe(d.as_secs_f64());
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count.load(Ordering::Relaxed)
+    }
+
+    fn render(&self, out: &mut String, name: &str, labels: &str) {
+        let sep = if labels.is_empty() { "" } else { "," };
+        let mut cum = 0;
+        for (i, b) in self.bounds.iter().enumerate() {
+            cum += self.counts[i].load(Ordering::Relaxed);
+            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {cum}");
+        }
+        cum += self.counts[self.bounds.len()].load(Ordering::Relaxed);
+        let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {cum}");
+        let braces = |s: &str| {
+            if s.is_empty() {
+                String::new()
+            } else {
+                format!("{{{s}}}")
+            }
+        };
+        let sum = f64::from_bits(self.sum.load(Ordering::Relaxed));
+        let _ = writeln!(out, "{name}_sum{} {sum}", braces(labels));
+        let _ = writeln!(out, "{name}_count{} {cum}", braces(labels));
+    }
+}
+
+/// Every metric the server exports.
+#[derive(Debug)]
+pub struct Metrics {
+    /// Requests answered, by route template and status code.
+    requests: Mutex<BTreeMap<(String, u16), u64>>,
+    /// End-to-end latency of the inference routes, by route.
+    latency: Mutex<BTreeMap<String, std::sync::Arc<Histogram>>>,
+    /// Enqueue to hand-over to the engine.
+    pub queue_wait: Histogram,
+    /// Rows per engine call.
+    pub batch_size: Histogram,
+    /// Requests per engine call.
+    pub batch_requests: Histogram,
+    /// One engine call (Q-values and head), seconds.
+    pub compute: Histogram,
+    /// Requests waiting for the engine.
+    pub queue_depth: AtomicUsize,
+    /// Requests accepted and not yet answered (queued or running).
+    pub in_flight: AtomicUsize,
+    /// Requests that timed out before the engine reached them.
+    pub dropped_timed_out: AtomicU64,
+    /// Episodes in the store, and evictions by reason.
+    pub episodes: AtomicUsize,
+    pub episodes_expired: AtomicU64,
+    pub episodes_evicted: AtomicU64,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Metrics {
+            requests: Mutex::default(),
+            latency: Mutex::default(),
+            queue_wait: Histogram::new(LATENCY_BUCKETS),
+            batch_size: Histogram::new(BATCH_BUCKETS),
+            batch_requests: Histogram::new(BATCH_BUCKETS),
+            compute: Histogram::new(LATENCY_BUCKETS),
+            queue_depth: AtomicUsize::new(0),
+            in_flight: AtomicUsize::new(0),
+            dropped_timed_out: AtomicU64::new(0),
+            episodes: AtomicUsize::new(0),
+            episodes_expired: AtomicU64::new(0),
+            episodes_evicted: AtomicU64::new(0),
+        }
+    }
+}
+
+impl Metrics {
+    /// Counts one answered request.
+    pub fn record_request(&self, route: &str, status: u16) {
+        let mut m = self.requests.lock().unwrap_or_else(|p| p.into_inner());
+        *m.entry((route.to_string(), status)).or_insert(0) += 1;
+    }
+
+    /// Observes the latency of one inference request.
+    pub fn record_latency(&self, route: &str, d: Duration) {
+        let h = {
+            let mut m = self.latency.lock().unwrap_or_else(|p| p.into_inner());
+            m.entry(route.to_string())
+                .or_insert_with(|| std::sync::Arc::new(Histogram::new(LATENCY_BUCKETS)))
+                .clone()
+        };
+        h.observe_duration(d);
+    }
+
+    /// The Prometheus text exposition.
+    pub fn render(&self) -> String {
+        let mut out = String::with_capacity(8192);
+        let load = |a: &AtomicUsize| a.load(Ordering::Relaxed);
+        header(
+            &mut out,
+            "legible_requests_total",
+            "counter",
+            "HTTP requests answered, by route and status code.",
+        );
+        for ((route, code), n) in self.requests.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+            let _ = writeln!(
+                out,
+                "legible_requests_total{{route=\"{route}\",code=\"{code}\"}} {n}"
+            );
+        }
+        header(
+            &mut out,
+            "legible_request_duration_seconds",
+            "histogram",
+            "End-to-end latency of inference requests (parse, queue, engine, reply), by route.",
+        );
+        let latency: Vec<_> = self
+            .latency
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .map(|(r, h)| (r.clone(), h.clone()))
+            .collect();
+        for (route, h) in latency {
+            h.render(
+                &mut out,
+                "legible_request_duration_seconds",
+                &format!("route=\"{route}\""),
+            );
+        }
+        let hists = [
+            (
+                "legible_queue_wait_seconds",
+                "Time a request waited in the queue before the engine took it.",
+                &self.queue_wait,
+            ),
+            (
+                "legible_batch_size",
+                "State rows per engine call.",
+                &self.batch_size,
+            ),
+            (
+                "legible_batch_requests",
+                "Requests coalesced into one engine call.",
+                &self.batch_requests,
+            ),
+            (
+                "legible_compute_seconds",
+                "Duration of one engine call (Q-values and legibility head).",
+                &self.compute,
+            ),
+        ];
+        for (name, help, h) in hists {
+            header(&mut out, name, "histogram", help);
+            h.render(&mut out, name, "");
+        }
+        let gauges = [
+            (
+                "legible_queue_depth",
+                "Requests waiting for the engine.",
+                load(&self.queue_depth),
+            ),
+            (
+                "legible_requests_in_flight",
+                "Requests accepted and not yet answered.",
+                load(&self.in_flight),
+            ),
+            (
+                "legible_episodes",
+                "Episodes whose observer belief the server holds.",
+                load(&self.episodes),
+            ),
+        ];
+        for (name, help, v) in gauges {
+            header(&mut out, name, "gauge", help);
+            let _ = writeln!(out, "{name} {v}");
+        }
+        header(
+            &mut out,
+            "legible_timed_out_in_queue_total",
+            "counter",
+            "Requests that timed out before the engine reached them (skipped, not computed).",
+        );
+        let _ = writeln!(
+            out,
+            "legible_timed_out_in_queue_total {}",
+            self.dropped_timed_out.load(Ordering::Relaxed)
+        );
+        header(
+            &mut out,
+            "legible_episodes_removed_total",
+            "counter",
+            "Episodes forgotten, by reason.",
+        );
+        let _ = writeln!(
+            out,
+            "legible_episodes_removed_total{{reason=\"ttl\"}} {}",
+            self.episodes_expired.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "legible_episodes_removed_total{{reason=\"capacity\"}} {}",
+            self.episodes_evicted.load(Ordering::Relaxed)
+        );
+        out
+    }
+}
+
+fn header(out: &mut String, name: &str, kind: &str, help: &str) {
+    let _ = writeln!(out, "# HELP {name} {help}");
+    let _ = writeln!(out, "# TYPE {name} {kind}");
+}
