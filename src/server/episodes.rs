@@ -69,9 +69,9 @@ impl EpisodeState {
         taken: Option<u32>,
     ) -> Result<()> {
         let c = self.belief.n_policies();
-        self.belief
-            .validate(c)
-            .map_err(|e| Error::argument("episode_state", e.to_string()))?;
+        if let Some(why) = self.belief.problem(c) {
+            return Err(Error::argument("episode_state", format!("belief: {why}")));
+        }
         if let Some(p) = &self.pending {
             let action = taken.unwrap_or(p.action) as usize;
             if action >= n_actions {
@@ -103,9 +103,9 @@ impl EpisodeState {
 
     /// Checks that a client-carried state fits a set of `c` policies.
     pub fn check(&self, c: usize, a: usize) -> Result<()> {
-        self.belief
-            .validate(c)
-            .map_err(|e| Error::argument("episode_state", e.to_string()))?;
+        if let Some(why) = self.belief.problem(c) {
+            return Err(Error::argument("episode_state", format!("belief: {why}")));
+        }
         if let Some(p) = &self.pending {
             if p.q.len() != c * a {
                 return Err(Error::argument(

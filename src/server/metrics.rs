@@ -58,6 +58,10 @@ impl Histogram {
         self.observe(d.as_secs_f64());
     }
 
+    pub fn sum(&self) -> f64 {
+        f64::from_bits(self.sum.load(Ordering::Relaxed))
+    }
+
     pub fn count(&self) -> u64 {
         self.count.load(Ordering::Relaxed)
     }

@@ -1,0 +1,198 @@
+//! A real server on a loopback port (in-process, on its own runtime
+//! thread) and a real HTTP client.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use candle_core::Device;
+use legible::policy::PolicySet;
+use legible::server::{EngineGate, Server, ServerConfig};
+use serde_json::Value;
+
+pub fn set_path(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/sets")
+        .join(format!("{name}.toml"))
+}
+
+pub fn load_set(name: &str) -> PolicySet {
+    PolicySet::load(&set_path(name), &Device::Cpu).expect("loading the fixture set")
+}
+
+pub struct TestServer {
+    pub base: String,
+    pub gate: Arc<EngineGate>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<legible::Result<()>>>,
+}
+
+impl TestServer {
+    /// Starts a server for fixture set `set` on 127.0.0.1:0.
+    pub fn start(set: &str, tweak: impl FnOnce(&mut ServerConfig)) -> TestServer {
+        let mut config = ServerConfig {
+            policies: set_path(set),
+            addr: "127.0.0.1:0".parse().unwrap(),
+            ..ServerConfig::default()
+        };
+        tweak(&mut config);
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let thread = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .expect("runtime");
+            rt.block_on(async move {
+                let set = PolicySet::load(&config.policies, &Device::Cpu)?;
+                let server = Server::bind(config, set).await?;
+                ready_tx
+                    .send((server.local_addr(), server.engine_gate()))
+                    .unwrap();
+                server
+                    .run(async move {
+                        let _ = stop_rx.await;
+                    })
+                    .await
+            })
+        });
+        let (addr, gate) = ready_rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the server did not start");
+        TestServer {
+            base: format!("http://{addr}"),
+            gate,
+            stop: Some(stop),
+            thread: Some(thread),
+        }
+    }
+
+    /// Begins the graceful shutdown without waiting for it.
+    pub fn signal_stop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+
+    /// Shuts down and returns what `Server::run` returned.
+    pub fn stop(mut self) -> legible::Result<()> {
+        self.signal_stop();
+        self.thread
+            .take()
+            .unwrap()
+            .join()
+            .expect("server thread panicked")
+    }
+
+    pub fn get(&self, path: &str) -> Reply {
+        get(&format!("{}{path}", self.base))
+    }
+
+    pub fn post(&self, path: &str, body: &str) -> Reply {
+        post(&format!("{}{path}", self.base), body)
+    }
+
+    pub fn act(&self, body: Value) -> Reply {
+        self.post("/v1/act", &body.to_string())
+    }
+
+    /// The value of one metric line, e.g. `legible_queue_depth` or
+    /// `legible_batch_requests_bucket{le="1"}`; 0 if absent.
+    pub fn metric(&self, series: &str) -> f64 {
+        let text = self.get("/metrics").body;
+        text.lines()
+            .find_map(|l| l.strip_prefix(series).and_then(|r| r.strip_prefix(' ')))
+            .map(|v| v.trim().parse().unwrap())
+            .unwrap_or(0.0)
+    }
+
+    /// Waits (up to 60 s: the machine may be loaded) for `cond`.
+    pub fn wait_for(&self, what: &str, cond: impl Fn(&TestServer) -> bool) {
+        let t = Instant::now();
+        while !cond(self) {
+            assert!(
+                t.elapsed() < Duration::from_secs(60),
+                "timed out waiting for {what}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        self.gate.open();
+        self.signal_stop();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct Reply {
+    pub status: u16,
+    pub retry_after: Option<String>,
+    pub content_type: String,
+    pub body: String,
+}
+
+impl Reply {
+    pub fn json(&self) -> Value {
+        serde_json::from_str(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.body))
+    }
+
+    /// The `error` of a failed request's JSON body.
+    pub fn error(&self) -> String {
+        self.json()["error"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no error field: {}", self.body))
+            .to_string()
+    }
+
+    /// Asserts the status, and that a 4xx/5xx body names `needle`.
+    pub fn expect(self, status: u16, needle: &str) -> Reply {
+        assert_eq!(self.status, status, "body: {}", self.body);
+        if status >= 400 {
+            let e = self.error();
+            assert!(e.contains(needle), "error {e:?} does not mention {needle:?}");
+        }
+        self
+    }
+}
+
+pub fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(120)))
+        .build()
+        .into()
+}
+
+fn reply(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Reply {
+    let mut r = r.expect("HTTP request failed");
+    let header = |n: &str| r.headers().get(n).map(|v| v.to_str().unwrap().to_string());
+    let retry_after = header("retry-after");
+    let content_type = header("content-type").unwrap_or_default();
+    let body = r.body_mut().read_to_string().expect("reading the body");
+    Reply {
+        status: r.status().as_u16(),
+        retry_after,
+        content_type,
+        body,
+    }
+}
+
+pub fn get(url: &str) -> Reply {
+    reply(agent().get(url).call())
+}
+
+pub fn post(url: &str, body: &str) -> Reply {
+    reply(
+        agent()
+            .post(url)
+            .header("content-type", "application/json")
+            .send(body),
+    )
+}

@@ -1,0 +1,11 @@
+//! `legible serve` end to end: a real server on a loopback port, a real
+//! HTTP client. Tests assert behaviour, never speed: the engine gate holds
+//! the engine where a test needs requests queued or in flight.
+
+mod harness;
+
+mod batching;
+mod binary;
+mod episodes;
+mod errors;
+mod protocol;
