@@ -6,7 +6,7 @@
 //!   (ONNX plans here, safetensors architectures in `crate::models`);
 //! - [`stacked`]: same-architecture MLPs run as one pass;
 //! - [`view`]: per-policy views of the state for a shared network;
-//! - [`tabular`]: Q-tables;
+//! - [`tabular`]: tables of Q-values, one per policy;
 //! - [`set`]: [`PolicySet`], which loads a file into one of the four forms.
 
 pub mod config;

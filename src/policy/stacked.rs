@@ -82,7 +82,7 @@ impl StackedMlp {
             first[0].activation,
         );
         let mut rest_dev = Vec::new();
-        for l in 1..first.len() {
+        for (l, first_l) in first.iter().enumerate().skip(1) {
             let w: Vec<Tensor> = layer(l)
                 .map(|d| d.weight.to_device(device))
                 .collect::<candle_core::Result<_>>()
@@ -94,7 +94,7 @@ impl StackedMlp {
             rest_dev.push((
                 Tensor::stack(&w, 0).map_err(ctx)?,
                 Tensor::stack(&b, 0).map_err(ctx)?,
-                first[l].activation,
+                first_l.activation,
             ));
         }
         // Host form.

@@ -56,11 +56,7 @@ impl Tables {
     /// Q-values `[B, C, A]` for integer states `[B]` or `[B, 1]`.
     pub fn lookup(&self, states: &Tensor) -> Result<Tensor> {
         let rows = states.elem_count();
-        let ok_shape = match states.dims() {
-            [_] => true,
-            [_, 1] => true,
-            _ => false,
-        };
+        let ok_shape = matches!(states.dims(), [_] | [_, 1]);
         if !ok_shape {
             return Err(Error::input(
                 "states",
