@@ -229,7 +229,7 @@ fn kserve_infer_matches_the_library_on_float_states() {
 #[test]
 fn integer_states_with_views_on_the_tunnel_like_set() {
     let s = TestServer::start("tunnel", |_| {});
-    // Five 12x20 matrices: agent, obstacles, goals of each colour.
+    // Five 12x20 matrices: cells of each colour, obstacles, agent.
     let mut grid = vec![vec![vec![0i64; 20]; 12]; 5];
     grid[0][6][1] = 1;
     grid[1][3][4] = 1;
