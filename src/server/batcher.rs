@@ -205,3 +205,92 @@ impl Batcher {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(rows: usize) -> (Job, oneshot::Receiver<JobResult>) {
+        let (tx, rx) = oneshot::channel();
+        let j = Job {
+            rows,
+            states: StateData::F32(vec![0.0; rows]),
+            pursued: vec![0; rows],
+            priors: vec![Belief::uniform(1); rows],
+            alpha: 1.0,
+            enqueued: Instant::now(),
+            reply: tx,
+        };
+        (j, rx)
+    }
+
+    fn setup(max_batch: usize, max_queue: usize, delay_us: u64) -> (Queue, Batcher, Arc<Metrics>) {
+        let m = Arc::new(Metrics::default());
+        let policy = BatchPolicy {
+            max_batch,
+            max_queue_delay: Duration::from_micros(delay_us),
+            max_queue,
+        };
+        let (q, b) = queue(policy, m.clone());
+        (q, b, m)
+    }
+
+    #[test]
+    fn batches_fill_to_max_rows_and_an_overflowing_request_starts_the_next() {
+        let (q, mut b, m) = setup(4, 100, 0);
+        let mut keep = Vec::new();
+        for rows in [1, 2, 3, 1] {
+            let (j, rx) = job(rows);
+            q.submit(j).unwrap();
+            keep.push(rx);
+        }
+        let first = b.next_batch().unwrap();
+        assert_eq!(
+            (first.rows, first.jobs.len()),
+            (3, 2),
+            "1 + 2; the 3 would overflow 4"
+        );
+        let second = b.next_batch().unwrap();
+        assert_eq!(
+            (second.rows, second.jobs.len()),
+            (4, 2),
+            "the carried 3, then the 1"
+        );
+        assert_eq!(m.queue_depth.load(Ordering::Relaxed), 0);
+        drop(q);
+        assert!(
+            b.next_batch().is_none(),
+            "no senders, empty queue: the batcher ends"
+        );
+    }
+
+    #[test]
+    fn the_queue_refuses_past_its_bound_and_skips_abandoned_requests() {
+        let (q, mut b, m) = setup(8, 2, 0);
+        let (j1, rx1) = job(1);
+        let (j2, _rx2) = job(1);
+        let (j3, _rx3) = job(1);
+        q.submit(j1).unwrap();
+        q.submit(j2).unwrap();
+        assert_eq!(q.submit(j3).unwrap_err(), SubmitError::Full);
+        drop(rx1); // the first request gave up (timed out)
+        let batch = b.next_batch().unwrap();
+        assert_eq!(batch.jobs.len(), 1);
+        assert_eq!(m.dropped_timed_out.load(Ordering::Relaxed), 1);
+        assert_eq!(m.queue_depth.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
+    fn a_lone_request_waits_for_the_delay_then_goes() {
+        let (q, mut b, _) = setup(8, 10, 20_000);
+        let (j, _rx) = job(1);
+        let t = Instant::now();
+        q.submit(j).unwrap();
+        let batch = b.next_batch().unwrap();
+        assert_eq!(batch.rows, 1);
+        assert!(
+            t.elapsed() >= Duration::from_millis(20),
+            "left before max_queue_delay"
+        );
+    }
+}

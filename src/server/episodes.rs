@@ -269,3 +269,72 @@ impl EpisodeStore {
         self.metrics.episodes.store(inner.map.len(), Ordering::Relaxed);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::legibility::{LegibilityHead, ObserverModel};
+
+    fn store(max: usize, ttl_ms: u64) -> EpisodeStore {
+        EpisodeStore::new(max, Duration::from_millis(ttl_ms), Arc::new(Metrics::default()))
+    }
+
+    #[test]
+    fn checkout_is_exclusive_and_finish_stores() {
+        let s = store(10, 60_000);
+        let prior = Belief::uniform(2);
+        let mut st = s.checkout("a", &prior).unwrap();
+        assert!(s.checkout("a", &prior).is_err(), "busy");
+        st.record(vec![1.0, 0.0, 0.0, 1.0], 0);
+        s.finish("a", st);
+        assert_eq!(s.checkout("a", &prior).unwrap().step, 1);
+        s.release("a");
+        assert_eq!(s.checkout("a", &prior).unwrap().step, 1);
+    }
+
+    #[test]
+    fn least_recently_used_is_evicted_and_expired_ones_restart() {
+        let s = store(2, 60_000);
+        let prior = Belief::uniform(2);
+        for id in ["a", "b"] {
+            let mut st = s.checkout(id, &prior).unwrap();
+            st.record(vec![0.0; 4], 0);
+            s.finish(id, st);
+        }
+        s.release("a");
+        let _ = s.checkout("a", &prior).map(|st| s.finish("a", st)); // "a" is now the most recent
+        let st = s.checkout("c", &prior).unwrap();
+        s.finish("c", st);
+        assert_eq!(s.len(), 2);
+        assert_eq!(s.checkout("a", &prior).unwrap().step, 1, "a survived");
+        s.release("a");
+        assert_eq!(s.checkout("b", &prior).unwrap().step, 0, "b was evicted");
+        let short = store(10, 1);
+        let mut st = short.checkout("x", &prior).unwrap();
+        st.record(vec![0.0; 4], 0);
+        short.finish("x", st);
+        std::thread::sleep(Duration::from_millis(5));
+        assert_eq!(short.checkout("x", &prior).unwrap().step, 0, "expired");
+    }
+
+    #[test]
+    fn advance_folds_the_pending_step_with_the_taken_action() {
+        let head = LegibilityHead::new(ObserverModel::Boltzmann { tau: 1.0 }, 1.0).unwrap();
+        let obs = SequentialObserver::new(head, 1.0).unwrap();
+        // Policy 0 prefers action 0, policy 1 action 1.
+        let q = vec![2.0, 0.0, 0.0, 2.0];
+        let mut returned = EpisodeState::new(Belief::uniform(2));
+        returned.record(q.clone(), 0);
+        let mut overridden = returned.clone();
+        returned.advance(&obs, 2, None).unwrap();
+        overridden.advance(&obs, 2, Some(1)).unwrap();
+        let (p, o) = (returned.belief.probs(), overridden.belief.probs());
+        assert!(p[0] > 0.8 && o[1] > 0.8, "{p:?} {o:?}");
+        assert!(returned.pending.is_none());
+        let mut bad = EpisodeState::new(Belief::uniform(2));
+        bad.record(q, 0);
+        assert!(bad.advance(&obs, 2, Some(5)).is_err());
+        assert!(bad.pending.is_some(), "unchanged on error");
+        assert!(bad.check(2, 3).is_err(), "pending q of the wrong size");
+    }
+}
