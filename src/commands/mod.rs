@@ -6,6 +6,7 @@ mod bench;
 mod convert;
 mod inspect;
 mod qvalues;
+mod serve;
 
 use anyhow::Result;
 use candle_core::Device;
@@ -44,6 +45,8 @@ enum Command {
     Act(act::Args),
     /// Convert a PyTorch torch.save state dict or checkpoint to safetensors (no Python needed).
     Convert(convert::Args),
+    /// Serve a policy set over HTTP (KServe v2 and /v1/act) with dynamic batching.
+    Serve(serve::Args),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -58,6 +61,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench::run(a, &device),
         Command::Act(a) => act::run(a, &device),
         Command::Convert(a) => convert::run(a),
+        Command::Serve(a) => serve::run(a, &device),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());
