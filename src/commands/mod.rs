@@ -3,8 +3,10 @@
 
 mod act;
 mod bench;
+mod eval;
 mod inspect;
 mod qvalues;
+mod train;
 
 use anyhow::Result;
 use candle_core::Device;
@@ -41,6 +43,12 @@ enum Command {
     Ops,
     /// Legible actions for states under a policy set: greedy vs legible and the observer's posterior.
     Act(act::Args),
+    /// Train the policies of one of the paper's experiments.
+    #[command(subcommand)]
+    Train(train::Experiment),
+    /// Run one of the paper's experiments through its policy set and write its figure.
+    #[command(subcommand)]
+    Eval(eval::Experiment),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -54,6 +62,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
         Command::Act(a) => act::run(a, &device),
+        Command::Train(e) => train::run(e, &device),
+        Command::Eval(e) => eval::run(e, &device),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());

@@ -1,0 +1,57 @@
+//! `legible eval EXPERIMENT`: run one of the paper's experiments through a
+//! policy set and write its figure.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use candle_core::Device;
+use legible::experiments::gridworld::{self, figure, CENTRE_START, CORNER_START};
+use legible::legibility::{LegibilityHead, ObserverModel};
+use legible::policy::PolicySet;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Experiment {
+    /// The grid-world: original and legible policy of every goal as arrows
+    /// (text on stdout, the paper's figure as a PNG) and L along the
+    /// trajectories from the start cells.
+    Gridworld(GridworldArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct GridworldArgs {
+    /// The grid-world's policy set (from `legible train gridworld`).
+    #[arg(long, default_value = "models/gridworld/set.toml")]
+    policies: PathBuf,
+    /// Weight of the legibility term (default: the set file's).
+    #[arg(long)]
+    alpha: Option<f64>,
+    /// The Boltzmann observer's temperature (default: the set file's observer).
+    #[arg(long)]
+    tau: Option<f64>,
+    /// Start cells of the trajectories, as states row * 7 + col.
+    #[arg(long, value_delimiter = ',', default_values_t = [CORNER_START, CENTRE_START])]
+    start: Vec<usize>,
+    /// Where to write the figure.
+    #[arg(long, default_value = "gridworld.png")]
+    out: PathBuf,
+}
+
+pub fn run(e: Experiment, device: &Device) -> Result<()> {
+    match e {
+        Experiment::Gridworld(a) => {
+            let set = PolicySet::load(&a.policies, device)?;
+            let head = match a.tau {
+                Some(tau) => LegibilityHead::new(
+                    ObserverModel::Boltzmann { tau },
+                    a.alpha.unwrap_or(set.settings().head.alpha()),
+                )?,
+                None => set.head(a.alpha)?,
+            };
+            let eval = gridworld::evaluate(&set, &head)?;
+            print!("{}", eval.text(&a.start)?);
+            figure::render(&eval, &a.start)?.write_png(&a.out)?;
+            println!("\nwrote {}", a.out.display());
+            Ok(())
+        }
+    }
+}

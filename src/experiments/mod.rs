@@ -1,0 +1,12 @@
+//! The paper's experiments, run through the same engine that serves users:
+//! each experiment trains (or ships) its policies as an ordinary policy set,
+//! loads it with [`crate::policy::PolicySet`], and asks the legibility head
+//! for the original and the legible actions.
+//!
+//! - [`gridworld`]: 7x7 grid, three goals in three corners, one tabular
+//!   Q-learning policy per goal; the figure of original against legible
+//!   policies ("Grid-world experiment").
+//! - [`raster`]: the small RGB canvas and PNG writer the figures use.
+
+pub mod gridworld;
+pub mod raster;
