@@ -40,9 +40,9 @@ use crate::error::{Error, Result};
 /// to the goal and 0.03 twelve steps away. At `tau = 0.1` the observer's
 /// step-towards/bump odds run from `e^1` near a goal to `e^0.3` far away:
 /// decided enough that walls disambiguate, soft enough that `alpha = 1`
-/// never prefers a bump (below `tau = 0.05` the legible `g1` policy stays
-/// bumping in the empty corner, the one action the far goal's flatter
-/// distribution explains best).
+/// never prefers a bump (at `tau = 0.02` the legible `g1` policy keeps
+/// bumping into the wall in the empty corner, the one action the far
+/// goal's flatter distribution explains best).
 pub const OBSERVER_TAU: f64 = 0.1;
 
 /// Q-learning hyperparameters.
