@@ -5,6 +5,7 @@ pub mod bench;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod experiments;
 pub mod legibility;
 pub mod models;
 pub mod onnx;

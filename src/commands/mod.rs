@@ -4,9 +4,11 @@
 mod act;
 mod bench;
 mod convert;
+mod eval;
 mod inspect;
 mod qvalues;
 mod serve;
+mod train;
 
 use anyhow::Result;
 use candle_core::Device;
@@ -47,6 +49,12 @@ enum Command {
     Convert(convert::Args),
     /// Serve a policy set over HTTP (KServe v2 and /v1/act) with dynamic batching.
     Serve(serve::Args),
+    /// Train the policies of one of the paper's experiments.
+    #[command(subcommand)]
+    Train(train::Experiment),
+    /// Run one of the paper's experiments through its policy set and write its figure.
+    #[command(subcommand)]
+    Eval(eval::Experiment),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -62,6 +70,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Act(a) => act::run(a, &device),
         Command::Convert(a) => convert::run(a),
         Command::Serve(a) => serve::run(a, &device),
+        Command::Train(e) => train::run(e, &device),
+        Command::Eval(e) => eval::run(e, &device),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());
