@@ -20,7 +20,7 @@ pub enum SetForm {
     /// One network per policy, same architecture: stacked into one pass.
     /// The networks stay for [`PolicySet::q_values_sequential`].
     Stacked {
-        stacked: StackedMlp,
+        stacked: Box<StackedMlp>,
         networks: Vec<Box<dyn QNetwork>>,
     },
     /// One network per policy, run one after another.
@@ -482,7 +482,10 @@ fn own_form(
         _ => None,
     };
     let form = match stacked {
-        Some(stacked) => SetForm::Stacked { stacked, networks },
+        Some(stacked) => SetForm::Stacked {
+            stacked: Box::new(stacked),
+            networks,
+        },
         None => SetForm::Separate(networks),
     };
     Ok((form, state, actions))
