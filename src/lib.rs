@@ -4,6 +4,7 @@ pub mod arrays;
 pub mod bench;
 pub mod engine;
 pub mod error;
+pub mod experiments;
 pub mod legibility;
 pub mod models;
 pub mod onnx;

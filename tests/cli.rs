@@ -243,7 +243,13 @@ fn act_writes_npz_and_explains() {
     assert!(stdout(&o).contains("posterior"), "{}", stdout(&o));
     let arrays = legible::arrays::read(&out).unwrap();
     let names: Vec<&str> = arrays.iter().map(|(n, _)| n.as_str()).collect();
-    for want in ["legible_action", "greedy_action", "q_values", "posterior_greedy", "posterior_legible"] {
+    for want in [
+        "legible_action",
+        "greedy_action",
+        "q_values",
+        "posterior_greedy",
+        "posterior_legible",
+    ] {
         assert!(names.contains(&want), "{names:?}");
     }
 }
@@ -267,7 +273,11 @@ fn act_errors_are_status_2_and_named() {
         s(&set_file("tunnel_states.npy")),
     ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("purple") && stderr(&o).contains("red, green"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("purple") && stderr(&o).contains("red, green"),
+        "{}",
+        stderr(&o)
+    );
     let o = legible(&[
         "act",
         "--policies",
@@ -308,7 +318,10 @@ fn bench_policies_json_reports_batched_and_sequential() {
         "10",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let lines: Vec<serde_json::Value> = stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), 2);
     for (v, b) in lines.iter().zip([1, 8]) {
         assert_eq!(v["batch"], b);

@@ -3,8 +3,11 @@
 
 mod act;
 mod bench;
+mod eval;
 mod inspect;
 mod qvalues;
+mod train;
+mod tunnel;
 
 use anyhow::Result;
 use candle_core::Device;
@@ -41,6 +44,12 @@ enum Command {
     Ops,
     /// Legible actions for states under a policy set: greedy vs legible and the observer's posterior.
     Act(act::Args),
+    /// Train an experiment's Q-network (`legible train tunnel`).
+    #[command(subcommand)]
+    Train(train::Command),
+    /// Evaluate an experiment with the legibility head (`legible eval tunnel`).
+    #[command(subcommand)]
+    Eval(eval::Command),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -54,6 +63,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Qvalues(a) => qvalues::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
         Command::Act(a) => act::run(a, &device),
+        Command::Train(c) => train::run(c, &device),
+        Command::Eval(c) => eval::run(c, &device),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());

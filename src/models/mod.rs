@@ -6,6 +6,7 @@
 //! The spec sits in the policy set file as `arch = { kind = "mlp", ... }`.
 
 pub mod mlp;
+pub mod paper_tunnel;
 
 use std::path::{Path, PathBuf};
 
@@ -22,6 +23,8 @@ use crate::policy::network::{QNetwork, StateSpec};
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ArchSpec {
     Mlp(mlp::MlpConfig),
+    /// The paper's tunnel Q-network (`models::paper_tunnel`).
+    PaperTunnel(paper_tunnel::PaperTunnelConfig),
 }
 
 impl ArchSpec {
@@ -32,12 +35,17 @@ impl ArchSpec {
                 dtype: DType::F32,
                 dims: vec![c.input],
             },
+            ArchSpec::PaperTunnel(c) => StateSpec {
+                dtype: DType::I64,
+                dims: vec![c.matrices, c.width, c.sight],
+            },
         }
     }
 
     pub fn actions(&self) -> usize {
         match self {
             ArchSpec::Mlp(c) => c.actions,
+            ArchSpec::PaperTunnel(c) => c.actions,
         }
     }
 }
@@ -81,6 +89,10 @@ impl SafetensorsNetwork {
                 let mlp = mlp::Mlp::new(cfg, vb).map_err(|e| invalid(e.to_string()))?;
                 let dense = Some(mlp.dense_layers().map_err(|e| invalid(e.to_string()))?);
                 (Box::new(mlp), dense)
+            }
+            ArchSpec::PaperTunnel(cfg) => {
+                let net = paper_tunnel::PaperTunnel::new(cfg, vb).map_err(|e| invalid(e.to_string()))?;
+                (Box::new(net), None)
             }
         };
         Ok(SafetensorsNetwork {

@@ -1,0 +1,275 @@
+//! `legible train tunnel` and `legible eval tunnel`: arguments and runs.
+//! The work is in `legible::experiments::tunnel`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use candle_core::Device;
+use legible::experiments::tunnel::{self as exp, env::TunnelParams};
+use legible::legibility::ObserverModel;
+use legible::models::paper_tunnel::PaperTunnelConfig;
+
+/// Tunnel parameters shared by training and evaluation (defaults: the paper's text).
+#[derive(clap::Args, Debug, Clone)]
+pub struct TunnelFlags {
+    /// Tunnel length L (the paper: 200; the authors' code: 170).
+    #[arg(long, default_value_t = 200)]
+    length: usize,
+    /// Tunnel width W.
+    #[arg(long, default_value_t = 12)]
+    width: usize,
+    /// Sight S: columns the agent sees, its own included.
+    #[arg(long, default_value_t = 20)]
+    sight: usize,
+    /// Coloured rectangles per colour.
+    #[arg(long, default_value_t = 5)]
+    rects: usize,
+    /// Obstacles (squares or lines) per tunnel.
+    #[arg(long, default_value_t = 10)]
+    obstacles: usize,
+    /// Cost of every up/down move (the paper: 0; the authors' code: 0.1).
+    #[arg(long, default_value_t = 0.0)]
+    steer_cost: f64,
+}
+
+impl TunnelFlags {
+    fn params(&self, colors: usize) -> TunnelParams {
+        TunnelParams {
+            length: self.length,
+            width: self.width,
+            sight: self.sight,
+            colors,
+            rects: self.rects,
+            obstacles: self.obstacles,
+            steer_cost: self.steer_cost,
+            ..TunnelParams::default()
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    tunnel: TunnelFlags,
+    /// Output folder: tunnel.safetensors, set.toml, train_log.csv.
+    #[arg(long, default_value = "models/tunnel")]
+    out: PathBuf,
+    /// Embedding size (the paper: 100).
+    #[arg(long, default_value_t = 100)]
+    embedding: usize,
+    /// Channels of phi's convolutions (the paper: 100,100,100,100).
+    #[arg(long, value_delimiter = ',', default_value = "100,100,100,100")]
+    phi: Vec<usize>,
+    /// Stride of each convolution (not in the paper).
+    #[arg(long, value_delimiter = ',', default_value = "1,1,2,2")]
+    stride: Vec<usize>,
+    /// Hidden sizes of psi (the paper: 200,200,50).
+    #[arg(long, value_delimiter = ',', default_value = "200,200,50")]
+    psi: Vec<usize>,
+    /// Tunnels to train on (the paper: 30000).
+    #[arg(long, default_value_t = 30000)]
+    tunnels: usize,
+    /// Stop after this many minutes even if fewer tunnels were done.
+    #[arg(long, default_value_t = 40.0)]
+    minutes: f64,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Learning-rate decay: lr / (1 + decay * step).
+    #[arg(long, default_value_t = 1e-4)]
+    lr_decay: f64,
+    /// Replay buffer size.
+    #[arg(long, default_value_t = 150000)]
+    buffer: usize,
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long, default_value_t = 0.98)]
+    gamma: f64,
+    #[arg(long, default_value_t = 0.1)]
+    epsilon: f64,
+    /// Tunnels stepped side by side.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Gradient steps between target-network copies.
+    #[arg(long, default_value_t = 500)]
+    target_sync: usize,
+    #[arg(long, default_value_t = 2000)]
+    warmup: usize,
+    /// Seconds between checkpoints.
+    #[arg(long, default_value_t = 60)]
+    checkpoint_secs: u64,
+    /// The Boltzmann observer's temperature written into set.toml.
+    #[arg(long, default_value_t = 0.1)]
+    observer_tau: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
+    let net = PaperTunnelConfig {
+        width: a.tunnel.width,
+        sight: a.tunnel.sight,
+        embedding: a.embedding,
+        phi: a.phi.clone(),
+        stride: a.stride.clone(),
+        psi: a.psi.clone(),
+        ..PaperTunnelConfig::default()
+    };
+    net.psi_input()?;
+    let cfg = exp::train::TrainConfig {
+        net: net.clone(),
+        env: a.tunnel.params(1),
+        lr: a.lr,
+        lr_decay: a.lr_decay,
+        buffer: a.buffer,
+        batch: a.batch,
+        gamma: a.gamma,
+        epsilon: a.epsilon,
+        envs: a.envs,
+        target_sync: a.target_sync,
+        warmup: a.warmup,
+        tunnels: a.tunnels,
+        max_time: Duration::from_secs_f64(a.minutes * 60.0),
+        checkpoint_secs: a.checkpoint_secs,
+        seed: a.seed,
+        out: a.out.clone(),
+        quiet: a.quiet,
+    };
+    std::fs::create_dir_all(&a.out)?;
+    std::fs::write(
+        a.out.join("set.toml"),
+        exp::set_toml(&net, 4, "tunnel.safetensors", a.observer_tau),
+    )?;
+    let r = exp::train::train(&cfg, device)?;
+    println!(
+        "trained on {} tunnels ({} transitions, {} gradient steps) in {:.0} s; last 100 tunnels: return {:.2}, success {:.2}",
+        r.tunnels, r.transitions, r.updates, r.seconds, r.recent_return, r.recent_success
+    );
+    println!("weights: {}", a.out.join("tunnel.safetensors").display());
+    Ok(())
+}
+
+fn observer(s: &str) -> Result<ObserverModel, String> {
+    let (kind, arg) = s.split_once(':').unwrap_or((s, ""));
+    let num = || arg.parse::<f64>().map_err(|e| format!("'{s}': {e}"));
+    let o = match kind {
+        "boltzmann" => ObserverModel::Boltzmann { tau: num()? },
+        "epsilon" | "epsilon_greedy" => ObserverModel::EpsilonGreedy { eps: num()? },
+        "greedy" => ObserverModel::Greedy,
+        _ => return Err(format!("'{s}': expected boltzmann:TAU, epsilon:EPS or greedy")),
+    };
+    o.validate().map_err(|e| e.to_string())?;
+    Ok(o)
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    tunnel: TunnelFlags,
+    /// The tunnel policy set (its network and observer; views are made for --colors).
+    #[arg(long, default_value = "models/tunnel/set.toml")]
+    policies: PathBuf,
+    /// Colours C per tunnel (policies in the set).
+    #[arg(long, default_value_t = 4)]
+    colors: usize,
+    /// Values of alpha, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.5,1,2,5")]
+    alpha: Vec<f64>,
+    /// Episodes (tunnels) per alpha.
+    #[arg(long, default_value_t = 200)]
+    episodes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Observer model instead of the set file's: boltzmann:TAU, epsilon:EPS, greedy.
+    #[arg(long, value_parser = observer)]
+    observer: Option<ObserverModel>,
+    /// Sample actions from softmax(Q_leg / TAU) (the authors' code) instead of the argmax (the paper's text).
+    #[arg(long, value_name = "TAU")]
+    sample: Option<f64>,
+    /// Folder for the trajectory figures.
+    #[arg(long, default_value = "docs/figures")]
+    figures: PathBuf,
+    /// Alphas to draw figures for.
+    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    figure_alpha: Vec<f64>,
+    /// Trials averaged in each figure.
+    #[arg(long, default_value_t = 200)]
+    figure_trials: usize,
+    /// Seed of the figures' tunnel.
+    #[arg(long, default_value_t = 1)]
+    figure_seed: u64,
+    /// Write no figures.
+    #[arg(long)]
+    no_figures: bool,
+    /// One JSON object per alpha instead of the tables.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+    /// Instead of evaluating: write this many example states `[N, 2 + C, W, S]` (i64) to --write-states.
+    #[arg(long, default_value_t = 64)]
+    states: usize,
+    /// Write example states from seeded tunnels to this .npy file and exit.
+    #[arg(long)]
+    write_states: Option<PathBuf>,
+}
+
+pub fn eval(a: EvalArgs, device: &Device) -> Result<()> {
+    if let Some(path) = &a.write_states {
+        let p = a.tunnel.params(a.colors);
+        let v = exp::eval::example_states(&p, a.states, a.seed);
+        let t = candle_core::Tensor::from_vec(v, (a.states, 2 + a.colors, p.width, p.sight), &Device::Cpu)?;
+        legible::arrays::write(path, &[("states".to_string(), t)])?;
+        println!("wrote {} states to {}", a.states, path.display());
+        return Ok(());
+    }
+    let set = exp::eval::load_set(&a.policies, a.colors, device)?;
+    let cfg = exp::eval::EvalConfig {
+        params: a.tunnel.params(a.colors),
+        alphas: a.alpha.clone(),
+        episodes: a.episodes,
+        seed: a.seed,
+        observer: a.observer,
+        sample: a.sample,
+        quiet: a.quiet,
+    };
+    let results = exp::eval::evaluate(&set, &cfg)?;
+    if a.json {
+        for r in &results {
+            println!("{}", serde_json::to_string(r)?);
+        }
+    } else {
+        let obs = a.observer.unwrap_or(set.head(None)?.observer());
+        println!(
+            "tunnel: L={} W={} S={} C={}, {} episodes, seed {}, observer {:?}, actions {}\n",
+            cfg.params.length,
+            cfg.params.width,
+            cfg.params.sight,
+            cfg.params.colors,
+            a.episodes,
+            a.seed,
+            obs,
+            a.sample
+                .map_or("argmax".to_string(), |t| format!("sampled (tau {t})"))
+        );
+        print!("{}", exp::eval::tables(&results, a.colors));
+    }
+    if !a.no_figures {
+        let files = exp::figure::figures(
+            &set,
+            &cfg,
+            &a.figure_alpha,
+            a.figure_trials,
+            a.figure_seed,
+            &a.figures,
+        )?;
+        for f in files {
+            eprintln!("figure: {}", f.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,297 @@
+//! Double DQN with a replay buffer for the tunnel Q-network, on random
+//! single-colour tunnels (as the paper trains it): `envs` tunnels run side
+//! by side, epsilon-greedy actions from the online network, one gradient
+//! step on a sampled batch per vector step, the target network copied from
+//! the online one every `target_sync` steps, the weights saved every
+//! `checkpoint_secs` seconds and at the end (so an interrupted run leaves
+//! usable weights).
+//!
+//! Double DQN target: `y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a))`,
+//! Huber loss, Adam with the learning rate `lr / (1 + lr_decay * step)`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use super::env::{view_channels, Agent, Tunnel, TunnelParams, ACTIONS};
+use super::progress::Progress;
+use crate::models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
+
+#[derive(Debug, Clone)]
+pub struct TrainConfig {
+    pub net: PaperTunnelConfig,
+    /// Single-colour tunnels (`colors` is forced to 1).
+    pub env: TunnelParams,
+    pub lr: f64,
+    pub lr_decay: f64,
+    pub buffer: usize,
+    pub batch: usize,
+    pub gamma: f64,
+    pub epsilon: f64,
+    /// Tunnels stepped side by side.
+    pub envs: usize,
+    /// Gradient steps between target-network copies.
+    pub target_sync: usize,
+    /// Transitions in the buffer before the first gradient step.
+    pub warmup: usize,
+    /// Stop after this many tunnels have been finished...
+    pub tunnels: usize,
+    /// ... or after this much wall time, whichever comes first.
+    pub max_time: Duration,
+    pub checkpoint_secs: u64,
+    pub seed: u64,
+    /// Where `tunnel.safetensors` and `train_log.csv` go.
+    pub out: PathBuf,
+    pub quiet: bool,
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    pub tunnels: usize,
+    pub transitions: u64,
+    pub updates: u64,
+    pub seconds: f64,
+    /// Mean return and success rate of the last 100 finished tunnels.
+    pub recent_return: f64,
+    pub recent_success: f64,
+}
+
+struct Replay {
+    cap: usize,
+    row: usize,
+    obs: Vec<u8>,
+    next: Vec<u8>,
+    action: Vec<u32>,
+    reward: Vec<f32>,
+    done: Vec<f32>,
+    len: usize,
+    pos: usize,
+}
+
+impl Replay {
+    fn new(cap: usize, row: usize) -> Replay {
+        Replay {
+            cap,
+            row,
+            obs: vec![0; cap * row],
+            next: vec![0; cap * row],
+            action: vec![0; cap],
+            reward: vec![0.0; cap],
+            done: vec![0.0; cap],
+            len: 0,
+            pos: 0,
+        }
+    }
+
+    fn push(&mut self, obs: &[i64], action: usize, reward: f64, next: &[i64], done: bool) {
+        let (i, r) = (self.pos, self.row);
+        for (d, &s) in self.obs[i * r..(i + 1) * r].iter_mut().zip(obs) {
+            *d = s as u8;
+        }
+        for (d, &s) in self.next[i * r..(i + 1) * r].iter_mut().zip(next) {
+            *d = s as u8;
+        }
+        self.action[i] = action as u32;
+        self.reward[i] = reward as f32;
+        self.done[i] = done as u8 as f32;
+        self.pos = (self.pos + 1) % self.cap;
+        self.len = (self.len + 1).min(self.cap);
+    }
+}
+
+/// The policy's view `[3, W, S]` of a `[2 + C, W, S]` state, for colour 0.
+fn view0(state: &[i64], plane: usize) -> Vec<i64> {
+    view_channels(0)
+        .iter()
+        .flat_map(|&c| state[c * plane..(c + 1) * plane].iter().copied())
+        .collect()
+}
+
+fn new_episode(params: &TunnelParams, rng: &mut StdRng) -> (Tunnel, Agent) {
+    let t = Tunnel::generate(params, rng);
+    let row = t.start_rows[rng.random_range(0..t.start_rows.len())];
+    let a = Agent::new(&t, row, 0);
+    (t, a)
+}
+
+/// A frozen copy of the online network (the target network).
+fn snapshot(varmap: &VarMap, cfg: &PaperTunnelConfig, dev: &Device) -> candle_core::Result<PaperTunnel> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut copies = HashMap::new();
+    for (k, v) in data.iter() {
+        copies.insert(k.clone(), v.as_tensor().copy()?.detach());
+    }
+    drop(data);
+    PaperTunnel::new(cfg, VarBuilder::from_tensors(copies, DType::F32, dev))
+}
+
+/// Save the online weights atomically (write, then rename).
+pub fn save_weights(varmap: &VarMap, path: &Path) -> candle_core::Result<()> {
+    let tmp = path.with_extension("safetensors.tmp");
+    varmap.save(&tmp)?;
+    std::fs::rename(&tmp, path).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))
+}
+
+fn huber(d: &Tensor) -> candle_core::Result<Tensor> {
+    let a = d.abs()?;
+    let q = a.clamp(0.0, 1.0)?;
+    ((q.sqr()? * 0.5)? + (a - q)?)?.mean_all()
+}
+
+pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
+    let mut env = cfg.env.clone();
+    env.colors = 1;
+    anyhow::ensure!(
+        (env.width, env.sight) == (cfg.net.width, cfg.net.sight),
+        "the network's width/sight {}x{} do not match the tunnel's {}x{}",
+        cfg.net.width,
+        cfg.net.sight,
+        env.width,
+        env.sight
+    );
+    std::fs::create_dir_all(&cfg.out)?;
+    let weights = cfg.out.join("tunnel.safetensors");
+    let mut log = std::fs::File::create(cfg.out.join("train_log.csv"))?;
+    use std::io::Write;
+    writeln!(
+        log,
+        "seconds,tunnels,transitions,updates,lr,loss,recent_return,recent_success"
+    )?;
+
+    let mut rng = StdRng::seed_from_u64(cfg.seed);
+    let varmap = VarMap::new();
+    let online = PaperTunnel::new(&cfg.net, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
+    let mut target = snapshot(&varmap, &cfg.net, dev)?;
+    let vars: Vec<Var> = varmap.all_vars();
+    let mut opt = candle_nn::AdamW::new(
+        vars,
+        candle_nn::ParamsAdamW {
+            lr: cfg.lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+
+    let (w, s) = (env.width, env.sight);
+    let plane = w * s;
+    let row = 3 * plane;
+    let mut replay = Replay::new(cfg.buffer, row);
+    let mut episodes: Vec<(Tunnel, Agent)> = (0..cfg.envs).map(|_| new_episode(&env, &mut rng)).collect();
+    let mut recent: std::collections::VecDeque<(f64, bool)> = Default::default();
+    let (mut tunnels, mut transitions, mut updates) = (0usize, 0u64, 0u64);
+    let mut last_loss = f64::NAN;
+    let start = Instant::now();
+    let mut last_ckpt = Instant::now();
+    let mut bar = Progress::new("train tunnel", cfg.tunnels as u64, cfg.quiet);
+    let stats = |recent: &std::collections::VecDeque<(f64, bool)>| {
+        let n = recent.len().max(1) as f64;
+        let ret = recent.iter().map(|r| r.0).sum::<f64>() / n;
+        let succ = recent.iter().filter(|r| r.1).count() as f64 / n;
+        (ret, succ)
+    };
+
+    while tunnels < cfg.tunnels && start.elapsed() < cfg.max_time {
+        // Act in every tunnel.
+        let states: Vec<Vec<i64>> = episodes
+            .iter()
+            .map(|(t, a)| view0(&a.observe(t), plane))
+            .collect();
+        let flat: Vec<i64> = states.iter().flatten().copied().collect();
+        let x = Tensor::from_vec(flat, (cfg.envs, 3, w, s), dev)?;
+        let greedy = online.forward(&x)?.detach().argmax(1)?.to_vec1::<u32>()?;
+        for (i, (t, a)) in episodes.iter_mut().enumerate() {
+            let action = if rng.random::<f64>() < cfg.epsilon {
+                rng.random_range(0..ACTIONS)
+            } else {
+                greedy[i] as usize
+            };
+            let step = a.step(t, action);
+            let next = if step.done {
+                vec![0; row]
+            } else {
+                view0(&a.observe(t), plane)
+            };
+            replay.push(&states[i], action, step.reward, &next, step.done);
+            transitions += 1;
+            if step.done {
+                recent.push_back((a.reward, a.success()));
+                if recent.len() > 100 {
+                    recent.pop_front();
+                }
+                tunnels += 1;
+                *t = Tunnel::generate(&env, &mut rng);
+                *a = Agent::new(t, t.start_rows[rng.random_range(0..t.start_rows.len())], 0);
+            }
+        }
+        // Learn.
+        if replay.len >= cfg.warmup.max(cfg.batch) {
+            let lr = cfg.lr / (1.0 + cfg.lr_decay * updates as f64);
+            opt.set_learning_rate(lr);
+            let idx: Vec<usize> = (0..cfg.batch).map(|_| rng.random_range(0..replay.len)).collect();
+            let gather = |src: &[u8]| -> Vec<i64> {
+                idx.iter()
+                    .flat_map(|&i| src[i * row..(i + 1) * row].iter().map(|&v| v as i64))
+                    .collect()
+            };
+            let b = cfg.batch;
+            let obs = Tensor::from_vec(gather(&replay.obs), (b, 3, w, s), dev)?;
+            let next = Tensor::from_vec(gather(&replay.next), (b, 3, w, s), dev)?;
+            let act = Tensor::from_vec(
+                idx.iter().map(|&i| replay.action[i]).collect::<Vec<_>>(),
+                (b, 1),
+                dev,
+            )?;
+            let rew = Tensor::from_vec(idx.iter().map(|&i| replay.reward[i]).collect::<Vec<_>>(), b, dev)?;
+            let done = Tensor::from_vec(idx.iter().map(|&i| replay.done[i]).collect::<Vec<_>>(), b, dev)?;
+            let best_next = online.forward(&next)?.detach().argmax_keepdim(1)?;
+            let q_next = target.forward(&next)?.gather(&best_next, 1)?.squeeze(1)?;
+            let y = (rew + ((1.0 - done)? * q_next)?.affine(cfg.gamma, 0.0)?)?.detach();
+            let q = online.forward(&obs)?.gather(&act, 1)?.squeeze(1)?;
+            let loss = huber(&(q - y)?)?;
+            opt.backward_step(&loss)?;
+            last_loss = loss.to_scalar::<f32>()? as f64;
+            updates += 1;
+            if updates % cfg.target_sync as u64 == 0 {
+                target = snapshot(&varmap, &cfg.net, dev)?;
+            }
+        }
+        let (ret, succ) = stats(&recent);
+        bar.set(
+            tunnels as u64,
+            &format!("upd {updates} loss {last_loss:.3} return {ret:.1} success {succ:.2}"),
+        );
+        if last_ckpt.elapsed().as_secs() >= cfg.checkpoint_secs {
+            save_weights(&varmap, &weights)?;
+            last_ckpt = Instant::now();
+            let lr = cfg.lr / (1.0 + cfg.lr_decay * updates as f64);
+            writeln!(
+                log,
+                "{:.0},{tunnels},{transitions},{updates},{lr:.6},{last_loss:.4},{ret:.3},{succ:.3}",
+                start.elapsed().as_secs_f64()
+            )?;
+            log.flush()?;
+        }
+    }
+    save_weights(&varmap, &weights)?;
+    let (ret, succ) = stats(&recent);
+    writeln!(
+        log,
+        "{:.0},{tunnels},{transitions},{updates},,{last_loss:.4},{ret:.3},{succ:.3}",
+        start.elapsed().as_secs_f64()
+    )?;
+    bar.finish(&format!("return {ret:.1} success {succ:.2}"));
+    Ok(TrainReport {
+        tunnels,
+        transitions,
+        updates,
+        seconds: start.elapsed().as_secs_f64(),
+        recent_return: ret,
+        recent_success: succ,
+    })
+}

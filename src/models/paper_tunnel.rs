@@ -1,0 +1,259 @@
+//! The paper's Q-network for the tunnel environment (Persiani & Hellstrom,
+//! "Deep Q-Network experiment", the Q-network figure): every cell of each
+//! of the three `W x S` matrices `M0` (cells of the pursued colour), `M1`
+//! (obstacles), `M2` (the agent) is embedded as
+//!
+//! ```text
+//! c_ij = w_i + s_j + t_ij        (w: row, s: sight column, t: occupied or not)
+//! ```
+//!
+//! a convolution network `phi`, shared by the three matrices, maps each
+//! embedded matrix to a feature vector, and a fully connected `psi` maps
+//! `<phi(M0), phi(M1), phi(M2)>` to the 3 Q-values (up, down, stay).
+//!
+//! The paper gives `phi`'s channels (100, 100, 100, 100), `psi` (200, 200,
+//! 50) and the embedding size 100, but not the kernels, strides or padding:
+//! here every convolution is `kernel x kernel` with `padding` (3 and 1 by
+//! default) and its own stride (default `[1, 1, 2, 2]`, which takes the
+//! 12 x 20 matrix to 3 x 5), with a ReLU after every convolution and every
+//! hidden layer of `psi`. Every size is a field of the spec, so a smaller
+//! network trains on a CPU (`models/tunnel/README.md` says which was).
+//!
+//! Keys (PyTorch's names for `scripts/tunnel_torch.py`'s module):
+//! `emb.w` `[W, E]`, `emb.s` `[S, E]`, `emb.t` `[2, E]`, `phi.{i}.weight`
+//! / `.bias`, `psi.{i}.weight` / `.bias`.
+//!
+//! The input is `[N, 3, W, S]` 0/1 integers (i64). `t_ij` is computed as
+//! `t_0 + x_ij (t_1 - t_0)`: exactly the table lookup for 0/1 cells, and
+//! what the ONNX twin computes too.
+
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTunnelConfig {
+    /// Tunnel width `W` (rows of each matrix).
+    #[serde(default = "default_width")]
+    pub width: usize,
+    /// Sight `S` (columns of each matrix).
+    #[serde(default = "default_sight")]
+    pub sight: usize,
+    /// Number of matrices `M0..`: 3 in the paper.
+    #[serde(default = "default_matrices")]
+    pub matrices: usize,
+    /// Embedding size of `w_i`, `s_j`, `t_ij`.
+    #[serde(default = "default_embedding")]
+    pub embedding: usize,
+    /// Output channels of `phi`'s convolutions.
+    #[serde(default = "default_phi")]
+    pub phi: Vec<usize>,
+    /// Stride of each convolution (same length as `phi`).
+    #[serde(default = "default_stride")]
+    pub stride: Vec<usize>,
+    #[serde(default = "default_kernel")]
+    pub kernel: usize,
+    #[serde(default = "default_padding")]
+    pub padding: usize,
+    /// Hidden sizes of `psi`.
+    #[serde(default = "default_psi")]
+    pub psi: Vec<usize>,
+    #[serde(default = "default_actions")]
+    pub actions: usize,
+}
+
+fn default_width() -> usize {
+    12
+}
+fn default_sight() -> usize {
+    20
+}
+fn default_matrices() -> usize {
+    3
+}
+fn default_embedding() -> usize {
+    100
+}
+fn default_phi() -> Vec<usize> {
+    vec![100, 100, 100, 100]
+}
+fn default_stride() -> Vec<usize> {
+    vec![1, 1, 2, 2]
+}
+fn default_kernel() -> usize {
+    3
+}
+fn default_padding() -> usize {
+    1
+}
+fn default_psi() -> Vec<usize> {
+    vec![200, 200, 50]
+}
+fn default_actions() -> usize {
+    3
+}
+
+impl Default for PaperTunnelConfig {
+    /// The paper's sizes.
+    fn default() -> Self {
+        PaperTunnelConfig {
+            width: default_width(),
+            sight: default_sight(),
+            matrices: default_matrices(),
+            embedding: default_embedding(),
+            phi: default_phi(),
+            stride: default_stride(),
+            kernel: default_kernel(),
+            padding: default_padding(),
+            psi: default_psi(),
+            actions: default_actions(),
+        }
+    }
+}
+
+impl PaperTunnelConfig {
+    /// `(rows, columns)` of `phi`'s output for one matrix.
+    pub fn phi_output(&self) -> candle_core::Result<(usize, usize)> {
+        if self.stride.len() != self.phi.len() {
+            candle_core::bail!(
+                "paper_tunnel: {} strides for {} convolutions",
+                self.stride.len(),
+                self.phi.len()
+            );
+        }
+        let (mut h, mut w) = (self.width, self.sight);
+        for &s in &self.stride {
+            let out = |n: usize| {
+                (n + 2 * self.padding)
+                    .checked_sub(self.kernel)
+                    .map(|v| v / s.max(1) + 1)
+            };
+            match (out(h), out(w), s) {
+                (Some(a), Some(b), 1..) => (h, w) = (a, b),
+                _ => candle_core::bail!("paper_tunnel: the convolutions shrink {h} x {w} to nothing"),
+            }
+        }
+        Ok((h, w))
+    }
+
+    /// Features `psi` reads: `matrices * channels * rows * columns`.
+    pub fn psi_input(&self) -> candle_core::Result<usize> {
+        let (h, w) = self.phi_output()?;
+        let c = self.phi.last().copied().unwrap_or(self.embedding);
+        Ok(self.matrices * c * h * w)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PaperTunnel {
+    cfg: PaperTunnelConfig,
+    /// `w_i + s_j + t_0`, `[1, E, W, S]`.
+    w: Tensor,
+    s: Tensor,
+    t: Tensor,
+    phi: Vec<Conv2d>,
+    psi: Vec<Linear>,
+}
+
+impl PaperTunnel {
+    pub fn new(cfg: &PaperTunnelConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let e = cfg.embedding;
+        let init = candle_nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.5,
+        };
+        let emb = vb.pp("emb");
+        let w = emb.get_with_hints((cfg.width, e), "w", init)?;
+        let s = emb.get_with_hints((cfg.sight, e), "s", init)?;
+        let t = emb.get_with_hints((2, e), "t", init)?;
+        let psi_in = cfg.psi_input()?;
+        let conv_cfg = |stride| Conv2dConfig {
+            padding: cfg.padding,
+            stride,
+            dilation: 1,
+            groups: 1,
+            cudnn_fwd_algo: None,
+        };
+        let mut phi = Vec::with_capacity(cfg.phi.len());
+        let mut c_in = e;
+        for (i, (&c, &stride)) in cfg.phi.iter().zip(&cfg.stride).enumerate() {
+            phi.push(candle_nn::conv2d(
+                c_in,
+                c,
+                cfg.kernel,
+                conv_cfg(stride),
+                vb.pp(format!("phi.{i}")),
+            )?);
+            c_in = c;
+        }
+        let sizes: Vec<usize> = std::iter::once(psi_in)
+            .chain(cfg.psi.iter().copied())
+            .chain(std::iter::once(cfg.actions))
+            .collect();
+        let psi = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, io)| candle_nn::linear(io[0], io[1], vb.pp(format!("psi.{i}"))))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(PaperTunnel {
+            cfg: cfg.clone(),
+            w,
+            s,
+            t,
+            phi,
+            psi,
+        })
+    }
+
+    pub fn config(&self) -> &PaperTunnelConfig {
+        &self.cfg
+    }
+
+    /// The embedded matrices `[N * matrices, E, W, S]` of states `[N, matrices, W, S]`.
+    fn embed(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let c = &self.cfg;
+        let (n, m, h, w) = xs.dims4()?;
+        if (m, h, w) != (c.matrices, c.width, c.sight) {
+            candle_core::bail!(
+                "paper_tunnel takes [N, {}, {}, {}] states, got {:?}",
+                c.matrices,
+                c.width,
+                c.sight,
+                xs.dims()
+            );
+        }
+        let e = c.embedding;
+        let x = xs.to_dtype(DType::F32)?.reshape((n * m, 1, h, w))?;
+        let t0 = self.t.get(0)?;
+        let dt = (self.t.get(1)? - &t0)?.reshape((1, e, 1, 1))?;
+        let base = self
+            .w
+            .t()?
+            .reshape((e, h, 1))?
+            .broadcast_add(&self.s.t()?.reshape((e, 1, w))?)?
+            .broadcast_add(&t0.reshape((e, 1, 1))?)?
+            .unsqueeze(0)?;
+        x.broadcast_mul(&dt)?.broadcast_add(&base)
+    }
+}
+
+impl Module for PaperTunnel {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let n = xs.dim(0)?;
+        let mut x = self.embed(xs)?;
+        for conv in &self.phi {
+            x = conv.forward(&x)?.relu()?;
+        }
+        // <phi(M0), phi(M1), phi(M2)>, each flattened channel-major.
+        let mut x = x.reshape((n, ()))?;
+        let last = self.psi.len() - 1;
+        for (i, layer) in self.psi.iter().enumerate() {
+            x = layer.forward(&x)?;
+            if i < last {
+                x = x.relu()?;
+            }
+        }
+        Ok(x)
+    }
+}
