@@ -98,6 +98,12 @@ pub struct TrainArgs {
     /// Seconds between checkpoints.
     #[arg(long, default_value_t = 60)]
     checkpoint_secs: u64,
+    /// Continue from these weights (same spec); the replay buffer starts empty.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Gradient steps already taken by --init's run (continues the lr decay).
+    #[arg(long, default_value_t = 0)]
+    start_step: u64,
     /// The Boltzmann observer's temperature written into set.toml.
     #[arg(long, default_value_t = 0.1)]
     observer_tau: f64,
@@ -136,6 +142,8 @@ pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
         checkpoint_secs: a.checkpoint_secs,
         seed: a.seed,
         out: a.out.clone(),
+        init: a.init.clone(),
+        start_step: a.start_step,
         quiet: a.quiet,
     };
     std::fs::create_dir_all(&a.out)?;

@@ -38,8 +38,7 @@ pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Image {
             } else {
                 // The pursued colour on top, then the others.
                 (0..p.colors)
-                    .rev()
-                    .filter(|&k| tunnel.is_color(k, r, c))
+                    .find(|&k| tunnel.is_color(k, r, c))
                     .map(|k| {
                         let col = COLORS[k.min(COLORS.len() - 1)];
                         if k == PURSUED {
@@ -48,7 +47,6 @@ pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Image {
                             mix(col, BACKGROUND, 0.25)
                         }
                     })
-                    .last()
                     .unwrap_or(BACKGROUND)
             };
             let (x, y) = (c * CELL, 1 + r * CELL);

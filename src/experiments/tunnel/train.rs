@@ -47,6 +47,11 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Where `tunnel.safetensors` and `train_log.csv` go.
     pub out: PathBuf,
+    /// Start from these weights (a checkpoint of the same spec) instead of
+    /// a random initialisation; the replay buffer starts empty.
+    pub init: Option<PathBuf>,
+    /// Gradient steps already taken (continues the learning-rate decay).
+    pub start_step: u64,
     pub quiet: bool,
 }
 
@@ -157,16 +162,27 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
     );
     std::fs::create_dir_all(&cfg.out)?;
     let weights = cfg.out.join("tunnel.safetensors");
-    let mut log = std::fs::File::create(cfg.out.join("train_log.csv"))?;
     use std::io::Write;
-    writeln!(
-        log,
-        "seconds,tunnels,transitions,updates,lr,loss,recent_return,recent_success"
-    )?;
+    // A continued run (`init`) appends to the first run's log.
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(cfg.init.is_some())
+        .truncate(cfg.init.is_none())
+        .open(cfg.out.join("train_log.csv"))?;
+    if cfg.init.is_none() {
+        writeln!(
+            log,
+            "seconds,tunnels,transitions,updates,lr,loss,recent_return,recent_success"
+        )?;
+    }
 
     let mut rng = StdRng::seed_from_u64(cfg.seed);
-    let varmap = VarMap::new();
+    let mut varmap = VarMap::new();
     let online = PaperTunnel::new(&cfg.net, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
+    if let Some(init) = &cfg.init {
+        varmap.load(init)?;
+    }
     let mut target = snapshot(&varmap, &cfg.net, dev)?;
     let vars: Vec<Var> = varmap.all_vars();
     let mut opt = candle_nn::AdamW::new(
@@ -184,7 +200,7 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
     let mut replay = Replay::new(cfg.buffer, row);
     let mut episodes: Vec<(Tunnel, Agent)> = (0..cfg.envs).map(|_| new_episode(&env, &mut rng)).collect();
     let mut recent: std::collections::VecDeque<(f64, bool)> = Default::default();
-    let (mut tunnels, mut transitions, mut updates) = (0usize, 0u64, 0u64);
+    let (mut tunnels, mut transitions, mut updates) = (0usize, 0u64, cfg.start_step);
     let mut last_loss = f64::NAN;
     let start = Instant::now();
     let mut last_ckpt = Instant::now();
