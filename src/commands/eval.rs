@@ -15,6 +15,9 @@ pub enum Experiment {
     /// (text on stdout, the paper's figure as a PNG) and L along the
     /// trajectories from the start cells.
     Gridworld(GridworldArgs),
+    /// The paper's tunnel experiment: reward ratios, success and legibility per alpha,
+    /// the two tables beside the paper's, and trajectory figures.
+    Tunnel(Box<super::tunnel::EvalArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -38,6 +41,7 @@ pub struct GridworldArgs {
 
 pub fn run(e: Experiment, device: &Device) -> Result<()> {
     match e {
+        Experiment::Tunnel(a) => super::tunnel::eval(*a, device),
         Experiment::Gridworld(a) => {
             let set = PolicySet::load(&a.policies, device)?;
             let head = match a.tau {

@@ -9,6 +9,7 @@ mod inspect;
 mod qvalues;
 mod serve;
 mod train;
+mod tunnel;
 
 use anyhow::Result;
 use candle_core::Device;

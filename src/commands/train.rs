@@ -12,6 +12,9 @@ pub enum Experiment {
     /// The grid-world: tabular Q-learning of one policy per goal; writes
     /// g0.npy, g1.npy, g2.npy, states.npy and set.toml.
     Gridworld(GridworldArgs),
+    /// The paper's tunnel Q-network: double DQN on random single-colour tunnels;
+    /// writes safetensors checkpoints.
+    Tunnel(Box<super::tunnel::TrainArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -27,8 +30,9 @@ pub struct GridworldArgs {
     out: PathBuf,
 }
 
-pub fn run(e: Experiment, _device: &Device) -> Result<()> {
+pub fn run(e: Experiment, device: &Device) -> Result<()> {
     match e {
+        Experiment::Tunnel(a) => super::tunnel::train(*a, device),
         Experiment::Gridworld(a) => {
             let cfg = TrainConfig {
                 seed: a.seed,

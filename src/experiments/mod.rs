@@ -6,7 +6,12 @@
 //! - [`gridworld`]: 7x7 grid, three goals in three corners, one tabular
 //!   Q-learning policy per goal; the figure of original against legible
 //!   policies ("Grid-world experiment").
+//! - [`tunnel`]: the tunnel environment, double-DQN training of the paper's
+//!   tunnel Q-network, the legible evaluation (reward ratios, success, L,
+//!   L_gain per alpha) and its trajectory figures ("Deep Q-Network
+//!   experiment").
 //! - [`raster`]: the small RGB canvas and PNG writer the figures use.
 
 pub mod gridworld;
 pub mod raster;
+pub mod tunnel;

@@ -21,6 +21,7 @@
 pub mod dueling;
 pub mod mlp;
 pub mod nature_cnn;
+pub mod paper_tunnel;
 pub mod tunnel;
 
 use std::path::{Path, PathBuf};
@@ -43,6 +44,8 @@ pub enum ArchSpec {
     NatureCnn(nature_cnn::NatureCnnConfig),
     Dueling(dueling::DuelingConfig),
     Tunnel(tunnel::TunnelConfig),
+    /// The paper's tunnel Q-network (`models::paper_tunnel`).
+    PaperTunnel(paper_tunnel::PaperTunnelConfig),
 }
 
 impl ArchSpec {
@@ -53,6 +56,7 @@ impl ArchSpec {
             ArchSpec::NatureCnn(c) => (DType::F32, vec![c.channels, c.height, c.width]),
             ArchSpec::Dueling(c) => (DType::F32, vec![c.input]),
             ArchSpec::Tunnel(c) => (DType::I64, vec![c.matrices, c.rows, c.cols]),
+            ArchSpec::PaperTunnel(c) => (DType::I64, vec![c.matrices, c.width, c.sight]),
         };
         StateSpec { dtype, dims }
     }
@@ -63,6 +67,7 @@ impl ArchSpec {
             ArchSpec::NatureCnn(c) => c.actions,
             ArchSpec::Dueling(c) => c.actions,
             ArchSpec::Tunnel(c) => c.actions,
+            ArchSpec::PaperTunnel(c) => c.actions,
         }
     }
 }
@@ -186,6 +191,10 @@ impl SafetensorsNetwork {
             ArchSpec::NatureCnn(cfg) => (Box::new(nature_cnn::NatureCnn::new(cfg, vb).map_err(bad)?), None),
             ArchSpec::Dueling(cfg) => (Box::new(dueling::Dueling::new(cfg, vb).map_err(bad)?), None),
             ArchSpec::Tunnel(cfg) => (Box::new(tunnel::Tunnel::new(cfg, vb).map_err(bad)?), None),
+            ArchSpec::PaperTunnel(cfg) => (
+                Box::new(paper_tunnel::PaperTunnel::new(cfg, vb).map_err(bad)?),
+                None,
+            ),
         };
         Ok(SafetensorsNetwork {
             path: path.to_path_buf(),
