@@ -121,37 +121,6 @@ impl PackedDense {
         self.run_portable(x, x_stride, rows, out, out_stride);
     }
 
-    /// [`run`](Self::run) with the rows split into `threads` contiguous
-    /// chunks, one per rayon thread (one join per call).
-    pub fn run_rows_parallel(
-        &self,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        out: &mut [f32],
-        out_stride: usize,
-        threads: usize,
-    ) {
-        let per = rows.div_ceil(threads.max(1));
-        if threads <= 1 || per >= rows {
-            return self.run(x, x_stride, rows, out, out_stride);
-        }
-        crate::engine::threads::init();
-        rayon::scope(|s| {
-            let mut rest = out;
-            let mut r0 = 0;
-            while r0 < rows {
-                let n = per.min(rows - r0);
-                let take = if r0 + n < rows { n * out_stride } else { rest.len() };
-                let (mine, tail) = std::mem::take(&mut rest).split_at_mut(take);
-                rest = tail;
-                let xs = &x[r0 * x_stride..];
-                s.spawn(move |_| self.run(xs, x_stride, n, mine, out_stride));
-                r0 += n;
-            }
-        });
-    }
-
     fn run_portable(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
         for r in 0..rows {
             out[r * out_stride..r * out_stride + self.m].copy_from_slice(&self.bias[..self.m]);
@@ -345,10 +314,6 @@ mod tests {
                     }
                     assert_eq!(out[r * os + m], 7.0, "wrote past the row");
                 }
-                // The row-parallel path agrees.
-                let mut par = vec![7f32; rows * os];
-                layer.run_rows_parallel(&x, k, rows, &mut par, os, 3);
-                assert_eq!(par, out);
                 // The portable path agrees.
                 let mut port = vec![7f32; rows * os];
                 layer.run_portable(&x, k, rows, &mut port, os);

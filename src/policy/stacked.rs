@@ -12,7 +12,7 @@
 use candle_core::{DType, Device, Tensor};
 
 use crate::engine::dense::{DenseLayer, PackedDense};
-use crate::engine::{host, threads};
+use crate::engine::host;
 use crate::error::{Error, Result};
 use crate::onnx::ops::activation::Activation;
 
@@ -27,15 +27,9 @@ pub struct StackedMlp {
 
 #[derive(Debug)]
 struct HostLayers {
-    /// The first layers of all policies side by side, `[K, C*M0]`.
     first: PackedDense,
-    /// The first layer of each policy alone, for the policy-parallel path.
-    first_each: Vec<PackedDense>,
     /// `rest[l][c]`: layer `l + 1` of policy `c`.
     rest: Vec<Vec<PackedDense>>,
-    /// Multiply-adds per state row over all policies: the work that decides
-    /// whether to split the policies across threads.
-    macs_per_row: usize,
 }
 
 #[derive(Debug)]
@@ -111,15 +105,6 @@ impl StackedMlp {
                 Ok(PackedDense::new(host::to_f32_vec(w)?, k, m, Some(&b), act))
             };
             let first = pack(&first_dev.0, &first_dev.1, first_dev.2).map_err(ctx)?;
-            let first_each = layer(0)
-                .map(|d| pack(&d.weight, &bias_of(d)?, d.activation))
-                .collect::<candle_core::Result<Vec<_>>>()
-                .map_err(ctx)?;
-            let macs_per_row = policies
-                * chains[0]
-                    .iter()
-                    .map(|d| d.in_features() * d.out_features())
-                    .sum::<usize>();
             let mut rest = Vec::new();
             for l in 1..chains[0].len() {
                 let per_policy = layer(l)
@@ -128,12 +113,7 @@ impl StackedMlp {
                     .map_err(ctx)?;
                 rest.push(per_policy);
             }
-            Some(HostLayers {
-                first,
-                first_each,
-                rest,
-                macs_per_row,
-            })
+            Some(HostLayers { first, rest })
         } else {
             None
         };
@@ -169,10 +149,6 @@ impl StackedMlp {
 
     fn run_host(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
         let c = self.policies;
-        let threads = threads::threads_for(rows * h.macs_per_row).min(c);
-        if threads > 1 {
-            return self.run_host_parallel(h, x, rows, threads);
-        }
         let mut width = h.first.m();
         let mut cur = vec![0f32; rows * width];
         h.first.run(x, self.input, rows, &mut cur, width);
@@ -185,62 +161,6 @@ impl StackedMlp {
             }
             cur = next;
             width = c * m;
-            per_policy = m;
-        }
-        cur
-    }
-
-    /// The policies split into `threads` groups, each run through all its
-    /// layers on its own thread (policies are independent once they have
-    /// the state, so one join per call), then interleaved into `[B, C*A]`.
-    /// One-after-another runs cannot do this: each model alone is too small
-    /// to split.
-    fn run_host_parallel(&self, h: &HostLayers, x: &[f32], rows: usize, threads: usize) -> Vec<f32> {
-        use rayon::prelude::*;
-        threads::init();
-        let c = self.policies;
-        let per_group = c.div_ceil(threads);
-        let groups: Vec<std::ops::Range<usize>> = (0..c)
-            .step_by(per_group)
-            .map(|start| start..(start + per_group).min(c))
-            .collect();
-        let outs: Vec<Vec<f32>> = groups
-            .par_iter()
-            .map(|g| self.run_group(h, x, rows, g.clone()))
-            .collect();
-        let a = self.actions;
-        let mut q = vec![0f32; rows * c * a];
-        for (g, out) in groups.iter().zip(&outs) {
-            let width = g.len() * a;
-            for r in 0..rows {
-                q[r * c * a + g.start * a..][..width].copy_from_slice(&out[r * width..][..width]);
-            }
-        }
-        q
-    }
-
-    /// Policies `group` through every layer: `[B, |group| * A]`.
-    fn run_group(&self, h: &HostLayers, x: &[f32], rows: usize, group: std::ops::Range<usize>) -> Vec<f32> {
-        let g = group.len();
-        let m0 = h.first_each[group.start].m();
-        let mut cur = vec![0f32; rows * g * m0];
-        for (j, p) in group.clone().enumerate() {
-            h.first_each[p].run(x, self.input, rows, &mut cur[j * m0..], g * m0);
-        }
-        let mut per_policy = m0;
-        for layer in &h.rest {
-            let m = layer[0].m();
-            let mut next = vec![0f32; rows * g * m];
-            for (j, p) in group.clone().enumerate() {
-                layer[p].run(
-                    &cur[j * per_policy..],
-                    g * per_policy,
-                    rows,
-                    &mut next[j * m..],
-                    g * m,
-                );
-            }
-            cur = next;
             per_policy = m;
         }
         cur
@@ -266,81 +186,5 @@ impl StackedMlp {
             }
         }
         x.transpose(0, 1)?.contiguous()
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn chain(sizes: &[usize]) -> Vec<DenseLayer> {
-        let dev = Device::Cpu;
-        let last = sizes.len() - 2;
-        sizes
-            .windows(2)
-            .enumerate()
-            .map(|(i, io)| {
-                let w = Tensor::rand(-1f32, 1f32, (io[0], io[1]), &dev).unwrap();
-                let b = Tensor::rand(-1f32, 1f32, io[1], &dev).unwrap();
-                DenseLayer {
-                    weight: w,
-                    bias: (i % 2 == 0).then_some(b),
-                    activation: (i < last).then_some(Activation::Relu),
-                }
-            })
-            .collect()
-    }
-
-    #[test]
-    fn serial_parallel_and_device_paths_agree() {
-        let sizes = [5usize, 17, 9, 3];
-        let chains: Vec<_> = (0..5).map(|_| chain(&sizes)).collect();
-        let set = StackedMlp::new(&chains, &Device::Cpu)
-            .unwrap()
-            .expect("same architecture");
-        let h = set.host.as_ref().unwrap();
-        for rows in [1usize, 6, 13] {
-            let x = Tensor::rand(-1f32, 1f32, (rows, 5), &Device::Cpu).unwrap();
-            let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let serial = set.run_host(h, &xs, rows);
-            for threads in [2, 3, 5] {
-                assert_eq!(
-                    set.run_host_parallel(h, &xs, rows, threads),
-                    serial,
-                    "rows {rows}, threads {threads}"
-                );
-            }
-            let dev = set
-                .run_device(&x)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            for (a, b) in dev.iter().zip(&serial) {
-                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
-            }
-            // And each policy alone, layer by layer.
-            for (c, layers) in chains.iter().enumerate() {
-                let mut y = x.clone();
-                for d in layers {
-                    y = y.matmul(&d.weight).unwrap();
-                    if let Some(b) = &d.bias {
-                        y = y.broadcast_add(b).unwrap();
-                    }
-                    if let Some(a) = d.activation {
-                        y = a.apply(&y).unwrap();
-                    }
-                }
-                let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                for r in 0..rows {
-                    for j in 0..3 {
-                        let got = serial[(r * 5 + c) * 3 + j];
-                        let want = y[r * 3 + j];
-                        assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()));
-                    }
-                }
-            }
-        }
     }
 }

@@ -85,15 +85,12 @@ impl Linear {
 
     fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
         let (k, m) = (self.k, self.m);
-        if rows > SMALL_ROWS && dense::has_packed_kernel() {
+        if rows > SMALL_ROWS && threads::max_threads() <= 1 && dense::has_packed_kernel() {
             let packed = self
                 .packed
                 .get_or_init(|| PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act));
             let mut out = vec![0f32; rows * m];
-            // Rows split across threads when the work pays for it (each
-            // chunk keeps at least SMALL_ROWS rows, a useful register tile).
-            let threads = threads::threads_for(rows * k * m).min(rows / SMALL_ROWS).max(1);
-            packed.run_rows_parallel(x, k, rows, &mut out, m, threads);
+            packed.run(x, k, rows, &mut out, m);
             return out;
         }
         // Start from the bias (or zeros): gemm then accumulates into it.
