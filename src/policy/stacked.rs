@@ -188,3 +188,68 @@ impl StackedMlp {
         x.transpose(0, 1)?.contiguous()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chain(sizes: &[usize]) -> Vec<DenseLayer> {
+        let dev = Device::Cpu;
+        let last = sizes.len() - 2;
+        sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, io)| DenseLayer {
+                weight: Tensor::rand(-1f32, 1f32, (io[0], io[1]), &dev).unwrap(),
+                bias: (i % 2 == 0).then(|| Tensor::rand(-1f32, 1f32, io[1], &dev).unwrap()),
+                activation: (i < last).then_some(Activation::Relu),
+            })
+            .collect()
+    }
+
+    /// The host path, the candle-ops path other devices take, and each
+    /// policy's layers run alone all agree.
+    #[test]
+    fn host_device_and_per_policy_paths_agree() {
+        let sizes = [5usize, 17, 9, 3];
+        let chains: Vec<_> = (0..5).map(|_| chain(&sizes)).collect();
+        let set = StackedMlp::new(&chains, &Device::Cpu)
+            .unwrap()
+            .expect("same architecture");
+        let h = set.host.as_ref().unwrap();
+        for rows in [1usize, 6, 13] {
+            let x = Tensor::rand(-1f32, 1f32, (rows, 5), &Device::Cpu).unwrap();
+            let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let host = set.run_host(h, &xs, rows);
+            let dev = set
+                .run_device(&x)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (a, b) in dev.iter().zip(&host) {
+                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+            }
+            for (c, layers) in chains.iter().enumerate() {
+                let mut y = x.clone();
+                for d in layers {
+                    y = y.matmul(&d.weight).unwrap();
+                    if let Some(b) = &d.bias {
+                        y = y.broadcast_add(b).unwrap();
+                    }
+                    if let Some(a) = d.activation {
+                        y = a.apply(&y).unwrap();
+                    }
+                }
+                let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                for r in 0..rows {
+                    for j in 0..3 {
+                        let (got, want) = (host[(r * 5 + c) * 3 + j], y[r * 3 + j]);
+                        assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()));
+                    }
+                }
+            }
+        }
+    }
+}
