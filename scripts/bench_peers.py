@@ -470,6 +470,8 @@ def build_cases(args):
 
 def short_labels(paths):
     """Shortest unique path suffix for each path, without a .onnx suffix."""
+    if not paths:
+        return []
     parts = [p.split(os.sep) for p in paths]
     for k in range(1, max(len(x) for x in parts) + 1):
         labels = ["/".join(x[-k:]) for x in parts]
