@@ -394,3 +394,29 @@ fn policy_set_of_safetensors_and_onnx_agrees() {
     let b = q.narrow(1, 1, 1).unwrap().squeeze(1).unwrap();
     assert!(max_abs_diff(&a, &b) <= TOL);
 }
+
+/// A batch above the convolutional architectures' chunk size (16 rows) is
+/// run in chunks and gives the same Q-values as the rows run alone.
+#[test]
+fn large_batches_of_a_conv_net_are_chunked_transparently() {
+    let dir = net_dir("tunnel_embed");
+    let net = load(&dir.join("state_dict.safetensors"), r#"{ kind = "tunnel" }"#).unwrap();
+    let x = read1(&dir.join("input_b5.npy"));
+    let want = read1(&dir.join("expected_b5.npy"));
+    let big = x.repeat((8, 1, 1, 1)).unwrap(); // 40 rows: chunks of 14, 14, 12
+    let got = run(&net, &big);
+    assert_eq!(got.dims()[0], 40);
+    for r in 0..8 {
+        let d = (got.narrow(0, 5 * r, 5).unwrap() - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d <= 1e-4, "rows {}..{}: {d:e}", 5 * r, 5 * r + 5);
+    }
+}

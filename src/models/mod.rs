@@ -34,7 +34,7 @@ use serde::Deserialize;
 
 use crate::engine::dense::DenseLayer;
 use crate::error::{Error, Result};
-use crate::policy::network::{QNetwork, StateSpec};
+use crate::policy::network::{conv_chunk_rows, forward_in_chunks, QNetwork, StateSpec};
 
 /// Which architecture a safetensors file holds, with its sizes.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -227,9 +227,19 @@ impl QNetwork for SafetensorsNetwork {
                 format!("expected {want}, got {:?} {:?}", states.dtype(), states.dims()),
             ));
         }
-        self.module
-            .forward(states)
-            .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))
+        let chunk = match self.spec {
+            // Convolutions: per-row cost stops falling at a few rows and
+            // rises once a batch's activations leave the cache.
+            ArchSpec::NatureCnn(_) | ArchSpec::Tunnel(_) | ArchSpec::PaperTunnel(_) => {
+                conv_chunk_rows(states.device())
+            }
+            ArchSpec::Mlp(_) | ArchSpec::Dueling(_) => usize::MAX,
+        };
+        forward_in_chunks(states, chunk, |part| {
+            self.module
+                .forward(&part)
+                .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))
+        })
     }
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {

@@ -66,6 +66,42 @@ fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
     }
 }
 
+/// Run `run` over `states` in chunks of at most `chunk` rows (one call
+/// when they fit). Rows of a Q-network are independent, so cache-sized
+/// chunks give the same Q-values while each layer's output is still in L2
+/// when the next layer reads it.
+pub fn forward_in_chunks(
+    states: &Tensor,
+    chunk: usize,
+    mut run: impl FnMut(Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let rows = states.dims().first().copied().unwrap_or(0);
+    if rows <= chunk {
+        return run(states.clone());
+    }
+    let n_chunks = rows.div_ceil(chunk);
+    let size = rows.div_ceil(n_chunks);
+    let mut parts = Vec::with_capacity(n_chunks);
+    for start in (0..rows).step_by(size) {
+        let part = states
+            .narrow(0, start, size.min(rows - start))
+            .map_err(|e| Error::tensor("splitting the batch", e))?;
+        parts.push(run(part)?);
+    }
+    Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
+}
+
+/// Rows per chunk for a network whose intermediates are not known (the
+/// safetensors convolutional architectures): `MIN_CHUNK_ROWS`, the size
+/// from which their per-row cost stops falling. 0 in `LEGIBLE_CHUNK_BYTES`
+/// turns this off as well.
+pub fn conv_chunk_rows(device: &Device) -> usize {
+    match chunk_rows(Some(usize::MAX), device) {
+        usize::MAX => usize::MAX,
+        _ => MIN_CHUNK_ROWS,
+    }
+}
+
 /// An ONNX model with one input and one output.
 #[derive(Debug)]
 pub struct OnnxNetwork {
@@ -145,24 +181,8 @@ impl QNetwork for OnnxNetwork {
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
-        let rows = states.dims().first().copied().unwrap_or(0);
         let chunk = chunk_rows(self.model.plan.row_bytes(), states.device());
-        if rows <= chunk {
-            let mut out = self.model.run(std::slice::from_ref(states))?;
-            return Ok(out.swap_remove(0));
-        }
-        // Rows of a Q-network are independent: run cache-sized chunks so
-        // that each layer's output is still in L2 when the next reads it.
-        let n_chunks = rows.div_ceil(chunk);
-        let size = rows.div_ceil(n_chunks);
-        let mut parts = Vec::with_capacity(n_chunks);
-        for start in (0..rows).step_by(size) {
-            let part = states
-                .narrow(0, start, size.min(rows - start))
-                .map_err(|e| Error::tensor("splitting the batch", e))?;
-            parts.push(self.model.run(&[part])?.swap_remove(0));
-        }
-        Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
+        forward_in_chunks(states, chunk, |part| Ok(self.model.run(&[part])?.swap_remove(0)))
     }
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
