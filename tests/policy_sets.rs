@@ -11,7 +11,10 @@
 
 use std::path::{Path, PathBuf};
 
+mod common;
+
 use candle_core::{DType, Device, Tensor};
+use common::{max_abs_diff, npy};
 use legible::onnx::OnnxModel;
 use legible::policy::{PolicySet, PolicySetConfig, SetForm};
 
@@ -29,24 +32,6 @@ fn sets() -> PathBuf {
     root().join("tests/fixtures/sets")
 }
 
-fn npy(path: &Path) -> Tensor {
-    legible::arrays::read(path).unwrap().remove(0).1
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 fn close(a: &Tensor, b: &Tensor) -> bool {
     let scale = b
         .abs()
@@ -57,7 +42,7 @@ fn close(a: &Tensor, b: &Tensor) -> bool {
         .unwrap()
         .to_scalar::<f32>()
         .unwrap();
-    let d = max_abs_diff(a, b);
+    let d = max_abs_diff(a, b) as f32;
     let ok = d <= REL * scale.max(10.0);
     if !ok {
         eprintln!("max |diff| {d:e} at max |Q| {scale}");

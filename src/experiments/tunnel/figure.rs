@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 
 use super::env::Tunnel;
 use super::eval::{head_for, rollout, EvalConfig, PURSUED};
-use super::png::Image;
+use crate::experiments::raster::Canvas;
 use crate::policy::PolicySet;
 use crate::{Error, Result};
 
@@ -27,10 +27,10 @@ fn mix(a: [u8; 3], b: [u8; 3], f: f64) -> [u8; 3] {
 }
 
 /// Draw `tunnel` and the visit frequency `visits[row * L + col]` (in `[0, 1]`).
-pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Image {
+pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Canvas {
     let p = &tunnel.params;
     let (l, w) = (p.length, p.width);
-    let mut img = Image::new(l * CELL, w * CELL + 2, [40, 40, 40]);
+    let mut img = Canvas::new(l * CELL, w * CELL + 2, [40, 40, 40]);
     for r in 0..w {
         for c in 0..l {
             let base = if tunnel.is_obstacle(r, c) {
@@ -50,16 +50,13 @@ pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Image {
                     .unwrap_or(BACKGROUND)
             };
             let (x, y) = (c * CELL, 1 + r * CELL);
-            img.rect(x, y, CELL, CELL, base);
+            let (x, y) = (x as f64, y as f64);
+            let cell = CELL as f64;
+            img.fill_rect((x, y), (x + cell, y + cell), base, 1.0);
             let f = visits[r * l + c];
             if f > 0.0 {
-                img.rect(
-                    x + 1,
-                    y + 1,
-                    CELL - 2,
-                    CELL - 2,
-                    mix(base, TRAIL, 0.35 + 0.65 * f),
-                );
+                let trail = mix(base, TRAIL, 0.35 + 0.65 * f);
+                img.fill_rect((x + 1.0, y + 1.0), (x + cell - 1.0, y + cell - 1.0), trail, 1.0);
             }
         }
     }
@@ -108,10 +105,7 @@ pub fn figures(
         let r = rollout(set, &head, &eps, sample, None)?;
         let img = draw(&tunnel, &visit_frequency(&tunnel, &r.paths));
         let path = dir.join(format!("tunnel_alpha{alpha}.png"));
-        img.save(&path).map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
+        img.write_png(&path)?;
         out.push(path);
     }
     Ok(out)

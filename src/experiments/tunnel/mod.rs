@@ -2,12 +2,11 @@
 //! the Q-network trained with double DQN on single-colour tunnels
 //! (`train`, the network itself is `crate::models::paper_tunnel`), the
 //! legible evaluation on `C`-colour tunnels (`eval`) and the trajectory
-//! figures (`figure`, `png`).
+//! figures (`figure`, drawn on `experiments::raster`).
 
 pub mod env;
 pub mod eval;
 pub mod figure;
-pub mod png;
 pub mod progress;
 pub mod train;
 
