@@ -19,6 +19,7 @@
 //! ignored.
 
 pub mod dueling;
+pub mod layers;
 pub mod mlp;
 pub mod nature_cnn;
 pub mod paper_tunnel;
@@ -182,19 +183,37 @@ impl SafetensorsNetwork {
         keys.sort();
         let vb = VarBuilder::from_backend(Box::new(Weights { file, keys }), DType::F32, device.clone());
         let bad = |e| invalid(message(e));
+        let host_kernels = crate::engine::host::is_host(device);
         let (module, dense): (Box<dyn Module + Send + Sync>, _) = match spec {
             ArchSpec::Mlp(cfg) => {
                 let mlp = mlp::Mlp::new(cfg, vb).map_err(bad)?;
                 let dense = Some(mlp.dense_layers().map_err(bad)?);
                 (Box::new(mlp), dense)
             }
-            ArchSpec::NatureCnn(cfg) => (Box::new(nature_cnn::NatureCnn::new(cfg, vb).map_err(bad)?), None),
+            // Convolutional networks run the engine's host kernels on the
+            // CPU (`models::layers`): loaded here, they are never trained.
+            ArchSpec::NatureCnn(cfg) => {
+                let net = nature_cnn::NatureCnn::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
             ArchSpec::Dueling(cfg) => (Box::new(dueling::Dueling::new(cfg, vb).map_err(bad)?), None),
-            ArchSpec::Tunnel(cfg) => (Box::new(tunnel::Tunnel::new(cfg, vb).map_err(bad)?), None),
-            ArchSpec::PaperTunnel(cfg) => (
-                Box::new(paper_tunnel::PaperTunnel::new(cfg, vb).map_err(bad)?),
-                None,
-            ),
+            ArchSpec::Tunnel(cfg) => {
+                let net = tunnel::Tunnel::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
+            ArchSpec::PaperTunnel(cfg) => {
+                let net = paper_tunnel::PaperTunnel::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
         };
         Ok(SafetensorsNetwork {
             path: path.to_path_buf(),

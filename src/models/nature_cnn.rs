@@ -20,7 +20,10 @@
 //! features) is not this architecture.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+
+use super::layers::{ConvLayer, DenseStack};
+use crate::onnx::ops::activation::Activation;
 use serde::Deserialize;
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -116,9 +119,9 @@ impl NatureCnnConfig {
 #[derive(Debug, Clone)]
 pub struct NatureCnn {
     /// The first one has `scale` folded into its weights.
-    convs: Vec<Conv2d>,
-    fc: Linear,
-    out: Linear,
+    convs: Vec<ConvLayer>,
+    /// fc (ReLU) and the output layer.
+    head: DenseStack,
 }
 
 impl NatureCnn {
@@ -144,7 +147,19 @@ impl NatureCnn {
         convs[0] = Conv2d::new(scaled, first.bias().cloned(), *first.config());
         let fc = candle_nn::linear(flat, cfg.features, vb.pp(&keys[3]))?;
         let out = candle_nn::linear(cfg.features, cfg.actions, vb.pp(&keys[4]))?;
-        Ok(NatureCnn { convs, fc, out })
+        Ok(NatureCnn {
+            convs: convs
+                .into_iter()
+                .map(|c| ConvLayer::new(c, Some(Activation::Relu)))
+                .collect(),
+            head: DenseStack::new(vec![fc, out], Activation::Relu, false),
+        })
+    }
+
+    /// Run the engine's host kernels from now on (`models::layers`).
+    pub fn freeze(&self) -> candle_core::Result<()> {
+        self.convs.iter().try_for_each(ConvLayer::freeze)?;
+        self.head.freeze()
     }
 }
 
@@ -152,9 +167,8 @@ impl Module for NatureCnn {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let mut x = xs.clone();
         for conv in &self.convs {
-            x = conv.forward(&x)?.relu()?;
+            x = conv.forward(&x)?;
         }
-        let x = self.fc.forward(&x.flatten_from(1)?)?.relu()?;
-        self.out.forward(&x)
+        self.head.forward(&x.flatten_from(1)?)
     }
 }

@@ -28,8 +28,11 @@
 //! what the ONNX twin computes too.
 
 use candle_core::{DType, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
+
+use super::layers::{ConvLayer, DenseStack};
+use crate::onnx::ops::activation::Activation;
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -152,8 +155,8 @@ pub struct PaperTunnel {
     w: Tensor,
     s: Tensor,
     t: Tensor,
-    phi: Vec<Conv2d>,
-    psi: Vec<Linear>,
+    phi: Vec<ConvLayer>,
+    psi: DenseStack,
 }
 
 impl PaperTunnel {
@@ -178,13 +181,8 @@ impl PaperTunnel {
         let mut phi = Vec::with_capacity(cfg.phi.len());
         let mut c_in = e;
         for (i, (&c, &stride)) in cfg.phi.iter().zip(&cfg.stride).enumerate() {
-            phi.push(candle_nn::conv2d(
-                c_in,
-                c,
-                cfg.kernel,
-                conv_cfg(stride),
-                vb.pp(format!("phi.{i}")),
-            )?);
+            let conv = candle_nn::conv2d(c_in, c, cfg.kernel, conv_cfg(stride), vb.pp(format!("phi.{i}")))?;
+            phi.push(ConvLayer::new(conv, Some(Activation::Relu)));
             c_in = c;
         }
         let sizes: Vec<usize> = std::iter::once(psi_in)
@@ -196,6 +194,7 @@ impl PaperTunnel {
             .enumerate()
             .map(|(i, io)| candle_nn::linear(io[0], io[1], vb.pp(format!("psi.{i}"))))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        let psi = DenseStack::new(psi, Activation::Relu, false);
         Ok(PaperTunnel {
             cfg: cfg.clone(),
             w,
@@ -208,6 +207,13 @@ impl PaperTunnel {
 
     pub fn config(&self) -> &PaperTunnelConfig {
         &self.cfg
+    }
+
+    /// Run the engine's host kernels from now on (`models::layers`): for
+    /// inference only, never for a network still being trained.
+    pub fn freeze(&self) -> candle_core::Result<()> {
+        self.phi.iter().try_for_each(ConvLayer::freeze)?;
+        self.psi.freeze()
     }
 
     /// The embedded matrices `[N * matrices, E, W, S]` of states `[N, matrices, W, S]`.
@@ -243,17 +249,9 @@ impl Module for PaperTunnel {
         let n = xs.dim(0)?;
         let mut x = self.embed(xs)?;
         for conv in &self.phi {
-            x = conv.forward(&x)?.relu()?;
+            x = conv.forward(&x)?;
         }
         // <phi(M0), phi(M1), phi(M2)>, each flattened channel-major.
-        let mut x = x.reshape((n, ()))?;
-        let last = self.psi.len() - 1;
-        for (i, layer) in self.psi.iter().enumerate() {
-            x = layer.forward(&x)?;
-            if i < last {
-                x = x.relu()?;
-            }
-        }
-        Ok(x)
+        self.psi.forward(&x.reshape((n, ()))?)
     }
 }

@@ -23,10 +23,11 @@
 //! and the MLP.
 
 use candle_core::{DType, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::Deserialize;
 
-use super::mlp::{chain, linear_layers, sequential_keys};
+use super::layers::{ConvLayer, DenseStack};
+use super::mlp::{linear_layers, sequential_keys};
 use crate::onnx::ops::activation::Activation;
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -147,8 +148,8 @@ pub struct Tunnel {
     /// `[matrices, rows, cols]` i64: `(k * types * rows + i) * cols + j`,
     /// the table row of value 0 at each cell.
     base: Tensor,
-    phi: Vec<Conv2d>,
-    psi: Vec<Linear>,
+    phi: Vec<ConvLayer>,
+    psi: DenseStack,
 }
 
 impl Tunnel {
@@ -187,19 +188,15 @@ impl Tunnel {
                 ..Default::default()
             };
             let key = format!("phi.{}", 2 * i);
-            phi.push(candle_nn::conv2d(
-                c_in,
-                conv.channels,
-                conv.kernel,
-                conv_cfg,
-                vb.pp(key),
-            )?);
+            let layer = candle_nn::conv2d(c_in, conv.channels, conv.kernel, conv_cfg, vb.pp(key))?;
+            phi.push(ConvLayer::new(layer, Some(Activation::Relu)));
             c_in = conv.channels;
         }
         let mut sizes = vec![m * phi_out];
         sizes.extend(&cfg.hidden);
         sizes.push(cfg.actions);
         let psi = linear_layers(&sizes, &sequential_keys("psi", sizes.len() - 1), &vb)?;
+        let psi = DenseStack::new(psi, Activation::Relu, false);
         Ok(Tunnel {
             cfg: cfg.clone(),
             table,
@@ -207,6 +204,14 @@ impl Tunnel {
             phi,
             psi,
         })
+    }
+}
+
+impl Tunnel {
+    /// Run the engine's host kernels from now on (`models::layers`).
+    pub fn freeze(&self) -> candle_core::Result<()> {
+        self.phi.iter().try_for_each(ConvLayer::freeze)?;
+        self.psi.freeze()
     }
 }
 
@@ -245,8 +250,8 @@ impl Module for Tunnel {
             .permute((0, 3, 1, 2))?
             .contiguous()?;
         for conv in &self.phi {
-            x = conv.forward(&x)?.relu()?;
+            x = conv.forward(&x)?;
         }
-        chain(&self.psi, Activation::Relu, &x.reshape((n, ()))?, false)
+        self.psi.forward(&x.reshape((n, ()))?)
     }
 }

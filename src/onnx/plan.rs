@@ -233,12 +233,15 @@ impl Plan {
             read_later[o] = true;
             last_use.remove(&o);
         }
+        // The largest intermediate whose size is known; a value of unknown
+        // size (a reshape to `[N, -1]` computed at run time) is usually the
+        // same bytes as its known producer, so it does not void the estimate.
         let row_bytes = drafts
             .iter()
             .flat_map(|d| d.outputs.iter())
             .filter_map(|&o| facts[o].as_ref())
-            .map(batch_row_bytes)
-            .try_fold(0usize, |acc, b| b.map(|b| acc.max(b)));
+            .filter_map(batch_row_bytes)
+            .max();
         let mut steps: Vec<Step> = drafts
             .into_iter()
             .map(|d| Step {
@@ -479,7 +482,7 @@ impl Plan {
 
 /// Bytes per batch row of a value shaped `[N, known...]`; 0 for a value
 /// without the batch axis (a constant's size does not grow with N); `None`
-/// when the size is unknown or the batch is folded into another axis.
+/// when the size is unknown.
 fn batch_row_bytes(f: &Fact) -> Option<usize> {
     let shape = f.shape.as_ref()?;
     let mut per_row = f.dtype.size_in_bytes();
@@ -487,7 +490,12 @@ fn batch_row_bytes(f: &Fact) -> Option<usize> {
     for (i, d) in shape.iter().enumerate() {
         match *d {
             Dim::Affine { coeff: 0, offset } => per_row *= offset.max(0) as usize,
-            Dim::Affine { coeff: 1, offset: 0 } if i == 0 => batched = true,
+            // A batch folded into the first axis (`[3N, ...]` after a
+            // reshape) holds `coeff` rows' worth per batch row.
+            Dim::Affine { coeff, offset: 0 } if i == 0 && coeff > 0 => {
+                per_row *= coeff as usize;
+                batched = true;
+            }
             _ => return None,
         }
     }

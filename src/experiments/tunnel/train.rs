@@ -133,7 +133,12 @@ fn snapshot(varmap: &VarMap, cfg: &PaperTunnelConfig, dev: &Device) -> candle_co
         copies.insert(k.clone(), v.as_tensor().copy()?.detach());
     }
     drop(data);
-    PaperTunnel::new(cfg, VarBuilder::from_tensors(copies, DType::F32, dev))
+    let target = PaperTunnel::new(cfg, VarBuilder::from_tensors(copies, DType::F32, dev))?;
+    // Never trained: it may run the engine's host kernels.
+    if dev.is_cpu() {
+        target.freeze()?;
+    }
+    Ok(target)
 }
 
 /// Save the online weights atomically (write, then rename).

@@ -18,6 +18,8 @@ mod pool;
 #[cfg(test)]
 mod test_util;
 
+pub use convolution::HostConv2d;
+
 use candle_core::{DType, Storage, Tensor};
 
 use super::Registry;

@@ -374,6 +374,79 @@ impl Kernel for ConvKernel {
     }
 }
 
+/// A 2-D convolution with constant f32 weights, run by the Conv kernel's
+/// host path (chunked im2col and one gemm per chunk, bias and activation
+/// fused): what the safetensors convolutional architectures
+/// (`crate::models`) run at inference instead of candle's `conv2d`.
+#[derive(Debug)]
+pub struct HostConv2d(ConvKernel);
+
+impl HostConv2d {
+    /// `weight` `[M, C/groups, kh, kw]`, `bias` `[M]`; symmetric `padding`,
+    /// the same `stride` and `dilation` on both axes (candle's
+    /// `Conv2dConfig`), and an optional activation applied in place.
+    pub fn new(
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        cfg: &candle_nn::Conv2dConfig,
+        act: Option<Activation>,
+    ) -> candle_core::Result<HostConv2d> {
+        let (m, cg, kh, kw) = weight.dims4()?;
+        let weight = weight.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+        let host_weight = Some(to_host_f32(&weight)?);
+        let (bias, host_bias) = match bias {
+            Some(b) => {
+                let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?.flatten_all()?;
+                if b.elem_count() != m {
+                    return Err(msg(format!("bias {:?} for {m} output channels", b.dims())));
+                }
+                let host = to_host_f32(&b)?;
+                (Some(b), Some(host))
+            }
+            None => (None, None),
+        };
+        let p = cfg.padding;
+        let window = Window {
+            rank: 2,
+            kernel: [kh, kw],
+            stride: [cfg.stride; 2],
+            dilation: [cfg.dilation; 2],
+            pads: [[p, p], [p, p]],
+            auto_pad: super::geometry::AutoPad::NotSet,
+            ceil_mode: false,
+        };
+        Ok(HostConv2d(ConvKernel {
+            window,
+            group: cfg.groups,
+            c_out: Some(m),
+            c_in_group: Some(cg),
+            weight: Some(weight),
+            host_weight,
+            bias,
+            host_bias,
+            runtime_bias: false,
+            act,
+            scratch: Mutex::new(Scratch::default()),
+            force_candle: false,
+            single_thread: false,
+        }))
+    }
+
+    /// `x` `[N, C, H, W]` f32 on the CPU (any layout) to `[N, M, OH, OW]`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if x.rank() != 4 || !host_ok(x) {
+            return Err(msg(format!(
+                "HostConv2d takes a 4-D f32 CPU tensor, got {:?} {:?} on {:?}",
+                x.dtype(),
+                x.dims(),
+                x.device()
+            )));
+        }
+        let hw = self.0.host_weight.as_deref().expect("built with host weights");
+        self.0.run_host(x, hw)
+    }
+}
+
 impl ConvKernel {
     /// Input sizes as `(n, c, h, w)` with `h = 1` for 1-D.
     fn nchw(&self, x: &Tensor) -> (usize, usize, usize, usize) {
