@@ -86,11 +86,7 @@ pub fn forward_in_chunks(
         let part = states
             .narrow(0, start, size.min(rows - start))
             .map_err(|e| Error::tensor("splitting the batch", e))?;
-        let t0 = std::time::Instant::now();
         parts.push(run(part)?);
-        if std::env::var_os("DEBUG_CHUNKS").is_some() {
-            eprintln!("chunk {start} {size} {:?}", t0.elapsed());
-        }
     }
     Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
 }
@@ -186,9 +182,6 @@ impl QNetwork for OnnxNetwork {
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
         let chunk = chunk_rows(self.model.plan.row_bytes(), states.device());
-        if std::env::var_os("DEBUG_CHUNKS").is_some() {
-            eprintln!("rb {:?} chunk {chunk}", self.model.plan.row_bytes());
-        }
         forward_in_chunks(states, chunk, |part| Ok(self.model.run(&[part])?.swap_remove(0)))
     }
 
