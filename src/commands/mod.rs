@@ -26,7 +26,7 @@ pub struct Cli {
     #[arg(long, global = true, default_value = "cpu", env = "LEGIBLE_DEVICE")]
     device: String,
 
-    /// Most threads one kernel may use (default: LEGIBLE_THREADS, else 1; see the README).
+    /// Most threads one call may use: row blocks of a batch run in parallel (default: LEGIBLE_THREADS, else 1; see the README).
     #[arg(long, global = true, env = "LEGIBLE_THREADS")]
     threads: Option<usize>,
 

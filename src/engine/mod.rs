@@ -2,4 +2,5 @@
 
 pub mod dense;
 pub mod host;
+pub mod pool;
 pub mod threads;

@@ -3,27 +3,31 @@
 //! candle's CPU backend asks rayon for every thread on every op; on the tiny
 //! matrices of RL policies the synchronisation costs more than the work (a
 //! 4-120-84-2 MLP: 85 us per call at batch 1 with candle's default pool on 2
-//! cores, 5.7 us on one thread). So legible decides per kernel, from the
-//! amount of work, whether to split it across threads at all, and never uses
-//! more than `max_threads`.
+//! cores, 5.7 us on one thread), and splitting single kernels (gemm's rayon
+//! mode, a GEMV column split) made the Nature CNN 1.5-2x slower on the
+//! 2-core CI machine. So kernels run on one thread, candle's and rayon's
+//! pools are held to one thread ([`init`]), and the engine parallelises at
+//! a coarse grain instead: [`map_parts`] runs the independent row blocks of
+//! one batch (a set's stacked policies, the cache-sized chunks of a
+//! convolutional network, a set's views) on helper threads that spin
+//! between calls (`engine::pool`), so a hand-over costs one atomic store
+//! rather than a wake-up. The one kernel-level split left is the GEMV of a
+//! very wide layer at batch 1 (memory-bound: each core brings bandwidth).
 //!
 //! Knobs, in order of precedence:
 //! - `threads::set_max_threads(n)` (the CLI's `--threads`),
 //! - the `LEGIBLE_THREADS` environment variable,
 //! - otherwise 1.
 //!
-//! The default is one thread because that is what measured fastest here:
-//! on the 2-core CI machine, splitting kernels across both cores (gemm's
-//! rayon mode, or the GEMV column split) made the Nature CNN 1.5-2x slower
-//! (B=1: 676 us against 455; B=256: 105 ms against 54) and the CartPole MLP
-//! at B=256 1.6x slower, while onnxruntime gains from its second thread.
-//! Until kernels parallelise at a coarser grain (images, batch rows) and on
-//! a pool that does not pay a wake-up per call, more threads are opt-in.
+//! The default is one thread: predictable latency, no helper spinning on a
+//! core a server's HTTP tasks need, and no oversubscription when several
+//! processes share a machine. On the 2-core CI machine `--threads 2` made
+//! the C = 4 CartPole set 1.65x faster at B=64 (52.2 -> 31.7 us) and the
+//! tunnel set 2.1x faster at B=64 (13.2 -> 6.3 ms); see the README.
 //!
 //! `LEGIBLE_MIN_WORK_PER_THREAD` (multiply-adds, default 2^18) sets how much
-//! work each extra thread must get. A server that runs many requests at once
-//! should set max threads to 1 so parallelism comes from batching across
-//! requests rather than from splitting tiny ops.
+//! work each extra thread must get; `LEGIBLE_SPIN_US` (default 300) how
+//! long a helper spins for the next call before it parks.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::OnceLock;
@@ -38,9 +42,8 @@ fn env_usize(name: &str) -> Option<usize> {
     std::env::var(name).ok()?.trim().parse().ok().filter(|&n| n > 0)
 }
 
-/// Cap the threads any one kernel may use (0 restores the default). Call
-/// it at start-up, before other threads exist: it also sets
-/// `RAYON_NUM_THREADS` (if unset) so that candle's own pools follow the cap.
+/// Cap the threads one call may use (0 restores the default). Call it at
+/// start-up, before other threads exist (see [`init`]).
 pub fn set_max_threads(n: usize) {
     MAX_THREADS.store(n, Ordering::Relaxed);
     init();
@@ -69,37 +72,75 @@ fn min_work_per_thread() -> usize {
     }
 }
 
-/// Size rayon's global pool (used by gemm and by candle's CPU ops) to the
-/// cap, once. Later calls only change the per-kernel cap.
+/// Keep candle's CPU ops and rayon's global pool on one thread (unless
+/// `RAYON_NUM_THREADS` says otherwise): candle splits every op, however
+/// small, across rayon's pool, and a parked rayon worker takes longer to
+/// wake than such an op takes to run. The engine's own parallelism is
+/// [`map_parts`]. Call at start-up, before other threads exist.
 pub fn init() {
     POOL.get_or_init(|| {
-        let n = max_threads();
-        // candle sizes its own CPU pools from RAYON_NUM_THREADS; keep them
-        // within the cap too. Set once, before the pools start.
         if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+            std::env::set_var("RAYON_NUM_THREADS", "1");
         }
         // Fails only if the pool was already built elsewhere; then we keep it.
-        let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
     });
+}
+
+thread_local! {
+    /// Set while this thread runs one part of [`map_parts`]: kernels inside
+    /// it stay on their thread instead of splitting again.
+    static IN_PART: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
 /// How many threads a kernel doing `work` multiply-adds should use.
 pub fn threads_for(work: usize) -> usize {
     let max = max_threads();
-    if max <= 1 {
+    if max <= 1 || IN_PART.with(|p| p.get()) {
         return 1;
     }
     (work / min_work_per_thread()).clamp(1, max)
 }
 
-/// The same decision in the `gemm` crate's terms.
-pub fn gemm_parallelism(work: usize) -> gemm::Parallelism {
-    match threads_for(work) {
-        1 => gemm::Parallelism::None,
-        n => {
-            init();
-            gemm::Parallelism::Rayon(n)
-        }
+/// `f(0), ..., f(parts - 1)`, in order, spread over up to `max_threads`
+/// threads when the whole job is `work` multiply-adds or more per extra
+/// thread: the engine's coarse-grained parallelism (independent row
+/// blocks of a batch), which pays one hand-over per call where splitting
+/// every kernel pays one per kernel. The calling thread runs the first
+/// share; helpers that spin between calls ([`super::pool`]) run the rest.
+pub fn map_parts<T: Send>(parts: usize, work: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let threads = threads_for(work).min(parts);
+    if threads <= 1 {
+        return (0..parts).map(f).collect();
     }
+    let slots: Vec<std::sync::Mutex<Option<T>>> = (0..parts).map(|_| std::sync::Mutex::new(None)).collect();
+    let pool = super::pool::Pool::global(max_threads() - 1);
+    pool.run(parts, threads, &|i| {
+        IN_PART.with(|p| p.set(true));
+        let r = f(i);
+        IN_PART.with(|p| p.set(false));
+        *slots[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+    });
+    slots
+        .into_iter()
+        .map(|s| {
+            s.into_inner()
+                .unwrap_or_else(|e| e.into_inner())
+                .expect("every part ran")
+        })
+        .collect()
+}
+
+/// [`map_parts`] for parts that write their results themselves.
+pub fn for_each_part(parts: usize, work: usize, f: impl Fn(usize) + Sync) {
+    let threads = threads_for(work).min(parts);
+    if threads <= 1 {
+        return (0..parts).for_each(f);
+    }
+    let pool = super::pool::Pool::global(max_threads() - 1);
+    pool.run(parts, threads, &|i| {
+        IN_PART.with(|p| p.set(true));
+        f(i);
+        IN_PART.with(|p| p.set(false));
+    });
 }

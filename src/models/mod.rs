@@ -148,6 +148,7 @@ fn message(e: candle_core::Error) -> String {
 /// A network built from a spec and a (memory-mapped) safetensors file.
 pub struct SafetensorsNetwork {
     path: PathBuf,
+    device: Device,
     spec: ArchSpec,
     input: StateSpec,
     module: Box<dyn Module + Send + Sync>,
@@ -216,6 +217,7 @@ impl SafetensorsNetwork {
             }
         };
         Ok(SafetensorsNetwork {
+            device: device.clone(),
             path: path.to_path_buf(),
             input: spec.input(),
             spec: spec.clone(),
@@ -246,15 +248,7 @@ impl QNetwork for SafetensorsNetwork {
                 format!("expected {want}, got {:?} {:?}", states.dtype(), states.dims()),
             ));
         }
-        let chunk = match self.spec {
-            // Convolutions: per-row cost stops falling at a few rows and
-            // rises once a batch's activations leave the cache.
-            ArchSpec::NatureCnn(_) | ArchSpec::Tunnel(_) | ArchSpec::PaperTunnel(_) => {
-                conv_chunk_rows(states.device())
-            }
-            ArchSpec::Mlp(_) | ArchSpec::Dueling(_) => usize::MAX,
-        };
-        forward_in_chunks(states, chunk, |part| {
+        forward_in_chunks(states, self.chunk_rows_on(states.device()), |part| {
             self.module
                 .forward(&part)
                 .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))
@@ -263,6 +257,23 @@ impl QNetwork for SafetensorsNetwork {
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
         self.dense.clone()
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.chunk_rows_on(&self.device)
+    }
+}
+
+impl SafetensorsNetwork {
+    fn chunk_rows_on(&self, device: &Device) -> usize {
+        match self.spec {
+            // Convolutions: per-row cost stops falling at a few rows and
+            // rises once a batch's activations leave the cache.
+            ArchSpec::NatureCnn(_) | ArchSpec::Tunnel(_) | ArchSpec::PaperTunnel(_) => {
+                conv_chunk_rows(device)
+            }
+            ArchSpec::Mlp(_) | ArchSpec::Dueling(_) => usize::MAX,
+        }
     }
 }
 

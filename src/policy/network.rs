@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 
 use crate::engine::dense::DenseLayer;
+use crate::engine::threads;
 use crate::error::{Error, Result};
 use crate::onnx::fact::Dim;
 use crate::onnx::OnnxModel;
@@ -42,6 +43,12 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
         None
     }
+    /// The most rows `forward` runs in one piece (it splits larger
+    /// batches): a caller that builds the rows (a set's views) builds them
+    /// a chunk at a time.
+    fn chunk_rows(&self) -> usize {
+        usize::MAX
+    }
 }
 
 /// Bytes of the largest per-batch intermediate that a chunk of rows may
@@ -70,10 +77,13 @@ fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
 /// when they fit). Rows of a Q-network are independent, so cache-sized
 /// chunks give the same Q-values while each layer's output is still in L2
 /// when the next layer reads it.
+///
+/// With more than one thread allowed (`engine::threads`), the chunks run
+/// on several threads at once: they share nothing but the weights.
 pub fn forward_in_chunks(
     states: &Tensor,
     chunk: usize,
-    mut run: impl FnMut(Tensor) -> Result<Tensor>,
+    run: impl Fn(Tensor) -> Result<Tensor> + Sync,
 ) -> Result<Tensor> {
     let rows = states.dims().first().copied().unwrap_or(0);
     if rows <= chunk {
@@ -81,13 +91,18 @@ pub fn forward_in_chunks(
     }
     let n_chunks = rows.div_ceil(chunk);
     let size = rows.div_ceil(n_chunks);
-    let mut parts = Vec::with_capacity(n_chunks);
-    for start in (0..rows).step_by(size) {
+    let n_chunks = rows.div_ceil(size);
+    // A chunk is at least MIN_CHUNK_ROWS rows of a network big enough to
+    // need chunking: always worth a thread.
+    let parts = threads::map_parts(n_chunks, usize::MAX, |i| {
+        let start = i * size;
         let part = states
             .narrow(0, start, size.min(rows - start))
             .map_err(|e| Error::tensor("splitting the batch", e))?;
-        parts.push(run(part)?);
-    }
+        run(part)
+    })
+    .into_iter()
+    .collect::<Result<Vec<_>>>()?;
     Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
 }
 
@@ -183,6 +198,10 @@ impl QNetwork for OnnxNetwork {
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
         let chunk = chunk_rows(self.model.plan.row_bytes(), states.device());
         forward_in_chunks(states, chunk, |part| Ok(self.model.run(&[part])?.swap_remove(0)))
+    }
+
+    fn chunk_rows(&self) -> usize {
+        chunk_rows(self.model.plan.row_bytes(), self.model.plan.device())
     }
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 
 use super::config::{NetworkConfig, PolicyConfig, PolicySetConfig};
-use super::network::{OnnxNetwork, QNetwork, StateSpec};
+use super::network::{forward_in_chunks, OnnxNetwork, QNetwork, StateSpec};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
@@ -165,16 +165,21 @@ impl PolicySet {
             SetForm::Stacked { stacked, .. } => stacked.forward(&states)?,
             SetForm::Separate(nets) => run_each(nets, &states)?,
             SetForm::Shared { network, views } => {
-                let viewed = views
-                    .iter()
-                    .map(|v| v.apply(&states))
-                    .collect::<Result<Vec<_>>>()?;
-                let rows = Tensor::stack(&viewed, 1)
-                    .and_then(|t| t.flatten_to(1))
-                    .map_err(|e| Error::tensor("stacking the policies' views", e))?;
-                let q = network.forward(&rows)?;
-                q.reshape((b, self.policies.len(), self.actions))
-                    .map_err(|e| Error::tensor(format!("Q-values of {}", network.source().display()), e))?
+                // The B*C view rows are built a network chunk at a time, so
+                // they are still in cache when the network reads them.
+                let c = views.len();
+                let per_chunk = (network.chunk_rows() / c).max(1);
+                forward_in_chunks(&states, per_chunk, |part| {
+                    let n = part.dims()[0];
+                    let viewed = views.iter().map(|v| v.apply(&part)).collect::<Result<Vec<_>>>()?;
+                    let rows = Tensor::stack(&viewed, 1)
+                        .and_then(|t| t.flatten_to(1))
+                        .map_err(|e| Error::tensor("stacking the policies' views", e))?;
+                    network
+                        .forward(&rows)?
+                        .reshape((n, c, self.actions))
+                        .map_err(|e| Error::tensor(format!("Q-values of {}", network.source().display()), e))
+                })?
             }
             SetForm::MultiHead {
                 network,

@@ -12,7 +12,7 @@
 use candle_core::{DType, Device, Tensor};
 
 use crate::engine::dense::{DenseLayer, PackedDense};
-use crate::engine::host;
+use crate::engine::{host, threads};
 use crate::error::{Error, Result};
 use crate::onnx::ops::activation::Activation;
 
@@ -139,12 +139,32 @@ impl StackedMlp {
         let ctx = |e| Error::tensor("running the stacked policies", e);
         if let (Some(h), DType::F32) = (&self.host, states.dtype()) {
             let x = states.contiguous().map_err(ctx)?;
-            if let Some(q) = host::with_f32(&x, |xs| self.run_host(h, xs, rows)) {
+            if let Some(q) = host::with_f32(&x, |xs| self.run_host_split(h, xs, rows)) {
                 return Tensor::from_vec(q, (rows, self.policies, self.actions), states.device())
                     .map_err(ctx);
             }
         }
         self.run_device(states).map_err(ctx)
+    }
+
+    /// [`Self::run_host`] over row blocks on several threads when
+    /// `engine::threads` allows and the batch carries enough work.
+    fn run_host_split(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
+        let per_row =
+            h.first.k() * h.first.m() + h.rest.iter().flatten().map(|d| d.k() * d.m()).sum::<usize>();
+        // Blocks of whole 6-row tiles, at least two tiles each.
+        let blocks = threads::max_threads().min(rows / 12).max(1);
+        if blocks == 1 {
+            return self.run_host(h, x, rows);
+        }
+        let size = (rows.div_ceil(blocks)).div_ceil(6) * 6;
+        let blocks = rows.div_ceil(size);
+        let parts = threads::map_parts(blocks, rows * per_row, |i| {
+            let lo = i * size;
+            let n = size.min(rows - lo);
+            self.run_host(h, &x[lo * self.input..(lo + n) * self.input], n)
+        });
+        parts.concat()
     }
 
     fn run_host(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {

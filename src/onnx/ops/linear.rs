@@ -85,7 +85,7 @@ impl Linear {
 
     fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
         let (k, m) = (self.k, self.m);
-        if rows > SMALL_ROWS && threads::max_threads() <= 1 && dense::has_packed_kernel() {
+        if rows > SMALL_ROWS && dense::has_packed_kernel() {
             let packed = self
                 .packed
                 .get_or_init(|| PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act));
@@ -109,7 +109,8 @@ impl Linear {
                 gemv_row(&x[r * k..(r + 1) * k], w, m, row);
             }
         } else {
-            let parallelism = threads::gemm_parallelism(rows * k * m);
+            // One thread: the engine splits batches by rows (threads::map_parts).
+            let parallelism = gemm::Parallelism::None;
             // SAFETY: dst is rows x m, lhs rows x k, rhs k x m, all row-major
             // and fully in bounds; the three buffers do not overlap.
             unsafe {
@@ -217,10 +218,10 @@ fn gemv_row(x: &[f32], w: &[f32], m: usize, out: &mut [f32]) {
         gemv_accumulate(x, w, m, 0, out);
         return;
     }
-    rayon::scope(|s| {
-        for (i, part) in out.chunks_mut(chunk).enumerate() {
-            s.spawn(move |_| gemv_accumulate(x, w, m, i * chunk, part));
-        }
+    let parts: Vec<std::sync::Mutex<&mut [f32]>> = out.chunks_mut(chunk).map(std::sync::Mutex::new).collect();
+    threads::for_each_part(parts.len(), x.len() * m, |i| {
+        let mut part = parts[i].lock().unwrap_or_else(|e| e.into_inner());
+        gemv_accumulate(x, w, m, i * chunk, &mut part);
     });
 }
 

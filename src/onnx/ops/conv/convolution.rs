@@ -26,7 +26,6 @@ use super::super::{BuildCtx, Built, Kernel, RunCtx};
 use super::geometry::{Axis, Window};
 use super::im2col::im2col;
 use super::{host_ok, is_float, to_host_f32, with_host_f32};
-use crate::engine::threads;
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
 
@@ -60,8 +59,6 @@ pub(super) struct ConvKernel {
     scratch: Mutex<Scratch>,
     /// Tests: take the candle path even where the fast path applies.
     pub(super) force_candle: bool,
-    /// Timing: run gemm on this thread only.
-    pub(super) single_thread: bool,
 }
 
 impl std::fmt::Debug for ConvKernel {
@@ -250,7 +247,6 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Ve
         act: None,
         scratch: Mutex::new(Scratch::default()),
         force_candle: false,
-        single_thread: false,
     };
     Ok((kernel, inputs, vec![Fact::new(x.dtype, out_shape)]))
 }
@@ -428,7 +424,6 @@ impl HostConv2d {
             act,
             scratch: Mutex::new(Scratch::default()),
             force_candle: false,
-            single_thread: false,
         }))
     }
 
@@ -530,11 +525,8 @@ impl ConvKernel {
                     let tmp = &mut tmp[..mg * ldc];
                     let wg = &weight[gi * mg * kk..][..mg * kk];
                     let bias = self.host_bias.as_deref().map(|bv| &bv[gi * mg..][..mg]);
-                    let par = if self.single_thread {
-                        gemm::Parallelism::None
-                    } else {
-                        threads::gemm_parallelism(mg * ldc * kk)
-                    };
+                    // One thread: the engine splits batches by rows.
+                    let par = gemm::Parallelism::None;
                     matmul_bias(tmp, wg, cols, bias, (mg, ldc, kk), par);
                     if let Some(act) = self.act {
                         act.apply_slice(tmp);
@@ -1221,8 +1213,8 @@ mod tests {
                 })
                 .fold(f64::MAX, f64::min)
         };
-        let paths = ["fast, gemm threads", "fast, 1 thread", "candle conv2d"];
-        let mut totals = [0f64; 3];
+        let paths = ["fast", "candle conv2d"];
+        let mut totals = [0f64; 2];
         for (i, (xd, wd, s)) in layers.iter().enumerate() {
             let x = random(xd, i as u64);
             let w = random(wd, 100 + i as u64);
@@ -1239,8 +1231,7 @@ mod tests {
             .unwrap();
             k.fuse_activation(Activation::Relu);
             for (p, path) in paths.iter().enumerate() {
-                k.single_thread = p == 1;
-                k.force_candle = p == 2;
+                k.force_candle = p == 1;
                 let us = time(&k, &x);
                 totals[p] += us;
                 println!("{:<28} {path:<20} {us:8.1} us", k.label());
@@ -1287,7 +1278,6 @@ mod timing_batch {
                 )
                 .unwrap();
                 k.fuse_activation(Activation::Relu);
-                k.single_thread = true;
                 let reps = (400 / n).max(4);
                 for _ in 0..3 {
                     run1(&k, &x);

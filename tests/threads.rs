@@ -1,0 +1,76 @@
+//! The engine's thread policy: splitting a batch's rows across threads
+//! (`engine::threads::map_parts` on the spinning helper pool) gives the
+//! same Q-values as one thread, for every form that splits (stacked MLPs,
+//! a shared network over views, a chunked ONNX plan and a safetensors
+//! convolutional network).
+//!
+//! One test function, because the thread cap is process-wide: it runs
+//! every case at one thread, raises the cap to two, and runs them again.
+//! Tolerance: 1e-6 absolute; each row is computed by the same kernels
+//! either way, so the results are expected to be identical.
+
+use std::path::PathBuf;
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use common::{max_abs_diff, npy};
+use legible::policy::PolicySet;
+
+fn models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models")
+}
+
+/// `states` repeated along the batch axis to `rows` rows.
+fn batch_of(states: &Tensor, rows: usize) -> Tensor {
+    let n = states.dims()[0];
+    let reps = rows.div_ceil(n);
+    let all = Tensor::cat(&vec![states.clone(); reps], 0).unwrap();
+    all.narrow(0, 0, rows).unwrap()
+}
+
+#[test]
+fn two_threads_give_the_same_q_values_as_one() {
+    let cases: Vec<(PolicySet, Tensor)> = [
+        ("cartpole-targets/set.toml", 250),
+        ("tunnel/set.toml", 37),
+        ("tunnel/set-onnx.toml", 37),
+    ]
+    .into_iter()
+    .map(|(file, rows)| {
+        let dir = models().join(file);
+        let set = PolicySet::load(&dir, &Device::Cpu).unwrap();
+        let states = npy(&dir.parent().unwrap().join("states.npy"));
+        (set, batch_of(&states, rows))
+    })
+    .collect();
+    let run = |set: &PolicySet, states: &Tensor| {
+        (
+            set.q_values(states).unwrap(),
+            set.q_values_sequential(states).unwrap(),
+        )
+    };
+    legible::engine::threads::set_max_threads(1);
+    let one: Vec<_> = cases.iter().map(|(s, x)| run(s, x)).collect();
+    legible::engine::threads::set_max_threads(2);
+    for ((set, states), (batched1, seq1)) in cases.iter().zip(&one) {
+        let (batched2, seq2) = run(set, states);
+        assert!(
+            max_abs_diff(&batched1.clone(), &batched2) <= 1e-6,
+            "{}: batched",
+            set.name()
+        );
+        assert!(max_abs_diff(seq1, &seq2) <= 1e-6, "{}: one at a time", set.name());
+        assert!(
+            max_abs_diff(&batched2, &seq2) <= 1e-4,
+            "{}: batched vs one at a time",
+            set.name()
+        );
+        // Many calls in a row: the helper hand-over never loses a part.
+        for _ in 0..50 {
+            let again = set.q_values(states).unwrap();
+            assert!(max_abs_diff(&again, &batched2) == 0.0, "{}: repeat", set.name());
+        }
+    }
+    legible::engine::threads::set_max_threads(1);
+}
