@@ -2,7 +2,7 @@
 //! (`engine::threads::map_parts` on the spinning helper pool) gives the
 //! same Q-values as one thread, for every form that splits (stacked MLPs,
 //! a shared network over views, a chunked ONNX plan and a safetensors
-//! convolutional network).
+//! convolutional network, a single ONNX model's `forward_rows`).
 //!
 //! One test function, because the thread cap is process-wide: it runs
 //! every case at one thread, raises the cap to two, and runs them again.
@@ -44,6 +44,15 @@ fn two_threads_give_the_same_q_values_as_one() {
         (set, batch_of(&states, rows))
     })
     .collect();
+    let fixtures = common::fixtures();
+    let single: Vec<(legible::onnx::OnnxModel, Tensor)> = ["tunnel_embed", "cartpole_mlp"]
+        .into_iter()
+        .map(|name| {
+            let dir = fixtures.join("onnx").join(name);
+            let model = legible::onnx::OnnxModel::load(&dir.join("legacy.onnx"), &Device::Cpu).unwrap();
+            (model, batch_of(&npy(&dir.join("input_b5.npy")), 150))
+        })
+        .collect();
     let run = |set: &PolicySet, states: &Tensor| {
         (
             set.q_values(states).unwrap(),
@@ -52,7 +61,15 @@ fn two_threads_give_the_same_q_values_as_one() {
     };
     legible::engine::threads::set_max_threads(1);
     let one: Vec<_> = cases.iter().map(|(s, x)| run(s, x)).collect();
+    let whole: Vec<Tensor> = single
+        .iter()
+        .map(|(m, x)| m.run(&[x.clone()]).unwrap().remove(0))
+        .collect();
     legible::engine::threads::set_max_threads(2);
+    for ((model, x), want) in single.iter().zip(&whole) {
+        let got = model.forward_rows(x).unwrap();
+        assert!(max_abs_diff(&got, want) <= 1e-6, "forward_rows over threads");
+    }
     for ((set, states), (batched1, seq1)) in cases.iter().zip(&one) {
         let (batched2, seq2) = run(set, states);
         assert!(

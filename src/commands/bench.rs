@@ -91,7 +91,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
                 random_input(spec.dtype, &dims, device)
             })
             .collect::<Result<_, _>>()?;
-        let stats = measure(&cfg, || model.run(&inputs).map(|_| ()))?;
+        let stats = measure(&cfg, || model.run_batched(&inputs).map(|_| ()))?;
         let rows_per_s = batch as f64 / (stats.median_us * 1e-6);
         if args.json {
             println!(

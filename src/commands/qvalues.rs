@@ -21,7 +21,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let model = OnnxModel::load(&args.model, device)?;
     let arrays_in = arrays::read(&args.input)?;
     let inputs = match_inputs(&model, arrays_in, &args.input)?;
-    let outputs = model.run(&inputs)?;
+    let outputs = model.run_batched(&inputs)?;
     let named: Vec<(String, Tensor)> = model
         .info
         .outputs

@@ -134,4 +134,44 @@ impl OnnxModel {
     pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
         self.plan.run(inputs)
     }
+
+    /// [`Self::forward_rows`] for a one-input, one-output model, else [`Self::run`].
+    pub fn run_batched(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        match inputs {
+            [x] if self.plan.outputs.len() == 1 && self.plan.inputs.len() == 1 => {
+                Ok(vec![self.forward_rows(x)?])
+            }
+            _ => self.run(inputs),
+        }
+    }
+
+    /// A model with one input and one output, both batch-major: `rows`
+    /// through the plan in cache-sized chunks (`engine::chunks`), in
+    /// parallel when more than one thread is allowed. What a Q-network's
+    /// caller wants; `run` is one plan call whatever the batch.
+    pub fn forward_rows(&self, rows: &Tensor) -> Result<Tensor> {
+        if self.plan.inputs.len() != 1 || self.plan.outputs.len() != 1 {
+            return Err(crate::Error::argument(
+                "model",
+                format!(
+                    "forward_rows needs one input and one output; this model has {} and {}",
+                    self.plan.inputs.len(),
+                    self.plan.outputs.len()
+                ),
+            ));
+        }
+        // Only an output whose first axis is the batch may be split and joined.
+        let batch_major = self.info.outputs[0]
+            .shape
+            .as_ref()
+            .and_then(|s| s.first())
+            .is_some_and(|d| *d == fact::Dim::batch());
+        let chunk = match batch_major {
+            true => crate::engine::chunks::chunk_rows(self.plan.row_bytes(), rows.device()),
+            false => usize::MAX,
+        };
+        crate::engine::chunks::forward_in_chunks(rows, chunk, |part| {
+            Ok(self.plan.run(&[part])?.swap_remove(0))
+        })
+    }
 }

@@ -6,11 +6,13 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
+use crate::engine::chunks::chunk_rows;
 use crate::engine::dense::DenseLayer;
-use crate::engine::threads;
 use crate::error::{Error, Result};
 use crate::onnx::fact::Dim;
 use crate::onnx::OnnxModel;
+
+pub use crate::engine::chunks::{conv_chunk_rows, forward_in_chunks};
 
 /// What a network takes per row: the state without the batch axis.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -48,72 +50,6 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     /// a chunk at a time.
     fn chunk_rows(&self) -> usize {
         usize::MAX
-    }
-}
-
-/// Bytes of the largest per-batch intermediate that a chunk of rows may
-/// take (an eighth of a 2 MiB L2: the layer's own buffers, im2col for a
-/// convolution, need the rest), but never fewer than `MIN_CHUNK_ROWS`
-/// rows, below which per-call costs dominate. `LEGIBLE_CHUNK_BYTES`
-/// overrides it (0: never split a batch).
-const CHUNK_BYTES: usize = 256 << 10;
-const MIN_CHUNK_ROWS: usize = 16;
-
-fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
-    static BUDGET: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    let budget = *BUDGET.get_or_init(|| {
-        std::env::var("LEGIBLE_CHUNK_BYTES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(CHUNK_BYTES)
-    });
-    match row_bytes {
-        Some(b) if b > 0 && budget > 0 && device.is_cpu() => (budget / b).max(MIN_CHUNK_ROWS),
-        _ => usize::MAX,
-    }
-}
-
-/// Run `run` over `states` in chunks of at most `chunk` rows (one call
-/// when they fit). Rows of a Q-network are independent, so cache-sized
-/// chunks give the same Q-values while each layer's output is still in L2
-/// when the next layer reads it.
-///
-/// With more than one thread allowed (`engine::threads`), the chunks run
-/// on several threads at once: they share nothing but the weights.
-pub fn forward_in_chunks(
-    states: &Tensor,
-    chunk: usize,
-    run: impl Fn(Tensor) -> Result<Tensor> + Sync,
-) -> Result<Tensor> {
-    let rows = states.dims().first().copied().unwrap_or(0);
-    if rows <= chunk {
-        return run(states.clone());
-    }
-    let n_chunks = rows.div_ceil(chunk);
-    let size = rows.div_ceil(n_chunks);
-    let n_chunks = rows.div_ceil(size);
-    // A chunk is at least MIN_CHUNK_ROWS rows of a network big enough to
-    // need chunking: always worth a thread.
-    let parts = threads::map_parts(n_chunks, usize::MAX, |i| {
-        let start = i * size;
-        let part = states
-            .narrow(0, start, size.min(rows - start))
-            .map_err(|e| Error::tensor("splitting the batch", e))?;
-        run(part)
-    })
-    .into_iter()
-    .collect::<Result<Vec<_>>>()?;
-    Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
-}
-
-/// Rows per chunk for a network whose intermediates are not known (the
-/// safetensors convolutional architectures): `MIN_CHUNK_ROWS`, the size
-/// from which their per-row cost stops falling. 0 in `LEGIBLE_CHUNK_BYTES`
-/// turns this off as well.
-pub fn conv_chunk_rows(device: &Device) -> usize {
-    match chunk_rows(Some(usize::MAX), device) {
-        usize::MAX => usize::MAX,
-        _ => MIN_CHUNK_ROWS,
     }
 }
 
@@ -196,8 +132,7 @@ impl QNetwork for OnnxNetwork {
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
-        let chunk = chunk_rows(self.model.plan.row_bytes(), states.device());
-        forward_in_chunks(states, chunk, |part| Ok(self.model.run(&[part])?.swap_remove(0)))
+        self.model.forward_rows(states)
     }
 
     fn chunk_rows(&self) -> usize {

@@ -1,0 +1,87 @@
+//! Splitting a batch into cache-sized chunks of rows, run one after
+//! another or, with more than one thread allowed, in parallel
+//! (`engine::threads::map_parts`). Rows of a Q-network are independent, so
+//! chunks give the same Q-values; each layer's output is then still in L2
+//! when the next layer reads it (the tunnel net's per-row cost rose 1.7x
+//! from 16 rows to 256 unchunked).
+
+use candle_core::{Device, Tensor};
+
+use crate::engine::threads;
+use crate::error::{Error, Result};
+
+/// Bytes of the largest per-batch intermediate that a chunk of rows may
+/// take (an eighth of a 2 MiB L2: the layer's own buffers, im2col for a
+/// convolution, need the rest), but never fewer than `MIN_CHUNK_ROWS`
+/// rows, below which per-call costs dominate. `LEGIBLE_CHUNK_BYTES`
+/// overrides it (0: never split a batch).
+const CHUNK_BYTES: usize = 256 << 10;
+const MIN_CHUNK_ROWS: usize = 16;
+/// Rows per thread from which a batch is split across threads: a
+/// CartPole-size MLP takes ~7 us for 32 rows, well above the hand-over.
+const MIN_SPLIT_ROWS: usize = 32;
+
+pub fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
+    static BUDGET: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let budget = *BUDGET.get_or_init(|| {
+        std::env::var("LEGIBLE_CHUNK_BYTES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(CHUNK_BYTES)
+    });
+    match row_bytes {
+        Some(b) if b > 0 && budget > 0 && device.is_cpu() => (budget / b).max(MIN_CHUNK_ROWS),
+        _ => usize::MAX,
+    }
+}
+
+/// Run `run` over `states` in chunks of at most `chunk` rows (one call
+/// when they fit). Rows of a Q-network are independent, so cache-sized
+/// chunks give the same Q-values while each layer's output is still in L2
+/// when the next layer reads it.
+///
+/// With more than one thread allowed (`engine::threads`), the chunks run
+/// on several threads at once: they share nothing but the weights.
+pub fn forward_in_chunks(
+    states: &Tensor,
+    chunk: usize,
+    run: impl Fn(Tensor) -> Result<Tensor> + Sync,
+) -> Result<Tensor> {
+    let rows = states.dims().first().copied().unwrap_or(0);
+    // With several threads, a batch of at least MIN_SPLIT_ROWS rows per
+    // thread is split across them even when it fits the cache.
+    let threads = threads::max_threads();
+    let chunk = match rows.div_ceil(threads.max(1)) {
+        per_thread if threads > 1 && per_thread >= MIN_SPLIT_ROWS => chunk.min(per_thread),
+        _ => chunk,
+    };
+    if rows <= chunk {
+        return run(states.clone());
+    }
+    let n_chunks = rows.div_ceil(chunk);
+    let size = rows.div_ceil(n_chunks);
+    let n_chunks = rows.div_ceil(size);
+    // A chunk is at least MIN_CHUNK_ROWS rows of a network big enough to
+    // need chunking: always worth a thread.
+    let parts = threads::map_parts(n_chunks, usize::MAX, |i| {
+        let start = i * size;
+        let part = states
+            .narrow(0, start, size.min(rows - start))
+            .map_err(|e| Error::tensor("splitting the batch", e))?;
+        run(part)
+    })
+    .into_iter()
+    .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
+}
+
+/// Rows per chunk for a network whose intermediates are not known (the
+/// safetensors convolutional architectures): `MIN_CHUNK_ROWS`, the size
+/// from which their per-row cost stops falling. 0 in `LEGIBLE_CHUNK_BYTES`
+/// turns this off as well.
+pub fn conv_chunk_rows(device: &Device) -> usize {
+    match chunk_rows(Some(usize::MAX), device) {
+        usize::MAX => usize::MAX,
+        _ => MIN_CHUNK_ROWS,
+    }
+}
