@@ -63,7 +63,7 @@ fn two_threads_give_the_same_q_values_as_one() {
     let one: Vec<_> = cases.iter().map(|(s, x)| run(s, x)).collect();
     let whole: Vec<Tensor> = single
         .iter()
-        .map(|(m, x)| m.run(&[x.clone()]).unwrap().remove(0))
+        .map(|(m, x)| m.run(std::slice::from_ref(x)).unwrap().remove(0))
         .collect();
     legible::engine::threads::set_max_threads(2);
     for ((model, x), want) in single.iter().zip(&whole) {
@@ -73,7 +73,7 @@ fn two_threads_give_the_same_q_values_as_one() {
     for ((set, states), (batched1, seq1)) in cases.iter().zip(&one) {
         let (batched2, seq2) = run(set, states);
         assert!(
-            max_abs_diff(&batched1.clone(), &batched2) <= 1e-6,
+            max_abs_diff(batched1, &batched2) <= 1e-6,
             "{}: batched",
             set.name()
         );
