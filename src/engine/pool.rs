@@ -142,7 +142,11 @@ impl Pool {
             }
             used += 1;
         }
-        (0..share.min(parts)).for_each(f);
+        // The helpers hold `erased` until they report DONE: a panic in the
+        // caller's share must not unwind past the wait below.
+        let own = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            (0..share.min(parts)).for_each(f);
+        }));
         let mut panicked = false;
         for slot in &self.slots[..used] {
             let start = Instant::now();
@@ -157,6 +161,9 @@ impl Pool {
             slot.state.store(IDLE, Ordering::Relaxed);
         }
         self.busy.store(false, Ordering::Release);
+        if let Err(payload) = own {
+            std::panic::resume_unwind(payload);
+        }
         if panicked {
             panic!("a legible helper thread panicked running its share of a batch");
         }
@@ -211,6 +218,23 @@ mod tests {
                 });
                 assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
             }
+        }
+    }
+
+    #[test]
+    fn a_panicking_part_reaches_the_caller_and_the_pool_keeps_working() {
+        let pool = Pool::new(1);
+        for bad in [0, 9] {
+            // Part 0 is the caller's share, part 9 a helper's.
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                pool.run(10, 2, &|i| assert_ne!(i, bad, "part {i}"));
+            }));
+            assert!(r.is_err(), "part {bad}'s panic reached the caller");
+            let n = AtomicUsize::new(0);
+            pool.run(10, 2, &|_| {
+                n.fetch_add(1, Ordering::Relaxed);
+            });
+            assert_eq!(n.load(Ordering::Relaxed), 10);
         }
     }
 

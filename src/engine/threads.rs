@@ -93,6 +93,22 @@ thread_local! {
     static IN_PART: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
+/// Marks this thread as running a part until dropped (also on a panic).
+struct PartGuard;
+
+impl PartGuard {
+    fn enter() -> PartGuard {
+        IN_PART.with(|p| p.set(true));
+        PartGuard
+    }
+}
+
+impl Drop for PartGuard {
+    fn drop(&mut self) {
+        IN_PART.with(|p| p.set(false));
+    }
+}
+
 /// How many threads a kernel doing `work` multiply-adds should use.
 pub fn threads_for(work: usize) -> usize {
     let max = max_threads();
@@ -116,9 +132,8 @@ pub fn map_parts<T: Send>(parts: usize, work: usize, f: impl Fn(usize) -> T + Sy
     let slots: Vec<std::sync::Mutex<Option<T>>> = (0..parts).map(|_| std::sync::Mutex::new(None)).collect();
     let pool = super::pool::Pool::global(max_threads() - 1);
     pool.run(parts, threads, &|i| {
-        IN_PART.with(|p| p.set(true));
+        let _part = PartGuard::enter();
         let r = f(i);
-        IN_PART.with(|p| p.set(false));
         *slots[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
     });
     slots
@@ -139,8 +154,7 @@ pub fn for_each_part(parts: usize, work: usize, f: impl Fn(usize) + Sync) {
     }
     let pool = super::pool::Pool::global(max_threads() - 1);
     pool.run(parts, threads, &|i| {
-        IN_PART.with(|p| p.set(true));
+        let _part = PartGuard::enter();
         f(i);
-        IN_PART.with(|p| p.set(false));
     });
 }
