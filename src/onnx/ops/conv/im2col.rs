@@ -166,14 +166,32 @@ fn im2col_impl(
     };
     let pw = rw / s;
     let (oh, ow) = (ah.out, aw.out);
+    // Each tap's valid output range, once per call rather than per channel
+    // (the divisions showed in profiles of small convs), on the stack for
+    // kernels of up to TAPS taps per axis. Indexed in the loops below: the
+    // iterator form measured 3-5% slower on the tunnel-like net.
+    const TAPS: usize = 16;
+    let mut h_valid = [(0usize, 0usize); TAPS];
+    let mut w_valid = [(0usize, 0usize); TAPS];
+    let cached = ah.kernel <= TAPS && aw.kernel <= TAPS;
+    if cached {
+        for (k, v) in h_valid.iter_mut().enumerate().take(ah.kernel) {
+            *v = ah.valid_outputs(k);
+        }
+        for (k, v) in w_valid.iter_mut().enumerate().take(aw.kernel) {
+            *v = aw.valid_outputs(k);
+        }
+    }
     let mut rows = col.chunks_mut(ld).map(|r| &mut r[..oh * ow]);
     for c in 0..cg {
         let plane = &src[c * h * rw..][..h * rw];
+        #[allow(clippy::needless_range_loop)]
         for ki in 0..ah.kernel {
-            let (oh_lo, oh_hi) = ah.valid_outputs(ki);
+            let (oh_lo, oh_hi) = if cached { h_valid[ki] } else { ah.valid_outputs(ki) };
+            #[allow(clippy::needless_range_loop)]
             for kj in 0..aw.kernel {
                 let Some(row) = rows.next() else { return };
-                let (lo, hi) = aw.valid_outputs(kj);
+                let (lo, hi) = if cached { w_valid[kj] } else { aw.valid_outputs(kj) };
                 if lo == hi || oh_lo == oh_hi {
                     row.fill(0.0);
                     continue;
