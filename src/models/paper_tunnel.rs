@@ -33,6 +33,7 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{ConvLayer, DenseStack};
 use crate::onnx::ops::activation::Activation;
+use crate::onnx::ops::conv::HostConv2d;
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -148,15 +149,33 @@ impl PaperTunnelConfig {
     }
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct PaperTunnel {
+    /// Set by `freeze`: `phi`'s first convolution folded through the
+    /// embedding.
+    folded: std::sync::OnceLock<FoldedEmbedding>,
     cfg: PaperTunnelConfig,
-    /// `w_i + s_j + t_0`, `[1, E, W, S]`.
+    /// Embeddings `w_i` `[W, E]`, `s_j` `[S, E]`, `t` `[2, E]`.
     w: Tensor,
     s: Tensor,
     t: Tensor,
     phi: Vec<ConvLayer>,
     psi: DenseStack,
+}
+
+impl Clone for PaperTunnel {
+    /// A clone starts unfrozen (like its layers): it may be trained.
+    fn clone(&self) -> Self {
+        PaperTunnel {
+            folded: Default::default(),
+            cfg: self.cfg.clone(),
+            w: self.w.clone(),
+            s: self.s.clone(),
+            t: self.t.clone(),
+            phi: self.phi.clone(),
+            psi: self.psi.clone(),
+        }
+    }
 }
 
 impl PaperTunnel {
@@ -196,6 +215,7 @@ impl PaperTunnel {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let psi = DenseStack::new(psi, Activation::Relu, false);
         Ok(PaperTunnel {
+            folded: Default::default(),
             cfg: cfg.clone(),
             w,
             s,
@@ -211,9 +231,40 @@ impl PaperTunnel {
 
     /// Run the engine's host kernels from now on (`models::layers`): for
     /// inference only, never for a network still being trained.
+    ///
+    /// It also folds the first convolution through the embedding. The
+    /// embedded input is affine in the cells, `base + x * dt` with
+    /// `base = w_i + s_j + t_0` and `dt = t_1 - t_0`, and so is a
+    /// convolution with zero padding: `conv(base + x dt) = conv_{W'}(x) +
+    /// (conv(base) + b)` with `W'[m, 0] = sum_e W[m, e] dt[e]`. The frozen
+    /// network runs a one-channel convolution of the raw cells plus a
+    /// constant map instead of embedding every cell into `E` channels (the
+    /// paper's E = 100: 100x fewer multiply-adds in that layer).
     pub fn freeze(&self) -> candle_core::Result<()> {
         self.phi.iter().try_for_each(ConvLayer::freeze)?;
-        self.psi.freeze()
+        self.psi.freeze()?;
+        if let Some(first) = self.phi.first() {
+            if self.folded.get().is_none() && self.w.device().is_cpu() {
+                let _ = self.folded.set(FoldedEmbedding::new(self, first)?);
+            }
+        }
+        Ok(())
+    }
+
+    /// `(base [1, E, W, S], dt [1, E, 1, 1])` of the embedding.
+    fn embedding_terms(&self) -> candle_core::Result<(Tensor, Tensor)> {
+        let c = &self.cfg;
+        let (e, h, w) = (c.embedding, c.width, c.sight);
+        let t0 = self.t.get(0)?;
+        let dt = (self.t.get(1)? - &t0)?.reshape((1, e, 1, 1))?;
+        let base = self
+            .w
+            .t()?
+            .reshape((e, h, 1))?
+            .broadcast_add(&self.s.t()?.reshape((e, 1, w))?)?
+            .broadcast_add(&t0.reshape((e, 1, 1))?)?
+            .unsqueeze(0)?;
+        Ok((base, dt))
     }
 
     /// The embedded matrices `[N * matrices, E, W, S]` of states `[N, matrices, W, S]`.
@@ -229,17 +280,8 @@ impl PaperTunnel {
                 xs.dims()
             );
         }
-        let e = c.embedding;
         let x = xs.to_dtype(DType::F32)?.reshape((n * m, 1, h, w))?;
-        let t0 = self.t.get(0)?;
-        let dt = (self.t.get(1)? - &t0)?.reshape((1, e, 1, 1))?;
-        let base = self
-            .w
-            .t()?
-            .reshape((e, h, 1))?
-            .broadcast_add(&self.s.t()?.reshape((e, 1, w))?)?
-            .broadcast_add(&t0.reshape((e, 1, 1))?)?
-            .unsqueeze(0)?;
+        let (base, dt) = self.embedding_terms()?;
         x.broadcast_mul(&dt)?.broadcast_add(&base)
     }
 }
@@ -247,11 +289,100 @@ impl PaperTunnel {
 impl Module for PaperTunnel {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let n = xs.dim(0)?;
-        let mut x = self.embed(xs)?;
-        for conv in &self.phi {
+        let (mut x, rest) = match self.folded.get() {
+            Some(f) if xs.device().is_cpu() => (f.forward(self, xs)?, &self.phi[1..]),
+            _ => (self.embed(xs)?, &self.phi[..]),
+        };
+        for conv in rest {
             x = conv.forward(&x)?;
         }
         // <phi(M0), phi(M1), phi(M2)>, each flattened channel-major.
         self.psi.forward(&x.reshape((n, ()))?)
+    }
+}
+
+/// `phi`'s first convolution applied to the raw cells (see
+/// [`PaperTunnel::freeze`]).
+#[derive(Debug)]
+struct FoldedEmbedding {
+    /// `W'` `[M, 1, k, k]`, no bias, no activation.
+    conv: HostConv2d,
+    /// `conv(base) + b`, `[1, M, OH, OW]`.
+    offset: Tensor,
+}
+
+impl FoldedEmbedding {
+    fn new(net: &PaperTunnel, first: &ConvLayer) -> candle_core::Result<FoldedEmbedding> {
+        let conv = first.conv();
+        let (base, dt) = net.embedding_terms()?;
+        let folded = conv.weight().broadcast_mul(&dt)?.sum_keepdim(1)?;
+        let offset = conv.forward(&base)?;
+        Ok(FoldedEmbedding {
+            conv: HostConv2d::new(&folded, None, conv.config(), None)?,
+            offset,
+        })
+    }
+
+    /// The first convolution's output (ReLU included) for states `[N, M, W, S]`.
+    fn forward(&self, net: &PaperTunnel, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let c = &net.cfg;
+        let (n, m, h, w) = xs.dims4()?;
+        if (m, h, w) != (c.matrices, c.width, c.sight) {
+            // The unfolded path gives the full error.
+            return net.embed(xs);
+        }
+        let x = xs.to_dtype(DType::F32)?.reshape((n * m, 1, h, w))?;
+        self.conv.forward(&x)?.broadcast_add(&self.offset)?.relu()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use candle_nn::VarMap;
+
+    /// Frozen (host kernels, first convolution folded through the
+    /// embedding) and unfrozen (candle ops) give the same Q-values, and a
+    /// clone of a frozen network is unfrozen again.
+    #[test]
+    fn frozen_network_matches_candle_ops() {
+        let dev = Device::Cpu;
+        for (stride, kernel, padding) in [(vec![1, 2], 3, 1), (vec![2, 1], 5, 2), (vec![1, 1], 3, 0)] {
+            let cfg = PaperTunnelConfig {
+                embedding: 8,
+                phi: vec![6, 5],
+                stride,
+                kernel,
+                padding,
+                psi: vec![7],
+                ..PaperTunnelConfig::default()
+            };
+            let vm = VarMap::new();
+            let net = PaperTunnel::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+            let states = Tensor::rand(0f32, 1f32, (9, 3, cfg.width, cfg.sight), &dev)
+                .unwrap()
+                .ge(0.5)
+                .unwrap()
+                .to_dtype(DType::I64)
+                .unwrap();
+            let want = net.forward(&states).unwrap();
+            let trainable = net.clone();
+            net.freeze().unwrap();
+            let got = net.forward(&states).unwrap();
+            let diff = |a: &Tensor| {
+                (a - &want)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            };
+            assert!(diff(&got) < 1e-4, "frozen: {}", diff(&got));
+            assert!(trainable.folded.get().is_none() && net.clone().folded.get().is_none());
+            assert!(diff(&trainable.forward(&states).unwrap()) == 0.0);
+        }
     }
 }
