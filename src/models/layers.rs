@@ -23,10 +23,6 @@ use crate::engine::host;
 use crate::onnx::ops::activation::Activation;
 use crate::onnx::ops::conv::HostConv2d;
 
-/// Fewer rows than this go through candle's matmul (a GEMV-like shape the
-/// packed 6-row tile does not fill).
-const PACKED_MIN_ROWS: usize = 5;
-
 /// A convolution followed by an optional activation.
 #[derive(Debug)]
 pub struct ConvLayer {
@@ -159,7 +155,10 @@ impl Module for DenseStack {
         if let Some(packed) = self.host.get() {
             let rows = xs.dims().first().copied().unwrap_or(0);
             let fits = xs.rank() == 2 && packed.first().is_some_and(|l| l.k() == xs.dims()[1]);
-            if rows >= PACKED_MIN_ROWS && fits && xs.device().is_cpu() && xs.dtype() == DType::F32 {
+            // Every row count: candle's matmul of 2-4 rows against the
+            // transposed weight cost ~140 us more than the packed kernel on
+            // the tunnel net's 1440 x 200 layer.
+            if rows > 0 && fits && xs.device().is_cpu() && xs.dtype() == DType::F32 {
                 if let Some(y) = self.forward_host(packed, xs) {
                     return y;
                 }
