@@ -23,7 +23,7 @@
 //! core a server's HTTP tasks need, and no oversubscription when several
 //! processes share a machine. On the 2-core CI machine `--threads 2` made
 //! the C = 4 CartPole set 1.65x faster at B=64 (52.2 -> 31.7 us) and the
-//! tunnel set 2.1x faster at B=64 (13.2 -> 6.3 ms); see the README.
+//! tunnel set 2.0x faster at B=64 (6.3 -> 3.1 ms); see the README.
 //!
 //! `LEGIBLE_MIN_WORK_PER_THREAD` (multiply-adds, default 2^18) sets how much
 //! work each extra thread must get; `LEGIBLE_SPIN_US` (default 300) how
