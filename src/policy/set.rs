@@ -165,16 +165,36 @@ impl PolicySet {
             SetForm::Stacked { stacked, .. } => stacked.forward(&states)?,
             SetForm::Separate(nets) => run_each(nets, &states)?,
             SetForm::Shared { network, views } => {
-                // The B*C view rows are built a network chunk at a time, so
-                // they are still in cache when the network reads them.
+                // The B*C view rows are built a few network chunks at a
+                // time: still in cache when the network reads them (all at
+                // once, the ONNX tunnel set was 0.92x of one view at a time
+                // at B=64), yet with few enough small view ops per batch
+                // (one network chunk at a time made it 0.96x).
                 let c = views.len();
-                let per_chunk = (network.chunk_rows() / c).max(1);
+                let per_chunk = (network.chunk_rows() / c).max(VIEW_CHUNK_STATES);
+                // Views that each select along axis 1 (the tunnel's channel
+                // picks) are one index_select of all their indices, whose
+                // [n, c*k, ...] output already is the [n*c, k, ...] rows.
+                let selects: Option<Vec<&Tensor>> = views.iter().map(|v| v.first_axis_select()).collect();
+                let all_idx = selects
+                    .map(|idx| Tensor::cat(&idx, 0))
+                    .transpose()
+                    .map_err(|e| Error::tensor("joining the policies' views", e))?;
                 forward_in_chunks(&states, per_chunk, |part| {
                     let n = part.dims()[0];
-                    let viewed = views.iter().map(|v| v.apply(&part)).collect::<Result<Vec<_>>>()?;
-                    let rows = Tensor::stack(&viewed, 1)
-                        .and_then(|t| t.flatten_to(1))
-                        .map_err(|e| Error::tensor("stacking the policies' views", e))?;
+                    let rows = match &all_idx {
+                        Some(idx) => part.index_select(idx, 1).and_then(|t| {
+                            let mut dims = t.dims().to_vec();
+                            dims[0] = n * c;
+                            dims[1] /= c;
+                            t.reshape(dims)
+                        }),
+                        None => {
+                            let viewed = views.iter().map(|v| v.apply(&part)).collect::<Result<Vec<_>>>()?;
+                            Tensor::stack(&viewed, 1).and_then(|t| t.flatten_to(1))
+                        }
+                    }
+                    .map_err(|e| Error::tensor("stacking the policies' views", e))?;
                     network
                         .forward(&rows)?
                         .reshape((n, c, self.actions))
@@ -279,6 +299,9 @@ impl PolicySet {
             .map_err(|e| Error::tensor("moving states to the device", e))
     }
 }
+
+/// States whose views a shared-network set builds in one piece.
+const VIEW_CHUNK_STATES: usize = 16;
 
 fn run_each(nets: &[Box<dyn QNetwork>], states: &Tensor) -> Result<Tensor> {
     let qs = nets

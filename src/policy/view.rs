@@ -68,6 +68,16 @@ impl View {
     }
 
     /// Apply the view to states `[B, ...]`.
+    /// The indices, when the view only selects along the axis right after
+    /// the batch: several such views are one `index_select` of all their
+    /// indices (the set's batched pass).
+    pub fn first_axis_select(&self) -> Option<&Tensor> {
+        match &self.select {
+            Some((1, idx)) if self.remap.is_empty() => Some(idx),
+            _ => None,
+        }
+    }
+
     pub fn apply(&self, states: &Tensor) -> Result<Tensor> {
         let ctx = |e| Error::tensor("applying a policy view", e);
         let mut x = if self.remap.is_empty() {
