@@ -178,24 +178,11 @@ impl Module for DenseStack {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
     use candle_nn::Conv2dConfig;
 
+    /// Deterministic values in [-1, 1) (the conv tests' generator).
     fn randn(shape: &[usize], seed: u64) -> Tensor {
-        // Deterministic values in [-1, 1) without a random-number crate.
-        let n: usize = shape.iter().product();
-        let mut s = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        let v: Vec<f32> = (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 23) as f32) - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+        crate::onnx::ops::conv::test_util::random(shape, seed)
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {

@@ -16,7 +16,7 @@ mod geometry;
 mod im2col;
 mod pool;
 #[cfg(test)]
-mod test_util;
+pub(crate) mod test_util;
 
 pub use convolution::HostConv2d;
 
