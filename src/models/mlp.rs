@@ -7,6 +7,7 @@ use candle_core::{Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::Deserialize;
 
+use super::layers::DenseStack;
 use crate::engine::dense::DenseLayer;
 use crate::onnx::ops::activation::Activation;
 
@@ -58,7 +59,7 @@ impl MlpActivation {
 
 #[derive(Debug, Clone)]
 pub struct Mlp {
-    layers: Vec<Linear>,
+    layers: DenseStack,
     activation: Activation,
 }
 
@@ -78,16 +79,23 @@ impl Mlp {
             ),
             None => sequential_keys(&cfg.prefix, n),
         };
+        let activation = cfg.activation.as_activation();
         Ok(Mlp {
-            layers: linear_layers(&sizes, &keys, &vb)?,
-            activation: cfg.activation.as_activation(),
+            layers: DenseStack::new(linear_layers(&sizes, &keys, &vb)?, activation, false),
+            activation,
         })
+    }
+
+    /// Run the packed dense kernel from now on (`models::layers`).
+    pub fn freeze(&self) -> candle_core::Result<()> {
+        self.layers.freeze()
     }
 
     /// The layers as `[K, M]` weights for stacking across policies.
     pub fn dense_layers(&self) -> candle_core::Result<Vec<DenseLayer>> {
-        let last = self.layers.len() - 1;
+        let last = self.layers.layers().len() - 1;
         self.layers
+            .layers()
             .iter()
             .enumerate()
             .map(|(i, l)| {
@@ -103,7 +111,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        chain(&self.layers, self.activation, xs, false)
+        self.layers.forward(xs)
     }
 }
 

@@ -189,6 +189,9 @@ impl SafetensorsNetwork {
             ArchSpec::Mlp(cfg) => {
                 let mlp = mlp::Mlp::new(cfg, vb).map_err(bad)?;
                 let dense = Some(mlp.dense_layers().map_err(bad)?);
+                if host_kernels {
+                    mlp.freeze().map_err(bad)?;
+                }
                 (Box::new(mlp), dense)
             }
             // Convolutional networks run the engine's host kernels on the
