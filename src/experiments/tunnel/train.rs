@@ -175,7 +175,9 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
         .append(cfg.init.is_some())
         .truncate(cfg.init.is_none())
         .open(cfg.out.join("train_log.csv"))?;
-    if cfg.init.is_none() {
+    // The header goes into a new (or truncated) file, also when a continued
+    // run writes to a folder of its own.
+    if log.metadata()?.len() == 0 {
         writeln!(
             log,
             "seconds,tunnels,transitions,updates,lr,loss,recent_return,recent_success"
