@@ -16,8 +16,8 @@ use candle_core::{Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::Deserialize;
 
-use super::mlp::{chain, linear_layers, sequential_keys, MlpActivation};
-use crate::onnx::ops::activation::Activation;
+use super::layers::DenseStack;
+use super::mlp::{linear_layers, sequential_keys, MlpActivation};
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -63,10 +63,10 @@ fn default_advantage() -> String {
 
 #[derive(Debug, Clone)]
 pub struct Dueling {
-    trunk: Vec<Linear>,
-    value: Vec<Linear>,
-    advantage: Vec<Linear>,
-    activation: Activation,
+    /// The activation follows every trunk layer, the last included.
+    trunk: DenseStack,
+    value: DenseStack,
+    advantage: DenseStack,
 }
 
 /// The Linear layers `sizes[0] -> ... -> sizes[last]` of the Sequential at
@@ -98,24 +98,33 @@ impl Dueling {
         } else {
             part(&cfg.trunk_prefix, &trunk_sizes, &vb)?
         };
+        let act = cfg.activation.as_activation();
+        let value = part(&cfg.value_prefix, &stream(&cfg.value_hidden, 1), &vb)?;
+        let advantage = part(
+            &cfg.advantage_prefix,
+            &stream(&cfg.advantage_hidden, cfg.actions),
+            &vb,
+        )?;
         Ok(Dueling {
-            trunk,
-            value: part(&cfg.value_prefix, &stream(&cfg.value_hidden, 1), &vb)?,
-            advantage: part(
-                &cfg.advantage_prefix,
-                &stream(&cfg.advantage_hidden, cfg.actions),
-                &vb,
-            )?,
-            activation: cfg.activation.as_activation(),
+            trunk: DenseStack::new(trunk, act, true),
+            value: DenseStack::new(value, act, false),
+            advantage: DenseStack::new(advantage, act, false),
         })
+    }
+
+    /// Run the packed dense kernel from now on (`models::layers`).
+    pub fn freeze(&self) -> candle_core::Result<()> {
+        self.trunk.freeze()?;
+        self.value.freeze()?;
+        self.advantage.freeze()
     }
 }
 
 impl Module for Dueling {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let h = chain(&self.trunk, self.activation, xs, true)?;
-        let v = chain(&self.value, self.activation, &h, false)?;
-        let a = chain(&self.advantage, self.activation, &h, false)?;
+        let h = self.trunk.forward(xs)?;
+        let v = self.value.forward(&h)?;
+        let a = self.advantage.forward(&h)?;
         // PyTorch's order: (v + a) - mean(a).
         v.broadcast_add(&a)?.broadcast_sub(&a.mean_keepdim(1)?)
     }

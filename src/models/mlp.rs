@@ -132,21 +132,3 @@ pub(crate) fn linear_layers(
         .map(|(key, io)| candle_nn::linear(io[0], io[1], vb.pp(key)))
         .collect()
 }
-
-/// `layers` in order with `activation` between them, and after the last
-/// one too when `act_last`.
-pub(crate) fn chain(
-    layers: &[Linear],
-    activation: Activation,
-    xs: &Tensor,
-    act_last: bool,
-) -> candle_core::Result<Tensor> {
-    let mut x = xs.clone();
-    for (i, layer) in layers.iter().enumerate() {
-        x = layer.forward(&x)?;
-        if act_last || i + 1 < layers.len() {
-            x = activation.apply(&x)?;
-        }
-    }
-    Ok(x)
-}

@@ -203,7 +203,13 @@ impl SafetensorsNetwork {
                 }
                 (Box::new(net), None)
             }
-            ArchSpec::Dueling(cfg) => (Box::new(dueling::Dueling::new(cfg, vb).map_err(bad)?), None),
+            ArchSpec::Dueling(cfg) => {
+                let net = dueling::Dueling::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
             ArchSpec::Tunnel(cfg) => {
                 let net = tunnel::Tunnel::new(cfg, vb).map_err(bad)?;
                 if host_kernels {
