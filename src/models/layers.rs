@@ -180,22 +180,8 @@ mod tests {
     use super::*;
     use candle_nn::Conv2dConfig;
 
-    /// Deterministic values in [-1, 1) (the conv tests' generator).
-    fn randn(shape: &[usize], seed: u64) -> Tensor {
-        crate::onnx::ops::conv::test_util::random(shape, seed)
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    // Deterministic values in [-1, 1), and the largest |a - b|.
+    use crate::onnx::ops::conv::test_util::{max_abs_diff as max_diff, random as randn};
 
     #[test]
     fn frozen_conv_matches_candle() {

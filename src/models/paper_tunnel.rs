@@ -370,16 +370,7 @@ mod tests {
             let trainable = net.clone();
             net.freeze().unwrap();
             let got = net.forward(&states).unwrap();
-            let diff = |a: &Tensor| {
-                (a - &want)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-            };
+            let diff = |a: &Tensor| crate::onnx::ops::conv::test_util::max_abs_diff(a, &want);
             assert!(diff(&got) < 1e-4, "frozen: {}", diff(&got));
             assert!(trainable.folded.get().is_none() && net.clone().folded.get().is_none());
             assert!(diff(&trainable.forward(&states).unwrap()) == 0.0);

@@ -160,6 +160,16 @@ pub fn values(t: &Tensor) -> Vec<f32> {
         .unwrap()
 }
 
+/// The largest `|a - b|` over two tensors of the same shape.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shapes differ");
+    values(a)
+        .iter()
+        .zip(&values(b))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
 pub fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
     assert_eq!(got.dims(), want.dims(), "{what}: shapes differ");
     let (g, w) = (values(got), values(want));
