@@ -407,16 +407,7 @@ fn large_batches_of_a_conv_net_are_chunked_transparently() {
     let got = run(&net, &big);
     assert_eq!(got.dims()[0], 40);
     for r in 0..8 {
-        let d = (got.narrow(0, 5 * r, 5).unwrap() - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&got.narrow(0, 5 * r, 5).unwrap(), &want);
         assert!(d <= 1e-4, "rows {}..{}: {d:e}", 5 * r, 5 * r + 5);
     }
 }
