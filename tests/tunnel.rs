@@ -4,7 +4,10 @@
 
 use std::path::PathBuf;
 
+mod common;
+
 use candle_core::{Device, Tensor};
+use common::max_abs_diff;
 use legible::experiments::tunnel::env::{Agent, Rect, Tunnel, TunnelParams, DOWN, STAY, UP};
 use legible::experiments::tunnel::eval::{evaluate, load_set, AlphaResult, EvalConfig};
 use legible::policy::PolicySet;
@@ -177,26 +180,12 @@ fn safetensors_and_onnx_twin_give_the_same_q_values() {
     assert_eq!(states.dims()[1..], [6, 12, 20]);
     let qa = a.q_values(&states).unwrap();
     let qb = b.q_values(&states).unwrap();
-    let diff = (qa.clone() - &qb)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs_diff(&qa, &qb);
     assert!(diff < 1e-4, "safetensors vs ONNX: max diff {diff}");
     // And the PyTorch twin's own Q-values for policy 0.
     let torch = Tensor::read_npy(models().join("qvalues.npy")).unwrap();
     let q0 = qa.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
-    let diff = (q0 - torch)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs_diff(&q0, &torch);
     assert!(diff < 1e-4, "candle vs PyTorch: max diff {diff}");
 }
 
