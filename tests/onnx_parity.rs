@@ -101,3 +101,35 @@ fn shipped_cartpole_policy_matches_pytorch() {
     // 1e-4 absolute bound, not the 1e-5 the small fixtures meet, applies.
     assert!(d <= 1e-4, "max |diff| {d:e}");
 }
+
+/// Convs that feed only convs hand their output on channels-last, and so
+/// does the tunnel net's Transpose from NHWC (the parity checks above run
+/// these plans); a conv read by anything else (Flatten, Reshape) stays NCHW.
+/// Only where the packed dense kernel exists (AVX-512), as the plan asks.
+#[test]
+fn conv_chains_run_channels_last() {
+    if !legible::engine::dense::has_packed_kernel() {
+        return;
+    }
+    let labels = |net: &str| {
+        let path = fixtures().join("onnx").join(net).join("legacy.onnx");
+        OnnxModel::load(&path, &Device::Cpu).unwrap().plan.step_labels()
+    };
+    let nature = labels("nature_cnn");
+    let convs: Vec<&String> = nature.iter().filter(|l| l.contains("Conv")).collect();
+    assert_eq!(convs.len(), 3, "{nature:?}");
+    assert!(
+        convs[0].ends_with("[nhwc]") && convs[1].ends_with("[nhwc]"),
+        "{nature:?}"
+    );
+    assert!(!convs[2].ends_with("[nhwc]"), "{nature:?}");
+    let tunnel = labels("tunnel_embed");
+    let count = |what: &str| {
+        tunnel
+            .iter()
+            .filter(|l| l.starts_with(what) && l.ends_with("[nhwc]"))
+            .count()
+    };
+    assert_eq!(count("Transpose"), 3, "{tunnel:?}");
+    assert_eq!(count("Conv"), 3, "{tunnel:?}");
+}

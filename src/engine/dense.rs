@@ -49,8 +49,20 @@ pub fn has_packed_kernel() -> bool {
 }
 
 const LANES: usize = 16;
+/// Rows of a 4-panel tile: 24 accumulators.
 const TILE_ROWS: usize = 6;
 const TILE_PANELS: usize = 4;
+
+/// Rows per tile for a tile of `panels` panels: about 24 accumulators, so
+/// that narrow layers (a conv with 16 or 32 output channels, a Q head) still
+/// keep both FMA ports busy past their latency.
+fn tile_rows(panels: usize) -> usize {
+    match panels {
+        1 | 2 => 12,
+        3 => 8,
+        _ => TILE_ROWS,
+    }
+}
 
 /// A dense layer with host weights, ready for [`PackedDense::run`].
 #[derive(Debug, Clone)]
@@ -106,6 +118,22 @@ impl PackedDense {
     /// `out[r * out_stride + j] = act(sum_i x[r * x_stride + i] W[i, j] + b[j])`
     /// for `r < rows`, `j < m`. The rest of `out` is left alone.
     pub fn run(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
+        self.run_into(x, x_stride, rows, out, out_stride, false)
+    }
+
+    /// [`PackedDense::run`], or with `accumulate` adding `x W` to what `out`
+    /// holds instead of to the bias (the bias is not added; the activation
+    /// is applied to the sum). A convolution runs one layer per kernel row
+    /// this way (`onnx::ops::conv::rows`).
+    pub fn run_into(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+    ) {
         if rows == 0 {
             return;
         }
@@ -115,16 +143,27 @@ impl PackedDense {
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F; the asserts above bound every
             // row read and written.
-            unsafe { self.run_avx512(x, x_stride, rows, out, out_stride) };
+            unsafe { self.run_avx512(x, x_stride, rows, out, out_stride, accumulate) };
             return;
         }
-        self.run_portable(x, x_stride, rows, out, out_stride);
+        self.run_portable(x, x_stride, rows, out, out_stride, accumulate);
     }
 
-    fn run_portable(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
-        for r in 0..rows {
-            out[r * out_stride..r * out_stride + self.m].copy_from_slice(&self.bias[..self.m]);
+    fn run_portable(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+    ) {
+        if !accumulate {
+            for r in 0..rows {
+                out[r * out_stride..r * out_stride + self.m].copy_from_slice(&self.bias[..self.m]);
+            }
         }
+        let read_dst = accumulate || self.has_bias;
         // SAFETY: dst is rows x m with row stride out_stride, lhs rows x k
         // with row stride x_stride, rhs k x m: all in bounds (asserted by
         // `run`) and non-overlapping.
@@ -136,7 +175,7 @@ impl PackedDense {
                 out.as_mut_ptr(),
                 1,
                 out_stride as isize,
-                self.has_bias,
+                read_dst,
                 x.as_ptr(),
                 1,
                 x_stride as isize,
@@ -160,29 +199,49 @@ impl PackedDense {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn run_avx512(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
+    unsafe fn run_avx512(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+    ) {
         let n_panels = self.m.div_ceil(LANES);
         let relu = matches!(self.act, Some(Activation::Relu));
-        let mut p0 = 0;
-        while p0 < n_panels {
-            let p = (n_panels - p0).min(TILE_PANELS);
-            let cols = (self.m - p0 * LANES).min(p * LANES);
-            let t = Tile {
-                k: self.k,
-                w: self.panels.as_ptr().add(p0 * self.k * LANES),
-                bias: self.bias.as_ptr().add(p0 * LANES),
-                cols,
-                relu,
-            };
-            let mut r0 = 0;
-            while r0 < rows {
-                let r = (rows - r0).min(TILE_ROWS);
-                let xp = x.as_ptr().add(r0 * x_stride);
-                let op = out.as_mut_ptr().add(r0 * out_stride + p0 * LANES);
-                tile_dispatch(r, p, &t, xp, x_stride, op, out_stride);
-                r0 += r;
+        // K in blocks whose slice of a 4-panel tile (`kc x 64` floats)
+        // stays in L1 while every row tile of the call meets it; partial
+        // sums wait in `out` between blocks.
+        let kc = k_block(self.k, rows);
+        let mut k0 = 0;
+        while k0 < self.k {
+            let kn = kc.min(self.k - k0);
+            let (first, last) = (k0 == 0, k0 + kn == self.k);
+            let mut p0 = 0;
+            while p0 < n_panels {
+                let p = (n_panels - p0).min(TILE_PANELS);
+                let cols = (self.m - p0 * LANES).min(p * LANES);
+                let t = Tile {
+                    k: kn,
+                    panel: self.k * LANES,
+                    w: self.panels.as_ptr().add(p0 * self.k * LANES + k0 * LANES),
+                    bias: self.bias.as_ptr().add(p0 * LANES),
+                    cols,
+                    accumulate: accumulate || !first,
+                    relu: relu && last,
+                };
+                let mut r0 = 0;
+                while r0 < rows {
+                    let r = (rows - r0).min(tile_rows(p));
+                    let xp = x.as_ptr().add(r0 * x_stride + k0);
+                    let op = out.as_mut_ptr().add(r0 * out_stride + p0 * LANES);
+                    tile_dispatch(r, p, &t, xp, x_stride, op, out_stride);
+                    r0 += r;
+                }
+                p0 += p;
             }
-            p0 += p;
+            k0 += kn;
         }
         if let Some(act) = self.act.filter(|a| *a != Activation::Relu) {
             for r in 0..rows {
@@ -192,14 +251,37 @@ impl PackedDense {
     }
 }
 
+/// The K block of one pass: all of K unless the call has enough row tiles
+/// to reuse a block and K is long enough to spill a tile's weights out of
+/// L1 (`LEGIBLE_KC` overrides, for measurements).
+fn k_block(k: usize, rows: usize) -> usize {
+    static KC: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let kc = *KC.get_or_init(|| {
+        std::env::var("LEGIBLE_KC")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(128)
+    });
+    if kc == 0 || rows <= TILE_ROWS * 2 || k <= kc * 3 / 2 {
+        k
+    } else {
+        kc
+    }
+}
+
 /// One column tile: up to 4 panels starting at `w`.
 #[cfg(target_arch = "x86_64")]
 struct Tile {
+    /// Steps of K in this pass.
     k: usize,
+    /// Floats from one panel to the next.
+    panel: usize,
     w: *const f32,
     bias: *const f32,
     /// Valid output columns in this tile (the panels are zero-padded).
     cols: usize,
+    /// Add to what `out` holds (a later K block) instead of to the bias.
+    accumulate: bool,
     relu: bool,
 }
 
@@ -210,12 +292,13 @@ unsafe fn tile_dispatch(r: usize, p: usize, t: &Tile, x: *const f32, xs: usize, 
         ($($r:literal, $p:literal);*) => {
             match (r, p) {
                 $(($r, $p) => tile::<$r, $p>(t, x, xs, out, os),)*
-                _ => unreachable!("tile sizes are bounded by TILE_ROWS and TILE_PANELS"),
+                _ => unreachable!("tile sizes are bounded by tile_rows and TILE_PANELS"),
             }
         };
     }
     go!(1,1; 1,2; 1,3; 1,4; 2,1; 2,2; 2,3; 2,4; 3,1; 3,2; 3,3; 3,4;
-        4,1; 4,2; 4,3; 4,4; 5,1; 5,2; 5,3; 5,4; 6,1; 6,2; 6,3; 6,4)
+        4,1; 4,2; 4,3; 4,4; 5,1; 5,2; 5,3; 5,4; 6,1; 6,2; 6,3; 6,4;
+        7,1; 7,2; 7,3; 8,1; 8,2; 8,3; 9,1; 9,2; 10,1; 10,2; 11,1; 11,2; 12,1; 12,2)
 }
 
 /// `R` rows x `P` panels of output, accumulated in registers over all of K.
@@ -225,13 +308,28 @@ unsafe fn tile_dispatch(r: usize, p: usize, t: &Tile, x: *const f32, xs: usize, 
 unsafe fn tile<const R: usize, const P: usize>(t: &Tile, x: *const f32, xs: usize, out: *mut f32, os: usize) {
     use std::arch::x86_64::*;
     let mut acc = [[_mm512_setzero_ps(); P]; R];
-    for p in 0..P {
-        let b = _mm512_loadu_ps(t.bias.add(p * LANES));
-        for row in acc.iter_mut() {
-            row[p] = b;
+    if t.accumulate {
+        for (r, row) in acc.iter_mut().enumerate() {
+            for (p, v) in row.iter_mut().enumerate() {
+                let c0 = p * LANES;
+                let src = out.add(r * os + c0);
+                let n = t.cols - c0;
+                *v = if n >= LANES {
+                    _mm512_loadu_ps(src)
+                } else {
+                    _mm512_maskz_loadu_ps(((1u32 << n) - 1) as u16, src)
+                };
+            }
+        }
+    } else {
+        for p in 0..P {
+            let b = _mm512_loadu_ps(t.bias.add(p * LANES));
+            for row in acc.iter_mut() {
+                row[p] = b;
+            }
         }
     }
-    let panel = t.k * LANES;
+    let panel = t.panel;
     for kk in 0..t.k {
         let mut w = [_mm512_setzero_ps(); P];
         for (p, wp) in w.iter_mut().enumerate() {
@@ -293,8 +391,11 @@ mod tests {
             (17, 65),
             (64, 64),
             (33, 130),
+            // Long K: several K blocks, partial sums kept in `out`.
+            (300, 40),
+            (513, 70),
         ] {
-            for rows in [1, 5, 6, 7, 13, 64] {
+            for rows in [1, 5, 6, 7, 13, 25, 64] {
                 let x: Vec<f32> = (0..rows * k).map(|_| next()).collect();
                 let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
                 let b: Vec<f32> = (0..m).map(|_| next()).collect();
@@ -316,11 +417,95 @@ mod tests {
                 }
                 // The portable path agrees.
                 let mut port = vec![7f32; rows * os];
-                layer.run_portable(&x, k, rows, &mut port, os);
+                layer.run_portable(&x, k, rows, &mut port, os, false);
                 for (g, e) in port.iter().zip(&out) {
                     assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()));
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod accumulate_tests {
+    use super::*;
+
+    /// `run_into(.., accumulate)` adds to `out` and skips the bias, across
+    /// K blocks and tile edges, on both paths.
+    #[test]
+    fn accumulate_adds_to_out() {
+        let (k, m, rows) = (300, 37, 29);
+        let x: Vec<f32> = (0..rows * k)
+            .map(|i| ((i * 7919) % 13) as f32 * 0.1 - 0.6)
+            .collect();
+        let w: Vec<f32> = (0..k * m)
+            .map(|i| ((i * 104729) % 11) as f32 * 0.1 - 0.5)
+            .collect();
+        let b: Vec<f32> = (0..m).map(|i| i as f32).collect();
+        let layer = PackedDense::new(w.clone(), k, m, Some(&b), None);
+        let start: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
+        for portable in [false, true] {
+            let mut out = start.clone();
+            if portable {
+                layer.run_portable(&x, k, rows, &mut out, m, true);
+            } else {
+                layer.run_into(&x, k, rows, &mut out, m, true);
+            }
+            for r in 0..rows {
+                for j in 0..m {
+                    let dot: f64 = (0..k).map(|i| x[r * k + i] as f64 * w[i * m + j] as f64).sum();
+                    let want = start[r * m + j] as f64 + dot;
+                    let got = out[r * m + j] as f64;
+                    assert!(
+                        (got - want).abs() < 1e-3,
+                        "portable {portable} ({r}, {j}): {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    /// GMAC/s of the packed kernel on conv-like shapes:
+    /// `cargo test --release --lib engine::dense::timing -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn timing_shapes() {
+        for &(rows, k, m) in &[
+            (4800, 256, 32),
+            (1296, 512, 64),
+            (3136, 576, 64),
+            (3840, 144, 16),
+            (64, 3136, 512),
+        ] {
+            let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
+            let w: Vec<f32> = (0..k * m).map(|i| (i % 5) as f32 * 0.1).collect();
+            let layer = PackedDense::new(w.clone(), k, m, None, Some(Activation::Relu));
+            let mut out = vec![0f32; rows * m];
+            let best = (0..7)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    for _ in 0..5 {
+                        layer.run(&x, k, rows, &mut out, m);
+                    }
+                    t.elapsed().as_secs_f64() / 5.0
+                })
+                .fold(f64::MAX, f64::min);
+            let mut port = vec![0f32; rows * m];
+            let t = std::time::Instant::now();
+            layer.run_portable(&x, k, rows, &mut port, m, false);
+            let g = t.elapsed().as_secs_f64();
+            let macs = (rows * k * m) as f64;
+            println!(
+                "rows {rows:5} k {k:4} m {m:4}: packed {:6.1} GMAC/s ({:8.1} us), gemm crate {:6.1} GMAC/s",
+                macs / best / 1e9,
+                best * 1e6,
+                macs / g / 1e9
+            );
         }
     }
 }

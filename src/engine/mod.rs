@@ -5,3 +5,4 @@ pub mod dense;
 pub mod host;
 pub mod pool;
 pub mod threads;
+pub mod transpose;

@@ -53,9 +53,27 @@ impl ConvLayer {
 
     /// Switch to the host kernel for CPU f32 inputs (weights copied now).
     pub fn freeze(&self) -> candle_core::Result<()> {
+        self.freeze_with(false)
+    }
+
+    /// [`ConvLayer::freeze`]; with `channels_last_out` the outputs are
+    /// channels-last views, which a next conv layer reads without a copy.
+    pub fn freeze_with(&self, channels_last_out: bool) -> candle_core::Result<()> {
         if self.host.get().is_none() {
-            let hc = HostConv2d::new(self.conv.weight(), self.conv.bias(), self.conv.config(), self.act)?;
+            let mut hc = HostConv2d::new(self.conv.weight(), self.conv.bias(), self.conv.config(), self.act)?;
+            if channels_last_out {
+                hc = hc.with_channels_last_output();
+            }
             let _ = self.host.set(hc);
+        }
+        Ok(())
+    }
+
+    /// Freeze a chain of conv layers, each but the last handing its output
+    /// on channels-last.
+    pub fn freeze_chain(layers: &[ConvLayer]) -> candle_core::Result<()> {
+        for (i, layer) in layers.iter().enumerate() {
+            layer.freeze_with(i + 1 < layers.len())?;
         }
         Ok(())
     }

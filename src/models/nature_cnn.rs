@@ -158,7 +158,7 @@ impl NatureCnn {
 
     /// Run the engine's host kernels from now on (`models::layers`).
     pub fn freeze(&self) -> candle_core::Result<()> {
-        self.convs.iter().try_for_each(ConvLayer::freeze)?;
+        ConvLayer::freeze_chain(&self.convs)?;
         self.head.freeze()
     }
 }

@@ -241,7 +241,7 @@ impl PaperTunnel {
     /// constant map instead of embedding every cell into `E` channels (the
     /// paper's E = 100: 100x fewer multiply-adds in that layer).
     pub fn freeze(&self) -> candle_core::Result<()> {
-        self.phi.iter().try_for_each(ConvLayer::freeze)?;
+        ConvLayer::freeze_chain(&self.phi)?;
         self.psi.freeze()?;
         if let Some(first) = self.phi.first() {
             if self.folded.get().is_none() && self.w.device().is_cpu() {

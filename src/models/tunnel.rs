@@ -210,7 +210,7 @@ impl Tunnel {
 impl Tunnel {
     /// Run the engine's host kernels from now on (`models::layers`).
     pub fn freeze(&self) -> candle_core::Result<()> {
-        self.phi.iter().try_for_each(ConvLayer::freeze)?;
+        ConvLayer::freeze_chain(&self.phi)?;
         self.psi.freeze()
     }
 }

@@ -174,6 +174,9 @@ impl Plan {
         let graph_outputs: Vec<ValueId> = graph.outputs.iter().map(|o| o.value).collect();
         fuse_input_scales(&mut drafts, &graph_outputs, &facts);
         fuse(&mut drafts, &graph_outputs, &facts);
+        if crate::engine::host::is_host(device) {
+            prefer_channels_last(&mut drafts, &graph_outputs);
+        }
 
         // Slots: one per value id. Constants and shape values that kernels
         // read get placed at the start of each call.
@@ -696,6 +699,29 @@ fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact
             continue;
         }
         i += 1;
+    }
+}
+
+/// Let a producer hand its output on as a channels-last view when every
+/// reader is a kernel that reads such a view without a copy (a conv
+/// feeding convs, a Transpose from NHWC feeding a conv): the layout change
+/// and its copy then disappear between them. Graph outputs stay as they are.
+fn prefer_channels_last(drafts: &mut [Draft], graph_outputs: &[ValueId]) {
+    for i in 0..drafts.len() {
+        let [v] = drafts[i].outputs[..] else { continue };
+        if graph_outputs.contains(&v) {
+            continue;
+        }
+        let mut readers = drafts.iter().filter(|d| d.inputs.contains(&v)).peekable();
+        if readers.peek().is_none() {
+            continue;
+        }
+        let all_prefer = readers.all(|d| {
+            d.inputs.first() == Some(&v) && !d.inputs[1..].contains(&v) && d.kernel.reads_channels_last()
+        });
+        if all_prefer && drafts[i].kernel.emit_channels_last() {
+            drafts[i].op += "[nhwc]";
+        }
     }
 }
 

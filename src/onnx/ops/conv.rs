@@ -15,6 +15,7 @@ mod convolution;
 mod geometry;
 mod im2col;
 mod pool;
+mod rows;
 #[cfg(test)]
 pub(crate) mod test_util;
 

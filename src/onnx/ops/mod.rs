@@ -69,13 +69,26 @@ pub trait Kernel: Send + Sync + Debug {
         false
     }
 
-    /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
+    /// Whether this kernel reads input 0 without a copy when it is a
+    /// channels-last view (an NCHW-shaped tensor over NHWC memory).
+    fn reads_channels_last(&self) -> bool {
+        false
+    }
+
+    /// Return output 0 as a channels-last view from now on, because every
+    /// reader prefers it (see [`Kernel::reads_channels_last`]). Returns
+    /// false when the kernel cannot, leaving it unchanged.
+    fn emit_channels_last(&mut self) -> bool {
+        false
+    }
+
     /// The kernel as a dense layer `act(x W + b)`, if that is what it is:
     /// lets a policy set stack the layers of several models.
     fn as_dense(&self) -> Option<crate::engine::dense::DenseLayer> {
         None
     }
 
+    /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
     fn label(&self) -> String {
         format!("{self:?}")
     }

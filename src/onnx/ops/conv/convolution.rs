@@ -1,6 +1,16 @@
 //! `Conv` (opsets 1, 11, 22: the semantics did not change), 1-D and 2-D.
 //!
-//! CPU fast path: the batch is cut into chunks of a few images, as many as
+//! CPU paths, chosen per call by the input's memory order:
+//! - a channels-last input (an NCHW-shaped view of NHWC memory, which the
+//!   plan arranges between a conv, or a Transpose from NHWC, and the convs
+//!   reading it; see `Kernel::emit_channels_last`) runs the patch-row path
+//!   of `rows.rs` for ungrouped convs;
+//! - an NCHW input runs im2col + `gemm` (below), which measured faster for
+//!   it than patch rows (the Nature CNN's first conv: 71 against 102 us
+//!   per image at batch 64).
+//! Either path writes NCHW output, or channels-last when the plan asked.
+//!
+//! im2col + gemm: the batch is cut into chunks of a few images, as many as
 //! keep the col buffer within [`COL_CHUNK`] floats. For each chunk and
 //! group, im2col the images side by side into a reused
 //! `[Cg*kh*kw, images*oh*ow]` buffer (skipped for 1x1 stride-1 unpadded
@@ -17,7 +27,7 @@
 //! strides emulated by a stride-1 conv and subsampling and unequal
 //! dilations by dilating the kernel with zeros.
 
-use std::sync::Mutex;
+use std::sync::{Mutex, OnceLock};
 
 use candle_core::{DType, Device, Tensor};
 
@@ -25,6 +35,7 @@ use super::super::activation::Activation;
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
 use super::geometry::{Axis, Window};
 use super::im2col::im2col;
+use super::rows::{Order, RowsConv};
 use super::{host_ok, is_float, to_host_f32, with_host_f32};
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
@@ -37,6 +48,10 @@ struct Scratch {
     phases: Vec<f32>,
     /// gemm output for a chunk of images, `[Mg, images * oh*ow]`.
     tmp: Vec<f32>,
+    /// Patch rows of the rows path, one block.
+    patches: Vec<f32>,
+    /// The rows path's NHWC output, when the op returns NCHW.
+    nhwc: Vec<f32>,
 }
 
 pub(super) struct ConvKernel {
@@ -57,6 +72,13 @@ pub(super) struct ConvKernel {
     act: Option<Activation>,
     /// The im2col buffers, reused across calls.
     scratch: Mutex<Scratch>,
+    /// The patch-row path's packed weights (`rows.rs`), made on first use
+    /// (after the plan's fusions have changed the weights and bias);
+    /// `None` where it does not apply.
+    rows: OnceLock<Option<RowsConv>>,
+    /// Return the output as a channels-last view (NHWC memory, NCHW
+    /// shape): set by the plan when every reader is a conv that reads it so.
+    channels_last_out: bool,
     /// Tests: take the candle path even where the fast path applies.
     pub(super) force_candle: bool,
 }
@@ -246,6 +268,8 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Ve
         runtime_bias,
         act: None,
         scratch: Mutex::new(Scratch::default()),
+        rows: OnceLock::new(),
+        channels_last_out: false,
         force_candle: false,
     };
     Ok((kernel, inputs, vec![Fact::new(x.dtype, out_shape)]))
@@ -327,6 +351,7 @@ impl Kernel for ConvKernel {
         match fused {
             Ok((b, host)) => {
                 self.bias = Some(b);
+                self.rows = OnceLock::new();
                 self.host_bias = host;
                 true
             }
@@ -342,6 +367,7 @@ impl Kernel for ConvKernel {
             h.iter_mut().for_each(|v| *v *= scale);
         }
         self.weight = Some(w);
+        self.rows = OnceLock::new();
         true
     }
 
@@ -350,6 +376,20 @@ impl Kernel for ConvKernel {
             return false;
         }
         self.act = Some(act);
+        self.rows = OnceLock::new();
+        true
+    }
+
+    fn reads_channels_last(&self) -> bool {
+        ConvKernel::reads_channels_last(self)
+    }
+
+    fn emit_channels_last(&mut self) -> bool {
+        // Both host paths make NHWC output for one group.
+        if self.host_weight.is_none() || self.group != 1 {
+            return false;
+        }
+        self.channels_last_out = true;
         true
     }
 
@@ -423,8 +463,18 @@ impl HostConv2d {
             runtime_bias: false,
             act,
             scratch: Mutex::new(Scratch::default()),
+            rows: OnceLock::new(),
+            channels_last_out: false,
             force_candle: false,
         }))
+    }
+
+    /// Return outputs as channels-last views (NHWC memory, NCHW shape), for
+    /// a next layer that is a convolution too: it reads them without a copy
+    /// (see `rows.rs`). Grouped convolutions keep NCHW.
+    pub fn with_channels_last_output(mut self) -> HostConv2d {
+        self.0.channels_last_out = self.0.group == 1;
+        self
     }
 
     /// `x` `[N, C, H, W]` f32 on the CPU (any layout) to `[N, M, OH, OW]`.
@@ -453,7 +503,99 @@ impl ConvKernel {
         }
     }
 
+    /// The patch-row path's weights, if it applies: no groups, constant
+    /// host weights, the packed dense kernel on this CPU.
+    fn rows_conv(&self) -> Option<&RowsConv> {
+        self.rows
+            .get_or_init(|| {
+                let (Some(m), Some(cg), Some(w)) = (self.c_out, self.c_in_group, self.host_weight.as_deref())
+                else {
+                    return None;
+                };
+                let [kh, kw] = self.window.kernel;
+                (self.group == 1 && crate::engine::dense::has_packed_kernel())
+                    .then(|| RowsConv::new(w, (m, cg, kh, kw), self.host_bias.as_deref(), self.act))
+            })
+            .as_ref()
+    }
+
+    /// Whether the host path would read a channels-last input without a
+    /// copy (and can make channels-last output): the patch-row path.
+    pub(super) fn reads_channels_last(&self) -> bool {
+        self.host_weight.is_some() && self.group == 1 && crate::engine::dense::has_packed_kernel()
+    }
+
+    /// The patch-row path: NCHW or channels-last input, NHWC result
+    /// returned as a channels-last view or transposed to NCHW.
+    fn run_rows(&self, x: &Tensor, rows: &RowsConv) -> candle_core::Result<Tensor> {
+        let channels_last = is_channels_last(x);
+        let x = if channels_last { x.clone() } else { x.contiguous()? };
+        let (n, c, h, w) = self.nchw(&x);
+        let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
+        let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) else {
+            return Err(msg("Conv fast path without known weight shapes"));
+        };
+        if c != cg {
+            return Err(msg(format!(
+                "input {:?} has {c} channels; the weights expect {cg}",
+                x.dims()
+            )));
+        }
+        let order = if channels_last { Order::Nhwc } else { Order::Nchw };
+        let p = ah.out * aw.out;
+        let mut own;
+        let mut guard = self.scratch.try_lock().ok();
+        let scratch: &mut Scratch = match guard.as_deref_mut() {
+            Some(v) => v,
+            None => {
+                own = Scratch::default();
+                &mut own
+            }
+        };
+        let (storage, layout) = x.storage_and_layout();
+        let candle_core::Storage::Cpu(cpu) = &*storage else {
+            return Err(msg("host fast path needs a CPU tensor"));
+        };
+        let data = &cpu.as_slice::<f32>()?[layout.start_offset()..][..n * c * h * w];
+        let spatial = if self.window.rank == 1 {
+            vec![aw.out]
+        } else {
+            vec![ah.out, aw.out]
+        };
+        if self.channels_last_out {
+            let mut out = vec![0f32; n * p * m];
+            rows.run(data, order, n, cg, (&ah, &aw), &mut out, &mut scratch.patches);
+            let mut dims = vec![n];
+            dims.extend(&spatial);
+            dims.push(m);
+            let y = Tensor::from_vec(out, dims, &Device::Cpu)?;
+            return if self.window.rank == 1 {
+                y.permute((0, 2, 1))
+            } else {
+                y.permute((0, 3, 1, 2))
+            };
+        }
+        if scratch.nhwc.len() < n * p * m {
+            scratch.nhwc.resize(n * p * m, 0.0);
+        }
+        let Scratch { patches, nhwc, .. } = scratch;
+        rows.run(data, order, n, cg, (&ah, &aw), &mut nhwc[..n * p * m], patches);
+        let mut out = vec![0f32; n * p * m];
+        crate::engine::transpose::transpose_batched(nhwc, n, p, m, &mut out);
+        let mut dims = vec![n, m];
+        dims.extend(&spatial);
+        Tensor::from_vec(out, dims, &Device::Cpu)
+    }
+
     fn run_host(&self, x: &Tensor, weight: &[f32]) -> candle_core::Result<Tensor> {
+        // Patch rows for channels-last input; for NCHW input the
+        // `[kk, positions]` im2col + gemm measured faster (the Nature CNN's
+        // first conv: 71 against 102 us per image at batch 64).
+        if is_channels_last(x) {
+            if let Some(rows) = self.rows_conv() {
+                return self.run_rows(x, rows);
+            }
+        }
         let x = x.contiguous()?;
         let (n, c, h, w) = self.nchw(&x);
         let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
@@ -503,7 +645,15 @@ impl ConvKernel {
             scratch.tmp.resize(mg * ld, 0.0);
         }
         let total = n * m * p;
-        let mut out: Vec<f32> = Vec::with_capacity(total);
+        // Channels-last output (group 1 only: see `emit_channels_last`)
+        // goes to `nhwc`, NCHW output to the uninitialised `out`.
+        let channels_last = self.channels_last_out && g == 1;
+        let mut nhwc = if channels_last {
+            vec![0f32; total]
+        } else {
+            Vec::new()
+        };
+        let mut out: Vec<f32> = Vec::with_capacity(if channels_last { 0 } else { total });
         let dst_base = out.spare_capacity_mut().as_mut_ptr().cast::<f32>();
         with_host_f32(&x, |xs| {
             let mut b0 = 0;
@@ -511,7 +661,7 @@ impl ConvKernel {
                 let nbc = nb.min(n - b0);
                 let ldc = nbc * p;
                 for gi in 0..g {
-                    let Scratch { col, phases, tmp } = &mut *scratch;
+                    let Scratch { col, phases, tmp, .. } = &mut *scratch;
                     let cols: &[f32] = if direct {
                         &xs[(b0 * c + gi * cg) * h * w..][..cg * h * w]
                     } else {
@@ -531,6 +681,12 @@ impl ConvKernel {
                     if let Some(act) = self.act {
                         act.apply_slice(tmp);
                     }
+                    if channels_last {
+                        // `[m, nbc * p]` -> the chunk's `[nbc * p, m]` rows.
+                        let dst = &mut nhwc[b0 * p * m..][..ldc * m];
+                        crate::engine::transpose::transpose_batched(tmp, 1, mg, ldc, dst);
+                        continue;
+                    }
                     // Scatter `[mg, nbc, p]` into the NCHW output.
                     for (ch, row) in tmp.chunks_exact(ldc).enumerate() {
                         for (bi, seg) in row.chunks_exact(p).enumerate() {
@@ -547,6 +703,14 @@ impl ConvKernel {
                 b0 += nbc;
             }
         })?;
+        if channels_last {
+            let y = if self.window.rank == 1 {
+                Tensor::from_vec(nhwc, (n, aw.out, m), &Device::Cpu)?.permute((0, 2, 1))?
+            } else {
+                Tensor::from_vec(nhwc, (n, ah.out, aw.out, m), &Device::Cpu)?.permute((0, 3, 1, 2))?
+            };
+            return Ok(y);
+        }
         // SAFETY: the loops above wrote every `(image, channel, position)`
         // of the `n x m x p` output exactly once.
         unsafe { out.set_len(total) };
@@ -635,6 +799,29 @@ impl ConvKernel {
         }
         Ok(y)
     }
+}
+
+/// Whether `x` (`[N, C, ...]`) is an NCHW-shaped view of channels-last
+/// memory (`[N, ..., C]` contiguous), as a conv's channels-last output or
+/// a Transpose left as a view is. Strides of size-1 axes do not matter.
+fn is_channels_last(x: &Tensor) -> bool {
+    let dims = x.dims();
+    let stride = x.layout().stride();
+    if dims.len() < 3 || x.is_contiguous() {
+        return false;
+    }
+    // Memory order: N, the spatial axes, then C.
+    let mut order = vec![0];
+    order.extend(2..dims.len());
+    order.push(1);
+    let mut want = 1;
+    for &a in order.iter().rev() {
+        if dims[a] > 1 && stride[a] != want {
+            return false;
+        }
+        want *= dims[a];
+    }
+    true
 }
 
 /// The col buffer size, in floats, that the images of one gemm may fill.
@@ -1004,12 +1191,51 @@ mod tests {
             Some(known(want.dims())),
             "fact shape {x_dims:?} {w_dims:?}"
         );
-        let fast = run1(&k, &x);
+        let what = format!("x {x_dims:?} w {w_dims:?} {}", k.label());
+        // The same input as a channels-last view (NHWC memory), which the
+        // patch-row path reads directly.
+        let nhwc = channels_last_view(&x);
+        if x.dims()[1] > 1 && x.dims()[2..].iter().product::<usize>() > 1 {
+            assert!(is_channels_last(&nhwc), "{what}: the view is not channels-last");
+        }
+        for out_nhwc in [false, true] {
+            k.channels_last_out = out_nhwc && k.group == 1;
+            for (input, layout) in [(&x, "nchw"), (&nhwc, "nhwc")] {
+                let fast = run1(&k, input);
+                if k.channels_last_out {
+                    assert!(
+                        is_channels_last(&fast) || fast.is_contiguous(),
+                        "{what}: output layout"
+                    );
+                }
+                assert_close(
+                    &fast,
+                    &want,
+                    1e-4,
+                    &format!("fast path, {layout} in, nhwc out {out_nhwc}: {what}"),
+                );
+            }
+        }
+        k.channels_last_out = false;
         k.force_candle = true;
         let slow = run1(&k, &x);
-        let what = format!("x {x_dims:?} w {w_dims:?} {}", k.label());
-        assert_close(&fast, &want, 1e-4, &format!("fast path {what}"));
         assert_close(&slow, &want, 1e-4, &format!("candle path {what}"));
+    }
+
+    /// `x` `[N, C, ...]` as a view of the same values in `[N, ..., C]` memory.
+    fn channels_last_view(x: &Tensor) -> Tensor {
+        let r = x.rank();
+        let mut to_last: Vec<usize> = vec![0];
+        to_last.extend(2..r);
+        to_last.push(1);
+        let mut back: Vec<usize> = vec![0, r - 1];
+        back.extend(1..r - 1);
+        x.permute(to_last)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .permute(back)
+            .unwrap()
     }
 
     #[test]
@@ -1032,6 +1258,45 @@ mod tests {
             );
             check_paths(&[n, 64, 9, 9], &[64, 64, 3, 3], true, vec![], 12);
         }
+        // The tunnel-like fixture's convs (padding on every border).
+        check_paths(
+            &[3, 16, 12, 20],
+            &[16, 16, 3, 3],
+            true,
+            vec![ints("pads", &[1, 1, 1, 1])],
+            30,
+        );
+        check_paths(
+            &[3, 16, 12, 20],
+            &[8, 16, 3, 3],
+            true,
+            vec![ints("strides", &[2, 2]), ints("pads", &[1, 1, 1, 1])],
+            31,
+        );
+        // Vertical dilation with the implicit channels-last path.
+        check_paths(
+            &[2, 3, 11, 10],
+            &[5, 3, 3, 3],
+            true,
+            vec![ints("dilations", &[2, 1]), ints("pads", &[2, 1, 2, 1])],
+            34,
+        );
+        // 1-D, channels-last too.
+        check_paths(
+            &[2, 6, 30],
+            &[4, 6, 5],
+            true,
+            vec![ints("pads", &[2, 1]), ints("strides", &[2])],
+            33,
+        );
+        // One input channel (the folded tunnel embedding).
+        check_paths(
+            &[2, 1, 12, 20],
+            &[16, 1, 3, 3],
+            true,
+            vec![ints("pads", &[1, 1, 1, 1])],
+            32,
+        );
         // Several gemm chunks of images (3 + 2 here), with uneven splits.
         check_paths(&[5, 64, 9, 9], &[64, 64, 3, 3], true, vec![], 26);
         check_paths(
@@ -1248,75 +1513,67 @@ mod timing_batch {
     use super::super::test_util::*;
     use super::*;
 
-    /// Single-thread timings of the Nature CNN convs at several batch sizes
-    /// (and of their im2col alone, at batch 1):
+    /// Single-thread timings of the Nature CNN and tunnel-like convs at
+    /// batch 1 and 64, per input and output layout:
     /// `cargo test --release --lib timing_batch -- --ignored --nocapture`
     #[test]
     #[ignore]
     fn timing_nature_cnn_batches() {
-        let layers: [(&[usize], &[usize], i64); 3] = [
-            (&[4, 84, 84], &[32, 4, 8, 8], 4),
-            (&[32, 20, 20], &[64, 32, 4, 4], 2),
-            (&[64, 9, 9], &[64, 64, 3, 3], 1),
+        // (input [C, H, W], weight, stride, pad): the Nature CNN, then the
+        // tunnel-like fixture's two convs.
+        let layers: [(&[usize], &[usize], i64, i64); 5] = [
+            (&[4, 84, 84], &[32, 4, 8, 8], 4, 0),
+            (&[32, 20, 20], &[64, 32, 4, 4], 2, 0),
+            (&[64, 9, 9], &[64, 64, 3, 3], 1, 0),
+            (&[16, 12, 20], &[16, 16, 3, 3], 1, 1),
+            (&[16, 12, 20], &[8, 16, 3, 3], 2, 1),
         ];
-        for n in [1usize, 8, 64] {
-            let mut total = 0.0;
-            for (i, (xd, wd, s)) in layers.iter().enumerate() {
+        for n in [1usize, 64] {
+            for (i, (xd, wd, s, pad)) in layers.iter().enumerate() {
                 let mut dims = vec![n];
                 dims.extend_from_slice(xd);
                 let x = random(&dims, i as u64);
+                // The same values as a channels-last view.
+                let nhwc = x
+                    .permute((0, 2, 3, 1))
+                    .unwrap()
+                    .contiguous()
+                    .unwrap()
+                    .permute((0, 3, 1, 2))
+                    .unwrap();
                 let w = random(wd, 100 + i as u64);
                 let b = random(&[wd[0]], 200 + i as u64);
                 let facts = vec![rt(&x), cst(&w), cst(&b)];
-                let (mut k, _, _) = with_ctx(
-                    "Conv",
-                    11,
-                    vec![ints("strides", &[*s, *s])],
-                    &facts,
-                    1,
-                    build_kernel,
-                )
-                .unwrap();
+                let attrs = vec![ints("strides", &[*s, *s]), ints("pads", &[*pad; 4])];
+                let (mut k, _, _) = with_ctx("Conv", 11, attrs, &facts, 1, build_kernel).unwrap();
                 k.fuse_activation(Activation::Relu);
                 let reps = (400 / n).max(4);
-                for _ in 0..3 {
-                    run1(&k, &x);
-                }
-                let us = (0..7)
-                    .map(|_| {
-                        let t = std::time::Instant::now();
-                        for _ in 0..reps {
-                            std::hint::black_box(run1(&k, &x));
-                        }
-                        t.elapsed().as_secs_f64() * 1e6 / reps as f64
-                    })
-                    .fold(f64::MAX, f64::min);
-                total += us;
-                if n == 1 {
-                    let xs = values(&x);
-                    let [ah, aw] = k.window.axes(xd[1], xd[2]).unwrap();
-                    let kk = xd[0] * ah.kernel * aw.kernel;
-                    let mut col = vec![0f32; kk * ah.out * aw.out];
-                    let mut ph = Vec::new();
-                    let us = (0..9)
+                let time = |k: &ConvKernel, x: &Tensor| {
+                    for _ in 0..3 {
+                        run1(k, x);
+                    }
+                    (0..7)
                         .map(|_| {
                             let t = std::time::Instant::now();
-                            for _ in 0..200 {
-                                im2col(&xs, xd[0], &ah, &aw, &mut col, ah.out * aw.out, &mut ph);
-                                std::hint::black_box(&col);
+                            for _ in 0..reps {
+                                std::hint::black_box(run1(k, x));
                             }
-                            t.elapsed().as_secs_f64() * 1e6 / 200.0
+                            t.elapsed().as_secs_f64() * 1e6 / reps as f64 / n as f64
                         })
-                        .fold(f64::MAX, f64::min);
-                    println!("im2col {us:8.1} us");
-                }
+                        .fold(f64::MAX, f64::min)
+                };
+                // NCHW in and out: im2col + gemm.
+                let gemm = time(&k, &x);
+                // Channels-last in: the patch-row (or implicit) path.
+                let rows_nhwc = time(&k, &nhwc);
+                k.channels_last_out = true;
+                let chained = time(&k, &nhwc);
+                let gemm_nhwc_out = time(&k, &x);
                 println!(
-                    "n={n:<4} {:<24} {us:10.1} us  {:8.1} us/img",
-                    k.label(),
-                    us / n as f64
+                    "n={n:<3} {:<28} us/img: nchw in/out {gemm:7.1}  nchw in, nhwc out {gemm_nhwc_out:7.1}  nhwc in {rows_nhwc:7.1}  nhwc in/out {chained:7.1}",
+                    k.label()
                 );
             }
-            println!("n={n:<4} total {total:10.1} us  {:8.1} us/img", total / n as f64);
         }
     }
 }

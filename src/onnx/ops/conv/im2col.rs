@@ -12,28 +12,39 @@
 use super::geometry::Axis;
 
 /// `dst = src` for short slices of equal length, without a `memcpy` call.
+/// Every move has a length known at compile time (`t..t + 16`): a range
+/// like `n - 16..` compiles to a `memcpy` call, which profiles showed.
 #[inline(always)]
-fn copy_short(dst: &mut [f32], src: &[f32]) {
+pub(super) fn copy_short(dst: &mut [f32], src: &[f32]) {
     let n = dst.len().min(src.len());
     let (dst, src) = (&mut dst[..n], &src[..n]);
+    macro_rules! mv {
+        ($at:expr, $len:literal) => {{
+            let t = $at;
+            dst[t..t + $len].copy_from_slice(&src[t..t + $len]);
+        }};
+    }
     if n >= 16 {
-        for (d, s) in dst.chunks_exact_mut(16).zip(src.chunks_exact(16)) {
-            d.copy_from_slice(s);
+        let mut t = 0;
+        while t + 16 <= n {
+            mv!(t, 16);
+            t += 16;
         }
-        if !n.is_multiple_of(16) {
+        if t < n {
             // The last 16, overlapping what was already copied.
-            dst[n - 16..].copy_from_slice(&src[n - 16..]);
+            mv!(n - 16, 16);
         }
     } else if n >= 8 {
-        dst[..8].copy_from_slice(&src[..8]);
-        dst[n - 8..].copy_from_slice(&src[n - 8..]);
+        mv!(0, 8);
+        mv!(n - 8, 8);
     } else if n >= 4 {
-        dst[..4].copy_from_slice(&src[..4]);
-        dst[n - 4..].copy_from_slice(&src[n - 4..]);
-    } else {
-        for (d, s) in dst.iter_mut().zip(src) {
-            *d = *s;
-        }
+        mv!(0, 4);
+        mv!(n - 4, 4);
+    } else if n >= 2 {
+        mv!(0, 2);
+        mv!(n - 2, 2);
+    } else if n == 1 {
+        dst[0] = src[0];
     }
 }
 

@@ -67,6 +67,10 @@ struct TransposeKernel {
     x: Src,
     /// `None`: reverse all axes.
     perm: Option<Vec<usize>>,
+    /// Return the permuted view without copying: set by the plan when the
+    /// perm is channels-last to channels-first and every reader reads such
+    /// a view directly (a conv).
+    as_view: bool,
 }
 
 impl Kernel for TransposeKernel {
@@ -85,10 +89,26 @@ impl Kernel for TransposeKernel {
         if perm.iter().enumerate().all(|(i, &p)| i == p) {
             return Ok(vec![x]);
         }
+        if self.as_view && x.is_contiguous() {
+            return Ok(vec![x.permute(perm)?]);
+        }
         if let Some(t) = host_batched_transpose(&x, &perm) {
             return Ok(vec![t?]);
         }
         Ok(vec![x.permute(perm)?.contiguous()?])
+    }
+
+    fn emit_channels_last(&mut self) -> bool {
+        // `[N, d1.., C] -> [N, C, d1..]`: the view has channels-last strides.
+        let to_channels_first = |p: &[usize]| {
+            let r = p.len();
+            r >= 3 && p[0] == 0 && p[1] == r - 1 && p[2..].iter().enumerate().all(|(i, &a)| a == i + 1)
+        };
+        if !self.perm.as_deref().is_some_and(to_channels_first) {
+            return false;
+        }
+        self.as_view = true;
+        true
     }
 
     fn label(&self) -> String {
@@ -141,7 +161,11 @@ fn build_transpose(ctx: &BuildCtx) -> Result<Built> {
     let mut ops = Operands::default();
     let xs = ops.take(ctx, 0)?;
     Ok(Built::kernel(
-        TransposeKernel { x: xs, perm },
+        TransposeKernel {
+            x: xs,
+            perm,
+            as_view: false,
+        },
         ops.runtime,
         vec![out_fact(x.dtype, out_shape)],
     ))
@@ -310,6 +334,7 @@ mod host_transpose_tests {
             let got = TransposeKernel {
                 x: Src::Input(0),
                 perm: Some(perm.to_vec()),
+                as_view: false,
             }
             .run(std::slice::from_ref(&x), &RunCtx { batch: 1 })
             .unwrap()
