@@ -16,6 +16,7 @@ mod geometry;
 mod im2col;
 mod pool;
 mod rows;
+mod space_to_depth;
 #[cfg(test)]
 pub(crate) mod test_util;
 

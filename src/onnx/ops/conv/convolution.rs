@@ -513,8 +513,10 @@ impl ConvKernel {
                     return None;
                 };
                 let [kh, kw] = self.window.kernel;
-                (self.group == 1 && crate::engine::dense::has_packed_kernel())
-                    .then(|| RowsConv::new(w, (m, cg, kh, kw), self.host_bias.as_deref(), self.act))
+                (self.group == 1 && crate::engine::dense::has_packed_kernel()).then(|| {
+                    let geometry = (self.window.stride, self.window.dilation);
+                    RowsConv::new(w, (m, cg, kh, kw), geometry, self.host_bias.as_deref(), self.act)
+                })
             })
             .as_ref()
     }
@@ -591,10 +593,8 @@ impl ConvKernel {
         // Patch rows for channels-last input; for NCHW input the
         // `[kk, positions]` im2col + gemm measured faster (the Nature CNN's
         // first conv: 71 against 102 us per image at batch 64).
-        if is_channels_last(x) {
-            if let Some(rows) = self.rows_conv() {
-                return self.run_rows(x, rows);
-            }
+        if let Some(rows) = self.rows_conv().filter(|r| r.takes_nchw() || is_channels_last(x)) {
+            return self.run_rows(x, rows);
         }
         let x = x.contiguous()?;
         let (n, c, h, w) = self.nchw(&x);
@@ -1272,6 +1272,21 @@ mod tests {
             true,
             vec![ints("strides", &[2, 2]), ints("pads", &[1, 1, 1, 1])],
             31,
+        );
+        // Space-to-depth (NCHW, stride dividing the kernel) with padding.
+        check_paths(
+            &[2, 3, 11, 13],
+            &[5, 3, 4, 4],
+            true,
+            vec![ints("strides", &[2, 2]), ints("pads", &[1, 2, 3, 1])],
+            35,
+        );
+        check_paths(
+            &[1, 2, 14, 10],
+            &[7, 2, 6, 3],
+            false,
+            vec![ints("strides", &[3, 3]), ints("pads", &[2, 1, 0, 2])],
+            36,
         );
         // Vertical dilation with the implicit channels-last path.
         check_paths(

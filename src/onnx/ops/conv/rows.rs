@@ -22,6 +22,7 @@
 
 use super::geometry::Axis;
 use super::im2col::copy_short;
+use super::space_to_depth::SpaceToDepth;
 use crate::engine::dense::PackedDense;
 use crate::onnx::ops::activation::Activation;
 
@@ -49,6 +50,8 @@ pub(super) struct RowsConv {
     /// Kernel row `i` alone, `[(j, c), M]`: the first with the bias, the
     /// last with the activation.
     by_kernel_row: Vec<PackedDense>,
+    /// NCHW inputs of strided convs, where it applies.
+    space_to_depth: Option<SpaceToDepth>,
 }
 
 impl RowsConv {
@@ -56,6 +59,7 @@ impl RowsConv {
     pub fn new(
         weight: &[f32],
         (m, cg, kh, kw): (usize, usize, usize, usize),
+        (stride, dilation): ([usize; 2], [usize; 2]),
         bias: Option<&[f32]>,
         act: Option<Activation>,
     ) -> RowsConv {
@@ -90,7 +94,14 @@ impl RowsConv {
             nchw: PackedDense::new(nchw, kk, m, bias, act),
             nhwc: PackedDense::new(nhwc, kk, m, bias, act),
             by_kernel_row,
+            space_to_depth: SpaceToDepth::new(weight, (m, cg, kh, kw), (stride, dilation), bias, act),
         }
+    }
+
+    /// Whether NCHW inputs run here (space-to-depth) rather than through
+    /// im2col + gemm.
+    pub fn takes_nchw(&self) -> bool {
+        self.space_to_depth.is_some()
     }
 
     /// Convolve `n` images of `x` (`cg` channels, laid out as `order`) into
@@ -118,6 +129,9 @@ impl RowsConv {
             Order::Nchw => &self.nchw,
             Order::Nhwc => &self.nhwc,
         };
+        if let (Order::Nchw, Some(s2d)) = (order, &self.space_to_depth) {
+            return s2d.run(x, n, (ah, aw), out, col);
+        }
         if order == Order::Nhwc && implicit_pays(ah, aw, self.m) {
             return self.run_implicit(x, n, cg, (ah, aw), out, col);
         }
