@@ -5,10 +5,14 @@
 //!   plan arranges between a conv, or a Transpose from NHWC, and the convs
 //!   reading it; see `Kernel::emit_channels_last`) runs the patch-row path
 //!   of `rows.rs` for ungrouped convs;
-//! - an NCHW input runs im2col + `gemm` (below), which measured faster for
-//!   it than patch rows (the Nature CNN's first conv: 71 against 102 us
-//!   per image at batch 64).
-//! Either path writes NCHW output, or channels-last when the plan asked.
+//! - an NCHW input of an ungrouped conv whose stride divides its kernel
+//!   runs as a stride-1 conv over a space-to-depth image
+//!   (`space_to_depth.rs`);
+//! - any other NCHW input runs im2col + `gemm` (below), which measured
+//!   faster for it than patch rows (the Nature CNN's first conv: 71 against
+//!   102 us per image at batch 64).
+//!
+//! Every path writes NCHW output, or channels-last when the plan asked.
 //!
 //! im2col + gemm: the batch is cut into chunks of a few images, as many as
 //! keep the col buffer within [`COL_CHUNK`] floats. For each chunk and
