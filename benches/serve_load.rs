@@ -222,6 +222,7 @@ fn ms(d: Duration) -> f64 {
 fn main() {
     let a = args();
     legible::engine::threads::init();
+    legible::engine::alloc::keep_freed_memory();
     let set = PolicySet::load(&a.set, &Device::Cpu).expect("loading the set");
     let mut rng = Lcg(42);
     let (rows, tensor) = random_states(&set, 256, &mut rng);

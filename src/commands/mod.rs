@@ -59,6 +59,7 @@ enum Command {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    legible::engine::alloc::keep_freed_memory();
     match cli.threads {
         Some(n) => legible::engine::threads::set_max_threads(n),
         None => legible::engine::threads::init(),

@@ -1,5 +1,6 @@
 //! Engine-wide policies shared by the kernels.
 
+pub mod alloc;
 pub mod chunks;
 pub mod dense;
 pub mod host;

@@ -17,8 +17,8 @@ pub(super) fn register(r: &mut Registry) {
 
 /// Host fast path for permutations that, once axes that stay adjacent are
 /// merged, are a batch of 2-D transposes (`[B, H, W, C] -> [B, C, H, W]` is
-/// `[B, HW, C] -> [B, C, HW]`): a tiled copy, several times faster than
-/// candle's element-by-element strided copy.
+/// `[B, HW, C] -> [B, C, HW]`): `engine::transpose`, several times faster
+/// than candle's element-by-element strided copy.
 fn host_batched_transpose(x: &Tensor, perm: &[usize]) -> Option<candle_core::Result<Tensor>> {
     if x.dtype() != candle_core::DType::F32 || !x.device().is_cpu() || !x.is_contiguous() {
         return None;
@@ -42,20 +42,7 @@ fn host_batched_transpose(x: &Tensor, perm: &[usize]) -> Option<candle_core::Res
     // Input per outer index: [rows, cols]; output: [cols, rows].
     let out = crate::engine::host::with_f32(x, |xs| {
         let mut out = vec![0f32; xs.len()];
-        const TILE: usize = 16;
-        for o in 0..outer {
-            let src = &xs[o * rows * cols..(o + 1) * rows * cols];
-            let dst = &mut out[o * rows * cols..(o + 1) * rows * cols];
-            for r0 in (0..rows).step_by(TILE) {
-                for c0 in (0..cols).step_by(TILE) {
-                    for r in r0..(r0 + TILE).min(rows) {
-                        for c in c0..(c0 + TILE).min(cols) {
-                            dst[c * rows + r] = src[r * cols + c];
-                        }
-                    }
-                }
-            }
-        }
+        crate::engine::transpose::transpose_batched(xs, outer, rows, cols, &mut out);
         out
     })?;
     let shape: Vec<usize> = perm.iter().map(|&p| dims[p]).collect();
