@@ -98,6 +98,7 @@ impl SpaceToDepth {
         let (xs, virt) = scratch.split_at_mut(image);
         assert!(x.len() >= n * cg * h * w, "conv input too short");
         assert!(out.len() >= n * oh * ow * m, "conv output too short");
+        xs.fill(0.0);
         for img in 0..n {
             let src = &x[img * cg * h * w..][..cg * h * w];
             self.fill(src, (ah, aw), (h2, w2), xs);
@@ -111,13 +112,17 @@ impl SpaceToDepth {
         }
     }
 
-    /// The space-to-depth image `[h2, w2, (c, by, bx)]` of one NCHW image,
-    /// zeros where it falls in the padding (the slack after it stays zero).
+    /// The space-to-depth image `[h2, w2, (c, by, bx)]` of one NCHW image.
+    /// Cells in the padding are never written: `xs` is zeroed once per call
+    /// and every image writes the same cells.
     fn fill(&self, src: &[f32], (ah, aw): (&Axis, &Axis), (h2, w2): (usize, usize), xs: &mut [f32]) {
         let (s, cg) = (self.s, self.cg);
         let (h, w) = (ah.input, aw.input);
         let c2 = cg * s * s;
-        xs.fill(0.0);
+        // Columns whose `s` inputs are all inside: one fixed-size copy each.
+        let pad = aw.pad_begin;
+        let x_lo = pad.div_ceil(s).min(w2);
+        let x_hi = if w + pad >= s { ((w + pad - s) / s + 1).clamp(x_lo, w2) } else { x_lo };
         for y in 0..h2 {
             for c in 0..cg {
                 for by in 0..s {
@@ -126,23 +131,57 @@ impl SpaceToDepth {
                         continue;
                     }
                     let line = &src[(c * h + iy as usize) * w..][..w];
-                    for xx in 0..w2 {
-                        let ix0 = (s * xx) as isize - aw.pad_begin as isize;
-                        let at = (y * w2 + xx) * c2 + (c * s + by) * s;
-                        let dst = &mut xs[at..at + s];
-                        if ix0 >= 0 && ix0 as usize + s <= w {
-                            copy_short(dst, &line[ix0 as usize..ix0 as usize + s]);
-                        } else {
-                            for (bx, d) in dst.iter_mut().enumerate() {
-                                let ix = ix0 + bx as isize;
-                                if ix >= 0 && (ix as usize) < w {
-                                    *d = line[ix as usize];
-                                }
+                    let base = y * w2 * c2 + (c * s + by) * s;
+                    let interior = Interior { line, xs: &mut *xs, base, c2, pad, s };
+                    match s {
+                        2 => interior.copy::<2>(x_lo, x_hi),
+                        3 => interior.copy::<3>(x_lo, x_hi),
+                        4 => interior.copy::<4>(x_lo, x_hi),
+                        _ => interior.copy_any(x_lo, x_hi),
+                    }
+                    for xx in (0..x_lo).chain(x_hi..w2) {
+                        let ix0 = (s * xx) as isize - pad as isize;
+                        let at = base + xx * c2;
+                        for (bx, d) in xs[at..at + s].iter_mut().enumerate() {
+                            let ix = ix0 + bx as isize;
+                            if ix >= 0 && (ix as usize) < w {
+                                *d = line[ix as usize];
                             }
                         }
                     }
                 }
             }
+        }
+    }
+}
+
+/// One input line's interior columns into the space-to-depth image.
+struct Interior<'a> {
+    line: &'a [f32],
+    xs: &'a mut [f32],
+    base: usize,
+    c2: usize,
+    pad: usize,
+    s: usize,
+}
+
+impl Interior<'_> {
+    /// Fixed-size copies (a runtime length would be a `memcpy` call each).
+    #[inline(always)]
+    fn copy<const S: usize>(self, x_lo: usize, x_hi: usize) {
+        for xx in x_lo..x_hi {
+            let ix = S * xx - self.pad;
+            let at = self.base + xx * self.c2;
+            let d: &mut [f32; S] = (&mut self.xs[at..at + S]).try_into().expect("S values");
+            d.copy_from_slice(&self.line[ix..ix + S]);
+        }
+    }
+
+    fn copy_any(self, x_lo: usize, x_hi: usize) {
+        for xx in x_lo..x_hi {
+            let ix = self.s * xx - self.pad;
+            let at = self.base + xx * self.c2;
+            copy_short(&mut self.xs[at..at + self.s], &self.line[ix..ix + self.s]);
         }
     }
 }
