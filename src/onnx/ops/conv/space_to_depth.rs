@@ -122,7 +122,11 @@ impl SpaceToDepth {
         // Columns whose `s` inputs are all inside: one fixed-size copy each.
         let pad = aw.pad_begin;
         let x_lo = pad.div_ceil(s).min(w2);
-        let x_hi = if w + pad >= s { ((w + pad - s) / s + 1).clamp(x_lo, w2) } else { x_lo };
+        let x_hi = if w + pad >= s {
+            ((w + pad - s) / s + 1).clamp(x_lo, w2)
+        } else {
+            x_lo
+        };
         for y in 0..h2 {
             for c in 0..cg {
                 for by in 0..s {
@@ -132,7 +136,14 @@ impl SpaceToDepth {
                     }
                     let line = &src[(c * h + iy as usize) * w..][..w];
                     let base = y * w2 * c2 + (c * s + by) * s;
-                    let interior = Interior { line, xs: &mut *xs, base, c2, pad, s };
+                    let interior = Interior {
+                        line,
+                        xs: &mut *xs,
+                        base,
+                        c2,
+                        pad,
+                        s,
+                    };
                     match s {
                         2 => interior.copy::<2>(x_lo, x_hi),
                         3 => interior.copy::<3>(x_lo, x_hi),
