@@ -307,7 +307,7 @@ impl Module for PaperTunnel {
 struct FoldedEmbedding {
     /// `W'` `[M, 1, k, k]`, no bias, no activation.
     conv: HostConv2d,
-    /// `conv(base) + b`, `[1, M, OH, OW]`.
+    /// `conv(base) + b`, channels-last `[1, OH, OW, M]`.
     offset: Tensor,
 }
 
@@ -316,9 +316,11 @@ impl FoldedEmbedding {
         let conv = first.conv();
         let (base, dt) = net.embedding_terms()?;
         let folded = conv.weight().broadcast_mul(&dt)?.sum_keepdim(1)?;
-        let offset = conv.forward(&base)?;
+        // Channels-last: the sum and ReLU run on the conv's NHWC rows, and
+        // the next conv reads them without a copy (`HostConv2d`).
+        let offset = conv.forward(&base)?.permute((0, 2, 3, 1))?.contiguous()?;
         Ok(FoldedEmbedding {
-            conv: HostConv2d::new(&folded, None, conv.config(), None)?,
+            conv: HostConv2d::new(&folded, None, conv.config(), None)?.with_channels_last_output(),
             offset,
         })
     }
@@ -332,7 +334,10 @@ impl FoldedEmbedding {
             return net.embed(xs);
         }
         let x = xs.to_dtype(DType::F32)?.reshape((n * m, 1, h, w))?;
-        self.conv.forward(&x)?.broadcast_add(&self.offset)?.relu()
+        // `[N, OH, OW, M]` (contiguous: the conv's NHWC memory) + offset,
+        // ReLU, handed on as an NCHW-shaped channels-last view.
+        let y = self.conv.forward(&x)?.permute((0, 2, 3, 1))?;
+        y.broadcast_add(&self.offset)?.relu()?.permute((0, 3, 1, 2))
     }
 }
 
