@@ -58,6 +58,32 @@ struct Scratch {
     nhwc: Vec<f32>,
 }
 
+/// A call's scratch buffers: the kernel's, or its own when another call
+/// holds those.
+enum Buffers<'a> {
+    Shared(std::sync::MutexGuard<'a, Scratch>),
+    Own(Scratch),
+}
+
+impl std::ops::Deref for Buffers<'_> {
+    type Target = Scratch;
+    fn deref(&self) -> &Scratch {
+        match self {
+            Buffers::Shared(g) => g,
+            Buffers::Own(s) => s,
+        }
+    }
+}
+
+impl std::ops::DerefMut for Buffers<'_> {
+    fn deref_mut(&mut self) -> &mut Scratch {
+        match self {
+            Buffers::Shared(g) => g,
+            Buffers::Own(s) => s,
+        }
+    }
+}
+
 pub(super) struct ConvKernel {
     pub(super) window: Window,
     group: usize,
@@ -507,6 +533,14 @@ impl ConvKernel {
         }
     }
 
+    /// The reused buffers; a concurrent call gets fresh ones of its own.
+    fn buffers(&self) -> Buffers<'_> {
+        match self.scratch.try_lock() {
+            Ok(guard) => Buffers::Shared(guard),
+            Err(_) => Buffers::Own(Scratch::default()),
+        }
+    }
+
     /// The patch-row path's weights, if it applies: no groups, constant
     /// host weights, the packed dense kernel on this CPU.
     fn rows_conv(&self) -> Option<&RowsConv> {
@@ -549,15 +583,8 @@ impl ConvKernel {
         }
         let order = if channels_last { Order::Nhwc } else { Order::Nchw };
         let p = ah.out * aw.out;
-        let mut own;
-        let mut guard = self.scratch.try_lock().ok();
-        let scratch: &mut Scratch = match guard.as_deref_mut() {
-            Some(v) => v,
-            None => {
-                own = Scratch::default();
-                &mut own
-            }
-        };
+        let mut buffers = self.buffers();
+        let scratch: &mut Scratch = &mut buffers;
         let (storage, layout) = x.storage_and_layout();
         let candle_core::Storage::Cpu(cpu) = &*storage else {
             return Err(msg("host fast path needs a CPU tensor"));
@@ -632,16 +659,8 @@ impl ConvKernel {
         // enough that the col buffer stays in L2.
         let nb = if direct { 1 } else { images_per_chunk(n, kk * p) };
         let ld = nb * p;
-        // The reused buffers; a concurrent call gets its own.
-        let mut own;
-        let mut guard = self.scratch.try_lock().ok();
-        let scratch: &mut Scratch = match guard.as_deref_mut() {
-            Some(v) => v,
-            None => {
-                own = Scratch::default();
-                &mut own
-            }
-        };
+        let mut buffers = self.buffers();
+        let scratch: &mut Scratch = &mut buffers;
         if !direct && scratch.col.len() < kk * ld {
             scratch.col.resize(kk * ld, 0.0);
         }

@@ -47,9 +47,8 @@ pub(super) struct RowsConv {
     m: usize,
     nchw: PackedDense,
     nhwc: PackedDense,
-    /// Kernel row `i` alone, `[(j, c), M]`: the first with the bias, the
-    /// last with the activation.
-    by_kernel_row: Vec<PackedDense>,
+    /// Kernel row `i` alone, `[(j, c), M]`, for the implicit path.
+    by_kernel_row: KernelRowPasses,
     /// NCHW inputs of strided convs, where it applies.
     space_to_depth: Option<SpaceToDepth>,
 }
@@ -80,14 +79,15 @@ impl RowsConv {
             }
         }
         // The NHWC order's rows for kernel row `i` are its block `i`.
-        let by_kernel_row = (0..kh)
-            .map(|i| {
-                let w = nhwc[i * per_row * m..][..per_row * m].to_vec();
-                let b = if i == 0 { bias } else { None };
-                let a = if i + 1 == kh { act } else { None };
-                PackedDense::new(w, per_row, m, b, a)
-            })
-            .collect();
+        let by_kernel_row = KernelRowPasses::new(
+            (0..kh)
+                .map(|i| nhwc[i * per_row * m..][..per_row * m].to_vec())
+                .collect(),
+            per_row,
+            m,
+            bias,
+            act,
+        );
         RowsConv {
             kk,
             m,
@@ -190,14 +190,64 @@ impl RowsConv {
                 let at = ((r + ah.pad_begin) * wp + aw.pad_begin) * cg;
                 xp[at..at + w * cg].copy_from_slice(line);
             }
-            for (i, dense) in self.by_kernel_row.iter().enumerate() {
-                let base = i * ah.dilation * wp * cg;
-                dense.run_into(&xp[base..], s * cg, rows, virt, m, i > 0);
-            }
             let dst = &mut out[img * oh * ow * m..][..oh * ow * m];
-            for (oy, row) in dst.chunks_exact_mut(ow * m).enumerate() {
-                row.copy_from_slice(&virt[oy * ov * m..][..ow * m]);
-            }
+            self.by_kernel_row
+                .run(xp, ah.dilation * wp * cg, s * cg, (ov, ow), virt, dst);
+        }
+    }
+}
+
+/// One accumulating dense pass per kernel row over a padded image, the
+/// first with the bias, the last with the activation: the implicit path
+/// here and the space-to-depth one (`space_to_depth.rs`).
+#[derive(Debug)]
+pub(super) struct KernelRowPasses {
+    passes: Vec<PackedDense>,
+    m: usize,
+}
+
+impl KernelRowPasses {
+    /// `weights[i]` row-major `[k, m]`, kernel row `i`'s.
+    pub fn new(
+        weights: Vec<Vec<f32>>,
+        k: usize,
+        m: usize,
+        bias: Option<&[f32]>,
+        act: Option<Activation>,
+    ) -> Self {
+        let last = weights.len().saturating_sub(1);
+        let passes = weights
+            .into_iter()
+            .enumerate()
+            .map(|(i, w)| {
+                let b = if i == 0 { bias } else { None };
+                let a = if i == last { act } else { None };
+                PackedDense::new(w, k, m, b, a)
+            })
+            .collect();
+        KernelRowPasses { passes, m }
+    }
+
+    /// Virtual output row `r` of pass `i` reads `x[i * row_step + r *
+    /// x_stride..][..k]`; the `ov` virtual columns of every output row are
+    /// summed in `virt` and the first `ow` of them copied to `out`
+    /// (`[rows / ov * ow, m]`).
+    pub fn run(
+        &self,
+        x: &[f32],
+        row_step: usize,
+        x_stride: usize,
+        (ov, ow): (usize, usize),
+        virt: &mut [f32],
+        out: &mut [f32],
+    ) {
+        let m = self.m;
+        let rows = out.len() / (ow * m) * ov;
+        for (i, dense) in self.passes.iter().enumerate() {
+            dense.run_into(&x[i * row_step..], x_stride, rows, virt, m, i > 0);
+        }
+        for (oy, row) in out.chunks_exact_mut(ow * m).enumerate() {
+            row.copy_from_slice(&virt[oy * ov * m..][..ow * m]);
         }
     }
 }

@@ -10,7 +10,7 @@
 
 use super::geometry::Axis;
 use super::im2col::copy_short;
-use crate::engine::dense::PackedDense;
+use super::rows::KernelRowPasses;
 use crate::onnx::ops::activation::Activation;
 
 #[derive(Debug)]
@@ -21,9 +21,8 @@ pub(super) struct SpaceToDepth {
     /// Kernel rows and columns of the stride-1 form (`kh / s`, `kw / s`).
     kh: usize,
     kw: usize,
-    /// Kernel row `Y` of the stride-1 form, `[(X, c, by, bx), M]`: the
-    /// first with the bias, the last with the activation.
-    by_kernel_row: Vec<PackedDense>,
+    /// Kernel row `Y` of the stride-1 form, `[(X, c, by, bx), M]`.
+    by_kernel_row: KernelRowPasses,
 }
 
 impl SpaceToDepth {
@@ -41,9 +40,9 @@ impl SpaceToDepth {
             return None;
         }
         let (kh2, kw2, c2) = (kh / s, kw / s, cg * s * s);
-        let by_kernel_row = (0..kh2)
+        let k = kw2 * c2;
+        let weights = (0..kh2)
             .map(|ky| {
-                let k = kw2 * c2;
                 let mut w = vec![0f32; k * m];
                 for kx in 0..kw2 {
                     for c in 0..cg {
@@ -58,11 +57,10 @@ impl SpaceToDepth {
                         }
                     }
                 }
-                let b = if ky == 0 { bias } else { None };
-                let a = if ky + 1 == kh2 { act } else { None };
-                PackedDense::new(w, k, m, b, a)
+                w
             })
             .collect();
+        let by_kernel_row = KernelRowPasses::new(weights, k, m, bias, act);
         Some(SpaceToDepth {
             s,
             cg,
@@ -102,13 +100,8 @@ impl SpaceToDepth {
         for img in 0..n {
             let src = &x[img * cg * h * w..][..cg * h * w];
             self.fill(src, (ah, aw), (h2, w2), xs);
-            for (ky, dense) in self.by_kernel_row.iter().enumerate() {
-                dense.run_into(&xs[ky * w2 * c2..], c2, rows, virt, m, ky > 0);
-            }
             let dst = &mut out[img * oh * ow * m..][..oh * ow * m];
-            for (oy, row) in dst.chunks_exact_mut(ow * m).enumerate() {
-                row.copy_from_slice(&virt[oy * w2 * m..][..ow * m]);
-            }
+            self.by_kernel_row.run(xs, w2 * c2, c2, (w2, ow), virt, dst);
         }
     }
 
