@@ -39,7 +39,7 @@ use super::super::activation::Activation;
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
 use super::geometry::{Axis, Window};
 use super::im2col::im2col;
-use super::rows::{Order, RowsConv};
+use super::rows::{ConvWeights, Order, RowsConv};
 use super::{host_ok, is_float, to_host_f32, with_host_f32};
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
@@ -552,8 +552,14 @@ impl ConvKernel {
                 };
                 let [kh, kw] = self.window.kernel;
                 (self.group == 1 && crate::engine::dense::has_packed_kernel()).then(|| {
-                    let geometry = (self.window.stride, self.window.dilation);
-                    RowsConv::new(w, (m, cg, kh, kw), geometry, self.host_bias.as_deref(), self.act)
+                    RowsConv::new(ConvWeights {
+                        weight: w,
+                        dims: (m, cg, kh, kw),
+                        stride: self.window.stride,
+                        dilation: self.window.dilation,
+                        bias: self.host_bias.as_deref(),
+                        act: self.act,
+                    })
                 })
             })
             .as_ref()
@@ -567,8 +573,7 @@ impl ConvKernel {
 
     /// The patch-row path: NCHW or channels-last input, NHWC result
     /// returned as a channels-last view or transposed to NCHW.
-    fn run_rows(&self, x: &Tensor, rows: &RowsConv) -> candle_core::Result<Tensor> {
-        let channels_last = is_channels_last(x);
+    fn run_rows(&self, x: &Tensor, rows: &RowsConv, channels_last: bool) -> candle_core::Result<Tensor> {
         let x = if channels_last { x.clone() } else { x.contiguous()? };
         let (n, c, h, w) = self.nchw(&x);
         let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
@@ -624,8 +629,9 @@ impl ConvKernel {
         // Patch rows for channels-last input; for NCHW input the
         // `[kk, positions]` im2col + gemm measured faster (the Nature CNN's
         // first conv: 71 against 102 us per image at batch 64).
-        if let Some(rows) = self.rows_conv().filter(|r| r.takes_nchw() || is_channels_last(x)) {
-            return self.run_rows(x, rows);
+        let channels_last = is_channels_last(x);
+        if let Some(rows) = self.rows_conv().filter(|r| r.takes_nchw() || channels_last) {
+            return self.run_rows(x, rows, channels_last);
         }
         let x = x.contiguous()?;
         let (n, c, h, w) = self.nchw(&x);

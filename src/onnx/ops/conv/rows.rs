@@ -53,15 +53,30 @@ pub(super) struct RowsConv {
     space_to_depth: Option<SpaceToDepth>,
 }
 
+/// A conv's constant host weights and geometry, as the dense-kernel paths
+/// (this file's and `space_to_depth.rs`) pack them.
+#[derive(Clone, Copy)]
+pub(super) struct ConvWeights<'a> {
+    /// Row-major `[m, cg, kh, kw]`.
+    pub weight: &'a [f32],
+    /// `(m, cg, kh, kw)`.
+    pub dims: (usize, usize, usize, usize),
+    pub stride: [usize; 2],
+    pub dilation: [usize; 2],
+    /// `[m]`.
+    pub bias: Option<&'a [f32]>,
+    pub act: Option<Activation>,
+}
+
 impl RowsConv {
-    /// `weight` row-major `[m, cg, kh, kw]`, `bias` `[m]`.
-    pub fn new(
-        weight: &[f32],
-        (m, cg, kh, kw): (usize, usize, usize, usize),
-        (stride, dilation): ([usize; 2], [usize; 2]),
-        bias: Option<&[f32]>,
-        act: Option<Activation>,
-    ) -> RowsConv {
+    pub fn new(cw: ConvWeights) -> RowsConv {
+        let ConvWeights {
+            weight,
+            dims: (m, cg, kh, kw),
+            bias,
+            act,
+            ..
+        } = cw;
         let kk = cg * kh * kw;
         assert_eq!(weight.len(), m * kk, "conv weights are not [m, cg, kh, kw]");
         let mut nchw = vec![0f32; kk * m];
@@ -94,7 +109,7 @@ impl RowsConv {
             nchw: PackedDense::new(nchw, kk, m, bias, act),
             nhwc: PackedDense::new(nhwc, kk, m, bias, act),
             by_kernel_row,
-            space_to_depth: SpaceToDepth::new(weight, (m, cg, kh, kw), (stride, dilation), bias, act),
+            space_to_depth: SpaceToDepth::new(cw),
         }
     }
 

@@ -10,8 +10,7 @@
 
 use super::geometry::Axis;
 use super::im2col::copy_short;
-use super::rows::KernelRowPasses;
-use crate::onnx::ops::activation::Activation;
+use super::rows::{ConvWeights, KernelRowPasses};
 
 #[derive(Debug)]
 pub(super) struct SpaceToDepth {
@@ -28,13 +27,15 @@ pub(super) struct SpaceToDepth {
 impl SpaceToDepth {
     /// For `weight` `[m, cg, kh, kw]` with the same stride `s > 1` on both
     /// axes, `s` dividing both kernel sizes, and no dilation; else `None`.
-    pub fn new(
-        weight: &[f32],
-        (m, cg, kh, kw): (usize, usize, usize, usize),
-        (stride, dilation): ([usize; 2], [usize; 2]),
-        bias: Option<&[f32]>,
-        act: Option<Activation>,
-    ) -> Option<SpaceToDepth> {
+    pub fn new(cw: ConvWeights) -> Option<SpaceToDepth> {
+        let ConvWeights {
+            weight,
+            dims: (m, cg, kh, kw),
+            stride,
+            dilation,
+            bias,
+            act,
+        } = cw;
         let s = stride[0];
         if s < 2 || stride[1] != s || dilation != [1, 1] || kh % s != 0 || kw % s != 0 {
             return None;
