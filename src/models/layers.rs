@@ -51,6 +51,10 @@ impl ConvLayer {
         &self.conv
     }
 
+    pub fn activation(&self) -> Option<Activation> {
+        self.act
+    }
+
     /// Switch to the host kernel for CPU f32 inputs (weights copied now).
     pub fn freeze(&self) -> candle_core::Result<()> {
         self.freeze_with(false)

@@ -23,6 +23,7 @@ pub mod layers;
 pub mod mlp;
 pub mod nature_cnn;
 pub mod paper_tunnel;
+pub mod patch_conv;
 pub mod tunnel;
 
 use std::path::{Path, PathBuf};

@@ -32,6 +32,7 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{ConvLayer, DenseStack};
+use super::patch_conv::PatchConv;
 use crate::onnx::ops::activation::Activation;
 use crate::onnx::ops::conv::HostConv2d;
 
@@ -160,6 +161,9 @@ pub struct PaperTunnel {
     s: Tensor,
     t: Tensor,
     phi: Vec<ConvLayer>,
+    /// The geometry of each of `phi`'s convolutions for the differentiable
+    /// path ([`PaperTunnel::forward_trainable`]).
+    patches: Vec<PatchConv>,
     psi: DenseStack,
 }
 
@@ -173,6 +177,7 @@ impl Clone for PaperTunnel {
             s: self.s.clone(),
             t: self.t.clone(),
             phi: self.phi.clone(),
+            patches: self.patches.clone(),
             psi: self.psi.clone(),
         }
     }
@@ -198,10 +203,14 @@ impl PaperTunnel {
             cudnn_fwd_algo: None,
         };
         let mut phi = Vec::with_capacity(cfg.phi.len());
-        let mut c_in = e;
+        let mut patches = Vec::with_capacity(cfg.phi.len());
+        let (mut c_in, mut dims) = (e, (cfg.width, cfg.sight));
         for (i, (&c, &stride)) in cfg.phi.iter().zip(&cfg.stride).enumerate() {
             let conv = candle_nn::conv2d(c_in, c, cfg.kernel, conv_cfg(stride), vb.pp(format!("phi.{i}")))?;
             phi.push(ConvLayer::new(conv, Some(Activation::Relu)));
+            let geometry = PatchConv::new(dims, cfg.kernel, stride, cfg.padding, vb.device())?;
+            dims = geometry.output_dims();
+            patches.push(geometry);
             c_in = c;
         }
         let sizes: Vec<usize> = std::iter::once(psi_in)
@@ -221,6 +230,7 @@ impl PaperTunnel {
             s,
             t,
             phi,
+            patches,
             psi,
         })
     }
@@ -267,37 +277,99 @@ impl PaperTunnel {
         Ok((base, dt))
     }
 
-    /// The embedded matrices `[N * matrices, E, W, S]` of states `[N, matrices, W, S]`.
-    fn embed(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+    /// `N` of states `[N, matrices, W, S]`, or the error naming the shape.
+    fn check_states(&self, xs: &Tensor) -> candle_core::Result<usize> {
         let c = &self.cfg;
-        let (n, m, h, w) = xs.dims4()?;
-        if (m, h, w) != (c.matrices, c.width, c.sight) {
-            candle_core::bail!(
-                "paper_tunnel takes [N, {}, {}, {}] states, got {:?}",
+        match xs.dims() {
+            &[n, m, h, w] if (m, h, w) == (c.matrices, c.width, c.sight) => Ok(n),
+            d => candle_core::bail!(
+                "paper_tunnel takes [N, {}, {}, {}] states, got {d:?}",
                 c.matrices,
                 c.width,
-                c.sight,
-                xs.dims()
-            );
+                c.sight
+            ),
         }
-        let x = xs.to_dtype(DType::F32)?.reshape((n * m, 1, h, w))?;
+    }
+
+    /// The embedded matrices `[N * matrices, E, W, S]` of states `[N, matrices, W, S]`.
+    fn embed(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let n = self.check_states(xs)?;
+        let c = &self.cfg;
+        let x = xs
+            .to_dtype(DType::F32)?
+            .reshape((n * c.matrices, 1, c.width, c.sight))?;
         let (base, dt) = self.embedding_terms()?;
         x.broadcast_mul(&dt)?.broadcast_add(&base)
+    }
+
+    /// The differentiable forward pass that training runs: the embedding
+    /// folded into the first convolution (as [`PaperTunnel::freeze`] does,
+    /// but in candle ops, so the gradients reach `w`, `s`, `t` and the
+    /// kernel), every convolution a channels-last [`PatchConv`]. The same
+    /// function as embedding every cell and running candle's `conv2d`
+    /// ([`PaperTunnel::forward_embedded`]), in a fraction of the time.
+    pub fn forward_trainable(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let Some(first) = self.phi.first() else {
+            return self.forward_embedded(xs);
+        };
+        let n = self.check_states(xs)?;
+        let c = &self.cfg;
+        let x = xs
+            .to_dtype(DType::F32)?
+            .reshape((n * c.matrices, c.width, c.sight, 1))?;
+        let (base, dt) = self.embedding_terms()?;
+        let conv = first.conv();
+        // conv(base + x dt) = conv_{W'}(x) + conv(base) + b, W' = sum_e W[:, e] dt[e].
+        let folded = conv.weight().broadcast_mul(&dt)?.sum_keepdim(1)?;
+        let offset = self.patches[0].forward(&base.permute((0, 2, 3, 1))?, conv.weight(), conv.bias())?;
+        let mut y = self.patches[0]
+            .forward(&x, &folded, None)?
+            .broadcast_add(&offset)?;
+        y = activate(first, y)?;
+        for (layer, geometry) in self.phi.iter().zip(&self.patches).skip(1) {
+            let conv = layer.conv();
+            y = activate(layer, geometry.forward(&y, conv.weight(), conv.bias())?)?;
+        }
+        // <phi(M0), phi(M1), phi(M2)>, each flattened channel-major.
+        self.psi.forward(&y.permute((0, 3, 1, 2))?.reshape((n, ()))?)
+    }
+
+    /// The network as the paper draws it, in candle ops: every cell
+    /// embedded, then `phi` (candle's `conv2d`) and `psi`. The reference
+    /// the other paths are tested against.
+    pub fn forward_embedded(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let n = self.check_states(xs)?;
+        let mut x = self.embed(xs)?;
+        for conv in &self.phi {
+            x = conv.forward(&x)?;
+        }
+        self.psi.forward(&x.reshape((n, ()))?)
+    }
+}
+
+fn activate(layer: &ConvLayer, y: Tensor) -> candle_core::Result<Tensor> {
+    match layer.activation() {
+        Some(a) => a.apply(&y),
+        None => Ok(y),
     }
 }
 
 impl Module for PaperTunnel {
+    /// The frozen host path on the CPU once [`PaperTunnel::freeze`] has
+    /// run, else [`PaperTunnel::forward_trainable`].
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let n = xs.dim(0)?;
-        let (mut x, rest) = match self.folded.get() {
-            Some(f) if xs.device().is_cpu() => (f.forward(self, xs)?, &self.phi[1..]),
-            _ => (self.embed(xs)?, &self.phi[..]),
-        };
-        for conv in rest {
-            x = conv.forward(&x)?;
+        match self.folded.get() {
+            Some(f) if xs.device().is_cpu() => {
+                let n = xs.dim(0)?;
+                let mut x = f.forward(self, xs)?;
+                for conv in &self.phi[1..] {
+                    x = conv.forward(&x)?;
+                }
+                // <phi(M0), phi(M1), phi(M2)>, each flattened channel-major.
+                self.psi.forward(&x.reshape((n, ()))?)
+            }
+            _ => self.forward_trainable(xs),
         }
-        // <phi(M0), phi(M1), phi(M2)>, each flattened channel-major.
-        self.psi.forward(&x.reshape((n, ()))?)
     }
 }
 
@@ -328,11 +400,8 @@ impl FoldedEmbedding {
     /// The first convolution's output (ReLU included) for states `[N, M, W, S]`.
     fn forward(&self, net: &PaperTunnel, xs: &Tensor) -> candle_core::Result<Tensor> {
         let c = &net.cfg;
-        let (n, m, h, w) = xs.dims4()?;
-        if (m, h, w) != (c.matrices, c.width, c.sight) {
-            // The unfolded path gives the full error.
-            return net.embed(xs);
-        }
+        let n = net.check_states(xs)?;
+        let (m, h, w) = (c.matrices, c.width, c.sight);
         let x = xs.to_dtype(DType::F32)?.reshape((n * m, 1, h, w))?;
         // `[N, OH, OW, M]` (contiguous: the conv's NHWC memory) + offset,
         // ReLU, handed on as an NCHW-shaped channels-last view.
@@ -342,43 +411,5 @@ impl FoldedEmbedding {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::Device;
-    use candle_nn::VarMap;
-
-    /// Frozen (host kernels, first convolution folded through the
-    /// embedding) and unfrozen (candle ops) give the same Q-values, and a
-    /// clone of a frozen network is unfrozen again.
-    #[test]
-    fn frozen_network_matches_candle_ops() {
-        let dev = Device::Cpu;
-        for (stride, kernel, padding) in [(vec![1, 2], 3, 1), (vec![2, 1], 5, 2), (vec![1, 1], 3, 0)] {
-            let cfg = PaperTunnelConfig {
-                embedding: 8,
-                phi: vec![6, 5],
-                stride,
-                kernel,
-                padding,
-                psi: vec![7],
-                ..PaperTunnelConfig::default()
-            };
-            let vm = VarMap::new();
-            let net = PaperTunnel::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
-            let states = Tensor::rand(0f32, 1f32, (9, 3, cfg.width, cfg.sight), &dev)
-                .unwrap()
-                .ge(0.5)
-                .unwrap()
-                .to_dtype(DType::I64)
-                .unwrap();
-            let want = net.forward(&states).unwrap();
-            let trainable = net.clone();
-            net.freeze().unwrap();
-            let got = net.forward(&states).unwrap();
-            let diff = |a: &Tensor| crate::onnx::ops::conv::test_util::max_abs_diff(a, &want);
-            assert!(diff(&got) < 1e-4, "frozen: {}", diff(&got));
-            assert!(trainable.folded.get().is_none() && net.clone().folded.get().is_none());
-            assert!(diff(&trainable.forward(&states).unwrap()) == 0.0);
-        }
-    }
-}
+#[path = "paper_tunnel_tests.rs"]
+mod tests;

@@ -8,6 +8,11 @@
 //!
 //! Double DQN target: `y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a))`,
 //! Huber loss, Adam with the learning rate `lr / (1 + lr_decay * step)`.
+//!
+//! The online network is never frozen, so it runs
+//! `PaperTunnel::forward_trainable` (the embedding folded into the first
+//! convolution, patch-gather convolutions); the target network is frozen
+//! and runs the inference kernels.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
