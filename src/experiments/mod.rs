@@ -11,7 +11,9 @@
 //!   L_gain per alpha) and its trajectory figures ("Deep Q-Network
 //!   experiment").
 //! - [`raster`]: the small RGB canvas and PNG writer the figures use.
+//! - [`adam`]: the fused Adam the tunnel trainer uses on the CPU.
 
+pub mod adam;
 pub mod gridworld;
 pub mod raster;
 pub mod tunnel;

@@ -23,6 +23,8 @@ use candle_nn::{Optimizer, VarBuilder, VarMap};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use crate::experiments::adam::{AdamParams, FusedAdam};
+
 use super::env::{view_channels, Agent, Tunnel, TunnelParams, ACTIONS};
 use super::progress::Progress;
 use crate::models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
@@ -153,6 +155,44 @@ pub fn save_weights(varmap: &VarMap, path: &Path) -> candle_core::Result<()> {
     std::fs::rename(&tmp, path).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))
 }
 
+/// Adam without weight decay: fused on the CPU, candle-nn's elsewhere.
+enum Adam {
+    Fused(FusedAdam),
+    Candle(candle_nn::AdamW),
+}
+
+impl Adam {
+    fn new(vars: Vec<Var>, lr: f64, dev: &Device) -> candle_core::Result<Adam> {
+        if dev.is_cpu() {
+            let params = AdamParams {
+                lr,
+                ..Default::default()
+            };
+            return Ok(Adam::Fused(FusedAdam::new(vars, params)?));
+        }
+        let params = candle_nn::ParamsAdamW {
+            lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        };
+        Ok(Adam::Candle(candle_nn::AdamW::new(vars, params)?))
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        match self {
+            Adam::Fused(a) => a.set_learning_rate(lr),
+            Adam::Candle(a) => a.set_learning_rate(lr),
+        }
+    }
+
+    fn backward_step(&mut self, loss: &Tensor) -> candle_core::Result<()> {
+        match self {
+            Adam::Fused(a) => a.backward_step(loss),
+            Adam::Candle(a) => a.backward_step(loss),
+        }
+    }
+}
+
 fn huber(d: &Tensor) -> candle_core::Result<Tensor> {
     let a = d.abs()?;
     let q = a.clamp(0.0, 1.0)?;
@@ -196,15 +236,7 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
         varmap.load(init)?;
     }
     let mut target = snapshot(&varmap, &cfg.net, dev)?;
-    let vars: Vec<Var> = varmap.all_vars();
-    let mut opt = candle_nn::AdamW::new(
-        vars,
-        candle_nn::ParamsAdamW {
-            lr: cfg.lr,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
+    let mut opt = Adam::new(varmap.all_vars(), cfg.lr, dev)?;
 
     let (w, s) = (env.width, env.sight);
     let plane = w * s;
