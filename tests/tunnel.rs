@@ -238,3 +238,83 @@ fn success_stays_at_least_0_85_up_to_alpha_1_on_a_seeded_run() {
         "success for alpha <= 1: {r:?}"
     );
 }
+
+/// A short training run on a small network: weights, log and kept
+/// checkpoints are written, the kept checkpoints load into the network,
+/// and the same seed gives the same weights (checkpoint timing does not
+/// touch the random stream).
+#[test]
+fn training_writes_weights_log_and_kept_checkpoints_deterministically() {
+    use legible::experiments::tunnel::train::{train, TrainConfig};
+    use legible::models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
+    use std::time::Duration;
+
+    let run = |dir: &std::path::Path| {
+        let cfg = TrainConfig {
+            net: PaperTunnelConfig {
+                embedding: 4,
+                phi: vec![4, 4],
+                stride: vec![2, 2],
+                psi: vec![8],
+                ..PaperTunnelConfig::default()
+            },
+            env: TunnelParams {
+                length: 30,
+                ..TunnelParams::default()
+            },
+            lr: 1e-3,
+            lr_decay: 1e-4,
+            buffer: 500,
+            batch: 8,
+            gamma: 0.98,
+            epsilon: 0.1,
+            envs: 2,
+            target_sync: 10,
+            warmup: 16,
+            tunnels: 6,
+            max_time: Duration::from_secs(120),
+            checkpoint_secs: 0,
+            keep_every: Some(Duration::ZERO),
+            seed: 5,
+            out: dir.to_path_buf(),
+            init: None,
+            start_step: 0,
+            quiet: true,
+        };
+        let report = train(&cfg, &Device::Cpu).unwrap();
+        assert_eq!(report.tunnels, 6);
+        assert!(report.updates > 0, "{report:?}");
+        (cfg, report)
+    };
+    let tmp = std::env::temp_dir().join(format!("legible-train-{}", std::process::id()));
+    let (a, b) = (tmp.join("a"), tmp.join("b"));
+    let (cfg, _) = run(&a);
+    run(&b);
+
+    let log = std::fs::read_to_string(a.join("train_log.csv")).unwrap();
+    assert!(
+        log.starts_with("seconds,tunnels,transitions,updates,lr,loss"),
+        "{log}"
+    );
+    assert!(log.lines().count() >= 3, "{log}");
+    let kept: Vec<String> = std::fs::read_dir(a.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        kept.len() >= 2 && kept.iter().all(|k| k.starts_with("tunnel-step")),
+        "{kept:?}"
+    );
+    for name in &kept {
+        let mut vm = candle_nn::VarMap::new();
+        PaperTunnel::new(
+            &cfg.net,
+            candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        vm.load(a.join("checkpoints").join(name)).unwrap();
+    }
+    let read = |d: &std::path::Path| std::fs::read(d.join("tunnel.safetensors")).unwrap();
+    assert_eq!(read(&a), read(&b), "the same seed gave different weights");
+    let _ = std::fs::remove_dir_all(&tmp);
+}

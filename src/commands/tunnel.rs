@@ -98,6 +98,11 @@ pub struct TrainArgs {
     /// Seconds between checkpoints.
     #[arg(long, default_value_t = 60)]
     checkpoint_secs: u64,
+    /// Also keep a copy of the checkpoint every this many minutes, as
+    /// checkpoints/tunnel-step<N>.safetensors in --out (N: gradient steps,
+    /// the --start-step to continue from it); 0: keep none.
+    #[arg(long, default_value_t = 0.0)]
+    keep_every: f64,
     /// Continue from these weights (same spec); the replay buffer starts empty.
     #[arg(long)]
     init: Option<PathBuf>,
@@ -140,6 +145,7 @@ pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
         tunnels: a.tunnels,
         max_time: Duration::from_secs_f64(a.minutes * 60.0),
         checkpoint_secs: a.checkpoint_secs,
+        keep_every: (a.keep_every > 0.0).then(|| Duration::from_secs_f64(a.keep_every * 60.0)),
         seed: a.seed,
         out: a.out.clone(),
         init: a.init.clone(),

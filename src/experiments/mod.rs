@@ -12,8 +12,11 @@
 //!   experiment").
 //! - [`raster`]: the small RGB canvas and PNG writer the figures use.
 //! - [`adam`]: the fused Adam the tunnel trainer uses on the CPU.
+//! - [`seeded_init`]: variables initialised from a seeded generator, so a
+//!   training run's `--seed` reproduces it.
 
 pub mod adam;
 pub mod gridworld;
 pub mod raster;
+pub mod seeded_init;
 pub mod tunnel;

@@ -4,7 +4,8 @@
 //! step on a sampled batch per vector step, the target network copied from
 //! the online one every `target_sync` steps, the weights saved every
 //! `checkpoint_secs` seconds and at the end (so an interrupted run leaves
-//! usable weights).
+//! usable weights), a copy kept every `keep_every` (to choose a checkpoint
+//! afterwards on validation tunnels).
 //!
 //! Double DQN target: `y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a))`,
 //! Huber loss, Adam with the learning rate `lr / (1 + lr_decay * step)`.
@@ -24,6 +25,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use crate::experiments::adam::{AdamParams, FusedAdam};
+use crate::experiments::seeded_init::seeded_var_builder;
 
 use super::env::{view_channels, Agent, Tunnel, TunnelParams, ACTIONS};
 use super::progress::Progress;
@@ -51,6 +53,9 @@ pub struct TrainConfig {
     /// ... or after this much wall time, whichever comes first.
     pub max_time: Duration,
     pub checkpoint_secs: u64,
+    /// Keep a copy of the checkpoint this often, as
+    /// `checkpoints/tunnel-step<N>.safetensors` (`N`: gradient steps).
+    pub keep_every: Option<Duration>,
     pub seed: u64,
     /// Where `tunnel.safetensors` and `train_log.csv` go.
     pub out: PathBuf,
@@ -231,7 +236,10 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
 
     let mut rng = StdRng::seed_from_u64(cfg.seed);
     let mut varmap = VarMap::new();
-    let online = PaperTunnel::new(&cfg.net, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
+    // A seeded initialisation (candle's CPU generator cannot be seeded),
+    // drawn from its own stream so the episodes' stream is the same either way.
+    let vb = seeded_var_builder(&varmap, cfg.seed ^ 0x5eed_1417, DType::F32, dev);
+    let online = PaperTunnel::new(&cfg.net, vb)?;
     if let Some(init) = &cfg.init {
         varmap.load(init)?;
     }
@@ -248,6 +256,7 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
     let mut last_loss = f64::NAN;
     let start = Instant::now();
     let mut last_ckpt = Instant::now();
+    let mut last_kept = Instant::now();
     let mut bar = Progress::new("train tunnel", cfg.tunnels as u64, cfg.quiet);
     let stats = |recent: &std::collections::VecDeque<(f64, bool)>| {
         let n = recent.len().max(1) as f64;
@@ -329,6 +338,12 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
         if last_ckpt.elapsed().as_secs() >= cfg.checkpoint_secs {
             save_weights(&varmap, &weights)?;
             last_ckpt = Instant::now();
+            if cfg.keep_every.is_some_and(|every| last_kept.elapsed() >= every) {
+                let kept = cfg.out.join("checkpoints");
+                std::fs::create_dir_all(&kept)?;
+                std::fs::copy(&weights, kept.join(format!("tunnel-step{updates}.safetensors")))?;
+                last_kept = Instant::now();
+            }
             let lr = cfg.lr / (1.0 + cfg.lr_decay * updates as f64);
             writeln!(
                 log,
