@@ -42,6 +42,9 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         }
     }
     println!("parameters: {}", info.parameter_count);
+    if info.widened {
+        println!("precision:  the file's float16/bfloat16 values are computed in f32 (f16 inputs accepted)");
+    }
     println!("ops:");
     for (op, n) in &info.op_histogram {
         println!("  {op:<20} {n}");

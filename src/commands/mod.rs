@@ -59,6 +59,9 @@ enum Command {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    if !matches!(cli.command, Command::Serve(_)) {
+        default_sigpipe();
+    }
     legible::engine::alloc::keep_freed_memory();
     match cli.threads {
         Some(n) => legible::engine::threads::set_max_threads(n),
@@ -103,5 +106,18 @@ fn parse_device(s: &str) -> Result<Device, legible::Error> {
             })
         }
         _ => Err(bad(format!("unknown device '{s}': expected cpu, cuda or cuda:N"))),
+    }
+}
+
+/// Output piped into a reader that stops early (`legible inspect M | head`)
+/// should end the process quietly, as it does for other Unix tools; Rust
+/// ignores SIGPIPE, so `println!` would panic on the closed pipe instead.
+/// Not for `serve`, whose sockets must see a closed peer as an error.
+fn default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: called at start-up, before any thread exists; SIG_DFL is a
+    // valid disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }

@@ -8,6 +8,7 @@ pub mod model;
 pub mod ops;
 pub mod plan;
 pub mod tensor_proto;
+pub mod widen;
 
 use std::path::Path;
 
@@ -56,6 +57,8 @@ pub struct ModelInfo {
     pub parameter_count: usize,
     pub unsupported: Vec<UnsupportedOp>,
     pub batch_dim_name: Option<String>,
+    /// The file's f16/bf16 values are computed in f32 (`widen`).
+    pub widened: bool,
 }
 
 impl ModelInfo {
@@ -87,6 +90,7 @@ impl ModelInfo {
             parameter_count: graph.parameter_count(),
             unsupported: plan::unsupported_ops(graph, registry),
             batch_dim_name: graph.batch_dim_name.clone(),
+            widened: graph.widened,
         }
     }
 }

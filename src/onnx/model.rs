@@ -13,6 +13,7 @@ use prost::Message;
 use super::attrs::Attrs;
 use super::fact::Dim;
 use super::tensor_proto::{self, candle_dtype, elem_type_name, ExternalData};
+use super::widen;
 use crate::error::{Error, Result};
 
 /// Index of a value (graph input, initializer or node output) in `Graph::values`.
@@ -37,6 +38,9 @@ pub struct GraphInput {
     /// The ONNX element type as written in the file, for messages.
     pub elem_type: String,
     pub shape: Vec<Dim>,
+    /// Declared f16/bf16 in the file, computed in f32 (`onnx::widen`):
+    /// arrays of this dtype are accepted and widened on the way in.
+    pub widened_from: Option<DType>,
 }
 
 #[derive(Debug, Clone)]
@@ -61,6 +65,9 @@ pub struct Graph {
     pub nodes: Vec<Node>,
     /// The name of the symbolic batch dimension, if the inputs have one.
     pub batch_dim_name: Option<String>,
+    /// Whether the file's half-precision values were widened to f32
+    /// (`onnx::widen`).
+    pub widened: bool,
 }
 
 impl Graph {
@@ -106,6 +113,7 @@ impl Graph {
         let mut names = Names::default();
 
         let mut external = ExternalData::new(base_dir);
+        let mut widened = false;
         let mut initializers = Vec::with_capacity(graph.initializer.len());
         let mut is_init = std::collections::HashSet::new();
         for init in &graph.initializer {
@@ -113,6 +121,8 @@ impl Graph {
                 return Err(invalid("an initializer has no name".into()));
             }
             let t = tensor_proto::to_tensor(init, &mut external, device)?;
+            widened |= widen::is_half(t.dtype());
+            let t = widen::tensor(t, &format!("initializer '{}'", init.name))?;
             let id = names.id(&init.name);
             is_init.insert(id);
             initializers.push((id, t));
@@ -132,12 +142,15 @@ impl Graph {
             }
             let (dtype, elem_type, shape) =
                 input_type(vi, &mut batch_dim_name).map_err(|reason| Error::input(&vi.name, reason))?;
+            let widened_from = widen::is_half(dtype).then_some(dtype);
+            widened |= widened_from.is_some();
             inputs.push(GraphInput {
                 name: vi.name.clone(),
                 value: id,
-                dtype,
+                dtype: if widened_from.is_some() { DType::F32 } else { dtype },
                 elem_type,
                 shape,
+                widened_from,
             });
         }
 
@@ -161,6 +174,9 @@ impl Graph {
                 .iter()
                 .map(|s| if s.is_empty() { None } else { Some(names.id(s)) })
                 .collect();
+            let mut attrs = n.attribute.clone();
+            widened |= widen::attributes(&n.op_type, &mut attrs, &mut external, device)
+                .map_err(|e| invalid(format!("node '{name}' ({}): {e:#}", n.op_type)))?;
             let mut outs = Vec::with_capacity(n.output.len());
             for o in &n.output {
                 if o.is_empty() {
@@ -180,7 +196,7 @@ impl Graph {
                 },
                 inputs: node_inputs,
                 outputs: outs,
-                attrs: Attrs::new(n.attribute.clone()),
+                attrs: Attrs::new(attrs),
             });
         }
         produced.resize(names.values.len(), false);
@@ -217,6 +233,7 @@ impl Graph {
             initializers,
             nodes,
             batch_dim_name,
+            widened,
         })
     }
 

@@ -20,6 +20,8 @@ pub struct PlanInput {
     pub dtype: DType,
     /// With the symbolic batch dimension as `Dim::batch()`.
     pub shape: Vec<Dim>,
+    /// The file's f16/bf16, computed in f32: arrays of it are accepted.
+    pub widened_from: Option<DType>,
     slot: usize,
 }
 
@@ -267,6 +269,7 @@ impl Plan {
                 name: i.name.clone(),
                 dtype: i.dtype,
                 shape: i.shape.clone(),
+                widened_from: i.widened_from,
                 slot: i.value,
             })
             .collect();
@@ -371,7 +374,7 @@ impl Plan {
         }
         let mut batch: Option<usize> = None;
         for (spec, t) in self.inputs.iter().zip(inputs) {
-            if t.dtype() != spec.dtype {
+            if t.dtype() != spec.dtype && Some(t.dtype()) != spec.widened_from {
                 return Err(Error::input(
                     &spec.name,
                     format!("expected dtype {:?}, got {:?}", spec.dtype, t.dtype()),
@@ -426,6 +429,16 @@ impl Plan {
         let ctx = RunCtx { batch };
         let mut slots: Vec<Option<Tensor>> = vec![None; self.n_slots];
         for (spec, t) in self.inputs.iter().zip(inputs) {
+            let widened;
+            let t = if t.dtype() != spec.dtype {
+                // A half-precision array for a widened input (checked by `bind`).
+                widened = t
+                    .to_dtype(spec.dtype)
+                    .map_err(|e| Error::tensor(format!("widening input '{}' to f32", spec.name), e))?;
+                &widened
+            } else {
+                t
+            };
             let t = if t.device().same_device(&self.device) {
                 t.clone()
             } else {
