@@ -331,3 +331,29 @@ fn bench_policies_json_reports_batched_and_sequential() {
         }
     }
 }
+
+/// Output into a pipe whose reader has gone (`legible inspect M | head`)
+/// ends the process quietly, as SIGPIPE ends other Unix tools, instead of
+/// a panic in `println!`.
+#[cfg(unix)]
+#[test]
+fn a_closed_output_pipe_is_not_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_legible"))
+        .args(["inspect", "--plan", s(&fixture("nature_cnn", "legacy.onnx"))])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close the read end before the model is even loaded.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = stderr(&out);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        out.status.success() || out.status.signal() == Some(13),
+        "{:?}: {err}",
+        out.status
+    );
+}
