@@ -2,7 +2,8 @@
 //! (`engine::threads::map_parts` on the spinning helper pool) gives the
 //! same Q-values as one thread, for every form that splits (stacked MLPs,
 //! a shared network over views, a chunked ONNX plan and a safetensors
-//! convolutional network, a single ONNX model's `forward_rows`).
+//! convolutional network, a single ONNX model's `forward_rows`), and so
+//! does splitting one image's conv output rows (batches of 1 and 3).
 //!
 //! One test function, because the thread cap is process-wide: it runs
 //! every case at one thread, raises the cap to two, and runs them again.
@@ -59,16 +60,42 @@ fn two_threads_give_the_same_q_values_as_one() {
             set.q_values_sequential(states).unwrap(),
         )
     };
+    // Batches too small to split by rows: the conv kernels split one
+    // image's output rows (or patch blocks) across threads instead.
+    let small: Vec<(legible::onnx::OnnxModel, Tensor)> = ["nature_cnn", "tunnel_embed"]
+        .into_iter()
+        .flat_map(|name| {
+            let dir = fixtures.join("onnx").join(name);
+            let input = npy(&dir.join("input_b5.npy"));
+            [1, 3].map(|rows| {
+                let model = legible::onnx::OnnxModel::load(&dir.join("legacy.onnx"), &Device::Cpu).unwrap();
+                (model, input.narrow(0, 0, rows).unwrap())
+            })
+        })
+        .collect();
     legible::engine::threads::set_max_threads(1);
     let one: Vec<_> = cases.iter().map(|(s, x)| run(s, x)).collect();
     let whole: Vec<Tensor> = single
         .iter()
         .map(|(m, x)| m.run(std::slice::from_ref(x)).unwrap().remove(0))
         .collect();
+    let small_one: Vec<Tensor> = small.iter().map(|(m, x)| m.forward_rows(x).unwrap()).collect();
     legible::engine::threads::set_max_threads(2);
     for ((model, x), want) in single.iter().zip(&whole) {
         let got = model.forward_rows(x).unwrap();
         assert!(max_abs_diff(&got, want) <= 1e-6, "forward_rows over threads");
+    }
+    for ((model, x), want) in small.iter().zip(&small_one) {
+        for _ in 0..20 {
+            let got = model.forward_rows(x).unwrap();
+            let d = max_abs_diff(&got, want);
+            assert!(
+                d <= 1e-6,
+                "{}, batch {}: one image over threads, diff {d}",
+                model.info.path.display(),
+                x.dims()[0]
+            );
+        }
     }
     for ((set, states), (batched1, seq1)) in cases.iter().zip(&one) {
         let (batched2, seq2) = run(set, states);

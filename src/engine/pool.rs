@@ -35,6 +35,10 @@ struct Job {
     hi: usize,
 }
 
+/// One cache-line pair of its own: a spinning helper polls `state`, and
+/// anything the caller writes on the same line (another heap object placed
+/// next to it) would be pulled away from the caller on every poll.
+#[repr(align(128))]
 struct Slot {
     state: AtomicUsize,
     /// Set by the helper just before it parks, cleared when it wakes.

@@ -11,8 +11,10 @@
 //! one batch (a set's stacked policies, the cache-sized chunks of a
 //! convolutional network, a set's views) on helper threads that spin
 //! between calls (`engine::pool`), so a hand-over costs one atomic store
-//! rather than a wake-up. The one kernel-level split left is the GEMV of a
-//! very wide layer at batch 1 (memory-bound: each core brings bandwidth).
+//! rather than a wake-up. Two kernel-level splits are left, for calls too
+//! small to split by rows: the GEMV of a very wide layer at batch 1
+//! (memory-bound: each core brings bandwidth), and a convolution of two or
+//! more images, whose images are shared out (`onnx::ops::conv::rows`).
 //!
 //! Knobs, in order of precedence:
 //! - `threads::set_max_threads(n)` (the CLI's `--threads`),

@@ -20,10 +20,13 @@
 //! Weights are packed in both patch orders, `(c, kh, kw)` for NCHW inputs
 //! and `(kh, kw, c)` for channels-last ones.
 
+use std::sync::Mutex;
+
 use super::geometry::Axis;
 use super::im2col::copy_short;
 use super::space_to_depth::SpaceToDepth;
 use crate::engine::dense::PackedDense;
+use crate::engine::threads;
 use crate::onnx::ops::activation::Activation;
 
 /// Floats of patch rows copied before each multiply: a block that stays in
@@ -121,8 +124,51 @@ impl RowsConv {
 
     /// Convolve `n` images of `x` (`cg` channels, laid out as `order`) into
     /// `out`, `[n * oh * ow, m]` row-major (NHWC). `col` is scratch.
+    ///
+    /// Outside a batch split (a batch too small for the plan to split by
+    /// rows: under 32 rows per thread), more than one thread takes a share
+    /// of the images. One image is not split: sharing one image's output
+    /// rows between the two cores measured no faster at batch 1 (Nature
+    /// CNN 277 -> 289 µs, tunnel-like 66 -> 73 µs), the helper paying for
+    /// the input and weights it must first pull into its own cache.
     #[allow(clippy::too_many_arguments)]
     pub fn run(
+        &self,
+        x: &[f32],
+        order: Order,
+        n: usize,
+        cg: usize,
+        (ah, aw): (&Axis, &Axis),
+        out: &mut [f32],
+        col: &mut Vec<f32>,
+    ) {
+        let (p, image) = (ah.out * aw.out, cg * ah.input * aw.input);
+        let work = n * p * self.kk * self.m;
+        let threads = if n >= 2 {
+            threads::threads_for(work).min(n)
+        } else {
+            1
+        };
+        if threads <= 1 {
+            return self.run_images(x, order, n, cg, (ah, aw), out, col);
+        }
+        let per = n.div_ceil(threads);
+        let parts: Vec<Mutex<&mut [f32]>> = out[..n * p * self.m]
+            .chunks_mut(per * p * self.m)
+            .map(Mutex::new)
+            .collect();
+        threads::for_each_part(parts.len(), work, |i| {
+            let mut out = parts[i].lock().unwrap_or_else(|e| e.into_inner());
+            let images = per.min(n - i * per);
+            let mut scratch = Vec::new();
+            let x = &x[i * per * image..];
+            self.run_images(x, order, images, cg, (ah, aw), &mut out, &mut scratch);
+        });
+    }
+
+    /// [`RowsConv::run`] on the calling thread.
+    #[allow(clippy::too_many_arguments)]
+    fn run_images(
         &self,
         x: &[f32],
         order: Order,
