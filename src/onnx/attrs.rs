@@ -62,6 +62,15 @@ impl Attrs {
             .map(|a| String::from_utf8_lossy(&a.s).into_owned()))
     }
 
+    pub fn strings(&self, name: &str) -> Result<Option<Vec<String>>, String> {
+        Ok(self.typed(name, AttributeType::Strings)?.map(|a| {
+            a.strings
+                .iter()
+                .map(|s| String::from_utf8_lossy(s).into_owned())
+                .collect()
+        }))
+    }
+
     pub fn tensor(&self, name: &str) -> Result<Option<&TensorProto>, String> {
         Ok(self
             .typed(name, AttributeType::Tensor)?
@@ -110,6 +119,10 @@ impl NodeAttrs<'_> {
         Ok(self
             .wrap(self.attrs.string(name))?
             .unwrap_or_else(|| default.to_string()))
+    }
+
+    pub fn strings(&self, name: &str) -> Result<Option<Vec<String>>> {
+        self.wrap(self.attrs.strings(name))
     }
 
     pub fn tensor(&self, name: &str) -> Result<Option<&TensorProto>> {

@@ -21,6 +21,7 @@ pub mod activation;
 pub mod conv;
 pub mod elementwise;
 pub mod linear;
+pub mod recurrent;
 pub mod reduce;
 pub mod shape;
 
@@ -274,6 +275,7 @@ impl Registry {
         elementwise::register(&mut r);
         linear::register(&mut r);
         conv::register(&mut r);
+        recurrent::register(&mut r);
         reduce::register(&mut r);
         shape::register(&mut r);
         r
