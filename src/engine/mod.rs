@@ -7,3 +7,4 @@ pub mod host;
 pub mod pool;
 pub mod threads;
 pub mod transpose;
+pub mod vmath;

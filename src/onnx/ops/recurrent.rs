@@ -4,7 +4,8 @@
 //!
 //! Per direction, the input projection of every time step is one matmul
 //! (`X W^T + Wb` over `[T * B, I]`); the recurrence then runs step by step
-//! (`H R^T + Rb`, the gates, the state update) in candle ops. Weights and
+//! (`H R^T + Rb`, the gates, the state update): in plain loops on the CPU,
+//! in candle ops elsewhere (the reference the host path is tested against). Weights and
 //! biases must be constants (initializers), as every exporter writes them;
 //! the initial states may be computed at run time (PyTorch exports a
 //! `ConstantOfShape` of the batch size). Supported: both layouts,
@@ -17,6 +18,7 @@
 
 use candle_core::{DType, Tensor, D};
 
+use crate::engine::vmath;
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
 use crate::onnx::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
@@ -73,7 +75,7 @@ impl Act {
             Act::Sigmoid => candle_nn::ops::sigmoid(x),
             Act::Tanh => x.tanh(),
             Act::Relu => x.relu(),
-            Act::LeakyRelu(a) => x.maximum(&x.affine(a, 0.0)?),
+            Act::LeakyRelu(a) => x.ge(0.0)?.where_cond(x, &x.affine(a, 0.0)?),
             Act::ThresholdedRelu(a) => x.gt(a)?.to_dtype(x.dtype())?.mul(x),
             Act::HardSigmoid(a, b) => x.affine(a, b)?.clamp(0.0, 1.0),
             Act::Affine(a, b) => x.affine(a, b),
@@ -82,6 +84,50 @@ impl Act {
             Act::Softsign => x.div(&(x.abs()? + 1.0)?),
             // log(1 + e^x), stable for large x.
             Act::Softplus => x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?,
+        }
+    }
+
+    /// The same function over a slice, in place (the host path).
+    fn apply_slice(self, v: &mut [f32]) {
+        match self {
+            Act::Sigmoid => vmath::sigmoid_slice(v),
+            Act::Tanh => vmath::tanh_slice(v),
+            other => v.iter_mut().for_each(|x| *x = other.scalar(*x)),
+        }
+    }
+
+    /// The same function on one value.
+    fn scalar(self, x: f32) -> f32 {
+        match self {
+            Act::Sigmoid => vmath::sigmoid(x),
+            Act::Tanh => vmath::tanh(x),
+            Act::Relu => x.max(0.0),
+            Act::LeakyRelu(a) => {
+                if x >= 0.0 {
+                    x
+                } else {
+                    a as f32 * x
+                }
+            }
+            Act::ThresholdedRelu(a) => {
+                if x > a as f32 {
+                    x
+                } else {
+                    0.0
+                }
+            }
+            Act::HardSigmoid(a, b) => (a as f32 * x + b as f32).clamp(0.0, 1.0),
+            Act::Affine(a, b) => a as f32 * x + b as f32,
+            Act::ScaledTanh(a, b) => a as f32 * (b as f32 * x).tanh(),
+            Act::Elu(a) => {
+                if x >= 0.0 {
+                    x
+                } else {
+                    a as f32 * (x.exp() - 1.0)
+                }
+            }
+            Act::Softsign => x / (1.0 + x.abs()),
+            Act::Softplus => x.max(0.0) + (-x.abs()).exp().ln_1p(),
         }
     }
 }
@@ -97,6 +143,16 @@ struct Direction {
     peepholes: Option<[Tensor; 3]>,
     reverse: bool,
     acts: Vec<Act>,
+    /// Host copies for the CPU path: `R^T` row-major `[H, G*H]`, `Rb`,
+    /// peepholes `[3 * H]` (i, o, f).
+    host: HostWeights,
+}
+
+#[derive(Debug)]
+struct HostWeights {
+    r_t: Vec<f32>,
+    rb: Vec<f32>,
+    peepholes: Option<Vec<f32>>,
 }
 
 #[derive(Debug)]
@@ -119,6 +175,136 @@ impl Recurrent {
         }
     }
 
+    /// [`Recurrent::run_direction`] on the CPU: the recurrence in plain
+    /// loops over the host copies (a few hundred multiply-adds per step
+    /// cost less than one candle op's dispatch). `xw` is `[T, B, G*H]`,
+    /// `h` and `c` `[B, H]`, updated in place; returns `Y` `[T, B, H]`.
+    fn run_direction_host(
+        &self,
+        d: &Direction,
+        xw: &[f32],
+        b: usize,
+        h: &mut [f32],
+        c: &mut [f32],
+    ) -> Vec<f32> {
+        let hs = self.hidden;
+        let g = self.cell.gates() * hs;
+        let t_len = xw.len() / (b * g);
+        let w = &d.host;
+        let clip = |v: f32| match self.clip {
+            Some(c) => v.clamp(-c as f32, c as f32),
+            None => v,
+        };
+        let mut ys = vec![0f32; t_len * b * hs];
+        let mut hr = vec![0f32; b * g];
+        let mut rh = vec![0f32; hs];
+        let mut hrh = vec![0f32; hs];
+        let steps: Vec<usize> = if d.reverse {
+            (0..t_len).rev().collect()
+        } else {
+            (0..t_len).collect()
+        };
+        // out = bias + v · M[:, col0..col0 + out.len()], M row-major [H, G*H].
+        let matvec = |v: &[f32], col0: usize, bias: &[f32], out: &mut [f32]| {
+            out.copy_from_slice(bias);
+            for (k, &vk) in v.iter().enumerate() {
+                if vk != 0.0 {
+                    let row = &w.r_t[k * g + col0..k * g + col0 + out.len()];
+                    for (o, &m) in out.iter_mut().zip(row) {
+                        *o += vk * m;
+                    }
+                }
+            }
+        };
+        // Gate buffers `[B * H]`: each activation runs over one whole slice
+        // per step (vectorised, `engine::vmath`).
+        let n = b * hs;
+        let [mut g0, mut g1, mut g2, mut g3] = [0, 1, 2, 3].map(|_| vec![0f32; n]);
+        // Pre-activation `k` of output `(bi, j)`: input projection + recurrence.
+        let at = |bi: usize, k: usize, j: usize| bi * g + k * hs + j;
+        for t in steps {
+            for bi in 0..b {
+                let hrow = &h[bi * hs..(bi + 1) * hs];
+                matvec(hrow, 0, &w.rb, &mut hr[bi * g..(bi + 1) * g]);
+            }
+            let x = &xw[t * b * g..(t + 1) * b * g];
+            let pre = |bi: usize, k: usize, j: usize| x[at(bi, k, j)] + hr[at(bi, k, j)];
+            match self.cell {
+                Cell::Gru { linear_before_reset } => {
+                    // Gate order z, r, h.
+                    let (f, gf) = (d.acts[0], d.acts[1]);
+                    let (z, r, nn) = (&mut g0, &mut g1, &mut g2);
+                    for bi in 0..b {
+                        for j in 0..hs {
+                            z[bi * hs + j] = clip(pre(bi, 0, j));
+                            r[bi * hs + j] = clip(pre(bi, 1, j));
+                        }
+                    }
+                    f.apply_slice(z);
+                    f.apply_slice(r);
+                    for bi in 0..b {
+                        if linear_before_reset {
+                            for j in 0..hs {
+                                let q = bi * hs + j;
+                                nn[q] = clip(x[at(bi, 2, j)] + r[q] * hr[at(bi, 2, j)]);
+                            }
+                        } else {
+                            for j in 0..hs {
+                                rh[j] = r[bi * hs + j] * h[bi * hs + j];
+                            }
+                            matvec(&rh, 2 * hs, &w.rb[2 * hs..], &mut hrh);
+                            for j in 0..hs {
+                                nn[bi * hs + j] = clip(x[at(bi, 2, j)] + hrh[j]);
+                            }
+                        }
+                    }
+                    gf.apply_slice(nn);
+                    for q in 0..n {
+                        h[q] = (1.0 - z[q]) * nn[q] + z[q] * h[q];
+                    }
+                }
+                Cell::Lstm { input_forget } => {
+                    // Gate order i, o, f, c; peepholes i, o, f.
+                    let (f, gc, hc) = (d.acts[0], d.acts[1], d.acts[2]);
+                    let p = |k: usize, j: usize| w.peepholes.as_ref().map_or(0.0, |p| p[k * hs + j]);
+                    let (ig, fg, cg, og) = (&mut g0, &mut g1, &mut g2, &mut g3);
+                    for bi in 0..b {
+                        for j in 0..hs {
+                            let q = bi * hs + j;
+                            ig[q] = clip(pre(bi, 0, j) + p(0, j) * c[q]);
+                            fg[q] = clip(pre(bi, 2, j) + p(2, j) * c[q]);
+                            cg[q] = clip(pre(bi, 3, j));
+                        }
+                    }
+                    f.apply_slice(ig);
+                    if input_forget {
+                        for q in 0..n {
+                            fg[q] = 1.0 - ig[q];
+                        }
+                    } else {
+                        f.apply_slice(fg);
+                    }
+                    gc.apply_slice(cg);
+                    for bi in 0..b {
+                        for j in 0..hs {
+                            let q = bi * hs + j;
+                            c[q] = fg[q] * c[q] + ig[q] * cg[q];
+                            og[q] = clip(pre(bi, 1, j) + p(1, j) * c[q]);
+                        }
+                    }
+                    f.apply_slice(og);
+                    h.copy_from_slice(c);
+                    hc.apply_slice(h);
+                    for q in 0..n {
+                        h[q] *= og[q];
+                    }
+                }
+            }
+            ys[t * b * hs..(t + 1) * b * hs].copy_from_slice(h);
+        }
+        ys
+    }
+
     /// One direction over `x` `[T, B, I]` from `(h, c)` `[B, H]`: the
     /// outputs `[T, B, H]` in time order and the final states.
     fn run_direction(
@@ -127,6 +313,7 @@ impl Recurrent {
         x: &Tensor,
         mut h: Tensor,
         mut c: Tensor,
+        allow_host: bool,
     ) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
         let (t_len, b, i) = x.dims3()?;
         let (hs, g) = (self.hidden, self.cell.gates() * self.hidden);
@@ -135,6 +322,17 @@ impl Recurrent {
             .matmul(&d.w_t)?
             .broadcast_add(&d.wb)?
             .reshape((t_len, b, g))?;
+        if allow_host && crate::engine::host::is_host(x.device()) && x.dtype() == DType::F32 {
+            let host = |t: &Tensor| crate::engine::host::to_f32_vec(t);
+            let (xw_host, mut hv, mut cv) = (host(&xw)?, host(&h)?, host(&c)?);
+            let ys = self.run_direction_host(d, &xw_host, b, &mut hv, &mut cv);
+            let dev = x.device();
+            return Ok((
+                Tensor::from_vec(ys, (t_len, b, hs), dev)?,
+                Tensor::from_vec(hv, (b, hs), dev)?,
+                Tensor::from_vec(cv, (b, hs), dev)?,
+            ));
+        }
         let gate = |all: &Tensor, k: usize| all.narrow(D::Minus1, k * hs, hs);
         let mut ys = vec![None; t_len];
         let order: Vec<usize> = if d.reverse {
@@ -223,7 +421,7 @@ impl Kernel for Recurrent {
         let c0 = state(self.has_c0)?;
         let (mut ys, mut hs, mut cs) = (Vec::new(), Vec::new(), Vec::new());
         for (k, d) in self.dirs.iter().enumerate() {
-            let (y, h, c) = self.run_direction(d, &x, h0.get(k)?, c0.get(k)?)?;
+            let (y, h, c) = self.run_direction(d, &x, h0.get(k)?, c0.get(k)?, true)?;
             ys.push(y);
             hs.push(h);
             cs.push(c);
@@ -399,14 +597,24 @@ fn build(ctx: &BuildCtx, cell: Cell) -> Result<Built> {
             Some([a, b, c]) => Some([a.map_err(e)?, b.map_err(e)?, c.map_err(e)?]),
             None => None,
         };
+        let r_t = r.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?;
+        let host = HostWeights {
+            r_t: crate::engine::host::to_f32_vec(&r_t).map_err(e)?,
+            rb: crate::engine::host::to_f32_vec(&rb).map_err(e)?,
+            peepholes: match &peepholes {
+                Some(p) => Some(crate::engine::host::to_f32_vec(&Tensor::cat(p, 0).map_err(e)?).map_err(e)?),
+                None => None,
+            },
+        };
         dirs.push(Direction {
             w_t: w.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?,
-            r_t: r.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?,
+            r_t,
             wb,
             rb,
             peepholes,
             reverse: rev,
             acts,
+            host,
         });
     }
     let mut inputs = vec![0];
@@ -457,4 +665,95 @@ fn build_lstm(ctx: &BuildCtx) -> Result<Built> {
 pub fn register(r: &mut Registry) {
     r.add("GRU", build_gru);
     r.add("LSTM", build_lstm);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn direction(cell: Cell, i: usize, hs: usize, reverse: bool, acts: Vec<Act>, peep: bool) -> Direction {
+        let dev = Device::Cpu;
+        let g = cell.gates() * hs;
+        let r = |d: &[usize]| Tensor::randn(0f32, 0.6, d, &dev).unwrap();
+        let r_t = r(&[hs, g]);
+        let rb = r(&[g]);
+        let peepholes = peep.then(|| [r(&[hs]), r(&[hs]), r(&[hs])]);
+        let host = HostWeights {
+            r_t: crate::engine::host::to_f32_vec(&r_t).unwrap(),
+            rb: crate::engine::host::to_f32_vec(&rb).unwrap(),
+            peepholes: peepholes
+                .as_ref()
+                .map(|p| crate::engine::host::to_f32_vec(&Tensor::cat(p, 0).unwrap()).unwrap()),
+        };
+        Direction {
+            w_t: r(&[i, g]),
+            r_t,
+            wb: r(&[g]),
+            rb,
+            peepholes,
+            reverse,
+            acts,
+            host,
+        }
+    }
+
+    /// The host recurrence equals the candle-ops one (the path other
+    /// devices take) for every cell option and activation.
+    #[test]
+    fn host_recurrence_matches_candle_ops() {
+        use Act::*;
+        let dev = Device::Cpu;
+        let (t, b, i, hs) = (4, 3, 5, 6);
+        let all_acts = [
+            vec![Sigmoid, Tanh, Tanh],
+            vec![HardSigmoid(0.3, 0.4), LeakyRelu(1.5), Softsign],
+            vec![Affine(0.5, 0.1), ScaledTanh(1.2, 0.7), Elu(0.8)],
+            vec![Sigmoid, Softplus, ThresholdedRelu(0.2)],
+            vec![Sigmoid, Relu, Tanh],
+        ];
+        let cells = [
+            Cell::Gru {
+                linear_before_reset: true,
+            },
+            Cell::Gru {
+                linear_before_reset: false,
+            },
+            Cell::Lstm { input_forget: false },
+            Cell::Lstm { input_forget: true },
+        ];
+        for cell in cells {
+            for acts in &all_acts {
+                for (reverse, clip, peep) in [(false, None, false), (true, Some(0.9), true)] {
+                    let acts = acts[..cell.activations()].to_vec();
+                    let peep = peep && matches!(cell, Cell::Lstm { .. });
+                    let rec = Recurrent {
+                        cell,
+                        hidden: hs,
+                        batch_first: false,
+                        clip,
+                        dirs: vec![direction(cell, i, hs, reverse, acts.clone(), peep)],
+                        has_h0: true,
+                        has_c0: true,
+                    };
+                    let x = Tensor::randn(0f32, 1.0, (t, b, i), &dev).unwrap();
+                    let h0 = Tensor::randn(0f32, 1.0, (b, hs), &dev).unwrap();
+                    let c0 = Tensor::randn(0f32, 1.0, (b, hs), &dev).unwrap();
+                    let d = &rec.dirs[0];
+                    let host = rec.run_direction(d, &x, h0.clone(), c0.clone(), true).unwrap();
+                    let ops = rec.run_direction(d, &x, h0, c0, false).unwrap();
+                    for (a, b) in [(&host.0, &ops.0), (&host.1, &ops.1), (&host.2, &ops.2)] {
+                        // Relative: unbounded gate functions (Affine) let the state grow.
+                        let diff = crate::onnx::ops::conv::test_util::max_abs_diff(a, b);
+                        let scale =
+                            crate::onnx::ops::conv::test_util::max_abs_diff(b, &b.zeros_like().unwrap());
+                        assert!(
+                            diff < 1e-5 * scale.max(1.0),
+                            "{cell:?} {acts:?} reverse {reverse}: {diff} (scale {scale})"
+                        );
+                    }
+                }
+            }
+        }
+    }
 }
