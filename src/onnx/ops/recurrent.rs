@@ -18,6 +18,7 @@
 
 use candle_core::{DType, Tensor, D};
 
+use crate::engine::dense::{self, PackedDense};
 use crate::engine::vmath;
 use crate::error::Result;
 use crate::onnx::fact::{Dim, Fact};
@@ -153,6 +154,22 @@ struct HostWeights {
     r_t: Vec<f32>,
     rb: Vec<f32>,
     peepholes: Option<Vec<f32>>,
+    /// `H R^T + Rb` for a batch of rows, where the packed kernel exists.
+    dense: Option<PackedDense>,
+}
+
+impl HostWeights {
+    fn new(r_t: Vec<f32>, rb: Vec<f32>, peepholes: Option<Vec<f32>>, hidden: usize) -> HostWeights {
+        let g = rb.len();
+        let dense =
+            dense::has_packed_kernel().then(|| PackedDense::new(r_t.clone(), hidden, g, Some(&rb), None));
+        HostWeights {
+            r_t,
+            rb,
+            peepholes,
+            dense,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -223,9 +240,15 @@ impl Recurrent {
         // Pre-activation `k` of output `(bi, j)`: input projection + recurrence.
         let at = |bi: usize, k: usize, j: usize| bi * g + k * hs + j;
         for t in steps {
-            for bi in 0..b {
-                let hrow = &h[bi * hs..(bi + 1) * hs];
-                matvec(hrow, 0, &w.rb, &mut hr[bi * g..(bi + 1) * g]);
+            match &w.dense {
+                // Batches through the packed kernel; one row is a GEMV.
+                Some(dense) if b > 1 => dense.run(h, hs, b, &mut hr, g),
+                _ => {
+                    for bi in 0..b {
+                        let hrow = &h[bi * hs..(bi + 1) * hs];
+                        matvec(hrow, 0, &w.rb, &mut hr[bi * g..(bi + 1) * g]);
+                    }
+                }
             }
             let x = &xw[t * b * g..(t + 1) * b * g];
             let pre = |bi: usize, k: usize, j: usize| x[at(bi, k, j)] + hr[at(bi, k, j)];
@@ -598,14 +621,15 @@ fn build(ctx: &BuildCtx, cell: Cell) -> Result<Built> {
             None => None,
         };
         let r_t = r.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?;
-        let host = HostWeights {
-            r_t: crate::engine::host::to_f32_vec(&r_t).map_err(e)?,
-            rb: crate::engine::host::to_f32_vec(&rb).map_err(e)?,
-            peepholes: match &peepholes {
+        let host = HostWeights::new(
+            crate::engine::host::to_f32_vec(&r_t).map_err(e)?,
+            crate::engine::host::to_f32_vec(&rb).map_err(e)?,
+            match &peepholes {
                 Some(p) => Some(crate::engine::host::to_f32_vec(&Tensor::cat(p, 0).map_err(e)?).map_err(e)?),
                 None => None,
             },
-        };
+            hidden,
+        );
         dirs.push(Direction {
             w_t: w.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?,
             r_t,
@@ -679,13 +703,14 @@ mod tests {
         let r_t = r(&[hs, g]);
         let rb = r(&[g]);
         let peepholes = peep.then(|| [r(&[hs]), r(&[hs]), r(&[hs])]);
-        let host = HostWeights {
-            r_t: crate::engine::host::to_f32_vec(&r_t).unwrap(),
-            rb: crate::engine::host::to_f32_vec(&rb).unwrap(),
-            peepholes: peepholes
+        let host = HostWeights::new(
+            crate::engine::host::to_f32_vec(&r_t).unwrap(),
+            crate::engine::host::to_f32_vec(&rb).unwrap(),
+            peepholes
                 .as_ref()
                 .map(|p| crate::engine::host::to_f32_vec(&Tensor::cat(p, 0).unwrap()).unwrap()),
-        };
+            hs,
+        );
         Direction {
             w_t: r(&[i, g]),
             r_t,
