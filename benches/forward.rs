@@ -1,9 +1,10 @@
-//! Forward pass of each fixture network (legacy export) at batch 1 and 256.
+//! Forward pass of each fixture network (legacy export) at batch 1 and 256,
+//! and of the recurrent Q-networks (GRU, 2-layer LSTM) at batch 1 and 64.
 //!
 //! Guards against regressions in the plan's kernels: the Linear GEMV/gemm
-//! path (CartPole, SB3, dueling, multi-head), Conv's im2col + gemm (Nature
-//! CNN), Gather embedding lookups (tunnel net), and the per-call overhead of
-//! running a plan (batch 1).
+//! path (CartPole, SB3, dueling, multi-head), Conv's host paths (Nature
+//! CNN), Gather embedding lookups (tunnel net), the GRU/LSTM host
+//! recurrence, and the per-call overhead of running a plan (batch 1).
 
 use std::path::PathBuf;
 
@@ -12,10 +13,11 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use legible::onnx::OnnxModel;
 
 fn fixture(net: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/onnx")
-        .join(net)
-        .join("legacy.onnx")
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/onnx");
+    match net.strip_prefix("recurrent/") {
+        Some(name) => dir.join("recurrent").join(format!("{name}.onnx")),
+        None => dir.join(net).join("legacy.onnx"),
+    }
 }
 
 fn input(model: &OnnxModel, batch: usize) -> Tensor {
@@ -48,6 +50,16 @@ fn forward(c: &mut Criterion) {
             if net == "nature_cnn" && batch == 256 {
                 group.sample_size(10);
             }
+            let x = input(&model, batch);
+            group.throughput(Throughput::Elements(batch as u64));
+            group.bench_with_input(BenchmarkId::new(net, batch), &x, |b, x| {
+                b.iter(|| model.run(std::slice::from_ref(x)).expect("runs"))
+            });
+        }
+    }
+    for net in ["recurrent/drqn_gru", "recurrent/lstm_2_layers"] {
+        let model = OnnxModel::load(&fixture(net), &Device::Cpu).expect("fixture loads");
+        for batch in [1usize, 64] {
             let x = input(&model, batch);
             group.throughput(Throughput::Elements(batch as u64));
             group.bench_with_input(BenchmarkId::new(net, batch), &x, |b, x| {
