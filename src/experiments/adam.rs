@@ -139,16 +139,7 @@ mod tests {
             theirs.backward_step(&loss(&wb, &bb)).unwrap();
         }
         for (a, b) in [(&wa, &wb), (&ba, &bb)] {
-            let d: f32 = (a.as_tensor() - b.as_tensor())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar()
-                .unwrap();
+            let d = crate::onnx::ops::conv::test_util::max_abs_diff(a.as_tensor(), b.as_tensor());
             assert!(d < 1e-5, "weights differ by {d}");
         }
         // And they moved: the loss fell.

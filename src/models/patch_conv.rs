@@ -125,18 +125,7 @@ mod tests {
     use candle_core::{DType, Var};
     use candle_nn::Conv2dConfig;
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    }
+    use crate::onnx::ops::conv::test_util::max_abs_diff as max_diff;
 
     /// Outputs and both gradients match candle's `conv2d` (NCHW), across
     /// strides, paddings and kernels that do and do not tile the input.

@@ -40,3 +40,31 @@ pub fn manifest() -> Vec<serde_json::Value> {
     let p = fixtures().join("onnx/manifest.json");
     serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap()
 }
+
+/// A graph input or output declaration for hand-built ONNX models: element
+/// type `elem` (1 = float), dimensions (`None`: the symbolic batch).
+pub fn value_info(name: &str, elem: i32, dims: &[Option<i64>]) -> candle_onnx::onnx::ValueInfoProto {
+    use candle_onnx::onnx::tensor_shape_proto::{dimension, Dimension};
+    use candle_onnx::onnx::{type_proto, TensorShapeProto, TypeProto, ValueInfoProto};
+    let dim = dims
+        .iter()
+        .map(|d| Dimension {
+            denotation: String::new(),
+            value: Some(match d {
+                Some(v) => dimension::Value::DimValue(*v),
+                None => dimension::Value::DimParam("batch".into()),
+            }),
+        })
+        .collect();
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            denotation: String::new(),
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: elem,
+                shape: Some(TensorShapeProto { dim }),
+            })),
+        }),
+        ..Default::default()
+    }
+}
