@@ -45,6 +45,14 @@ impl Cell {
         }
     }
 
+    /// Y and Y_h, and Y_c for an LSTM.
+    fn outputs(self) -> usize {
+        match self {
+            Cell::Gru { .. } => 2,
+            Cell::Lstm { .. } => 3,
+        }
+    }
+
     fn name(self) -> &'static str {
         match self {
             Cell::Gru { .. } => "GRU",
@@ -216,11 +224,6 @@ impl Recurrent {
         let mut hr = vec![0f32; b * g];
         let mut rh = vec![0f32; hs];
         let mut hrh = vec![0f32; hs];
-        let steps: Vec<usize> = if d.reverse {
-            (0..t_len).rev().collect()
-        } else {
-            (0..t_len).collect()
-        };
         // out = bias + v · M[:, col0..col0 + out.len()], M row-major [H, G*H].
         let matvec = |v: &[f32], col0: usize, bias: &[f32], out: &mut [f32]| {
             out.copy_from_slice(bias);
@@ -239,7 +242,7 @@ impl Recurrent {
         let [mut g0, mut g1, mut g2, mut g3] = [0, 1, 2, 3].map(|_| vec![0f32; n]);
         // Pre-activation `k` of output `(bi, j)`: input projection + recurrence.
         let at = |bi: usize, k: usize, j: usize| bi * g + k * hs + j;
-        for t in steps {
+        for t in time_steps(t_len, d.reverse) {
             match &w.dense {
                 // Batches through the packed kernel; one row is a GEMV.
                 Some(dense) if b > 1 => dense.run(h, hs, b, &mut hr, g),
@@ -357,13 +360,8 @@ impl Recurrent {
             ));
         }
         let gate = |all: &Tensor, k: usize| all.narrow(D::Minus1, k * hs, hs);
-        let mut ys = vec![None; t_len];
-        let order: Vec<usize> = if d.reverse {
-            (0..t_len).rev().collect()
-        } else {
-            (0..t_len).collect()
-        };
-        for t in order {
+        let mut ys = Vec::with_capacity(t_len);
+        for t in time_steps(t_len, d.reverse) {
             let xt = xw.get(t)?;
             match self.cell {
                 Cell::Gru { linear_before_reset } => {
@@ -406,9 +404,12 @@ impl Recurrent {
                     h = (o_gate * hc.apply(&c)?)?;
                 }
             }
-            ys[t] = Some(h.clone());
+            ys.push(h.clone());
         }
-        let ys: Vec<Tensor> = ys.into_iter().map(|y| y.expect("every step ran")).collect();
+        // In time order, whichever way the direction ran.
+        if d.reverse {
+            ys.reverse();
+        }
         Ok((Tensor::stack(&ys, 0)?, h, c))
     }
 }
@@ -462,15 +463,21 @@ impl Kernel for Recurrent {
         } else {
             vec![y, yh, yc]
         };
-        outs.truncate(match self.cell {
-            Cell::Gru { .. } => 2,
-            Cell::Lstm { .. } => 3,
-        });
+        outs.truncate(self.cell.outputs());
         Ok(outs)
     }
 
     fn label(&self) -> String {
         format!("{}({}x{})", self.cell.name(), self.dirs.len(), self.hidden)
+    }
+}
+
+/// The order a direction visits the time steps in.
+fn time_steps(t_len: usize, reverse: bool) -> Box<dyn Iterator<Item = usize>> {
+    if reverse {
+        Box::new((0..t_len).rev())
+    } else {
+        Box::new(0..t_len)
     }
 }
 
@@ -612,12 +619,9 @@ fn build(ctx: &BuildCtx, cell: Cell) -> Result<Built> {
         let peepholes = match &peepholes {
             Some(p) => {
                 let p = p.get(k).map_err(e)?;
-                Some([0, 1, 2].map(|j| p.narrow(0, j * hidden, hidden)))
+                let part = |j: usize| p.narrow(0, j * hidden, hidden).map_err(e);
+                Some([part(0)?, part(1)?, part(2)?])
             }
-            None => None,
-        };
-        let peepholes = match peepholes {
-            Some([a, b, c]) => Some([a.map_err(e)?, b.map_err(e)?, c.map_err(e)?]),
             None => None,
         };
         let r_t = r.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?;
@@ -655,10 +659,7 @@ fn build(ctx: &BuildCtx, cell: Cell) -> Result<Built> {
     } else {
         (vec![t_dim, d, b_dim, h], vec![d, b_dim, h])
     };
-    let n_out = match cell {
-        Cell::Gru { .. } => 2,
-        Cell::Lstm { .. } => 3,
-    };
+    let n_out = cell.outputs();
     let mut outs = vec![Fact::new(DType::F32, y), Fact::new(DType::F32, state.clone())];
     if n_out == 3 {
         outs.push(Fact::new(DType::F32, state));
