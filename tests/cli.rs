@@ -99,6 +99,55 @@ fn bench_json_prints_one_object_per_batch() {
     }
 }
 
+/// `--profile`: after each batch's timing line, one line per plan step
+/// (in plan order, as `inspect --plan` lists them) whose shares sum to 1.
+#[test]
+fn bench_profile_reports_every_plan_step() {
+    let model = fixture("nature_cnn", "legacy.onnx");
+    let o = legible(&[
+        "bench",
+        s(&model),
+        "--batch",
+        "2",
+        "--json",
+        "--profile",
+        "--warmup-ms",
+        "0",
+        "--iters",
+        "3",
+        "--min-time-ms",
+        "0",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("each line is JSON"))
+        .collect();
+    let plan = legible::onnx::OnnxModel::load(&model, &candle_core::Device::Cpu)
+        .unwrap()
+        .plan
+        .step_labels();
+    assert_eq!(lines.len(), 1 + plan.len(), "{lines:?}");
+    assert!(lines[0]["median_us"].as_f64().unwrap() > 0.0);
+    let steps = &lines[1..];
+    for (k, (line, label)) in steps.iter().zip(&plan).enumerate() {
+        assert_eq!(line["step"], k);
+        assert_eq!(line["op"].as_str().unwrap(), label);
+        assert_eq!(line["batch"], 2);
+        assert!(line["mean_us"].as_f64().unwrap() >= 0.0);
+    }
+    let share: f64 = steps.iter().map(|l| l["share"].as_f64().unwrap()).sum();
+    assert!((share - 1.0).abs() < 0.01, "shares sum to {share}");
+    // Not for policy sets: their forms have no single plan.
+    let o = legible(&[
+        "bench",
+        "--policies",
+        "models/cartpole-targets/set.toml",
+        "--profile",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
 #[test]
 fn truncated_model_is_a_clear_error_with_status_2() {
     let bytes = std::fs::read(fixture("cartpole_mlp", "legacy.onnx")).unwrap();

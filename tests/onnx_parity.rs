@@ -130,6 +130,8 @@ fn conv_chains_run_channels_last() {
             .filter(|l| l.starts_with(what) && l.ends_with("[nhwc]"))
             .count()
     };
-    assert_eq!(count("Transpose"), 3, "{tunnel:?}");
-    assert_eq!(count("Conv"), 3, "{tunnel:?}");
+    // The embedding lookups, their adds and transposes are folded into the
+    // first convs (`ops::conv::embedding`), which hand NHWC to the next.
+    assert_eq!(count("Embedding*Conv"), 3, "{tunnel:?}");
+    assert!(!tunnel.iter().any(|l| l.starts_with("Transpose")), "{tunnel:?}");
 }

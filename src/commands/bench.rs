@@ -1,9 +1,10 @@
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use legible::bench::{measure, measure_pair, BenchConfig};
+use legible::onnx::plan::StepTime;
 use legible::onnx::OnnxModel;
 use legible::policy::PolicySet;
 use legible::Error;
@@ -32,6 +33,11 @@ pub struct Args {
     /// Least timing duration per batch size.
     #[arg(long, default_value_t = 1000)]
     min_time_ms: u64,
+    /// After each batch size's timing, time every plan step on its own
+    /// (on the calling thread, chunk by chunk) and print where a call
+    /// spends its time.
+    #[arg(long, conflicts_with = "policies")]
+    profile: bool,
 }
 
 /// Random states of the shape and dtype an input wants at `batch`:
@@ -112,6 +118,80 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             println!(
                 "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>8}",
                 stats.median_us, stats.p99_us, rows_per_s, stats.iters
+            );
+        }
+        if args.profile {
+            profile(&model, &inputs, &cfg, &path, batch, args.json)?;
+        }
+    }
+    Ok(())
+}
+
+/// `bench --profile`: every plan step's mean time per call over a timed
+/// run as long as the latency measurement's, and its share of the sum.
+fn profile(
+    model: &OnnxModel,
+    inputs: &[Tensor],
+    cfg: &BenchConfig,
+    path: &std::path::Path,
+    batch: usize,
+    json: bool,
+) -> Result<()> {
+    let mut times = model.plan.step_times();
+    let call = |times: &mut [StepTime]| -> Result<(), Error> {
+        match inputs {
+            [x] if model.plan.inputs.len() == 1 && model.plan.outputs.len() == 1 => {
+                model.forward_rows_profiled(x, times).map(|_| ())
+            }
+            _ => model.plan.run_profiled(inputs, times).map(|_| ()),
+        }
+    };
+    // Warm-up calls are timed into a scratch copy and dropped.
+    let mut scratch = times.clone();
+    let start = Instant::now();
+    while start.elapsed() < cfg.warmup {
+        call(&mut scratch)?;
+    }
+    let start = Instant::now();
+    let mut calls = 0u64;
+    while calls < cfg.min_iters as u64 || start.elapsed() < cfg.min_time {
+        call(&mut times)?;
+        calls += 1;
+    }
+    let sum: f64 = times.iter().map(|t| t.total.as_secs_f64()).sum();
+    if !json {
+        println!("  profile at batch {batch} ({calls} calls, mean per call):");
+        println!(
+            "  {:>4} {:>10} {:>6}  {:<28} node",
+            "step", "mean_us", "share", "op"
+        );
+    }
+    for (k, t) in times.iter().enumerate() {
+        let mean_us = t.total.as_secs_f64() * 1e6 / calls as f64;
+        let share = if sum > 0.0 {
+            t.total.as_secs_f64() / sum
+        } else {
+            0.0
+        };
+        if json {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "model": path.display().to_string(),
+                    "batch": batch,
+                    "step": k,
+                    "op": t.label,
+                    "node": t.node,
+                    "mean_us": round3(mean_us),
+                    "share": round3(share),
+                })
+            );
+        } else {
+            println!(
+                "  {k:>4} {mean_us:>10.2} {:>5.1}%  {:<28} {}",
+                100.0 * share,
+                t.label,
+                t.node
             );
         }
     }

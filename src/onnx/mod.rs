@@ -154,6 +154,36 @@ impl OnnxModel {
     /// parallel when more than one thread is allowed. What a Q-network's
     /// caller wants; `run` is one plan call whatever the batch.
     pub fn forward_rows(&self, rows: &Tensor) -> Result<Tensor> {
+        let chunk = self.chunk_rows(rows)?;
+        crate::engine::chunks::forward_in_chunks(rows, chunk, |part| {
+            Ok(self.plan.run(&[part])?.swap_remove(0))
+        })
+    }
+
+    /// [`Self::forward_rows`] on the calling thread, chunk after chunk,
+    /// adding each plan step's time to `times` (`Plan::step_times`): where
+    /// a forward pass spends its time (`bench --profile`).
+    pub fn forward_rows_profiled(&self, rows: &Tensor, times: &mut [plan::StepTime]) -> Result<Tensor> {
+        let chunk = self.chunk_rows(rows)?;
+        let n = rows.dims().first().copied().unwrap_or(0);
+        if n <= chunk {
+            return Ok(self.plan.run_profiled(std::slice::from_ref(rows), times)?.swap_remove(0));
+        }
+        // The chunk sizes `forward_in_chunks` uses on one thread.
+        let size = n.div_ceil(n.div_ceil(chunk));
+        let mut parts = Vec::with_capacity(n.div_ceil(size));
+        for start in (0..n).step_by(size) {
+            let part = rows
+                .narrow(0, start, size.min(n - start))
+                .map_err(|e| crate::Error::tensor("splitting the batch", e))?;
+            parts.push(self.plan.run_profiled(&[part], times)?.swap_remove(0));
+        }
+        Tensor::cat(&parts, 0).map_err(|e| crate::Error::tensor("joining the batch", e))
+    }
+
+    /// The rows per chunk `forward_rows` splits `rows` into, after checking
+    /// that the model has one input and one output.
+    fn chunk_rows(&self, rows: &Tensor) -> Result<usize> {
         if self.plan.inputs.len() != 1 || self.plan.outputs.len() != 1 {
             return Err(crate::Error::argument(
                 "model",
@@ -170,12 +200,9 @@ impl OnnxModel {
             .as_ref()
             .and_then(|s| s.first())
             .is_some_and(|d| *d == fact::Dim::batch());
-        let chunk = match batch_major {
+        Ok(match batch_major {
             true => crate::engine::chunks::chunk_rows(self.plan.row_bytes(), rows.device()),
             false => usize::MAX,
-        };
-        crate::engine::chunks::forward_in_chunks(rows, chunk, |part| {
-            Ok(self.plan.run(&[part])?.swap_remove(0))
         })
     }
 }

@@ -4,6 +4,7 @@
 //! and every intermediate is freed right after its last use.
 
 use std::collections::HashMap;
+use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
 
@@ -12,7 +13,10 @@ use super::fact::{shape_string, Dim, Fact, Known};
 use super::model::{Graph, ValueId};
 use super::ops::activation::Activation;
 use super::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+
+mod fusion;
 use crate::error::{Error, Result, UnsupportedOp};
+use fusion::{fuse, fuse_embedding_convs, fuse_input_scales, prefer_channels_last};
 
 #[derive(Debug, Clone)]
 pub struct PlanInput {
@@ -49,6 +53,15 @@ struct Step {
     outputs: Vec<Option<usize>>,
     /// Slots whose last reader is this step.
     free: Vec<usize>,
+}
+
+/// Wall time spent in one kernel step over [`Plan::run_profiled`] calls.
+#[derive(Debug, Clone)]
+pub struct StepTime {
+    pub node: String,
+    pub label: String,
+    pub total: Duration,
+    pub calls: u64,
 }
 
 /// A model compiled for one device, ready to run at any batch size.
@@ -177,6 +190,7 @@ impl Plan {
         fuse_input_scales(&mut drafts, &graph_outputs, &facts);
         fuse(&mut drafts, &graph_outputs, &facts);
         if crate::engine::host::is_host(device) {
+            fuse_embedding_convs(&mut drafts, &graph_outputs, &facts);
             prefer_channels_last(&mut drafts, &graph_outputs);
         }
 
@@ -425,6 +439,39 @@ impl Plan {
 
     /// Run one forward pass. Inputs in the order of `self.inputs`.
     pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        self.run_timed(inputs, None)
+    }
+
+    /// One empty [`StepTime`] per kernel step, for [`Self::run_profiled`].
+    pub fn step_times(&self) -> Vec<StepTime> {
+        self.steps
+            .iter()
+            .map(|s| StepTime {
+                node: s.node.clone(),
+                label: s.label.clone(),
+                total: Duration::ZERO,
+                calls: 0,
+            })
+            .collect()
+    }
+
+    /// [`Self::run`], adding each step's wall time to `times` (from
+    /// [`Self::step_times`]): what `bench --profile` reports.
+    pub fn run_profiled(&self, inputs: &[Tensor], times: &mut [StepTime]) -> Result<Vec<Tensor>> {
+        if times.len() != self.steps.len() {
+            return Err(Error::argument(
+                "times",
+                format!(
+                    "{} step timers for a plan of {} steps",
+                    times.len(),
+                    self.steps.len()
+                ),
+            ));
+        }
+        self.run_timed(inputs, Some(times))
+    }
+
+    fn run_timed(&self, inputs: &[Tensor], mut times: Option<&mut [StepTime]>) -> Result<Vec<Tensor>> {
         let batch = self.bind(inputs)?;
         let ctx = RunCtx { batch };
         let mut slots: Vec<Option<Tensor>> = vec![None; self.n_slots];
@@ -454,7 +501,8 @@ impl Plan {
             slots[*slot] = Some(materialize(values, *scalar, batch, &self.device)?);
         }
         let mut args: Vec<Tensor> = Vec::with_capacity(8);
-        for step in &self.steps {
+        for (k, step) in self.steps.iter().enumerate() {
+            let started = times.as_ref().map(|_| Instant::now());
             args.clear();
             for &i in &step.inputs {
                 args.push(slots[i].clone().expect("planner orders producers before readers"));
@@ -483,6 +531,10 @@ impl Plan {
             }
             for &f in &step.free {
                 slots[f] = None;
+            }
+            if let (Some(times), Some(started)) = (times.as_deref_mut(), started) {
+                times[k].total += started.elapsed();
+                times[k].calls += 1;
             }
         }
         self.outputs
@@ -628,114 +680,6 @@ fn scale_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -
     };
     let fx = facts[x].as_ref()?;
     (fx.dtype == DType::F32 && s.is_finite()).then_some((x, s))
-}
-
-/// Let a kernel absorb a constant scale of its input (`x / 255` into the
-/// first Conv's weights) when it is the scaled value's only reader.
-fn fuse_input_scales(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
-    let mut i = 0;
-    while i < drafts.len() {
-        let Some((x, scale)) = drafts[i].input_scale else {
-            i += 1;
-            continue;
-        };
-        let v = drafts[i].outputs[0];
-        let same_shape = facts[v].as_ref().and_then(|f| f.shape.clone()).is_some()
-            && facts[v].as_ref().and_then(|f| f.shape.clone())
-                == facts[x].as_ref().and_then(|f| f.shape.clone());
-        let readers: Vec<usize> = (0..drafts.len())
-            .filter(|&j| drafts[j].inputs.contains(&v))
-            .collect();
-        let fusable = same_shape
-            && !graph_outputs.contains(&v)
-            && readers.len() == 1
-            && drafts[readers[0]].inputs.first() == Some(&v)
-            && drafts[readers[0]].inputs.iter().filter(|&&u| u == v).count() == 1;
-        if fusable && drafts[readers[0]].kernel.fuse_input_scale(scale) {
-            let j = readers[0];
-            drafts[j].inputs[0] = x;
-            drafts[j].op = format!("{}*{}", drafts[i].op, drafts[j].op);
-            drafts.remove(i);
-            continue;
-        }
-        i += 1;
-    }
-}
-
-/// Let producers absorb a following `Add(constant)` and activation when
-/// they are its only reader.
-fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
-    let readers = |drafts: &[Draft], v: ValueId| -> Vec<usize> {
-        drafts
-            .iter()
-            .enumerate()
-            .filter(|(_, d)| d.inputs.contains(&v))
-            .map(|(i, _)| i)
-            .collect()
-    };
-    let mut i = 0;
-    while i < drafts.len() {
-        if drafts[i].outputs.len() != 1 {
-            i += 1;
-            continue;
-        }
-        let v = drafts[i].outputs[0];
-        if graph_outputs.contains(&v) {
-            i += 1;
-            continue;
-        }
-        let r = readers(drafts, v);
-        if r.len() != 1 || drafts[r[0]].inputs.iter().filter(|&&x| x == v).count() != 1 {
-            i += 1;
-            continue;
-        }
-        let j = r[0];
-        // Only absorb what keeps the output's shape: `[N, M] + [1, 1, M]`
-        // broadcasts to rank 3 and must stay a separate Add.
-        let shape = |id: ValueId| facts[id].as_ref().and_then(|f| f.shape.clone());
-        if drafts[j].outputs.len() != 1 || shape(v).is_none() || shape(v) != shape(drafts[j].outputs[0]) {
-            i += 1;
-            continue;
-        }
-        let fused = if let Some((_, bias)) = drafts[j].bias_add.clone().filter(|(x, _)| *x == v) {
-            drafts[i].kernel.fuse_bias(&bias)
-        } else if let Some(act) = drafts[j].activation.filter(|_| drafts[j].inputs.len() == 1) {
-            drafts[i].kernel.fuse_activation(act)
-        } else {
-            false
-        };
-        if fused {
-            let absorbed = drafts.remove(j);
-            drafts[i].outputs = absorbed.outputs;
-            drafts[i].op = format!("{}+{}", drafts[i].op, absorbed.op);
-            // Try to absorb the next one too (Gemm + Add + Relu).
-            continue;
-        }
-        i += 1;
-    }
-}
-
-/// Let a producer hand its output on as a channels-last view when every
-/// reader is a kernel that reads such a view without a copy (a conv
-/// feeding convs, a Transpose from NHWC feeding a conv): the layout change
-/// and its copy then disappear between them. Graph outputs stay as they are.
-fn prefer_channels_last(drafts: &mut [Draft], graph_outputs: &[ValueId]) {
-    for i in 0..drafts.len() {
-        let [v] = drafts[i].outputs[..] else { continue };
-        if graph_outputs.contains(&v) {
-            continue;
-        }
-        let mut readers = drafts.iter().filter(|d| d.inputs.contains(&v)).peekable();
-        if readers.peek().is_none() {
-            continue;
-        }
-        let all_prefer = readers.all(|d| {
-            d.inputs.first() == Some(&v) && !d.inputs[1..].contains(&v) && d.kernel.reads_channels_last()
-        });
-        if all_prefer && drafts[i].kernel.emit_channels_last() {
-            drafts[i].op += "[nhwc]";
-        }
-    }
 }
 
 // A plan is shared by the threads that serve requests.

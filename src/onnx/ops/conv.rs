@@ -12,6 +12,7 @@
 
 mod batchnorm;
 mod convolution;
+mod embedding;
 mod geometry;
 mod im2col;
 mod pool;
@@ -21,6 +22,7 @@ mod space_to_depth;
 pub(crate) mod test_util;
 
 pub use convolution::HostConv2d;
+pub use embedding::EmbeddingLookup;
 
 use candle_core::{DType, Storage, Tensor};
 

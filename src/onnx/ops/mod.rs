@@ -89,6 +89,24 @@ pub trait Kernel: Send + Sync + Debug {
         None
     }
 
+    /// For a Gather of rows of a constant 2-D f32 table (axis 0) by its one
+    /// run-time input: the table `[V, D]`. What an embedding lookup is.
+    fn embedding_table(&self) -> Option<Tensor> {
+        None
+    }
+
+    /// For a Transpose of its one run-time input: the permutation.
+    fn permutation(&self) -> Option<Vec<usize>> {
+        None
+    }
+
+    /// A kernel computing this one from the integer cells of `lookup`
+    /// instead of their NCHW embedding (`conv::EmbeddingLookup`: the plan
+    /// found `Conv(Transpose(Gather(table, cells) + offset))`), or `None`.
+    fn fold_embedding(&self, _lookup: &conv::EmbeddingLookup) -> Option<Box<dyn Kernel>> {
+        None
+    }
+
     /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
     fn label(&self) -> String {
         format!("{self:?}")

@@ -37,6 +37,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::super::activation::Activation;
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
+use super::embedding::{EmbeddingConv, EmbeddingLookup};
 use super::geometry::{Axis, Window};
 use super::im2col::im2col;
 use super::rows::{ConvWeights, Order, RowsConv};
@@ -412,6 +413,27 @@ impl Kernel for ConvKernel {
 
     fn reads_channels_last(&self) -> bool {
         ConvKernel::reads_channels_last(self)
+    }
+
+    fn fold_embedding(&self, lookup: &EmbeddingLookup) -> Option<Box<dyn Kernel>> {
+        // 2-D, ungrouped, constant host weights and bias.
+        if self.window.rank != 2 || self.group != 1 || self.runtime_bias || self.force_candle {
+            return None;
+        }
+        let (Some(m), Some(d), Some(w)) = (self.c_out, self.c_in_group, self.host_weight.as_deref()) else {
+            return None;
+        };
+        let [kh, kw] = self.window.kernel;
+        let [ah, aw] = self.window.axes(lookup.h, lookup.w).ok()?;
+        let fused = EmbeddingConv::new(
+            w,
+            (m, d, kh, kw),
+            self.host_bias.as_deref(),
+            self.act,
+            (ah, aw),
+            lookup,
+        )?;
+        Some(Box::new(fused))
     }
 
     fn emit_channels_last(&mut self) -> bool {

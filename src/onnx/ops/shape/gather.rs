@@ -82,7 +82,7 @@ fn gather_rows<T: WithDType>(src: &[T], n: usize, blocks: &[&[i64]]) -> candle_c
 /// Call `f` on the i64 values of a CPU tensor, read in place when it is
 /// i64 (contiguous or strided: `Gather(obs, c, axis=1)` hands over a view),
 /// copied otherwise.
-fn with_host_indices<R>(idx: &Tensor, f: impl FnOnce(&[&[i64]]) -> R) -> candle_core::Result<R> {
+pub(crate) fn with_host_indices<R>(idx: &Tensor, f: impl FnOnce(&[&[i64]]) -> R) -> candle_core::Result<R> {
     if idx.dtype() == DType::I64 {
         let (storage, _) = idx.storage_and_layout();
         if let Storage::Cpu(CpuStorage::I64(v)) = &*storage {
@@ -147,6 +147,17 @@ fn normalized_indices(idx: &Tensor, n: usize) -> candle_core::Result<Vec<i64>> {
 }
 
 impl Kernel for GatherKernel {
+    fn embedding_table(&self) -> Option<Tensor> {
+        match (&self.data, &self.indices, &self.fixed) {
+            (Src::Const(t), Src::Input(0), None)
+                if self.host_table && t.rank() == 2 && t.dtype() == DType::F32 =>
+            {
+                Some(t.clone())
+            }
+            _ => None,
+        }
+    }
+
     fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let data = self.data.get(inputs, rc)?;
         let axis = normalize_axis(self.axis, data.rank()).ok_or_else(|| {

@@ -85,6 +85,13 @@ impl Kernel for TransposeKernel {
         Ok(vec![x.permute(perm)?.contiguous()?])
     }
 
+    fn permutation(&self) -> Option<Vec<usize>> {
+        match self.x {
+            Src::Input(0) => self.perm.clone(),
+            _ => None,
+        }
+    }
+
     fn emit_channels_last(&mut self) -> bool {
         // `[N, d1.., C] -> [N, C, d1..]`: the view has channels-last strides.
         let to_channels_first = |p: &[usize]| {

@@ -26,6 +26,8 @@ mod pad;
 mod reshape;
 mod slice;
 mod split;
+
+pub(crate) use gather::with_host_indices;
 #[cfg(test)]
 mod tests;
 
