@@ -167,7 +167,10 @@ impl OnnxModel {
         let chunk = self.chunk_rows(rows)?;
         let n = rows.dims().first().copied().unwrap_or(0);
         if n <= chunk {
-            return Ok(self.plan.run_profiled(std::slice::from_ref(rows), times)?.swap_remove(0));
+            return Ok(self
+                .plan
+                .run_profiled(std::slice::from_ref(rows), times)?
+                .swap_remove(0));
         }
         // The chunk sizes `forward_in_chunks` uses on one thread.
         let size = n.div_ceil(n.div_ceil(chunk));

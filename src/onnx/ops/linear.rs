@@ -151,8 +151,8 @@ const SMALL_ROWS: usize = 4;
 /// [K, stride]. Four rows of W per pass over `out`, so the accumulator is
 /// loaded and stored a quarter as often. The loop is bound by memory
 /// traffic (a 3136 x 512 layer streams 6.4 MB of weights per call, ~25 GB/s
-/// on one core here), which is why large layers split columns across
-/// threads: each core brings its own bandwidth.
+/// on one core here), which is why large layers split their rows across
+/// threads (`gemv_row`): each core brings its own bandwidth.
 fn gemv_accumulate(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
     debug_assert!(col0 + out.len() <= stride && w.len() >= x.len() * stride);
     #[cfg(target_arch = "x86_64")]
@@ -208,21 +208,43 @@ unsafe fn gemv_accumulate_avx512(x: &[f32], w: &[f32], stride: usize, col0: usiz
     gemv_accumulate_portable(x, w, stride, col0, out)
 }
 
-/// One row of output, with the columns split across threads when the
-/// layer is large enough to pay for it.
+/// One row of output, with the rows of W split across threads when the
+/// layer is large enough to pay for it: each thread streams one contiguous
+/// block of the weights into a partial sum, and the caller adds them. (A
+/// split by columns gave each thread every other kilobyte of each row, and
+/// two threads took the Nature CNN's 3136 x 512 layer from 252 to only
+/// 186 us.)
 fn gemv_row(x: &[f32], w: &[f32], m: usize, out: &mut [f32]) {
-    let threads = threads::threads_for(x.len() * m);
-    // Column chunks are multiples of 16 floats (a cache line).
-    let chunk = (m.div_ceil(threads)).div_ceil(16) * 16;
-    if threads <= 1 || chunk >= m {
+    let k = x.len();
+    let threads = threads::threads_for(k * m);
+    // Blocks of whole groups of 4 rows (the kernel's unroll).
+    let block = k.div_ceil(threads.max(1)).div_ceil(4) * 4;
+    if threads <= 1 || block >= k {
         gemv_accumulate(x, w, m, 0, out);
         return;
     }
-    let parts: Vec<std::sync::Mutex<&mut [f32]>> = out.chunks_mut(chunk).map(std::sync::Mutex::new).collect();
-    threads::for_each_part(parts.len(), x.len() * m, |i| {
-        let mut part = parts[i].lock().unwrap_or_else(|e| e.into_inner());
-        gemv_accumulate(x, w, m, i * chunk, &mut part);
+    let parts = k.div_ceil(block);
+    let partials: Vec<std::sync::Mutex<Vec<f32>>> =
+        (1..parts).map(|_| std::sync::Mutex::new(vec![0f32; m])).collect();
+    let first = std::sync::Mutex::new(&mut *out);
+    threads::for_each_part(parts, k * m, |i| {
+        let r0 = i * block;
+        let rows = block.min(k - r0);
+        let (x, w) = (&x[r0..r0 + rows], &w[r0 * m..(r0 + rows) * m]);
+        if i == 0 {
+            let mut out = first.lock().unwrap_or_else(|e| e.into_inner());
+            gemv_accumulate(x, w, m, 0, &mut out);
+        } else {
+            let mut part = partials[i - 1].lock().unwrap_or_else(|e| e.into_inner());
+            gemv_accumulate(x, w, m, 0, &mut part);
+        }
     });
+    for part in partials {
+        let part = part.into_inner().unwrap_or_else(|e| e.into_inner());
+        for (o, p) in out.iter_mut().zip(&part) {
+            *o += p;
+        }
+    }
 }
 
 impl Kernel for Linear {
