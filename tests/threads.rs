@@ -3,12 +3,14 @@
 //! same Q-values as one thread, for every form that splits (stacked MLPs,
 //! a shared network over views, a chunked ONNX plan and a safetensors
 //! convolutional network, a single ONNX model's `forward_rows`), and so
-//! does splitting one image's conv output rows (batches of 1 and 3).
+//! does splitting the work of a batch too small to split by rows (1, 3 and
+//! 8 rows: a conv's images, a wide layer's weight rows into partial sums).
 //!
 //! One test function, because the thread cap is process-wide: it runs
 //! every case at one thread, raises the cap to two, and runs them again.
 //! Tolerance: 1e-6 absolute; each row is computed by the same kernels
-//! either way, so the results are expected to be identical.
+//! either way, so the results are identical except where a wide layer's
+//! sum is split in two (the Nature CNN's 3136 x 512: rounding, ~1e-7).
 
 use std::path::PathBuf;
 
@@ -67,9 +69,9 @@ fn two_threads_give_the_same_q_values_as_one() {
         .flat_map(|name| {
             let dir = fixtures.join("onnx").join(name);
             let input = npy(&dir.join("input_b5.npy"));
-            [1, 3].map(|rows| {
+            [1, 3, 8].map(|rows| {
                 let model = legible::onnx::OnnxModel::load(&dir.join("legacy.onnx"), &Device::Cpu).unwrap();
-                (model, input.narrow(0, 0, rows).unwrap())
+                (model, batch_of(&input, rows))
             })
         })
         .collect();

@@ -49,6 +49,9 @@ pub fn has_packed_kernel() -> bool {
 }
 
 const LANES: usize = 16;
+/// Weights from which [`PackedDense::run_split_k`] splits K: 1 MiB.
+const SPLIT_K_FLOATS: usize = 1 << 18;
+
 /// Rows of a 4-panel tile: 24 accumulators.
 const TILE_ROWS: usize = 6;
 const TILE_PANELS: usize = 4;
@@ -208,16 +211,36 @@ impl PackedDense {
         out_stride: usize,
         accumulate: bool,
     ) {
+        self.run_avx512_range(x, x_stride, rows, out, out_stride, accumulate, 0..self.k, true)
+    }
+
+    /// The rows of W in `ks` only; the activation only with `finish`
+    /// (a partial sum of [`PackedDense::run_split_k`] leaves it to the
+    /// caller).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn run_avx512_range(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ks: std::ops::Range<usize>,
+        finish: bool,
+    ) {
         let n_panels = self.m.div_ceil(LANES);
-        let relu = matches!(self.act, Some(Activation::Relu));
+        let relu = finish && matches!(self.act, Some(Activation::Relu));
         // K in blocks whose slice of a 4-panel tile (`kc x 64` floats)
         // stays in L1 while every row tile of the call meets it; partial
         // sums wait in `out` between blocks.
-        let kc = k_block(self.k, rows);
-        let mut k0 = 0;
-        while k0 < self.k {
-            let kn = kc.min(self.k - k0);
-            let (first, last) = (k0 == 0, k0 + kn == self.k);
+        let kc = k_block(ks.len(), rows);
+        let mut k0 = ks.start;
+        while k0 < ks.end {
+            let kn = kc.min(ks.end - k0);
+            let (first, last) = (k0 == ks.start, k0 + kn == ks.end);
             let mut p0 = 0;
             while p0 < n_panels {
                 let p = (n_panels - p0).min(TILE_PANELS);
@@ -243,11 +266,65 @@ impl PackedDense {
             }
             k0 += kn;
         }
-        if let Some(act) = self.act.filter(|a| *a != Activation::Relu) {
+        if let Some(act) = self.act.filter(|a| finish && *a != Activation::Relu) {
             for r in 0..rows {
                 act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
             }
         }
+    }
+
+    /// [`PackedDense::run`] for a few rows of a layer too large for the
+    /// cache (the Nature CNN's 3136 x 512 at batch 8), with K split across
+    /// up to `parts` threads: each streams a contiguous block of every
+    /// panel into a partial sum, the partials are added and the activation
+    /// applied after. Memory bound, so each core brings its own bandwidth;
+    /// the batch split (`engine::chunks`) does not cover so few rows.
+    pub fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        let (k, m) = (self.k, self.m);
+        // Only weights past 1 MiB (a quarter of this machine's L2 pair) are
+        // worth a hand-over: smaller ones stay in cache between calls.
+        let threads = match k * m >= SPLIT_K_FLOATS {
+            true => crate::engine::threads::threads_for(rows * k * m),
+            false => 1,
+        };
+        // Blocks of at least 256 rows of W; AVX-512 path only.
+        let block = k.div_ceil(threads.max(1)).div_ceil(16) * 16;
+        #[cfg(target_arch = "x86_64")]
+        if threads > 1 && block >= 256 && block < k && std::is_x86_feature_detected!("avx512f") {
+            assert!(
+                x.len() >= rows * k && out.len() >= rows * m,
+                "x or out is too short"
+            );
+            let parts = k.div_ceil(block);
+            let partials: Vec<std::sync::Mutex<Vec<f32>>> = (1..parts)
+                .map(|_| std::sync::Mutex::new(vec![0f32; rows * m]))
+                .collect();
+            let first = std::sync::Mutex::new(&mut *out);
+            crate::engine::threads::for_each_part(parts, rows * k * m, |i| {
+                let ks = i * block..((i + 1) * block).min(k);
+                // SAFETY: the CPU has AVX-512F; x holds rows x k and each
+                // output rows x m (asserted above / allocated so).
+                if i == 0 {
+                    let mut out = first.lock().unwrap_or_else(|e| e.into_inner());
+                    unsafe { self.run_avx512_range(x, k, rows, &mut out, m, false, ks, false) };
+                } else {
+                    let mut part = partials[i - 1].lock().unwrap_or_else(|e| e.into_inner());
+                    unsafe { self.run_avx512_range(x, k, rows, &mut part, m, true, ks, false) };
+                }
+            });
+            let out = &mut out[..rows * m];
+            for part in partials {
+                let part = part.into_inner().unwrap_or_else(|e| e.into_inner());
+                for (o, p) in out.iter_mut().zip(&part) {
+                    *o += p;
+                }
+            }
+            if let Some(act) = self.act {
+                act.apply_slice(out);
+            }
+            return;
+        }
+        self.run(x, k, rows, out, m);
     }
 }
 

@@ -90,7 +90,7 @@ impl Linear {
                 .packed
                 .get_or_init(|| PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act));
             let mut out = vec![0f32; rows * m];
-            packed.run(x, k, rows, &mut out, m);
+            packed.run_split_k(x, rows, &mut out);
             return out;
         }
         // Start from the bias (or zeros): gemm then accumulates into it.
