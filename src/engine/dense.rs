@@ -211,12 +211,23 @@ impl PackedDense {
         out_stride: usize,
         accumulate: bool,
     ) {
-        self.run_avx512_range(x, x_stride, rows, out, out_stride, accumulate, 0..self.k, true)
+        let all = 0..self.m.div_ceil(LANES);
+        self.run_avx512_range(
+            x,
+            x_stride,
+            rows,
+            out,
+            out_stride,
+            accumulate,
+            (0..self.k, all),
+            true,
+        )
     }
 
-    /// The rows of W in `ks` only; the activation only with `finish`
-    /// (a partial sum of [`PackedDense::run_split_k`] leaves it to the
-    /// caller).
+    /// The rows of W in `ks` and the column panels in `ps` only (output
+    /// column `j` of panel `ps.start` and up written at `j - 16 *
+    /// ps.start`); the activation only with `finish` (a partial sum of
+    /// [`PackedDense::run_split_k`] leaves it to the caller).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
@@ -228,10 +239,11 @@ impl PackedDense {
         out: &mut [f32],
         out_stride: usize,
         accumulate: bool,
-        ks: std::ops::Range<usize>,
+        (ks, ps): (std::ops::Range<usize>, std::ops::Range<usize>),
         finish: bool,
     ) {
-        let n_panels = self.m.div_ceil(LANES);
+        let n_panels = ps.end;
+        let width = self.m.min(ps.end * LANES) - ps.start * LANES;
         let relu = finish && matches!(self.act, Some(Activation::Relu));
         // K in blocks whose slice of a 4-panel tile (`kc x 64` floats)
         // stays in L1 while every row tile of the call meets it; partial
@@ -241,7 +253,7 @@ impl PackedDense {
         while k0 < ks.end {
             let kn = kc.min(ks.end - k0);
             let (first, last) = (k0 == ks.start, k0 + kn == ks.end);
-            let mut p0 = 0;
+            let mut p0 = ps.start;
             while p0 < n_panels {
                 let p = (n_panels - p0).min(TILE_PANELS);
                 let cols = (self.m - p0 * LANES).min(p * LANES);
@@ -258,7 +270,7 @@ impl PackedDense {
                 while r0 < rows {
                     let r = (rows - r0).min(tile_rows(p));
                     let xp = x.as_ptr().add(r0 * x_stride + k0);
-                    let op = out.as_mut_ptr().add(r0 * out_stride + p0 * LANES);
+                    let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
                     tile_dispatch(r, p, &t, xp, x_stride, op, out_stride);
                     r0 += r;
                 }
@@ -268,8 +280,67 @@ impl PackedDense {
         }
         if let Some(act) = self.act.filter(|a| finish && *a != Activation::Relu) {
             for r in 0..rows {
-                act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
+                act.apply_slice(&mut out[r * out_stride..r * out_stride + width]);
             }
+        }
+    }
+
+    /// Column panels of the output (16 columns each, the last one partial
+    /// when `M` is not a multiple of 16).
+    pub fn n_panels(&self) -> usize {
+        self.m.div_ceil(LANES)
+    }
+
+    /// [`PackedDense::run_into`] for the output columns of panels `ps`
+    /// only, written from column 0 of `out` (`out_stride` at least their
+    /// width): what lets two threads share one call's columns. AVX-512
+    /// only (callers check [`has_packed_kernel`]); elsewhere every column
+    /// is computed and the panel's copied out.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_panels(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ps: std::ops::Range<usize>,
+    ) {
+        let width = self.m.min(ps.end * LANES).saturating_sub(ps.start * LANES);
+        if rows == 0 || width == 0 {
+            return;
+        }
+        assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
+        assert!(out.len() >= (rows - 1) * out_stride + width, "out is too short");
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F; the asserts above bound every
+            // row read and written.
+            unsafe {
+                self.run_avx512_range(
+                    x,
+                    x_stride,
+                    rows,
+                    out,
+                    out_stride,
+                    accumulate,
+                    (0..self.k, ps),
+                    true,
+                )
+            };
+            return;
+        }
+        let mut full = vec![0f32; rows * self.m];
+        if accumulate {
+            for r in 0..rows {
+                full[r * self.m + ps.start * LANES..][..width]
+                    .copy_from_slice(&out[r * out_stride..][..width]);
+            }
+        }
+        self.run_portable(x, x_stride, rows, &mut full, self.m, accumulate);
+        for r in 0..rows {
+            out[r * out_stride..][..width].copy_from_slice(&full[r * self.m + ps.start * LANES..][..width]);
         }
     }
 
@@ -306,10 +377,14 @@ impl PackedDense {
                 // output rows x m (asserted above / allocated so).
                 if i == 0 {
                     let mut out = first.lock().unwrap_or_else(|e| e.into_inner());
-                    unsafe { self.run_avx512_range(x, k, rows, &mut out, m, false, ks, false) };
+                    unsafe {
+                        self.run_avx512_range(x, k, rows, &mut out, m, false, (ks, 0..self.n_panels()), false)
+                    };
                 } else {
                     let mut part = partials[i - 1].lock().unwrap_or_else(|e| e.into_inner());
-                    unsafe { self.run_avx512_range(x, k, rows, &mut part, m, true, ks, false) };
+                    unsafe {
+                        self.run_avx512_range(x, k, rows, &mut part, m, true, (ks, 0..self.n_panels()), false)
+                    };
                 }
             });
             let out = &mut out[..rows * m];

@@ -20,6 +20,7 @@
 //! Weights are packed in both patch orders, `(c, kh, kw)` for NCHW inputs
 //! and `(kh, kw, c)` for channels-last ones.
 
+use std::ops::Range;
 use std::sync::Mutex;
 
 use super::geometry::Axis;
@@ -127,10 +128,12 @@ impl RowsConv {
     ///
     /// Outside a batch split (a batch too small for the plan to split by
     /// rows: under 32 rows per thread), more than one thread takes a share
-    /// of the images. One image is not split: sharing one image's output
-    /// rows between the two cores measured no faster at batch 1 (Nature
-    /// CNN 277 -> 289 µs, tunnel-like 66 -> 73 µs), the helper paying for
-    /// the input and weights it must first pull into its own cache.
+    /// of the images, or, for one image, a share of the output channels
+    /// (16-channel panels: each thread reads the whole input but only its
+    /// part of the weights, and writes its columns into its own buffer,
+    /// interleaved after). Sharing one image's output rows instead measured
+    /// no faster (Nature CNN 277 -> 289 µs, tunnel-like 66 -> 73 µs at batch
+    /// 1), the helper pulling all the weights into its own cache.
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &self,
@@ -144,13 +147,14 @@ impl RowsConv {
     ) {
         let (p, image) = (ah.out * aw.out, cg * ah.input * aw.input);
         let work = n * p * self.kk * self.m;
-        let threads = if n >= 2 {
-            threads::threads_for(work).min(n)
-        } else {
-            1
-        };
+        let all = 0..self.nhwc.n_panels();
+        let threads = threads::threads_for(work);
+        if n == 1 && threads > 1 && all.len() >= 2 {
+            return self.run_panel_split(x, order, cg, (ah, aw), out, threads.min(all.len()));
+        }
+        let threads = threads.min(n);
         if threads <= 1 {
-            return self.run_images(x, order, n, cg, (ah, aw), out, col);
+            return self.run_images(x, order, n, cg, (ah, aw), out, col, all);
         }
         let per = n.div_ceil(threads);
         let parts: Vec<Mutex<&mut [f32]>> = out[..n * p * self.m]
@@ -162,11 +166,50 @@ impl RowsConv {
             let images = per.min(n - i * per);
             let mut scratch = Vec::new();
             let x = &x[i * per * image..];
-            self.run_images(x, order, images, cg, (ah, aw), &mut out, &mut scratch);
+            self.run_images(
+                x,
+                order,
+                images,
+                cg,
+                (ah, aw),
+                &mut out,
+                &mut scratch,
+                all.clone(),
+            );
         });
     }
 
-    /// [`RowsConv::run`] on the calling thread.
+    /// One image's output channels in `parts` panel ranges, one per thread.
+    fn run_panel_split(
+        &self,
+        x: &[f32],
+        order: Order,
+        cg: usize,
+        (ah, aw): (&Axis, &Axis),
+        out: &mut [f32],
+        parts: usize,
+    ) {
+        let (p, m, n_panels) = (ah.out * aw.out, self.m, self.nhwc.n_panels());
+        let range = |i: usize| i * n_panels / parts..(i + 1) * n_panels / parts;
+        let work = p * self.kk * m;
+        let columns = threads::map_parts(parts, work, |i| {
+            let ps = range(i);
+            let mut buf = vec![0f32; p * panel_width(m, &ps)];
+            let mut scratch = Vec::new();
+            self.run_images(x, order, 1, cg, (ah, aw), &mut buf, &mut scratch, ps);
+            buf
+        });
+        for (i, buf) in columns.iter().enumerate() {
+            let ps = range(i);
+            let (c0, width) = (ps.start * 16, panel_width(m, &ps));
+            for (dst, src) in out[..p * m].chunks_exact_mut(m).zip(buf.chunks_exact(width)) {
+                dst[c0..c0 + width].copy_from_slice(src);
+            }
+        }
+    }
+
+    /// [`RowsConv::run`] on the calling thread, for the output channels of
+    /// panels `ps` (`out`: `[n * oh * ow, width]`).
     #[allow(clippy::too_many_arguments)]
     fn run_images(
         &self,
@@ -177,10 +220,12 @@ impl RowsConv {
         (ah, aw): (&Axis, &Axis),
         out: &mut [f32],
         col: &mut Vec<f32>,
+        ps: Range<usize>,
     ) {
         let p = ah.out * aw.out;
         let total = n * p;
-        assert!(out.len() >= total * self.m, "conv output buffer too short");
+        let width = panel_width(self.m, &ps);
+        assert!(out.len() >= total * width, "conv output buffer too short");
         assert!(x.len() >= n * cg * ah.input * aw.input, "conv input too short");
         let block = (BLOCK_FLOATS / self.kk.max(1)).max(6) / 6 * 6;
         if col.len() < block * self.kk {
@@ -191,10 +236,10 @@ impl RowsConv {
             Order::Nhwc => &self.nhwc,
         };
         if let (Order::Nchw, Some(s2d)) = (order, &self.space_to_depth) {
-            return s2d.run(x, n, (ah, aw), out, col);
+            return s2d.run(x, n, (ah, aw), out, col, ps);
         }
         if order == Order::Nhwc && implicit_pays(ah, aw, self.m) {
-            return self.run_implicit(x, n, cg, (ah, aw), out, col);
+            return self.run_implicit(x, n, cg, (ah, aw), out, col, ps);
         }
         let taps = Taps::new(aw);
         let mut g0 = 0;
@@ -207,7 +252,15 @@ impl RowsConv {
                 taps: &taps,
             };
             fill_rows(x, order, &geo, g0, &mut col[..rows * self.kk]);
-            dense.run(col, self.kk, rows, &mut out[g0 * self.m..], self.m);
+            dense.run_panels(
+                col,
+                self.kk,
+                rows,
+                &mut out[g0 * width..],
+                width,
+                false,
+                ps.clone(),
+            );
             g0 += rows;
         }
     }
@@ -224,6 +277,7 @@ impl RowsConv {
     /// row stride `s * C`, accumulated in place; the virtual columns past
     /// `ow` are computed and dropped. Chosen when they cost less than the
     /// patch copies (`implicit_pays`).
+    #[allow(clippy::too_many_arguments)]
     fn run_implicit(
         &self,
         x: &[f32],
@@ -232,6 +286,7 @@ impl RowsConv {
         (ah, aw): (&Axis, &Axis),
         out: &mut [f32],
         scratch: &mut Vec<f32>,
+        ps: Range<usize>,
     ) {
         let (h, w, s) = (ah.input, aw.input, aw.stride);
         let hp = h + ah.pad_begin + ah.pad_end;
@@ -251,9 +306,10 @@ impl RowsConv {
                 let at = ((r + ah.pad_begin) * wp + aw.pad_begin) * cg;
                 xp[at..at + w * cg].copy_from_slice(line);
             }
-            let dst = &mut out[img * oh * ow * m..][..oh * ow * m];
+            let width = panel_width(m, &ps);
+            let dst = &mut out[img * oh * ow * width..][..oh * ow * width];
             self.by_kernel_row
-                .run(xp, ah.dilation * wp * cg, s * cg, (ov, ow), virt, dst);
+                .run(xp, ah.dilation * wp * cg, s * cg, (ov, ow), virt, dst, ps.clone());
         }
     }
 }
@@ -292,7 +348,9 @@ impl KernelRowPasses {
     /// Virtual output row `r` of pass `i` reads `x[i * row_step + r *
     /// x_stride..][..k]`; the `ov` virtual columns of every output row are
     /// summed in `virt` and the first `ow` of them copied to `out`
-    /// (`[rows / ov * ow, m]`).
+    /// (`[rows / ov * ow, width]`), for the output channels of panels `ps`
+    /// (`width` of them: all `m` for `0..n_panels`).
+    #[allow(clippy::too_many_arguments)]
     pub fn run(
         &self,
         x: &[f32],
@@ -301,16 +359,22 @@ impl KernelRowPasses {
         (ov, ow): (usize, usize),
         virt: &mut [f32],
         out: &mut [f32],
+        ps: Range<usize>,
     ) {
-        let m = self.m;
-        let rows = out.len() / (ow * m) * ov;
+        let width = panel_width(self.m, &ps);
+        let rows = out.len() / (ow * width) * ov;
         for (i, dense) in self.passes.iter().enumerate() {
-            dense.run_into(&x[i * row_step..], x_stride, rows, virt, m, i > 0);
+            dense.run_panels(&x[i * row_step..], x_stride, rows, virt, width, i > 0, ps.clone());
         }
-        for (oy, row) in out.chunks_exact_mut(ow * m).enumerate() {
-            row.copy_from_slice(&virt[oy * ov * m..][..ow * m]);
+        for (oy, row) in out.chunks_exact_mut(ow * width).enumerate() {
+            row.copy_from_slice(&virt[oy * ov * width..][..ow * width]);
         }
     }
+}
+
+/// Output channels of panels `ps` (16 each) of an `m`-channel layer.
+pub(super) fn panel_width(m: usize, ps: &Range<usize>) -> usize {
+    m.min(ps.end * 16).saturating_sub(ps.start * 16)
 }
 
 /// Whether the implicit path beats patch copies: horizontal dilation 1 (the

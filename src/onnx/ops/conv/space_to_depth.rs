@@ -10,7 +10,7 @@
 
 use super::geometry::Axis;
 use super::im2col::copy_short;
-use super::rows::{ConvWeights, KernelRowPasses};
+use super::rows::{panel_width, ConvWeights, KernelRowPasses};
 
 #[derive(Debug)]
 pub(super) struct SpaceToDepth {
@@ -72,9 +72,9 @@ impl SpaceToDepth {
         })
     }
 
-    /// Convolve `n` NCHW images of `x` into `out`, `[n * oh * ow, m]`
-    /// (NHWC). `scratch` holds the space-to-depth image and the virtual
-    /// output rows.
+    /// Convolve `n` NCHW images of `x` into `out`, `[n * oh * ow, width]`
+    /// (NHWC) for the output channels of panels `ps`. `scratch` holds the
+    /// space-to-depth image and the virtual output rows.
     pub fn run(
         &self,
         x: &[f32],
@@ -82,6 +82,7 @@ impl SpaceToDepth {
         (ah, aw): (&Axis, &Axis),
         out: &mut [f32],
         scratch: &mut Vec<f32>,
+        ps: std::ops::Range<usize>,
     ) {
         let (s, cg, m) = (self.s, self.cg, self.m);
         let (h, w) = (ah.input, aw.input);
@@ -96,13 +97,15 @@ impl SpaceToDepth {
         scratch.resize(image + rows * m, 0.0);
         let (xs, virt) = scratch.split_at_mut(image);
         assert!(x.len() >= n * cg * h * w, "conv input too short");
-        assert!(out.len() >= n * oh * ow * m, "conv output too short");
+        let width = panel_width(m, &ps);
+        assert!(out.len() >= n * oh * ow * width, "conv output too short");
         xs.fill(0.0);
         for img in 0..n {
             let src = &x[img * cg * h * w..][..cg * h * w];
             self.fill(src, (ah, aw), (h2, w2), xs);
-            let dst = &mut out[img * oh * ow * m..][..oh * ow * m];
-            self.by_kernel_row.run(xs, w2 * c2, c2, (w2, ow), virt, dst);
+            let dst = &mut out[img * oh * ow * width..][..oh * ow * width];
+            self.by_kernel_row
+                .run(xs, w2 * c2, c2, (w2, ow), virt, dst, ps.clone());
         }
     }
 
