@@ -30,9 +30,13 @@ use crate::engine::dense::PackedDense;
 use crate::engine::threads;
 use crate::onnx::ops::activation::Activation;
 
-/// Floats of patch rows copied before each multiply: a block that stays in
-/// L1 (48 KiB on the machines measured) next to the weight panel it meets.
-const BLOCK_FLOATS: usize = 8 * 1024;
+/// Floats of patch rows copied before each multiply (64 KiB). Enough rows
+/// (32 of the Nature CNN's 512-wide patches) that the dense kernel splits K
+/// into blocks of 128 (`engine::dense::k_block`), whose weights stay in L1
+/// while the rows stream from L2: its conv2 and conv3 took 8-10% less time
+/// at batch 64 than with 32 KiB blocks, which kept each tile's whole-K
+/// weights (128 KiB) in L2 instead. 128 and 256 KiB measured the same.
+const BLOCK_FLOATS: usize = 16 * 1024;
 
 /// The input's memory order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
