@@ -49,8 +49,10 @@ pub fn has_packed_kernel() -> bool {
 }
 
 const LANES: usize = 16;
-/// Weights from which [`PackedDense::run_split_k`] splits K: 1 MiB.
-const SPLIT_K_FLOATS: usize = 1 << 18;
+/// Weights from which [`PackedDense::run_split_k`] splits K, and from which
+/// `Linear` runs one row through the packed kernel: 1 MiB, past what stays
+/// in cache between calls.
+pub const SPLIT_K_FLOATS: usize = 1 << 18;
 
 /// Rows of a 4-panel tile: 24 accumulators.
 const TILE_ROWS: usize = 6;

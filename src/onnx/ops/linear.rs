@@ -85,7 +85,12 @@ impl Linear {
 
     fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
         let (k, m) = (self.k, self.m);
-        if rows > SMALL_ROWS && dense::has_packed_kernel() {
+        // The packed kernel streams the weights once for all rows: from 2
+        // rows on (one GEMV pass per row read them `rows` times: the Nature
+        // CNN at batch 4 took 1636 against 829 us), and for one row of a
+        // layer past 1 MiB (its 3136 x 512: 252 against 226 us). One row of
+        // a small layer stays a GEMV (CartPole: 1.6 against 2.0 us).
+        if dense::has_packed_kernel() && (rows > 1 || k * m >= dense::SPLIT_K_FLOATS) {
             let packed = self
                 .packed
                 .get_or_init(|| PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act));
@@ -144,7 +149,8 @@ impl Linear {
     }
 }
 
-/// Below this many rows a GEMV loop beats gemm's packing.
+/// Below this many rows a GEMV loop beats gemm's packing (CPUs without the
+/// packed kernel).
 const SMALL_ROWS: usize = 4;
 
 /// `out += x · W[:, col0..col0 + out.len()]` for one row, W row-major
@@ -514,6 +520,8 @@ mod tests {
             (1, 4, 120),
             (3, 120, 84),
             (1, 3136, 512),
+            (4, 3136, 512),
+            (9, 1000, 300),
             (7, 5, 3),
             (64, 84, 2),
             (1, 1, 1),
