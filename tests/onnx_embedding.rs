@@ -10,8 +10,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use candle_onnx::onnx::{
-    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, ModelProto,
-    NodeProto, OperatorSetIdProto, TensorProto,
+    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, TensorProto,
 };
 use legible::onnx::model::Graph;
 use legible::onnx::plan::Plan;
@@ -69,17 +68,6 @@ fn ints(name: &str, v: &[usize]) -> AttributeProto {
     }
 }
 
-fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
-    NodeProto {
-        op_type: op.into(),
-        name: format!("{op}_{output}"),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: vec![output.into()],
-        attribute,
-        ..Default::default()
-    }
-}
-
 struct Built {
     plan: Plan,
     table: Vec<f32>,
@@ -97,16 +85,16 @@ fn build(c: &Case) -> Built {
         tensor("W", &[c.m, c.dim, c.kernel[0], c.kernel[1]], &weight),
         tensor("B", &[c.m], &bias),
     ];
-    let mut nodes = vec![node("Gather", &["E", "cells"], "g", vec![])];
+    let mut nodes = vec![common::node("Gather", &["E", "cells"], "g", vec![])];
     let mut embedded = "g";
     let offset = c.offset.as_ref().map(|shape| {
         let v = values(shape.iter().product(), 4);
         init.push(tensor("P", shape, &v));
-        nodes.push(node("Add", &["g", "P"], "a", vec![]));
+        nodes.push(common::node("Add", &["g", "P"], "a", vec![]));
         embedded = "a";
         v
     });
-    nodes.push(node(
+    nodes.push(common::node(
         "Transpose",
         &[embedded],
         "t",
@@ -127,9 +115,9 @@ fn build(c: &Case) -> Built {
         }),
     }
     let conv_out = if c.relu { "c" } else { "y" };
-    nodes.push(node("Conv", &["t", "W", "B"], conv_out, attrs));
+    nodes.push(common::node("Conv", &["t", "W", "B"], conv_out, attrs));
     if c.relu {
-        nodes.push(node("Relu", &["c"], "y", vec![]));
+        nodes.push(common::node("Relu", &["c"], "y", vec![]));
     }
     let mut output = vec![common::value_info(
         "y",
@@ -143,25 +131,17 @@ fn build(c: &Case) -> Built {
             &[None, Some(c.h as i64), Some(c.w as i64), Some(c.dim as i64)],
         ));
     }
-    let m = ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 17,
-        }],
-        graph: Some(GraphProto {
-            node: nodes,
-            input: vec![common::value_info(
-                "cells",
-                DataType::Int64 as i32,
-                &[None, Some(c.h as i64), Some(c.w as i64)],
-            )],
-            output,
-            initializer: init,
-            ..Default::default()
-        }),
+    let m = common::opset17(GraphProto {
+        node: nodes,
+        input: vec![common::value_info(
+            "cells",
+            DataType::Int64 as i32,
+            &[None, Some(c.h as i64), Some(c.w as i64)],
+        )],
+        output,
+        initializer: init,
         ..Default::default()
-    };
+    });
     let g = Graph::from_proto(m, "embedding.onnx".as_ref(), ".".as_ref(), &Device::Cpu).unwrap();
     Built {
         plan: Plan::build(&g, &Device::Cpu).unwrap(),

@@ -3,7 +3,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor};
-use candle_onnx::onnx::{GraphProto, ModelProto, NodeProto, OperatorSetIdProto, ValueInfoProto};
+use candle_onnx::onnx::{GraphProto, ModelProto, NodeProto, ValueInfoProto};
 use legible::onnx::model::Graph;
 use legible::onnx::plan::Plan;
 use legible::Error;
@@ -23,20 +23,12 @@ fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str]) -> NodeProto {
 }
 
 fn model(nodes: Vec<NodeProto>, inputs: Vec<ValueInfoProto>, output: &str) -> ModelProto {
-    ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 17,
-        }],
-        graph: Some(GraphProto {
-            node: nodes,
-            input: inputs,
-            output: vec![value(output, &[None])],
-            ..Default::default()
-        }),
+    common::opset17(GraphProto {
+        node: nodes,
+        input: inputs,
+        output: vec![value(output, &[None])],
         ..Default::default()
-    }
+    })
 }
 
 fn plan(m: ModelProto) -> Result<Plan, Error> {

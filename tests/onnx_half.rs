@@ -7,8 +7,8 @@ mod common;
 
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{
-    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, ModelProto,
-    NodeProto, OperatorSetIdProto, TensorProto, ValueInfoProto,
+    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, TensorProto,
+    ValueInfoProto,
 };
 use legible::onnx::model::Graph;
 use legible::onnx::plan::Plan;
@@ -45,17 +45,6 @@ fn half_tensor(name: &str, elem: DataType, dims: &[i64], v: &[f32]) -> (TensorPr
     (t, exact)
 }
 
-fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
-    NodeProto {
-        op_type: op.into(),
-        name: format!("{op}_0"),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: vec![output.into()],
-        attribute,
-        ..Default::default()
-    }
-}
-
 /// `y = Cast<elem>(x · W + c)`, x `[N, 3]`, W an initializer, c a Constant node.
 fn model(elem: DataType) -> (Plan, Vec<f64>, Vec<f64>) {
     let w: Vec<f32> = vec![0.5, -1.25, 2.0, 0.3, -0.7, 1.1];
@@ -73,26 +62,18 @@ fn model(elem: DataType) -> (Plan, Vec<f64>, Vec<f64>) {
         i: elem as i64,
         ..Default::default()
     };
-    let m = ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 17,
-        }],
-        graph: Some(GraphProto {
-            node: vec![
-                node("MatMul", &["x", "W"], "h", vec![]),
-                node("Constant", &[], "c", vec![constant]),
-                node("Add", &["h", "c"], "s", vec![]),
-                node("Cast", &["s"], "y", vec![to]),
-            ],
-            input: vec![value("x", elem, &[None, Some(3)])],
-            output: vec![value("y", elem, &[None, Some(2)])],
-            initializer: vec![w_proto],
-            ..Default::default()
-        }),
+    let m = common::opset17(GraphProto {
+        node: vec![
+            common::node("MatMul", &["x", "W"], "h", vec![]),
+            common::node("Constant", &[], "c", vec![constant]),
+            common::node("Add", &["h", "c"], "s", vec![]),
+            common::node("Cast", &["s"], "y", vec![to]),
+        ],
+        input: vec![value("x", elem, &[None, Some(3)])],
+        output: vec![value("y", elem, &[None, Some(2)])],
+        initializer: vec![w_proto],
         ..Default::default()
-    };
+    });
     let g = Graph::from_proto(m, "half.onnx".as_ref(), ".".as_ref(), &Device::Cpu).unwrap();
     assert!(g.widened);
     (Plan::build(&g, &Device::Cpu).unwrap(), w_exact, c_exact)

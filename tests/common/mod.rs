@@ -68,3 +68,34 @@ pub fn value_info(name: &str, elem: i32, dims: &[Option<i64>]) -> candle_onnx::o
         ..Default::default()
     }
 }
+
+/// A one-output node for hand-built ONNX models, named after its op and
+/// output.
+pub fn node(
+    op: &str,
+    inputs: &[&str],
+    output: &str,
+    attribute: Vec<candle_onnx::onnx::AttributeProto>,
+) -> candle_onnx::onnx::NodeProto {
+    candle_onnx::onnx::NodeProto {
+        op_type: op.into(),
+        name: format!("{op}_{output}"),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        attribute,
+        ..Default::default()
+    }
+}
+
+/// A model of `graph` at IR version 8, default-domain opset 17.
+pub fn opset17(graph: candle_onnx::onnx::GraphProto) -> candle_onnx::onnx::ModelProto {
+    candle_onnx::onnx::ModelProto {
+        ir_version: 8,
+        opset_import: vec![candle_onnx::onnx::OperatorSetIdProto {
+            domain: String::new(),
+            version: 17,
+        }],
+        graph: Some(graph),
+        ..Default::default()
+    }
+}
