@@ -368,3 +368,25 @@ fn an_index_outside_the_table_is_an_error_naming_it() {
     let err = b.plan.run(&[x]).unwrap_err().to_string();
     assert!(err.contains("index -6 is out of range"), "{err}");
 }
+
+/// Taps that fall in the padding for every output (a dilated kernel wider
+/// than a one-column grid) contribute nothing and read nothing.
+#[test]
+fn taps_that_never_reach_the_input() {
+    let c = Case {
+        vocab: 3,
+        dim: 2,
+        h: 3,
+        w: 1,
+        m: 16,
+        kernel: [1, 3],
+        strides: [1, 1],
+        dilations: [1, 2],
+        pads: Some([0, 2, 0, 2]),
+        offset: Some(vec![2]),
+        relu: false,
+        expose_gather: false,
+    };
+    check(&c, true);
+    check(&Case { m: 5, ..c }, false);
+}

@@ -242,12 +242,16 @@ unsafe fn image_avx512(k: &EmbeddingConv, cells: &[u32], out: &mut [f32]) {
         let (ylo, yhi) = ah.valid_outputs(i);
         for j in 0..aw.kernel {
             let (xlo, xhi) = aw.valid_outputs(j);
+            if xlo >= xhi {
+                continue;
+            }
             let table = k.taps.as_ptr().add((i * aw.kernel + j) * tap_rows);
             for oy in ylo..yhi {
                 let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
                 let line = &cells[iy * aw.input..][..aw.input];
-                let x0 = j * aw.dilation - aw.pad_begin;
-                let cells = line[xlo * aw.stride + x0..].iter().step_by(aw.stride);
+                // The input column of output `xlo` (inside: `valid_outputs`).
+                let first = xlo * aw.stride + j * aw.dilation - aw.pad_begin;
+                let cells = line[first..].iter().step_by(aw.stride);
                 let outs = dst.add((oy * aw.out + xlo) * m);
                 // SAFETY (both arms): output `(oy, ox)` for `ox < aw.out` is
                 // `out[(oy * OW + ox) * M..][..M]`, inside `out`; `cell` is a
