@@ -139,19 +139,7 @@ impl PackedDense {
         out_stride: usize,
         accumulate: bool,
     ) {
-        if rows == 0 {
-            return;
-        }
-        assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
-        assert!(out.len() >= (rows - 1) * out_stride + self.m, "out is too short");
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F; the asserts above bound every
-            // row read and written.
-            unsafe { self.run_avx512(x, x_stride, rows, out, out_stride, accumulate) };
-            return;
-        }
-        self.run_portable(x, x_stride, rows, out, out_stride, accumulate);
+        self.run_panels(x, x_stride, rows, out, out_stride, accumulate, 0..self.n_panels())
     }
 
     fn run_portable(
@@ -200,30 +188,6 @@ impl PackedDense {
                 act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
             }
         }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn run_avx512(
-        &self,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        out: &mut [f32],
-        out_stride: usize,
-        accumulate: bool,
-    ) {
-        let all = 0..self.m.div_ceil(LANES);
-        self.run_avx512_range(
-            x,
-            x_stride,
-            rows,
-            out,
-            out_stride,
-            accumulate,
-            (0..self.k, all),
-            true,
-        )
     }
 
     /// The rows of W in `ks` and the column panels in `ps` only (output
@@ -295,9 +259,9 @@ impl PackedDense {
 
     /// [`PackedDense::run_into`] for the output columns of panels `ps`
     /// only, written from column 0 of `out` (`out_stride` at least their
-    /// width): what lets two threads share one call's columns. AVX-512
-    /// only (callers check [`has_packed_kernel`]); elsewhere every column
-    /// is computed and the panel's copied out.
+    /// width): what lets two threads share one call's columns, and what
+    /// `run_into` calls with every panel. Without AVX-512 a part of the
+    /// panels is computed whole and its columns copied out.
     #[allow(clippy::too_many_arguments)]
     pub fn run_panels(
         &self,
@@ -332,6 +296,9 @@ impl PackedDense {
                 )
             };
             return;
+        }
+        if ps == (0..self.n_panels()) {
+            return self.run_portable(x, x_stride, rows, out, out_stride, accumulate);
         }
         let mut full = vec![0f32; rows * self.m];
         if accumulate {

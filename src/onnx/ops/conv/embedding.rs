@@ -54,10 +54,6 @@ pub(super) struct EmbeddingConv {
     taps: Vec<f32>,
     /// `[OH, OW, M]`: the bias plus the offset's share.
     base: Vec<f32>,
-    /// Per output row and column: the taps inside the input (`valid_taps`,
-    /// whose divisions cost more than the additions they bound).
-    rows: Vec<(usize, usize)>,
-    cols: Vec<(usize, usize)>,
     act: Option<Activation>,
     channels_last_out: bool,
 }
@@ -121,8 +117,6 @@ impl EmbeddingConv {
             }
         }
         Some(EmbeddingConv {
-            rows: (0..ah.out).map(|o| ah.valid_taps(o)).collect(),
-            cols: (0..aw.out).map(|o| aw.valid_taps(o)).collect(),
             ah,
             aw,
             vocab,
@@ -134,26 +128,46 @@ impl EmbeddingConv {
         })
     }
 
-    /// One image: `cells` `[H, W]` already turned into row offsets
-    /// (`v * M`), `out` `[OH, OW, M]`.
-    fn image(&self, cells: &[u32], out: &mut [f32]) {
-        let (ah, aw, m, kw) = (&self.ah, &self.aw, self.m, self.aw.kernel);
-        out.copy_from_slice(&self.base);
-        let tap_rows = self.vocab * m;
-        for (oy, &(ilo, ihi)) in self.rows.iter().enumerate() {
-            for (ox, &(jlo, jhi)) in self.cols.iter().enumerate() {
-                let dst = &mut out[(oy * aw.out + ox) * m..][..m];
-                for i in ilo..ihi {
+    /// Every tap's contribution to every output row it reaches, as runs
+    /// of positions (`valid_outputs` per tap: no divisions per position),
+    /// for the two image loops below.
+    #[inline(always)]
+    fn tap_runs(&self, mut f: impl FnMut(TapRun)) {
+        let (ah, aw) = (&self.ah, &self.aw);
+        let tap_rows = self.vocab * self.m;
+        for i in 0..ah.kernel {
+            let (ylo, yhi) = ah.valid_outputs(i);
+            for j in 0..aw.kernel {
+                let (xlo, xhi) = aw.valid_outputs(j);
+                if xlo >= xhi {
+                    continue;
+                }
+                for oy in ylo..yhi {
                     let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
-                    let line = &cells[iy * aw.input..][..aw.input];
-                    for j in jlo..jhi {
-                        let ix = ox * aw.stride + j * aw.dilation - aw.pad_begin;
-                        let at = (i * kw + j) * tap_rows + line[ix] as usize;
-                        add_row(dst, &self.taps[at..at + m]);
-                    }
+                    // The input column of output `xlo` (inside: `valid_outputs`).
+                    let ix = xlo * aw.stride + j * aw.dilation - aw.pad_begin;
+                    f(TapRun {
+                        table: (i * aw.kernel + j) * tap_rows,
+                        out: oy * aw.out + xlo,
+                        count: xhi - xlo,
+                        cell: iy * aw.input + ix,
+                    });
                 }
             }
         }
+    }
+
+    /// One image: `cells` `[H, W]` already turned into row offsets
+    /// (`v * M`), `out` `[OH, OW, M]`.
+    fn image(&self, cells: &[u32], out: &mut [f32]) {
+        let (m, stride) = (self.m, self.aw.stride);
+        out.copy_from_slice(&self.base);
+        self.tap_runs(|r| {
+            for o in 0..r.count {
+                let at = r.table + cells[r.cell + o * stride] as usize;
+                add_row(&mut out[(r.out + o) * m..][..m], &self.taps[at..at + m]);
+            }
+        });
         if let Some(a) = self.act {
             a.apply_slice(out);
         }
@@ -233,51 +247,46 @@ fn run_image(k: &EmbeddingConv, cells: &[u32], out: &mut [f32]) {
 #[target_feature(enable = "avx512f")]
 unsafe fn image_avx512(k: &EmbeddingConv, cells: &[u32], out: &mut [f32]) {
     use std::arch::x86_64::*;
-    let (ah, aw, m) = (&k.ah, &k.aw, k.m);
-    let tap_rows = k.vocab * m;
-    assert!(out.len() == k.base.len() && cells.len() >= ah.input * aw.input);
+    let (m, stride) = (k.m, k.aw.stride);
+    assert!(out.len() == k.base.len() && cells.len() >= k.ah.input * k.aw.input);
     out.copy_from_slice(&k.base);
-    let dst = out.as_mut_ptr();
-    for i in 0..ah.kernel {
-        let (ylo, yhi) = ah.valid_outputs(i);
-        for j in 0..aw.kernel {
-            let (xlo, xhi) = aw.valid_outputs(j);
-            if xlo >= xhi {
-                continue;
+    let (dst, taps) = (out.as_mut_ptr(), k.taps.as_ptr());
+    k.tap_runs(|r| {
+        let cells = cells[r.cell..].iter().step_by(stride).take(r.count);
+        let (outs, table) = (dst.add(r.out * m), taps.add(r.table));
+        // SAFETY (both arms): output position `r.out + o` is inside the
+        // image (`valid_outputs`), so its `M` values lie inside `out`;
+        // `cell` is a checked offset below `V * M` (`run_host`), so its
+        // row lies inside this tap's `V * M` block.
+        if m == 16 {
+            for (o, &cell) in cells.enumerate() {
+                let o = outs.add(o * 16);
+                let row = _mm512_loadu_ps(table.add(cell as usize));
+                _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), row));
             }
-            let table = k.taps.as_ptr().add((i * aw.kernel + j) * tap_rows);
-            for oy in ylo..yhi {
-                let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
-                let line = &cells[iy * aw.input..][..aw.input];
-                // The input column of output `xlo` (inside: `valid_outputs`).
-                let first = xlo * aw.stride + j * aw.dilation - aw.pad_begin;
-                let cells = line[first..].iter().step_by(aw.stride);
-                let outs = dst.add((oy * aw.out + xlo) * m);
-                // SAFETY (both arms): output `(oy, ox)` for `ox < aw.out` is
-                // `out[(oy * OW + ox) * M..][..M]`, inside `out`; `cell` is a
-                // checked offset below `V * M` (`run_host`), so its row lies
-                // inside this tap's `V * M` block.
-                if m == 16 {
-                    for (o, &cell) in cells.take(xhi - xlo).enumerate() {
-                        let o = outs.add(o * 16);
-                        let r = _mm512_loadu_ps(table.add(cell as usize));
-                        _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), r));
-                    }
-                } else {
-                    for (o, &cell) in cells.take(xhi - xlo).enumerate() {
-                        for lane in (0..m).step_by(16) {
-                            let o = outs.add(o * m + lane);
-                            let r = _mm512_loadu_ps(table.add(cell as usize + lane));
-                            _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), r));
-                        }
-                    }
+        } else {
+            for (o, &cell) in cells.enumerate() {
+                for lane in (0..m).step_by(16) {
+                    let o = outs.add(o * m + lane);
+                    let row = _mm512_loadu_ps(table.add(cell as usize + lane));
+                    _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), row));
                 }
             }
         }
-    }
+    });
     if let Some(a) = k.act {
         a.apply_slice(out);
     }
+}
+
+/// One tap over one output row: outputs `out..out + count` (positions in
+/// the image) add the tap's table rows (from `table`) picked by the cells at
+/// `cell`, `cell + stride`, ...
+struct TapRun {
+    table: usize,
+    out: usize,
+    count: usize,
+    cell: usize,
 }
 
 /// `dst += src`, 16 lanes at a time.
