@@ -15,9 +15,9 @@ mod convolution;
 mod embedding;
 mod geometry;
 mod im2col;
+mod in_place;
 mod pool;
 mod rows;
-mod space_to_depth;
 #[cfg(test)]
 pub(crate) mod test_util;
 

@@ -1,16 +1,13 @@
 //! `Conv` (opsets 1, 11, 22: the semantics did not change), 1-D and 2-D.
 //!
 //! CPU paths, chosen per call by the input's memory order:
-//! - a channels-last input (an NCHW-shaped view of NHWC memory, which the
-//!   plan arranges between a conv, or a Transpose from NHWC, and the convs
-//!   reading it; see `Kernel::emit_channels_last`) runs the patch-row path
-//!   of `rows.rs` for ungrouped convs;
-//! - an NCHW input of an ungrouped conv whose stride divides its kernel
-//!   runs as a stride-1 conv over a space-to-depth image
-//!   (`space_to_depth.rs`);
-//! - any other NCHW input runs im2col + `gemm` (below), which measured
-//!   faster for it than patch rows (the Nature CNN's first conv: 71 against
-//!   102 us per image at batch 64).
+//! - an ungrouped conv with constant weights, where the packed dense kernel
+//!   exists (AVX-512), reads its receptive fields in place (`rows.rs`,
+//!   `in_place.rs`), from NCHW input or from a channels-last one (an
+//!   NCHW-shaped view of NHWC memory, which the plan arranges between a
+//!   conv, or a Transpose from NHWC, and the convs reading it; see
+//!   `Kernel::emit_channels_last`);
+//! - any other conv runs im2col + `gemm` (below).
 //!
 //! Every path writes NCHW output, or channels-last when the plan asked.
 //!
@@ -103,7 +100,7 @@ pub(super) struct ConvKernel {
     act: Option<Activation>,
     /// The im2col buffers, reused across calls.
     scratch: Mutex<Scratch>,
-    /// The patch-row path's packed weights (`rows.rs`), made on first use
+    /// The in-place path's packed weights (`rows.rs`), made on first use
     /// (after the plan's fusions have changed the weights and bias);
     /// `None` where it does not apply.
     rows: OnceLock<Option<RowsConv>>,
@@ -563,7 +560,7 @@ impl ConvKernel {
         }
     }
 
-    /// The patch-row path's weights, if it applies: no groups, constant
+    /// The in-place path's weights, if it applies: no groups, constant
     /// host weights, the packed dense kernel on this CPU.
     fn rows_conv(&self) -> Option<&RowsConv> {
         self.rows
@@ -577,8 +574,6 @@ impl ConvKernel {
                     RowsConv::new(ConvWeights {
                         weight: w,
                         dims: (m, cg, kh, kw),
-                        stride: self.window.stride,
-                        dilation: self.window.dilation,
                         bias: self.host_bias.as_deref(),
                         act: self.act,
                     })
@@ -588,12 +583,12 @@ impl ConvKernel {
     }
 
     /// Whether the host path would read a channels-last input without a
-    /// copy (and can make channels-last output): the patch-row path.
+    /// copy (and can make channels-last output): the in-place path.
     pub(super) fn reads_channels_last(&self) -> bool {
         self.host_weight.is_some() && self.group == 1 && crate::engine::dense::has_packed_kernel()
     }
 
-    /// The patch-row path: NCHW or channels-last input, NHWC result
+    /// The in-place path: NCHW or channels-last input, NHWC result
     /// returned as a channels-last view or transposed to NCHW.
     fn run_rows(&self, x: &Tensor, rows: &RowsConv, channels_last: bool) -> candle_core::Result<Tensor> {
         let x = if channels_last { x.clone() } else { x.contiguous()? };
@@ -648,11 +643,8 @@ impl ConvKernel {
     }
 
     fn run_host(&self, x: &Tensor, weight: &[f32]) -> candle_core::Result<Tensor> {
-        // Patch rows for channels-last input; for NCHW input the
-        // `[kk, positions]` im2col + gemm measured faster (the Nature CNN's
-        // first conv: 71 against 102 us per image at batch 64).
         let channels_last = is_channels_last(x);
-        if let Some(rows) = self.rows_conv().filter(|r| r.takes_nchw() || channels_last) {
+        if let Some(rows) = self.rows_conv() {
             return self.run_rows(x, rows, channels_last);
         }
         let x = x.contiguous()?;

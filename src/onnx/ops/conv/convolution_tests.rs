@@ -280,7 +280,7 @@ fn check_paths(x_dims: &[usize], w_dims: &[usize], bias: bool, attrs: Vec<Attrib
     );
     let what = format!("x {x_dims:?} w {w_dims:?} {}", k.label());
     // The same input as a channels-last view (NHWC memory), which the
-    // patch-row path reads directly.
+    // in-place path reads directly.
     let nhwc = channels_last_view(&x);
     if x.dims()[1] > 1 && x.dims()[2..].iter().product::<usize>() > 1 {
         assert!(is_channels_last(&nhwc), "{what}: the view is not channels-last");
@@ -360,7 +360,7 @@ fn fast_and_candle_paths_agree() {
         vec![ints("strides", &[2, 2]), ints("pads", &[1, 1, 1, 1])],
         31,
     );
-    // Space-to-depth (NCHW, stride dividing the kernel) with padding.
+    // NCHW input with strides and asymmetric padding (a padded copy).
     check_paths(
         &[2, 3, 11, 13],
         &[5, 3, 4, 4],
@@ -375,7 +375,7 @@ fn fast_and_candle_paths_agree() {
         vec![ints("strides", &[3, 3]), ints("pads", &[2, 1, 0, 2])],
         36,
     );
-    // Vertical dilation with the implicit channels-last path.
+    // Vertical dilation (runs of kw * C from channels-last input).
     check_paths(
         &[2, 3, 11, 10],
         &[5, 3, 3, 3],
@@ -662,9 +662,9 @@ mod timing_batch {
                         })
                         .fold(f64::MAX, f64::min)
                 };
-                // NCHW in and out: im2col + gemm.
+                // NCHW in and out.
                 let gemm = time(&k, &x);
-                // Channels-last in: the patch-row (or implicit) path.
+                // Channels-last in.
                 let rows_nhwc = time(&k, &nhwc);
                 k.channels_last_out = true;
                 let chained = time(&k, &nhwc);

@@ -15,6 +15,11 @@ use candle_core::Tensor;
 
 use crate::onnx::ops::activation::Activation;
 
+#[cfg(target_arch = "x86_64")]
+mod kernel;
+#[cfg(target_arch = "x86_64")]
+use kernel::{k_block, tile_dispatch, tile_rows, Tile, TileRows, TILE_PANELS};
+
 /// One dense layer as the importer or a safetensors architecture found it.
 #[derive(Debug, Clone)]
 pub struct DenseLayer {
@@ -49,25 +54,68 @@ pub fn has_packed_kernel() -> bool {
 }
 
 const LANES: usize = 16;
+
+/// The left operand of a call: where each row's K values are.
+#[derive(Clone, Copy)]
+pub enum Rows<'a> {
+    /// Row `r` is `x[r * stride..][..K]`.
+    Strided { x: &'a [f32], stride: usize },
+    /// Row `r` is read in place from runs of `x` (see [`Gather`]).
+    Gathered(Gather<'a>),
+}
+
+/// Rows made of runs of one buffer: row `r`'s K values are, for each
+/// segment `s` in order, `x[starts[r] + segments[s]..][..run]`. A
+/// convolution's receptive fields are such runs of its input (`kw` values
+/// per channel and kernel row of an NCHW image, `kw * C` per kernel row of
+/// an NHWC one), so it multiplies its weights without copying patches.
+#[derive(Clone, Copy)]
+pub struct Gather<'a> {
+    pub x: &'a [f32],
+    pub starts: &'a [usize],
+    pub segments: &'a [usize],
+    pub run: usize,
+}
+
+impl Rows<'_> {
+    fn x(&self) -> &[f32] {
+        match self {
+            Rows::Strided { x, .. } => x,
+            Rows::Gathered(g) => g.x,
+        }
+    }
+}
+
+impl Gather<'_> {
+    /// The rows, copied out one after another (`[rows, K]`): the portable
+    /// path's left operand.
+    fn copy_rows(&self) -> Vec<f32> {
+        let mut rows = Vec::with_capacity(self.starts.len() * self.segments.len() * self.run);
+        for &start in self.starts {
+            for &segment in self.segments {
+                rows.extend_from_slice(&self.x[start + segment..][..self.run]);
+            }
+        }
+        rows
+    }
+
+    /// The pieces of K block `k0..k0 + kn` as `(offset from a row's start,
+    /// length)`: the contiguous runs of every row, in K order.
+    fn pieces(&self, k0: usize, kn: usize, pieces: &mut Vec<(usize, usize)>) {
+        pieces.clear();
+        let mut k = k0;
+        while k < k0 + kn {
+            let (segment, within) = (k / self.run, k % self.run);
+            let len = (self.run - within).min(k0 + kn - k);
+            pieces.push((self.segments[segment] + within, len));
+            k += len;
+        }
+    }
+}
 /// Weights from which [`PackedDense::run_split_k`] splits K, and from which
 /// `Linear` runs one row through the packed kernel: 1 MiB, past what stays
 /// in cache between calls.
 pub const SPLIT_K_FLOATS: usize = 1 << 18;
-
-/// Rows of a 4-panel tile: 24 accumulators.
-const TILE_ROWS: usize = 6;
-const TILE_PANELS: usize = 4;
-
-/// Rows per tile for a tile of `panels` panels: about 24 accumulators, so
-/// that narrow layers (a conv with 16 or 32 output channels, a Q head) still
-/// keep both FMA ports busy past their latency.
-fn tile_rows(panels: usize) -> usize {
-    match panels {
-        1 | 2 => 12,
-        3 => 8,
-        _ => TILE_ROWS,
-    }
-}
 
 /// A dense layer with host weights, ready for [`PackedDense::run`].
 #[derive(Debug, Clone)]
@@ -199,8 +247,7 @@ impl PackedDense {
     #[allow(clippy::too_many_arguments)]
     unsafe fn run_avx512_range(
         &self,
-        x: &[f32],
-        x_stride: usize,
+        lhs: &Rows,
         rows: usize,
         out: &mut [f32],
         out_stride: usize,
@@ -211,6 +258,10 @@ impl PackedDense {
         let n_panels = ps.end;
         let width = self.m.min(ps.end * LANES) - ps.start * LANES;
         let relu = finish && matches!(self.act, Some(Activation::Relu));
+        let x = lhs.x().as_ptr();
+        let mut starts = [std::ptr::null::<f32>(); 12];
+        // A gathered call's pieces of each K block (allocated only for it).
+        let mut gathered = Vec::new();
         // K in blocks whose slice of a 4-panel tile (`kc x 64` floats)
         // stays in L1 while every row tile of the call meets it; partial
         // sums wait in `out` between blocks.
@@ -219,12 +270,20 @@ impl PackedDense {
         while k0 < ks.end {
             let kn = kc.min(ks.end - k0);
             let (first, last) = (k0 == ks.start, k0 + kn == ks.end);
+            let strided = [(k0, kn)];
+            let pieces: &[(usize, usize)] = match lhs {
+                Rows::Strided { .. } => &strided,
+                Rows::Gathered(g) => {
+                    g.pieces(k0, kn, &mut gathered);
+                    &gathered
+                }
+            };
             let mut p0 = ps.start;
             while p0 < n_panels {
                 let p = (n_panels - p0).min(TILE_PANELS);
                 let cols = (self.m - p0 * LANES).min(p * LANES);
                 let t = Tile {
-                    k: kn,
+                    pieces,
                     panel: self.k * LANES,
                     w: self.panels.as_ptr().add(p0 * self.k * LANES + k0 * LANES),
                     bias: self.bias.as_ptr().add(p0 * LANES),
@@ -235,9 +294,17 @@ impl PackedDense {
                 let mut r0 = 0;
                 while r0 < rows {
                     let r = (rows - r0).min(tile_rows(p));
-                    let xp = x.as_ptr().add(r0 * x_stride + k0);
+                    let tile_rows = match lhs {
+                        Rows::Strided { stride, .. } => TileRows::Strided(x.add(r0 * stride), *stride),
+                        Rows::Gathered(g) => {
+                            for (start, &at) in starts.iter_mut().zip(&g.starts[r0..r0 + r]) {
+                                *start = x.add(at);
+                            }
+                            TileRows::Starts(&starts[..r])
+                        }
+                    };
                     let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
-                    tile_dispatch(r, p, &t, xp, x_stride, op, out_stride);
+                    tile_dispatch(r, p, &t, tile_rows, op, out_stride);
                     r0 += r;
                 }
                 p0 += p;
@@ -273,30 +340,74 @@ impl PackedDense {
         accumulate: bool,
         ps: std::ops::Range<usize>,
     ) {
+        if rows > 0 {
+            assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
+        }
+        self.run_rows(
+            &Rows::Strided { x, stride: x_stride },
+            rows,
+            out,
+            out_stride,
+            accumulate,
+            ps,
+        )
+    }
+
+    /// [`PackedDense::run_panels`] for `g.starts.len()` rows read in place
+    /// from `g.x` (see [`Gather`]).
+    pub fn run_gathered(
+        &self,
+        g: &Gather,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ps: std::ops::Range<usize>,
+    ) {
+        assert_eq!(g.segments.len() * g.run, self.k, "gathered rows are not K long");
+        let reach = g.segments.iter().max().map_or(0, |s| s + g.run);
+        let last = g.starts.iter().max().map_or(0, |s| s + reach);
+        assert!(g.x.len() >= last, "a gathered row reads past x");
+        self.run_rows(
+            &Rows::Gathered(*g),
+            g.starts.len(),
+            out,
+            out_stride,
+            accumulate,
+            ps,
+        )
+    }
+
+    /// The checks and dispatch of `run_panels` and `run_gathered`, whose
+    /// rows are in bounds.
+    fn run_rows(
+        &self,
+        lhs: &Rows,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ps: std::ops::Range<usize>,
+    ) {
         let width = self.m.min(ps.end * LANES).saturating_sub(ps.start * LANES);
         if rows == 0 || width == 0 {
             return;
         }
-        assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
         assert!(out.len() >= (rows - 1) * out_stride + width, "out is too short");
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F; the asserts above bound every
-            // row read and written.
-            unsafe {
-                self.run_avx512_range(
-                    x,
-                    x_stride,
-                    rows,
-                    out,
-                    out_stride,
-                    accumulate,
-                    (0..self.k, ps),
-                    true,
-                )
-            };
+            // SAFETY: the CPU has AVX-512F; the callers bound every row
+            // read, the assert above every row written.
+            unsafe { self.run_avx512_range(lhs, rows, out, out_stride, accumulate, (0..self.k, ps), true) };
             return;
         }
+        let copied;
+        let (x, x_stride) = match lhs {
+            Rows::Strided { x, stride } => (*x, *stride),
+            Rows::Gathered(g) => {
+                copied = g.copy_rows();
+                (&copied[..], self.k)
+            }
+        };
         if ps == (0..self.n_panels()) {
             return self.run_portable(x, x_stride, rows, out, out_stride, accumulate);
         }
@@ -347,12 +458,28 @@ impl PackedDense {
                 if i == 0 {
                     let mut out = first.lock().unwrap_or_else(|e| e.into_inner());
                     unsafe {
-                        self.run_avx512_range(x, k, rows, &mut out, m, false, (ks, 0..self.n_panels()), false)
+                        self.run_avx512_range(
+                            &Rows::Strided { x, stride: k },
+                            rows,
+                            &mut out,
+                            m,
+                            false,
+                            (ks, 0..self.n_panels()),
+                            false,
+                        )
                     };
                 } else {
                     let mut part = partials[i - 1].lock().unwrap_or_else(|e| e.into_inner());
                     unsafe {
-                        self.run_avx512_range(x, k, rows, &mut part, m, true, (ks, 0..self.n_panels()), false)
+                        self.run_avx512_range(
+                            &Rows::Strided { x, stride: k },
+                            rows,
+                            &mut part,
+                            m,
+                            true,
+                            (ks, 0..self.n_panels()),
+                            false,
+                        )
                     };
                 }
             });
@@ -369,113 +496,6 @@ impl PackedDense {
             return;
         }
         self.run(x, k, rows, out, m);
-    }
-}
-
-/// The K block of one pass: all of K unless the call has enough row tiles
-/// to reuse a block and K is long enough to spill a tile's weights out of
-/// L1 (`LEGIBLE_KC` overrides, for measurements).
-fn k_block(k: usize, rows: usize) -> usize {
-    static KC: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    let kc = *KC.get_or_init(|| {
-        std::env::var("LEGIBLE_KC")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(128)
-    });
-    if kc == 0 || rows <= TILE_ROWS * 2 || k <= kc * 3 / 2 {
-        k
-    } else {
-        kc
-    }
-}
-
-/// One column tile: up to 4 panels starting at `w`.
-#[cfg(target_arch = "x86_64")]
-struct Tile {
-    /// Steps of K in this pass.
-    k: usize,
-    /// Floats from one panel to the next.
-    panel: usize,
-    w: *const f32,
-    bias: *const f32,
-    /// Valid output columns in this tile (the panels are zero-padded).
-    cols: usize,
-    /// Add to what `out` holds (a later K block) instead of to the bias.
-    accumulate: bool,
-    relu: bool,
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn tile_dispatch(r: usize, p: usize, t: &Tile, x: *const f32, xs: usize, out: *mut f32, os: usize) {
-    macro_rules! go {
-        ($($r:literal, $p:literal);*) => {
-            match (r, p) {
-                $(($r, $p) => tile::<$r, $p>(t, x, xs, out, os),)*
-                _ => unreachable!("tile sizes are bounded by tile_rows and TILE_PANELS"),
-            }
-        };
-    }
-    go!(1,1; 1,2; 1,3; 1,4; 2,1; 2,2; 2,3; 2,4; 3,1; 3,2; 3,3; 3,4;
-        4,1; 4,2; 4,3; 4,4; 5,1; 5,2; 5,3; 5,4; 6,1; 6,2; 6,3; 6,4;
-        7,1; 7,2; 7,3; 8,1; 8,2; 8,3; 9,1; 9,2; 10,1; 10,2; 11,1; 11,2; 12,1; 12,2)
-}
-
-/// `R` rows x `P` panels of output, accumulated in registers over all of K.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn tile<const R: usize, const P: usize>(t: &Tile, x: *const f32, xs: usize, out: *mut f32, os: usize) {
-    use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); P]; R];
-    if t.accumulate {
-        for (r, row) in acc.iter_mut().enumerate() {
-            for (p, v) in row.iter_mut().enumerate() {
-                let c0 = p * LANES;
-                let src = out.add(r * os + c0);
-                let n = t.cols - c0;
-                *v = if n >= LANES {
-                    _mm512_loadu_ps(src)
-                } else {
-                    _mm512_maskz_loadu_ps(((1u32 << n) - 1) as u16, src)
-                };
-            }
-        }
-    } else {
-        for p in 0..P {
-            let b = _mm512_loadu_ps(t.bias.add(p * LANES));
-            for row in acc.iter_mut() {
-                row[p] = b;
-            }
-        }
-    }
-    let panel = t.panel;
-    for kk in 0..t.k {
-        let mut w = [_mm512_setzero_ps(); P];
-        for (p, wp) in w.iter_mut().enumerate() {
-            *wp = _mm512_loadu_ps(t.w.add(p * panel + kk * LANES));
-        }
-        for (r, row) in acc.iter_mut().enumerate() {
-            let xv = _mm512_set1_ps(*x.add(r * xs + kk));
-            for p in 0..P {
-                row[p] = _mm512_fmadd_ps(xv, w[p], row[p]);
-            }
-        }
-    }
-    let zero = _mm512_setzero_ps();
-    for (r, row) in acc.iter().enumerate() {
-        for (p, &v) in row.iter().enumerate() {
-            let v = if t.relu { _mm512_max_ps(v, zero) } else { v };
-            let c0 = p * LANES;
-            let dst = out.add(r * os + c0);
-            let n = t.cols - c0;
-            if n >= LANES {
-                _mm512_storeu_ps(dst, v);
-            } else {
-                _mm512_mask_storeu_ps(dst, ((1u32 << n) - 1) as u16, v);
-            }
-        }
     }
 }
 
@@ -544,6 +564,64 @@ mod tests {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod gathered_tests {
+    use super::*;
+
+    /// Rows read in place give what the same rows copied out give, over K
+    /// blocks that cross segments (run 5 and 48 against blocks of 128),
+    /// tile edges, panel ranges and accumulation; out of bounds is refused.
+    #[test]
+    fn gathered_rows_match_copied_rows() {
+        let mut seed = 7u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(run, n_seg, m, rows) in &[(5, 60, 40, 29), (48, 5, 70, 13), (3, 4, 16, 7), (1, 9, 33, 64)] {
+            let k = run * n_seg;
+            let x: Vec<f32> = (0..4000).map(|_| next()).collect();
+            // Overlapping, out-of-order segments and rows, as a conv's are.
+            let segments: Vec<usize> = (0..n_seg).map(|s| (s * 37) % 500).collect();
+            let starts: Vec<usize> = (0..rows).map(|r| (r * 53) % 300).collect();
+            let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
+            let b: Vec<f32> = (0..m).map(|_| next()).collect();
+            let layer = PackedDense::new(w, k, m, Some(&b), Some(Activation::Relu));
+            let g = Gather {
+                x: &x,
+                starts: &starts,
+                segments: &segments,
+                run,
+            };
+            let copied = g.copy_rows();
+            let ps = 1..layer.n_panels();
+            let width = m - 16;
+            for accumulate in [false, true] {
+                let start: Vec<f32> = (0..rows * width).map(|i| (i % 3) as f32).collect();
+                let (mut got, mut want) = (start.clone(), start);
+                layer.run_gathered(&g, &mut got, width, accumulate, ps.clone());
+                layer.run_panels(&copied, k, rows, &mut want, width, accumulate, ps.clone());
+                for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        "run {run} rows {rows} accumulate {accumulate} at {i}: {g} vs {e}"
+                    );
+                }
+            }
+        }
+        let layer = PackedDense::new(vec![1.0; 8], 4, 2, None, None);
+        let x = [0f32; 10];
+        let g = Gather {
+            x: &x,
+            starts: &[0, 7],
+            segments: &[0, 2],
+            run: 2,
+        };
+        let refused = std::panic::catch_unwind(|| layer.run_gathered(&g, &mut [0.0; 4], 2, false, 0..1));
+        assert!(refused.is_err(), "a row reading past x must be refused");
     }
 }
 
