@@ -151,13 +151,24 @@ impl OnnxModel {
 
     /// A model with one input and one output, both batch-major: `rows`
     /// through the plan in cache-sized chunks (`engine::chunks`), in
-    /// parallel when more than one thread is allowed. What a Q-network's
-    /// caller wants; `run` is one plan call whatever the batch.
+    /// parallel when more than one thread is allowed. A stage whose weights
+    /// are past the cache (the Nature CNN's dense layer) runs on larger
+    /// chunks than the convolutions before it (`Plan::stages`). What a
+    /// Q-network's caller wants; `run` is one plan call whatever the batch.
     pub fn forward_rows(&self, rows: &Tensor) -> Result<Tensor> {
         let chunk = self.chunk_rows(rows)?;
-        crate::engine::chunks::forward_in_chunks(rows, chunk, |part| {
-            Ok(self.plan.run(&[part])?.swap_remove(0))
-        })
+        let Some(stages) = self.stages(rows, chunk) else {
+            return crate::engine::chunks::forward_in_chunks(rows, chunk, |part| {
+                Ok(self.plan.run(&[part])?.swap_remove(0))
+            });
+        };
+        let mut x = rows.clone();
+        for stage in stages {
+            x = crate::engine::chunks::forward_in_chunks(&x, stage.chunk, |part| {
+                self.plan.run_stage(&stage, &part, None)
+            })?;
+        }
+        Ok(x)
     }
 
     /// [`Self::forward_rows`] on the calling thread, chunk after chunk,
@@ -165,23 +176,46 @@ impl OnnxModel {
     /// a forward pass spends its time (`bench --profile`).
     pub fn forward_rows_profiled(&self, rows: &Tensor, times: &mut [plan::StepTime]) -> Result<Tensor> {
         let chunk = self.chunk_rows(rows)?;
-        let n = rows.dims().first().copied().unwrap_or(0);
-        if n <= chunk {
+        let Some(stages) = self.stages(rows, chunk) else {
             return Ok(self
                 .plan
                 .run_profiled(std::slice::from_ref(rows), times)?
                 .swap_remove(0));
+        };
+        let mut x = rows.clone();
+        for stage in stages {
+            let n = x.dims().first().copied().unwrap_or(0);
+            // The chunk sizes `forward_in_chunks` uses on one thread.
+            let size = n.div_ceil(n.div_ceil(stage.chunk.max(1)).max(1)).max(1);
+            let mut parts = Vec::with_capacity(n.div_ceil(size));
+            for start in (0..n).step_by(size) {
+                let part = x
+                    .narrow(0, start, size.min(n - start))
+                    .map_err(|e| crate::Error::tensor("splitting the batch", e))?;
+                parts.push(self.plan.run_stage(&stage, &part, Some(&mut *times))?);
+            }
+            x = match parts.len() {
+                1 => parts.swap_remove(0),
+                _ => Tensor::cat(&parts, 0).map_err(|e| crate::Error::tensor("joining the batch", e))?,
+            };
         }
-        // The chunk sizes `forward_in_chunks` uses on one thread.
-        let size = n.div_ceil(n.div_ceil(chunk));
-        let mut parts = Vec::with_capacity(n.div_ceil(size));
-        for start in (0..n).step_by(size) {
-            let part = rows
-                .narrow(0, start, size.min(n - start))
-                .map_err(|e| crate::Error::tensor("splitting the batch", e))?;
-            parts.push(self.plan.run_profiled(&[part], times)?.swap_remove(0));
+        Ok(x)
+    }
+
+    /// The stages `forward_rows` runs `rows` through, each with its chunk
+    /// size (`Plan::stages`), or `None` to run the whole plan over chunks
+    /// of `chunk` rows (an output that is not batch-major: one chunk).
+    fn stages(&self, rows: &Tensor, chunk: usize) -> Option<Vec<plan::Stage>> {
+        let n = rows.dims().first().copied().unwrap_or(0);
+        // No stage runs on fewer rows than `chunk`: a batch within it is
+        // one stage in one chunk.
+        if n <= chunk {
+            return None;
         }
-        Tensor::cat(&parts, 0).map_err(|e| crate::Error::tensor("joining the batch", e))
+        let device = rows.device();
+        self.plan.stages(n, |row_bytes| {
+            crate::engine::chunks::chunk_rows(row_bytes, device)
+        })
     }
 
     /// The rows per chunk `forward_rows` splits `rows` into, after checking

@@ -15,8 +15,10 @@ use super::ops::activation::Activation;
 use super::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 
 mod fusion;
+mod stages;
 use crate::error::{Error, Result, UnsupportedOp};
 use fusion::{fuse, fuse_embedding_convs, fuse_input_scales, prefer_channels_last};
+pub use stages::Stage;
 
 #[derive(Debug, Clone)]
 pub struct PlanInput {
@@ -77,6 +79,9 @@ pub struct Plan {
     steps: Vec<Step>,
     n_slots: usize,
     row_bytes: Option<usize>,
+    /// Where a forward pass may be cut into stages (`stages.rs`).
+    cuts: Vec<stages::Cut>,
+    step_sizes: Vec<stages::StepSize>,
 }
 
 /// A kernel step before fusion and liveness.
@@ -275,6 +280,9 @@ impl Plan {
         for (slot, s) in last_use {
             steps[s].free.push(slot);
         }
+        let input_slots: Vec<usize> = graph.inputs.iter().map(|i| i.value).collect();
+        let cuts = stages::find_cuts(&steps, &input_slots, &graph_outputs, &facts);
+        let step_sizes = stages::step_sizes(&steps, &facts);
 
         let inputs = graph
             .inputs
@@ -318,6 +326,8 @@ impl Plan {
             steps,
             n_slots: graph.values.len(),
             row_bytes,
+            cuts,
+            step_sizes,
         })
     }
 
@@ -471,37 +481,83 @@ impl Plan {
         self.run_timed(inputs, Some(times))
     }
 
-    fn run_timed(&self, inputs: &[Tensor], mut times: Option<&mut [StepTime]>) -> Result<Vec<Tensor>> {
+    fn run_timed(&self, inputs: &[Tensor], times: Option<&mut [StepTime]>) -> Result<Vec<Tensor>> {
         let batch = self.bind(inputs)?;
-        let ctx = RunCtx { batch };
-        let mut slots: Vec<Option<Tensor>> = vec![None; self.n_slots];
+        let mut slots = self.fresh_slots(batch)?;
         for (spec, t) in self.inputs.iter().zip(inputs) {
-            let widened;
-            let t = if t.dtype() != spec.dtype {
-                // A half-precision array for a widened input (checked by `bind`).
-                widened = t
-                    .to_dtype(spec.dtype)
-                    .map_err(|e| Error::tensor(format!("widening input '{}' to f32", spec.name), e))?;
-                &widened
-            } else {
-                t
-            };
-            let t = if t.device().same_device(&self.device) {
-                t.clone()
-            } else {
-                t.to_device(&self.device)
-                    .map_err(|e| Error::tensor(format!("moving input '{}' to the device", spec.name), e))?
-            };
-            slots[spec.slot] = Some(t);
+            slots[spec.slot] = Some(self.prepare_input(spec, t)?);
         }
+        self.run_steps(0..self.steps.len(), &mut slots, batch, times)?;
+        self.outputs
+            .iter()
+            .map(|o| match &o.source {
+                Source::Slot(s) => Ok(slots[*s].clone().expect("graph outputs are kept to the end")),
+                Source::Const(t) => Ok(t.clone()),
+                Source::Dims(v, scalar) => materialize(v, *scalar, batch, &self.device),
+            })
+            .collect()
+    }
+
+    /// Steps `stage.steps` alone, on `x` in the stage's input slot, giving
+    /// the value in its output slot: one stage of a forward pass cut by
+    /// [`Plan::stages`] (the first stage takes the plan's input, checked as
+    /// [`Plan::run`] checks it).
+    pub fn run_stage(&self, stage: &Stage, x: &Tensor, times: Option<&mut [StepTime]>) -> Result<Tensor> {
+        let (batch, x) = match self.inputs.iter().find(|i| i.slot == stage.input) {
+            Some(spec) => (self.bind(std::slice::from_ref(x))?, self.prepare_input(spec, x)?),
+            None => (x.dims().first().copied().unwrap_or(1), x.clone()),
+        };
+        let mut slots = self.fresh_slots(batch)?;
+        slots[stage.input] = Some(x);
+        self.run_steps(stage.steps.clone(), &mut slots, batch, times)?;
+        Ok(slots[stage.output]
+            .take()
+            .expect("a stage's output is kept to its end"))
+    }
+
+    /// An input as the plan computes it: widened from half precision, on
+    /// the plan's device (its dtype and shape checked by `bind`).
+    fn prepare_input(&self, spec: &PlanInput, t: &Tensor) -> Result<Tensor> {
+        let widened;
+        let t = if t.dtype() != spec.dtype {
+            widened = t
+                .to_dtype(spec.dtype)
+                .map_err(|e| Error::tensor(format!("widening input '{}' to f32", spec.name), e))?;
+            &widened
+        } else {
+            t
+        };
+        if t.device().same_device(&self.device) {
+            Ok(t.clone())
+        } else {
+            t.to_device(&self.device)
+                .map_err(|e| Error::tensor(format!("moving input '{}' to the device", spec.name), e))
+        }
+    }
+
+    /// The slots of one call, with the constants and shape values kernels
+    /// read placed in them.
+    fn fresh_slots(&self, batch: usize) -> Result<Vec<Option<Tensor>>> {
+        let mut slots: Vec<Option<Tensor>> = vec![None; self.n_slots];
         for (slot, t) in &self.constants {
             slots[*slot] = Some(t.clone());
         }
         for (slot, values, scalar) in &self.dims {
             slots[*slot] = Some(materialize(values, *scalar, batch, &self.device)?);
         }
+        Ok(slots)
+    }
+
+    fn run_steps(
+        &self,
+        steps: std::ops::Range<usize>,
+        slots: &mut [Option<Tensor>],
+        batch: usize,
+        mut times: Option<&mut [StepTime]>,
+    ) -> Result<()> {
+        let ctx = RunCtx { batch };
         let mut args: Vec<Tensor> = Vec::with_capacity(8);
-        for (k, step) in self.steps.iter().enumerate() {
+        for (k, step) in self.steps.iter().enumerate().take(steps.end).skip(steps.start) {
             let started = times.as_ref().map(|_| Instant::now());
             args.clear();
             for &i in &step.inputs {
@@ -537,14 +593,7 @@ impl Plan {
                 times[k].calls += 1;
             }
         }
-        self.outputs
-            .iter()
-            .map(|o| match &o.source {
-                Source::Slot(s) => Ok(slots[*s].clone().expect("graph outputs are kept to the end")),
-                Source::Const(t) => Ok(t.clone()),
-                Source::Dims(v, scalar) => materialize(v, *scalar, batch, &self.device),
-            })
-            .collect()
+        Ok(())
     }
 }
 

@@ -254,6 +254,10 @@ fn gemv_row(x: &[f32], w: &[f32], m: usize, out: &mut [f32]) {
 }
 
 impl Kernel for Linear {
+    fn weight_bytes(&self) -> usize {
+        self.k * self.m * std::mem::size_of::<f32>()
+    }
+
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = if self.trans_a {
             inputs[0].t()?

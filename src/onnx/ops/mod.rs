@@ -107,6 +107,14 @@ pub trait Kernel: Send + Sync + Debug {
         None
     }
 
+    /// Bytes of constant weights this kernel reads on every call. The plan
+    /// runs a step whose weights are past the cache on more rows at a time
+    /// than the cache-sized chunks its convolutions want, so that the
+    /// weights stream from memory fewer times (`Plan::stages`).
+    fn weight_bytes(&self) -> usize {
+        0
+    }
+
     /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
     fn label(&self) -> String {
         format!("{self:?}")

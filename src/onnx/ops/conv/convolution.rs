@@ -442,6 +442,12 @@ impl Kernel for ConvKernel {
         true
     }
 
+    fn weight_bytes(&self) -> usize {
+        self.host_weight
+            .as_ref()
+            .map_or(0, |w| std::mem::size_of_val(w.as_slice()))
+    }
+
     fn label(&self) -> String {
         let mut s = String::from("Conv");
         if let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) {
