@@ -30,6 +30,9 @@ use crate::engine::dense::PackedDense;
 use crate::engine::threads;
 use crate::onnx::ops::activation::Activation;
 
+/// Input shapes whose geometry a conv keeps.
+const GEOMETRIES: usize = 8;
+
 /// The input's memory order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum Order {
@@ -46,8 +49,9 @@ pub(super) struct RowsConv {
     m: usize,
     nchw: PackedDense,
     nhwc: PackedDense,
-    /// The in-place geometries of the input shapes seen so far (a model's
-    /// spatial size rarely changes, but nothing forbids it).
+    /// The in-place geometries of the last input shapes seen (a model's
+    /// spatial size rarely changes, but nothing forbids it), at most
+    /// `GEOMETRIES`.
     geometries: Mutex<Vec<Arc<InPlace>>>,
 }
 
@@ -103,6 +107,9 @@ impl RowsConv {
             return g.clone();
         }
         let g = Arc::new(InPlace::new(order, cg, (ah, aw)));
+        if seen.len() == GEOMETRIES {
+            seen.remove(0);
+        }
         seen.push(g.clone());
         g
     }
