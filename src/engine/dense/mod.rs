@@ -453,34 +453,28 @@ impl PackedDense {
             let first = std::sync::Mutex::new(&mut *out);
             crate::engine::threads::for_each_part(parts, rows * k * m, |i| {
                 let ks = i * block..((i + 1) * block).min(k);
+                let lhs = Rows::Strided { x, stride: k };
                 // SAFETY: the CPU has AVX-512F; x holds rows x k and each
                 // output rows x m (asserted above / allocated so).
-                if i == 0 {
-                    let mut out = first.lock().unwrap_or_else(|e| e.into_inner());
-                    unsafe {
-                        self.run_avx512_range(
-                            &Rows::Strided { x, stride: k },
-                            rows,
-                            &mut out,
-                            m,
-                            false,
-                            (ks, 0..self.n_panels()),
-                            false,
-                        )
-                    };
-                } else {
-                    let mut part = partials[i - 1].lock().unwrap_or_else(|e| e.into_inner());
-                    unsafe {
-                        self.run_avx512_range(
-                            &Rows::Strided { x, stride: k },
-                            rows,
-                            &mut part,
-                            m,
-                            true,
-                            (ks, 0..self.n_panels()),
-                            false,
-                        )
-                    };
+                let run = |dst: &mut [f32], accumulate| unsafe {
+                    self.run_avx512_range(
+                        &lhs,
+                        rows,
+                        dst,
+                        m,
+                        accumulate,
+                        (ks.clone(), 0..self.n_panels()),
+                        false,
+                    )
+                };
+                // The first part starts from the bias in `out`; the others
+                // accumulate into their zeroed partial sums.
+                match i {
+                    0 => run(&mut first.lock().unwrap_or_else(|e| e.into_inner())[..], false),
+                    _ => run(
+                        &mut partials[i - 1].lock().unwrap_or_else(|e| e.into_inner())[..],
+                        true,
+                    ),
                 }
             });
             let out = &mut out[..rows * m];
