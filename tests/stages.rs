@@ -38,21 +38,22 @@ fn the_nature_cnn_runs_its_dense_layer_over_the_whole_batch() {
     let fc = step_of(&model, "/fc/Gemm");
     let conv3 = step_of(&model, "/conv3/Conv");
     assert!(
-        stages[0].steps.contains(&conv3) && stages[0].chunk == 16,
+        stages[0].steps().contains(&conv3) && stages[0].chunk() == 16,
         "{stages:?}"
     );
     assert!(
-        stages[1].steps.contains(&fc) && stages[1].chunk == 256,
+        stages[1].steps().contains(&fc) && stages[1].chunk() == 256,
         "{stages:?}"
     );
-    assert_eq!(stages[0].steps.end, stages[1].steps.start);
-    assert_eq!(stages[0].output, stages[1].input);
+    assert!(stages[0].feeds(&stages[1]), "{stages:?}");
     // Few rows: the weights stream once per chunk whatever the cut, and
     // the stages' chunks never exceed the batch.
     for rows in [1, 16, 40] {
         let stages = model.plan.stages(rows, |b| chunk_rows(b, &device)).unwrap();
-        assert!(stages.iter().all(|s| s.chunk <= rows), "{rows}: {stages:?}");
-        assert_eq!(stages.last().unwrap().steps.end, model.plan.step_times().len());
+        assert!(stages.iter().all(|s| s.chunk() <= rows), "{rows}: {stages:?}");
+        assert!(stages.windows(2).all(|w| w[0].feeds(&w[1])), "{rows}: {stages:?}");
+        assert_eq!(stages[0].steps().start, 0);
+        assert_eq!(stages.last().unwrap().steps().end, model.plan.step_times().len());
     }
 }
 
@@ -63,7 +64,7 @@ fn an_mlp_in_cache_is_one_stage() {
     for rows in [1, 256, 5000] {
         let stages = model.plan.stages(rows, |b| chunk_rows(b, &device)).unwrap();
         assert_eq!(stages.len(), 1, "{rows}: {stages:?}");
-        assert_eq!(stages[0].steps, 0..model.plan.step_times().len());
+        assert_eq!(stages[0].steps(), 0..model.plan.step_times().len());
     }
 }
 

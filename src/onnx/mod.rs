@@ -164,7 +164,7 @@ impl OnnxModel {
         };
         let mut x = rows.clone();
         for stage in stages {
-            x = crate::engine::chunks::forward_in_chunks(&x, stage.chunk, |part| {
+            x = crate::engine::chunks::forward_in_chunks(&x, stage.chunk(), |part| {
                 self.plan.run_stage(&stage, &part, None)
             })?;
         }
@@ -186,7 +186,7 @@ impl OnnxModel {
         for stage in stages {
             let n = x.dims().first().copied().unwrap_or(0);
             // The chunk sizes `forward_in_chunks` uses on one thread.
-            let size = n.div_ceil(n.div_ceil(stage.chunk.max(1)).max(1)).max(1);
+            let size = n.div_ceil(n.div_ceil(stage.chunk().max(1)).max(1)).max(1);
             let mut parts = Vec::with_capacity(n.div_ceil(size));
             for start in (0..n).step_by(size) {
                 let part = x

@@ -35,12 +35,30 @@ pub(super) struct StepSize {
 
 /// One stage of a forward pass: steps `steps`, from the value in slot
 /// `input` to the value in slot `output`, over chunks of `chunk` rows.
+/// Only [`Plan::stages`] makes them, so [`Plan::run_stage`] can trust them.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Stage {
-    pub steps: Range<usize>,
-    pub input: usize,
-    pub output: usize,
-    pub chunk: usize,
+    pub(super) steps: Range<usize>,
+    pub(super) input: usize,
+    pub(super) output: usize,
+    chunk: usize,
+}
+
+impl Stage {
+    /// The plan steps it runs (indices into `Plan::step_times`).
+    pub fn steps(&self) -> Range<usize> {
+        self.steps.clone()
+    }
+
+    /// Rows per chunk.
+    pub fn chunk(&self) -> usize {
+        self.chunk
+    }
+
+    /// Whether `next` starts from the value this stage ends with.
+    pub fn feeds(&self, next: &Stage) -> bool {
+        self.steps.end == next.steps.start && self.output == next.input
+    }
 }
 
 /// Weights from which a stage's weights count as streamed from memory on
@@ -133,7 +151,7 @@ impl Plan {
         // input row bytes).
         let mut bounds = vec![(0, input.slot, None)];
         bounds.extend(self.cuts.iter().map(|c| (c.step, c.slot, Some(c.row_bytes))));
-        let mut stages: Vec<Sized> = bounds
+        let mut stages: Vec<Costed> = bounds
             .iter()
             .enumerate()
             .map(|(i, &(start, slot, in_bytes))| {
@@ -150,7 +168,7 @@ impl Plan {
                 if let Some(b) = row_bytes.filter(|&b| b > 0 && streamed > 0) {
                     chunk = chunk.max(streamed / b);
                 }
-                Sized {
+                Costed {
                     stage: Stage {
                         steps: start..end,
                         input: slot,
@@ -168,8 +186,8 @@ impl Plan {
         // streams the weights again, the larger one spills the other
         // stage's rows from the cache.
         let chunks = |chunk: usize| rows.div_ceil(chunk.max(1));
-        let again = |s: &Sized, chunk: usize| s.streamed * (chunks(chunk) - chunks(s.stage.chunk));
-        let spill = |s: &Sized, chunk: usize| {
+        let again = |s: &Costed, chunk: usize| s.streamed * (chunks(chunk) - chunks(s.stage.chunk));
+        let spill = |s: &Costed, chunk: usize| {
             if chunk > s.stage.chunk {
                 rows * s.row_bytes
             } else {
@@ -203,7 +221,7 @@ impl Plan {
 }
 
 /// A stage with what its chunk size costs.
-struct Sized {
+struct Costed {
     stage: Stage,
     /// Its weights when past the cache (streamed once per chunk), else 0.
     streamed: usize,
