@@ -495,6 +495,52 @@ fn fast_and_candle_paths_agree() {
     );
 }
 
+/// Seeded random geometries (kernels 1-4, strides 1-3, dilations 1-2,
+/// asymmetric pads 0-2, 1-5 input channels, 1-20 outputs across the
+/// 16-channel panels, 1-D and 2-D): every host path agrees with the
+/// reference, as real exports bring shapes no fixture has.
+#[test]
+fn random_geometries_agree_with_the_reference() {
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = |lo: usize, hi: usize| {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        lo + ((state >> 33) as usize) % (hi - lo + 1)
+    };
+    for case in 0..60 {
+        let one_d = next(0, 4) == 0;
+        let axes = if one_d { 1 } else { 2 };
+        let (n, c, m) = (next(1, 3), next(1, 5), next(1, 20));
+        let mut kernel = Vec::new();
+        let mut input = Vec::new();
+        let (mut strides, mut dilations, mut pads) = (Vec::new(), Vec::new(), vec![0i64; 2 * axes]);
+        for a in 0..axes {
+            let (k, s, d) = (next(1, 4), next(1, 3), next(1, 2));
+            let (pb, pe) = (next(0, 2), next(0, 2));
+            let extent = (k - 1) * d + 1;
+            // At least one output position.
+            let size = next(extent.saturating_sub(pb + pe).max(1), extent + 6);
+            kernel.push(k);
+            input.push(size);
+            strides.push(s as i64);
+            dilations.push(d as i64);
+            pads[a] = pb as i64;
+            pads[axes + a] = pe as i64;
+        }
+        let mut x_dims = vec![n, c];
+        x_dims.extend(&input);
+        let mut w_dims = vec![m, c];
+        w_dims.extend(&kernel);
+        let attrs = vec![
+            ints("strides", &strides),
+            ints("dilations", &dilations),
+            ints("pads", &pads),
+        ];
+        check_paths(&x_dims, &w_dims, case % 3 != 0, attrs, 100 + case as u64);
+    }
+}
+
 #[test]
 fn fused_bias_and_relu() {
     let x = random(&[2, 3, 6, 6], 30);
