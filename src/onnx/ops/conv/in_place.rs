@@ -2,10 +2,11 @@
 //! are output positions, and each row's K values are runs of the input
 //! itself (`engine::dense::Gather`), so no patch is ever copied.
 //!
-//! Every tap of a position is `start(position) + segment + t` for a run of
-//! `t`: for an NCHW image the segments are `(c, kernel row)` with runs of
-//! `kw` values, for a channels-last one kernel rows with runs of `kw * C`
-//! (one value or `C` values per tap when the kernel is dilated across).
+//! Every tap of a position is at `start(position) + segment + t`, with `t`
+//! below the run length: for an NCHW image the segments are `(c, kernel
+//! row)` with runs of `kw` values, for a channels-last one kernel rows with
+//! runs of `kw * C` (one value or `C` values per tap when the kernel is
+//! dilated across).
 //! That is the patch order the weights are packed in (`(c, kh, kw)` and
 //! `(kh, kw, c)`). A padded conv reads a zero-padded copy of each image,
 //! one write of the input instead of one per tap.
