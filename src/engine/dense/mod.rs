@@ -171,23 +171,7 @@ impl PackedDense {
     /// `out[r * out_stride + j] = act(sum_i x[r * x_stride + i] W[i, j] + b[j])`
     /// for `r < rows`, `j < m`. The rest of `out` is left alone.
     pub fn run(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
-        self.run_into(x, x_stride, rows, out, out_stride, false)
-    }
-
-    /// [`PackedDense::run`], or with `accumulate` adding `x W` to what `out`
-    /// holds instead of to the bias (the bias is not added; the activation
-    /// is applied to the sum). A convolution runs one layer per kernel row
-    /// this way (`onnx::ops::conv::rows`).
-    pub fn run_into(
-        &self,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        out: &mut [f32],
-        out_stride: usize,
-        accumulate: bool,
-    ) {
-        self.run_panels(x, x_stride, rows, out, out_stride, accumulate, 0..self.n_panels())
+        self.run_panels(x, x_stride, rows, out, out_stride, false, 0..self.n_panels())
     }
 
     fn run_portable(
@@ -324,11 +308,11 @@ impl PackedDense {
         self.m.div_ceil(LANES)
     }
 
-    /// [`PackedDense::run_into`] for the output columns of panels `ps`
-    /// only, written from column 0 of `out` (`out_stride` at least their
-    /// width): what lets two threads share one call's columns, and what
-    /// `run_into` calls with every panel. Without AVX-512 a part of the
-    /// panels is computed whole and its columns copied out.
+    /// [`PackedDense::run`] for the output columns of panels `ps` only,
+    /// written from column 0 of `out` (`out_stride` at least their width),
+    /// or with `accumulate` adding `x W` to what `out` holds instead of to
+    /// the bias (the activation is applied to the sum). Without AVX-512 a
+    /// part of the panels is computed whole and its columns copied out.
     #[allow(clippy::too_many_arguments)]
     pub fn run_panels(
         &self,
@@ -623,7 +607,7 @@ mod gathered_tests {
 mod accumulate_tests {
     use super::*;
 
-    /// `run_into(.., accumulate)` adds to `out` and skips the bias, across
+    /// `run_panels(.., accumulate, ..)` adds to `out` and skips the bias, across
     /// K blocks and tile edges, on both paths.
     #[test]
     fn accumulate_adds_to_out() {
@@ -642,7 +626,7 @@ mod accumulate_tests {
             if portable {
                 layer.run_portable(&x, k, rows, &mut out, m, true);
             } else {
-                layer.run_into(&x, k, rows, &mut out, m, true);
+                layer.run_panels(&x, k, rows, &mut out, m, true, 0..layer.n_panels());
             }
             for r in 0..rows {
                 for j in 0..m {
