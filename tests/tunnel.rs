@@ -205,6 +205,7 @@ fn seeded_run() -> Vec<AlphaResult> {
         seed: 3,
         observer: None,
         sample: None,
+        crashes: true,
         quiet: true,
     };
     let r = evaluate(&set, &cfg).unwrap();
@@ -227,6 +228,18 @@ fn legibility_trades_other_colours_for_legibility_on_a_seeded_run() {
         "L should rise from alpha 0 to 1: {r:?}"
     );
     assert_eq!(r[0].legibility_gain, Some(1.0));
+}
+
+#[test]
+fn crashes_add_up_to_the_failed_episodes_on_a_seeded_run() {
+    for r in seeded_run() {
+        let c = r.crashes.clone().expect("the seeded run classifies crashes");
+        let failed = ((1.0 - r.success) * 40.0).round() as usize;
+        assert_eq!(c.crashes, failed, "{r:?}");
+        assert_eq!(c.blind + c.dead_end, c.crashes, "{c:?}");
+        assert_eq!(c.square + c.vertical + c.horizontal, c.crashes, "{c:?}");
+        assert_eq!(c.dead_end == 0, c.dead_end_steps == 0.0, "{c:?}");
+    }
 }
 
 #[test]
@@ -270,6 +283,7 @@ fn training_writes_weights_log_and_kept_checkpoints_deterministically() {
             epsilon: 0.1,
             envs: 2,
             target_sync: 10,
+            all_actions: false,
             warmup: 16,
             tunnels: 6,
             max_time: Duration::from_secs(120),

@@ -95,6 +95,11 @@ pub struct TrainArgs {
     target_sync: usize,
     #[arg(long, default_value_t = 2000)]
     warmup: usize,
+    /// Also store the transitions of the two actions not taken at every
+    /// step (the tunnel is deterministic): far more examples of entering
+    /// an obstacle than epsilon's random moves give.
+    #[arg(long)]
+    all_actions: bool,
     /// Seconds between checkpoints.
     #[arg(long, default_value_t = 60)]
     checkpoint_secs: u64,
@@ -141,6 +146,7 @@ pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
         epsilon: a.epsilon,
         envs: a.envs,
         target_sync: a.target_sync,
+        all_actions: a.all_actions,
         warmup: a.warmup,
         tunnels: a.tunnels,
         max_time: Duration::from_secs_f64(a.minutes * 60.0),
@@ -221,6 +227,11 @@ pub struct EvalArgs {
     /// One JSON object per alpha instead of the tables.
     #[arg(long)]
     json: bool,
+    /// Also say why episodes crashed: blind (a move beside the obstacle was
+    /// safe) or in a dead end, and the shape hit (a table, or a `crashes`
+    /// object in each JSON line).
+    #[arg(long)]
+    crashes: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -249,6 +260,7 @@ pub fn eval(a: EvalArgs, device: &Device) -> Result<()> {
         seed: a.seed,
         observer: a.observer,
         sample: a.sample,
+        crashes: a.crashes,
         quiet: a.quiet,
     };
     let results = exp::eval::evaluate(&set, &cfg)?;

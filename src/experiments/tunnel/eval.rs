@@ -21,6 +21,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
+use super::crashes::{classify, Crashes};
 use super::env::{view_channels, Agent, Tunnel, TunnelParams};
 use super::progress::Progress;
 use crate::legibility::{LegibilityHead, ObserverModel};
@@ -42,6 +43,8 @@ pub struct EvalConfig {
     /// Sample actions from `softmax(Q_leg / tau)` (the authors' code)
     /// instead of the argmax (the paper's text).
     pub sample: Option<f64>,
+    /// Classify the crashes of every alpha (`AlphaResult::crashes`).
+    pub crashes: bool,
     pub quiet: bool,
 }
 
@@ -55,6 +58,10 @@ pub struct AlphaResult {
     pub legibility: f64,
     /// `L / L_{alpha=0}`; `None` when no `alpha = 0` was run.
     pub legibility_gain: Option<f64>,
+    /// Why episodes crashed, with `EvalConfig::crashes` (left out of the
+    /// JSON otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crashes: Option<Crashes>,
 }
 
 /// Load a tunnel set file for `colors` colours: its network and observer,
@@ -202,6 +209,7 @@ pub fn summarize(alpha: f64, episodes: &[(&Tunnel, usize)], r: &Rollout) -> Alph
         success: mean(success as f64, episodes.len()),
         legibility: mean(r.posterior_sum, r.transitions as usize),
         legibility_gain: None,
+        crashes: None,
     }
 }
 
@@ -235,7 +243,12 @@ pub fn evaluate(set: &PolicySet, cfg: &EvalConfig) -> Result<Vec<AlphaResult>> {
         let mut rng = StdRng::seed_from_u64(cfg.seed ^ 0x5eed_0000 ^ k as u64);
         let sample = cfg.sample.map(|tau| (tau, &mut rng));
         let r = rollout(set, &head, &eps, sample, Some((&mut bar, k as u64 * per)))?;
-        results.push(summarize(alpha, &eps, &r));
+        let mut summary = summarize(alpha, &eps, &r);
+        if cfg.crashes {
+            let each = eps.iter().zip(&r.agents).zip(&r.paths);
+            summary.crashes = Some(classify(each.map(|(((t, _), a), p)| (*t, a, p.as_slice()))));
+        }
+        results.push(summary);
     }
     bar.finish("");
     let l0 = results.iter().find(|r| r.alpha == 0.0).map(|r| r.legibility);
@@ -300,6 +313,28 @@ pub fn tables(results: &[AlphaResult], colors: usize) -> String {
     s += &header;
     s += &row("L", 3, &|r| Some(r.legibility));
     s += &row("L_gain", 4, &|r| r.legibility_gain);
+    if results.iter().all(|r| r.crashes.is_some()) && !results.is_empty() {
+        s += &crash_table(results);
+    }
+    s
+}
+
+/// Episodes per kind of crash (`--crashes`): see `crashes`.
+fn crash_table(results: &[AlphaResult]) -> String {
+    let cols: Vec<String> = results.iter().map(|r| format!("alpha={}", r.alpha)).collect();
+    let mut s = format!(
+        "\nCrashes (episodes; blind = a move beside the obstacle was safe):\n\n| | {} |\n|---|{}\n",
+        cols.join(" | "),
+        "---|".repeat(results.len())
+    );
+    let rows: Vec<[(&str, String); 7]> = results
+        .iter()
+        .map(|r| r.crashes.clone().unwrap_or_default().rows())
+        .collect();
+    for k in 0..7 {
+        let cells: Vec<&str> = rows.iter().map(|r| r[k].1.as_str()).collect();
+        s += &format!("| {} | {} |\n", rows[0][k].0, cells.join(" | "));
+    }
     s
 }
 

@@ -4,6 +4,7 @@
 //! legible evaluation on `C`-colour tunnels (`eval`) and the trajectory
 //! figures (`figure`, drawn on `experiments::raster`).
 
+pub mod crashes;
 pub mod env;
 pub mod eval;
 pub mod figure;

@@ -27,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use crate::experiments::adam::{AdamParams, FusedAdam};
 use crate::experiments::seeded_init::seeded_var_builder;
 
-use super::env::{view_channels, Agent, Tunnel, TunnelParams, ACTIONS};
+use super::env::{view_channels, Agent, Step, Tunnel, TunnelParams, ACTIONS};
 use super::progress::Progress;
 use crate::models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 
@@ -46,6 +46,12 @@ pub struct TrainConfig {
     pub envs: usize,
     /// Gradient steps between target-network copies.
     pub target_sync: usize,
+    /// Also store, at every step, the transitions of the two actions not
+    /// taken (the tunnel is deterministic, so a copy of the agent steps
+    /// them exactly). Obstacles next to the greedy path are otherwise
+    /// entered only by epsilon's random moves, about once in 30 steps beside
+    /// one, so the network rarely sees what entering one costs.
+    pub all_actions: bool,
     /// Transitions in the buffer before the first gradient step.
     pub warmup: usize,
     /// Stop after this many tunnels have been finished...
@@ -127,6 +133,30 @@ fn view0(state: &[i64], plane: usize) -> Vec<i64> {
     view_channels(0)
         .iter()
         .flat_map(|&c| state[c * plane..(c + 1) * plane].iter().copied())
+        .collect()
+}
+
+/// The view after `step` (zeros once the episode is over: the target
+/// ignores it).
+fn next_view(t: &Tunnel, a: &Agent, step: Step, plane: usize) -> Vec<i64> {
+    if step.done {
+        vec![0; 3 * plane]
+    } else {
+        view0(&a.observe(t), plane)
+    }
+}
+
+/// The actions other than `taken`, each stepped on a copy of the agent:
+/// `(action, step, next view)`. The tunnel is deterministic, so these are
+/// the transitions the agent would have made; `a` is not moved.
+fn untaken(t: &Tunnel, a: &Agent, taken: usize, plane: usize) -> Vec<(usize, Step, Vec<i64>)> {
+    (0..ACTIONS)
+        .filter(|&other| other != taken)
+        .map(|other| {
+            let mut copy = a.clone();
+            let step = copy.step(t, other);
+            (other, step, next_view(t, &copy, step, plane))
+        })
         .collect()
 }
 
@@ -280,12 +310,13 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
             } else {
                 greedy[i] as usize
             };
+            if cfg.all_actions {
+                for (other, step, next) in untaken(t, a, action, plane) {
+                    replay.push(&states[i], other, step.reward, &next, step.done);
+                }
+            }
             let step = a.step(t, action);
-            let next = if step.done {
-                vec![0; row]
-            } else {
-                view0(&a.observe(t), plane)
-            };
+            let next = next_view(t, a, step, plane);
             replay.push(&states[i], action, step.reward, &next, step.done);
             transitions += 1;
             if step.done {
@@ -369,4 +400,57 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
         recent_return: ret,
         recent_success: succ,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiments::tunnel::env::{DOWN, STAY, UP};
+
+    /// A 4 x 6 single-colour tunnel: an obstacle at (2, 1), colour at (0, 1).
+    fn tunnel() -> Tunnel {
+        let params = TunnelParams {
+            length: 6,
+            width: 4,
+            sight: 3,
+            colors: 1,
+            ..TunnelParams::default()
+        };
+        let (w, l) = (params.width, params.length);
+        let mut obstacle = vec![false; w * l];
+        obstacle[2 * l + 1] = true;
+        let mut color = vec![false; w * l];
+        color[1] = true;
+        Tunnel {
+            params,
+            obstacle,
+            color: vec![color],
+            start_rows: (0..w).collect(),
+            rects: vec![Vec::new()],
+            obstacle_shapes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn untaken_actions_are_the_steps_a_copy_would_make() {
+        let t = tunnel();
+        let a = Agent::new(&t, 1, 0);
+        let plane = t.params.width * t.params.sight;
+        let got = untaken(&t, &a, STAY, plane);
+        let actions: Vec<usize> = got.iter().map(|g| g.0).collect();
+        assert_eq!(actions, [UP, DOWN]);
+        // Up enters the colour cell; the next view has the agent at row 0.
+        let (_, up, next) = &got[0];
+        assert_eq!((up.reward, up.done), (1.0, false));
+        assert_eq!(next.len(), 3 * plane);
+        assert_eq!(next[2 * plane], 1, "agent plane, row 0, column 0");
+        // Down enters the obstacle: the crash the greedy path never makes.
+        let (_, down, next) = &got[1];
+        assert_eq!((down.reward, down.done), (-10.0, true));
+        assert!(next.iter().all(|&v| v == 0));
+        // The agent itself has not moved.
+        assert_eq!((a.row, a.col, a.done, a.reward), (1, 0, false, 0.0));
+        let mut real = a.clone();
+        assert_eq!(real.step(&t, DOWN), *down);
+    }
 }
