@@ -243,7 +243,6 @@ fn crashes_add_up_to_the_failed_episodes_on_a_seeded_run() {
 }
 
 #[test]
-#[ignore = "the shipped CPU-scale weights do not reach the paper's success rate: see models/tunnel/README.md"]
 fn success_stays_at_least_0_85_up_to_alpha_1_on_a_seeded_run() {
     let r = seeded_run();
     assert!(
