@@ -40,14 +40,9 @@ fn small() -> Tunnel {
     a[2 * l + 4] = true;
     b[l + 2] = true;
     obstacle[l + 3] = true;
-    Tunnel {
-        params,
-        obstacle,
-        color: vec![a, b],
-        start_rows: vec![0, 1, 2],
-        rects: vec![vec![], vec![]],
-        obstacle_shapes: vec![],
-    }
+    let t = Tunnel::from_cells(params, obstacle, vec![a, b]);
+    assert_eq!(t.start_rows, [0, 1, 2]);
+    t
 }
 
 #[test]

@@ -134,14 +134,10 @@ mod tests {
                 }
             }
         }
-        Tunnel {
-            color: vec![vec![false; params.width * l]],
-            params,
-            obstacle,
-            start_rows: vec![0, 1, 2],
-            rects: vec![Vec::new()],
-            obstacle_shapes: shapes.to_vec(),
-        }
+        let color = vec![vec![false; params.width * l]];
+        let mut t = Tunnel::from_cells(params, obstacle, color);
+        t.obstacle_shapes = shapes.to_vec();
+        t
     }
 
     fn run(t: &Tunnel, row: usize, actions: &[usize]) -> (Agent, Vec<usize>) {

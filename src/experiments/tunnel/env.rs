@@ -102,6 +102,31 @@ impl Tunnel {
         self.color[c][self.cell(row, col)]
     }
 
+    /// A tunnel of these cells (`obstacle` and each colour layer row-major,
+    /// `width * length`), with its start rows found; no rectangles or
+    /// shapes are recorded. Hand-made tunnels (tests, custom layouts) start
+    /// here; `rects` and `obstacle_shapes` may be filled in afterwards.
+    pub fn from_cells(params: TunnelParams, obstacle: Vec<bool>, color: Vec<Vec<bool>>) -> Tunnel {
+        let cells = params.width * params.length;
+        assert!(
+            obstacle.len() == cells && color.len() == params.colors && color.iter().all(|c| c.len() == cells),
+            "tunnel layers must be {} colours of {cells} cells",
+            params.colors
+        );
+        let mut t = Tunnel {
+            rects: vec![Vec::new(); params.colors],
+            params,
+            obstacle,
+            color,
+            start_rows: Vec::new(),
+            obstacle_shapes: Vec::new(),
+        };
+        t.start_rows = (0..t.params.width)
+            .filter(|&r| t.best_from(r, None).is_some())
+            .collect();
+        t
+    }
+
     /// Draw a tunnel (again until one is passable).
     pub fn generate<R: Rng + ?Sized>(params: &TunnelParams, rng: &mut R) -> Tunnel {
         loop {
@@ -147,15 +172,9 @@ impl Tunnel {
                 *c &= !o;
             }
         }
-        let mut t = Tunnel {
-            params: p.clone(),
-            obstacle,
-            color,
-            start_rows: Vec::new(),
-            rects,
-            obstacle_shapes,
-        };
-        t.start_rows = (0..w).filter(|&r| t.best_from(r, None).is_some()).collect();
+        let mut t = Tunnel::from_cells(p.clone(), obstacle, color);
+        t.rects = rects;
+        t.obstacle_shapes = obstacle_shapes;
         t
     }
 

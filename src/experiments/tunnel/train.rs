@@ -421,14 +421,7 @@ mod tests {
         obstacle[2 * l + 1] = true;
         let mut color = vec![false; w * l];
         color[1] = true;
-        Tunnel {
-            params,
-            obstacle,
-            color: vec![color],
-            start_rows: (0..w).collect(),
-            rects: vec![Vec::new()],
-            obstacle_shapes: Vec::new(),
-        }
+        Tunnel::from_cells(params, obstacle, vec![color])
     }
 
     #[test]
