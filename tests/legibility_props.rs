@@ -711,6 +711,9 @@ fn legibility_metrics() {
         .unwrap();
     let p = out.pursued_posterior(&[1]).unwrap();
     assert!((p[0] - 0.268_941_4).abs() < 1e-6);
+    // The most legible action is action 0: 0.731 = 1 - 0.269.
+    let best = out.most_legible_posterior().unwrap();
+    assert!((best[0] - 0.731_058_6).abs() < 1e-6, "{best:?}");
 
     assert_eq!(arg_of(la.record(1.5)), "p");
     assert_eq!(arg_of(la.record(f64::NAN)), "p");

@@ -238,6 +238,19 @@ fn crashes_add_up_to_the_failed_episodes_on_a_seeded_run() {
 }
 
 #[test]
+fn legibility_never_exceeds_its_ceiling_and_nears_it_with_alpha_on_a_seeded_run() {
+    let r = seeded_run();
+    for x in &r {
+        assert!(x.legibility <= x.legibility_ceiling + 1e-12, "{x:?}");
+    }
+    let gap = |x: &AlphaResult| x.legibility_ceiling - x.legibility;
+    assert!(
+        gap(&r[1]) < gap(&r[0]),
+        "alpha 1 should take more legible actions: {r:?}"
+    );
+}
+
+#[test]
 fn success_stays_at_least_0_85_up_to_alpha_1_on_a_seeded_run() {
     let r = seeded_run();
     assert!(

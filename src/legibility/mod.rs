@@ -246,6 +246,26 @@ impl LegibilityOutput {
         }
         Ok(out)
     }
+
+    /// `max_a P^H(pi_R | s, a)` per row: the posterior of the most legible
+    /// action, the most one step can show this observer. Its mean over the
+    /// visited states bounds `L` from above on those states.
+    pub fn most_legible_posterior(&self) -> crate::Result<Vec<f64>> {
+        let (_, c, a) = self
+            .posterior
+            .dims3()
+            .map_err(|e| crate::Error::tensor("posterior", e))?;
+        let post = host_values(&self.posterior, "posterior")?;
+        Ok(self
+            .pursued
+            .iter()
+            .enumerate()
+            .map(|(row, &pi)| {
+                let at = (row * c + pi) * a;
+                post[at..at + a].iter().fold(0.0f64, |m, &p| m.max(p as f64))
+            })
+            .collect())
+    }
 }
 
 /// A tensor's f32 values on the host (zero-copy where possible).

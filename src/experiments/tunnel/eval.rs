@@ -56,6 +56,10 @@ pub struct AlphaResult {
     pub reward_ratio_other: f64,
     pub success: f64,
     pub legibility: f64,
+    /// The mean over the same transitions of `max_a P^H(pi_R | s, a)`: the
+    /// `L` of taking the most legible action in every visited state, the
+    /// ceiling this observer allows there.
+    pub legibility_ceiling: f64,
     /// `L / L_{alpha=0}`; `None` when no `alpha = 0` was run.
     pub legibility_gain: Option<f64>,
     /// Why episodes crashed, with `EvalConfig::crashes` (left out of the
@@ -118,6 +122,8 @@ pub struct Rollout {
     pub agents: Vec<Agent>,
     /// Sum of `P^H(pi_R | s, a)` over all transitions, and their number.
     pub posterior_sum: f64,
+    /// Sum over the same transitions of `max_a P^H(pi_R | s, a)`.
+    pub best_posterior_sum: f64,
     pub transitions: u64,
     /// Per episode, the rows visited, column by column.
     pub paths: Vec<Vec<usize>>,
@@ -134,7 +140,7 @@ pub fn rollout(
     let mut sample = sample;
     let mut agents: Vec<Agent> = episodes.iter().map(|(t, r)| Agent::new(t, *r, PURSUED)).collect();
     let mut paths: Vec<Vec<usize>> = episodes.iter().map(|(_, r)| vec![*r]).collect();
-    let (mut posterior_sum, mut transitions) = (0.0, 0u64);
+    let (mut posterior_sum, mut best_posterior_sum, mut transitions) = (0.0, 0.0, 0u64);
     let dims = set.state().dims.clone();
     let row_len: usize = dims.iter().product();
     let mut buf = vec![0i64; row_len];
@@ -163,6 +169,7 @@ pub fn rollout(
         .collect();
         let post = out.pursued_posterior(&actions)?;
         posterior_sum += post.iter().sum::<f64>();
+        best_posterior_sum += out.most_legible_posterior()?.iter().sum::<f64>();
         transitions += alive.len() as u64;
         for (k, &i) in alive.iter().enumerate() {
             agents[i].step(episodes[i].0, actions[k]);
@@ -176,6 +183,7 @@ pub fn rollout(
     Ok(Rollout {
         agents,
         posterior_sum,
+        best_posterior_sum,
         transitions,
         paths,
     })
@@ -208,6 +216,7 @@ pub fn summarize(alpha: f64, episodes: &[(&Tunnel, usize)], r: &Rollout) -> Alph
         reward_ratio_other: mean(other, n_other),
         success: mean(success as f64, episodes.len()),
         legibility: mean(r.posterior_sum, r.transitions as usize),
+        legibility_ceiling: mean(r.best_posterior_sum, r.transitions as usize),
         legibility_gain: None,
         crashes: None,
     }
@@ -313,6 +322,12 @@ pub fn tables(results: &[AlphaResult], colors: usize) -> String {
     s += &header;
     s += &row("L", 3, &|r| Some(r.legibility));
     s += &row("L_gain", 4, &|r| r.legibility_gain);
+    let ceiling: Vec<String> = results
+        .iter()
+        .map(|r| format!("{:.2}", r.legibility_ceiling))
+        .collect();
+    // Not in the paper: the L of the most legible action in every visited state.
+    s += &format!("| L ceiling | {} |\n", ceiling.join(" | "));
     if results.iter().all(|r| r.crashes.is_some()) && !results.is_empty() {
         s += &crash_table(results);
     }
