@@ -43,23 +43,6 @@ impl Crashes {
     }
 }
 
-/// `ok[row * length + col]`: from `(row, col)` an obstacle-free path
-/// reaches the last column.
-pub fn passable(t: &Tunnel) -> Vec<bool> {
-    let (l, w) = (t.params.length, t.params.width);
-    let mut ok = vec![false; w * l];
-    for r in 0..w {
-        ok[t.cell(r, l - 1)] = !t.is_obstacle(r, l - 1);
-    }
-    for col in (0..l.saturating_sub(1)).rev() {
-        for r in 0..w {
-            let next = r.saturating_sub(1)..=(r + 1).min(w - 1);
-            ok[t.cell(r, col)] = !t.is_obstacle(r, col) && next.into_iter().any(|q| ok[t.cell(q, col + 1)]);
-        }
-    }
-    ok
-}
-
 /// Classify the crashes of finished `agents`, each with the rows it
 /// visited column by column (`paths`, as `eval::rollout` records them).
 pub fn classify<'a>(episodes: impl IntoIterator<Item = (&'a Tunnel, &'a Agent, &'a [usize])>) -> Crashes {
@@ -70,7 +53,7 @@ pub fn classify<'a>(episodes: impl IntoIterator<Item = (&'a Tunnel, &'a Agent, &
             continue;
         }
         out.crashes += 1;
-        let ok = passable(t);
+        let ok = t.passable();
         let at = path.len() - 1;
         // The first visited cell with no way through: the obstacle itself
         // for a blind crash.
@@ -156,7 +139,7 @@ mod tests {
     #[test]
     fn passable_cells_lead_around_the_obstacles() {
         let t = tunnel();
-        let ok = passable(&t);
+        let ok = t.passable();
         // Column 5: only row 0 reaches row 0 of column 6, the one open cell.
         assert_eq!([0, 1, 2].map(|r| ok[t.cell(r, 5)]), [true, true, false]);
         assert!(!ok[t.cell(1, 6)] && ok[t.cell(0, 6)]);

@@ -121,10 +121,27 @@ impl Tunnel {
             start_rows: Vec::new(),
             obstacle_shapes: Vec::new(),
         };
-        t.start_rows = (0..t.params.width)
-            .filter(|&r| t.best_from(r, None).is_some())
-            .collect();
+        let ok = t.passable();
+        t.start_rows = (0..t.params.width).filter(|&r| ok[t.cell(r, 0)]).collect();
         t
+    }
+
+    /// `ok[row * length + col]`: from `(row, col)` an obstacle-free path
+    /// reaches the last column (one backward pass over the columns).
+    pub fn passable(&self) -> Vec<bool> {
+        let (l, w) = (self.params.length, self.params.width);
+        let mut ok = vec![false; w * l];
+        for r in 0..w {
+            ok[self.cell(r, l - 1)] = !self.is_obstacle(r, l - 1);
+        }
+        for col in (0..l.saturating_sub(1)).rev() {
+            for r in 0..w {
+                let next = r.saturating_sub(1)..=(r + 1).min(w - 1);
+                ok[self.cell(r, col)] =
+                    !self.is_obstacle(r, col) && next.into_iter().any(|q| ok[self.cell(q, col + 1)]);
+            }
+        }
+        ok
     }
 
     /// Draw a tunnel (again until one is passable).
