@@ -1,0 +1,697 @@
+//! Dense layers `act(x W + b)` on the host, with the weights packed once at
+//! load time into 16-column panels so that the inner loop is a register
+//! tile of up to 6 rows x 64 columns: per step of K, four weight vectors
+//! loaded, six inputs broadcast, 24 FMAs, and no per-call packing. The
+//! Q-networks of RL policies are small (K and M of tens to hundreds, a few
+//! hundred rows per call), where a general GEMM's packing and dispatch cost
+//! as much as the arithmetic. Strided rows let a policy set run one
+//! policy's layer on its block of columns of a shared buffer (see
+//! `policy::stacked`) without copies.
+//!
+//! AVX-512 only; elsewhere (or without the CPU feature) the same call goes
+//! through the `gemm` crate.
+
+use candle_core::Tensor;
+
+use crate::activation::Activation;
+
+#[cfg(target_arch = "x86_64")]
+mod kernel;
+#[cfg(target_arch = "x86_64")]
+use kernel::{k_block, tile_dispatch, tile_rows, Tile, TileRows, TILE_PANELS};
+
+/// One dense layer as the importer or a safetensors architecture found it.
+#[derive(Debug, Clone)]
+pub struct DenseLayer {
+    /// `[K, M]`, f32.
+    pub weight: Tensor,
+    /// `[M]`, f32.
+    pub bias: Option<Tensor>,
+    pub activation: Option<Activation>,
+}
+
+impl DenseLayer {
+    pub fn in_features(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    pub fn out_features(&self) -> usize {
+        self.weight.dims()[1]
+    }
+}
+
+/// Whether [`PackedDense::run`] has its vectorised kernel on this CPU
+/// (otherwise it is the `gemm` crate with an extra copy of the weights).
+pub fn has_packed_kernel() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+const LANES: usize = 16;
+
+/// The left operand of a call: where each row's K values are.
+#[derive(Clone, Copy)]
+pub enum Rows<'a> {
+    /// Row `r` is `x[r * stride..][..K]`.
+    Strided { x: &'a [f32], stride: usize },
+    /// Row `r` is read in place from runs of `x` (see [`Gather`]).
+    Gathered(Gather<'a>),
+}
+
+/// Rows made of runs of one buffer: row `r`'s K values are, for each
+/// segment `s` in order, `x[starts[r] + segments[s]..][..run]`. A
+/// convolution's receptive fields are such runs of its input (`kw` values
+/// per channel and kernel row of an NCHW image, `kw * C` per kernel row of
+/// an NHWC one), so it multiplies its weights without copying patches.
+#[derive(Clone, Copy)]
+pub struct Gather<'a> {
+    pub x: &'a [f32],
+    pub starts: &'a [usize],
+    pub segments: &'a [usize],
+    pub run: usize,
+}
+
+impl Rows<'_> {
+    fn x(&self) -> &[f32] {
+        match self {
+            Rows::Strided { x, .. } => x,
+            Rows::Gathered(g) => g.x,
+        }
+    }
+}
+
+impl Gather<'_> {
+    /// The rows, copied out one after another (`[rows, K]`): the portable
+    /// path's left operand.
+    fn copy_rows(&self) -> Vec<f32> {
+        let mut rows = Vec::with_capacity(self.starts.len() * self.segments.len() * self.run);
+        for &start in self.starts {
+            for &segment in self.segments {
+                rows.extend_from_slice(&self.x[start + segment..][..self.run]);
+            }
+        }
+        rows
+    }
+
+    /// The pieces of K block `k0..k0 + kn` as `(offset from a row's start,
+    /// length)`: the contiguous runs of every row, in K order.
+    fn pieces(&self, k0: usize, kn: usize, pieces: &mut Vec<(usize, usize)>) {
+        pieces.clear();
+        let mut k = k0;
+        while k < k0 + kn {
+            let (segment, within) = (k / self.run, k % self.run);
+            let len = (self.run - within).min(k0 + kn - k);
+            pieces.push((self.segments[segment] + within, len));
+            k += len;
+        }
+    }
+}
+/// Weights from which [`PackedDense::run_split_k`] splits K, and from which
+/// `Linear` runs one row through the packed kernel: 1 MiB, past what stays
+/// in cache between calls.
+pub const SPLIT_K_FLOATS: usize = 1 << 18;
+
+/// A dense layer with host weights, ready for [`PackedDense::run`].
+#[derive(Debug, Clone)]
+pub struct PackedDense {
+    k: usize,
+    m: usize,
+    /// Row-major `[K, M]`, for the portable path.
+    weight: Vec<f32>,
+    /// `ceil(M / 16)` panels, each `[K, 16]` (zero-padded).
+    panels: Vec<f32>,
+    /// `[ceil(M / 16) * 16]`, zero-padded (zeros when there is no bias).
+    bias: Vec<f32>,
+    has_bias: bool,
+    act: Option<Activation>,
+}
+
+impl PackedDense {
+    /// `weight` row-major `[k, m]`; `bias` of length `m`.
+    pub fn new(weight: Vec<f32>, k: usize, m: usize, bias: Option<&[f32]>, act: Option<Activation>) -> Self {
+        assert_eq!(weight.len(), k * m, "weight is not [k, m]");
+        let n_panels = m.div_ceil(LANES);
+        let mut panels = vec![0f32; n_panels * k * LANES];
+        for kk in 0..k {
+            for j in 0..m {
+                let (p, lane) = (j / LANES, j % LANES);
+                panels[p * k * LANES + kk * LANES + lane] = weight[kk * m + j];
+            }
+        }
+        let mut padded = vec![0f32; n_panels * LANES];
+        if let Some(b) = bias {
+            assert_eq!(b.len(), m, "bias is not [m]");
+            padded[..m].copy_from_slice(b);
+        }
+        PackedDense {
+            k,
+            m,
+            weight,
+            panels,
+            bias: padded,
+            has_bias: bias.is_some(),
+            act,
+        }
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn m(&self) -> usize {
+        self.m
+    }
+
+    /// `out[r * out_stride + j] = act(sum_i x[r * x_stride + i] W[i, j] + b[j])`
+    /// for `r < rows`, `j < m`. The rest of `out` is left alone.
+    pub fn run(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
+        self.run_panels(x, x_stride, rows, out, out_stride, false, 0..self.n_panels())
+    }
+
+    fn run_portable(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+    ) {
+        if !accumulate {
+            for r in 0..rows {
+                out[r * out_stride..r * out_stride + self.m].copy_from_slice(&self.bias[..self.m]);
+            }
+        }
+        let read_dst = accumulate || self.has_bias;
+        // SAFETY: dst is rows x m with row stride out_stride, lhs rows x k
+        // with row stride x_stride, rhs k x m: all in bounds (asserted by
+        // `run`) and non-overlapping.
+        unsafe {
+            gemm::gemm(
+                rows,
+                self.m,
+                self.k,
+                out.as_mut_ptr(),
+                1,
+                out_stride as isize,
+                read_dst,
+                x.as_ptr(),
+                1,
+                x_stride as isize,
+                self.weight.as_ptr(),
+                1,
+                self.m as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        if let Some(act) = &self.act {
+            for r in 0..rows {
+                act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
+            }
+        }
+    }
+
+    /// The rows of W in `ks` and the column panels in `ps` only (output
+    /// column `j` of panel `ps.start` and up written at `j - 16 *
+    /// ps.start`); the activation only with `finish` (a partial sum of
+    /// [`PackedDense::run_split_k`] leaves it to the caller).
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F, and `lhs`, `rows`, `out` and `out_stride` have
+    /// been checked against the layer's `k` and `m` (as `run_panels` does):
+    /// every row of `lhs` holds `k` values and `out` holds `rows` rows of
+    /// `out_stride >= m` floats.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn run_avx512_range(
+        &self,
+        lhs: &Rows,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        (ks, ps): (std::ops::Range<usize>, std::ops::Range<usize>),
+        finish: bool,
+    ) {
+        // SAFETY: the caller checked AVX-512F; the pointer arithmetic below stays inside `lhs`, the packed panels and `out`, whose sizes `run_panels` checked against `rows`, `k` and `out_stride`.
+        unsafe {
+            let n_panels = ps.end;
+            let width = self.m.min(ps.end * LANES) - ps.start * LANES;
+            let relu = finish && matches!(self.act, Some(Activation::Relu));
+            let x = lhs.x().as_ptr();
+            let mut starts = [std::ptr::null::<f32>(); 12];
+            // A gathered call's pieces of each K block (allocated only for it).
+            let mut gathered = Vec::new();
+            // K in blocks whose slice of a 4-panel tile (`kc x 64` floats)
+            // stays in L1 while every row tile of the call meets it; partial
+            // sums wait in `out` between blocks.
+            let kc = k_block(ks.len(), rows);
+            let mut k0 = ks.start;
+            while k0 < ks.end {
+                let kn = kc.min(ks.end - k0);
+                let (first, last) = (k0 == ks.start, k0 + kn == ks.end);
+                let strided = [(k0, kn)];
+                let pieces: &[(usize, usize)] = match lhs {
+                    Rows::Strided { .. } => &strided,
+                    Rows::Gathered(g) => {
+                        g.pieces(k0, kn, &mut gathered);
+                        &gathered
+                    }
+                };
+                let mut p0 = ps.start;
+                while p0 < n_panels {
+                    let p = (n_panels - p0).min(TILE_PANELS);
+                    let cols = (self.m - p0 * LANES).min(p * LANES);
+                    let t = Tile {
+                        pieces,
+                        panel: self.k * LANES,
+                        w: self.panels.as_ptr().add(p0 * self.k * LANES + k0 * LANES),
+                        bias: self.bias.as_ptr().add(p0 * LANES),
+                        cols,
+                        accumulate: accumulate || !first,
+                        relu: relu && last,
+                    };
+                    let mut r0 = 0;
+                    while r0 < rows {
+                        let r = (rows - r0).min(tile_rows(p));
+                        let tile_rows = match lhs {
+                            Rows::Strided { stride, .. } => TileRows::Strided(x.add(r0 * stride), *stride),
+                            Rows::Gathered(g) => {
+                                for (start, &at) in starts.iter_mut().zip(&g.starts[r0..r0 + r]) {
+                                    *start = x.add(at);
+                                }
+                                TileRows::Starts(&starts[..r])
+                            }
+                        };
+                        let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
+                        tile_dispatch(r, p, &t, tile_rows, op, out_stride);
+                        r0 += r;
+                    }
+                    p0 += p;
+                }
+                k0 += kn;
+            }
+            if let Some(act) = self.act.filter(|a| finish && *a != Activation::Relu) {
+                for r in 0..rows {
+                    act.apply_slice(&mut out[r * out_stride..r * out_stride + width]);
+                }
+            }
+        }
+    }
+
+    /// Column panels of the output (16 columns each, the last one partial
+    /// when `M` is not a multiple of 16).
+    pub fn n_panels(&self) -> usize {
+        self.m.div_ceil(LANES)
+    }
+
+    /// [`PackedDense::run`] for the output columns of panels `ps` only,
+    /// written from column 0 of `out` (`out_stride` at least their width),
+    /// or with `accumulate` adding `x W` to what `out` holds instead of to
+    /// the bias (the activation is applied to the sum). Without AVX-512 a
+    /// part of the panels is computed whole and its columns copied out.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_panels(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ps: std::ops::Range<usize>,
+    ) {
+        if rows > 0 {
+            assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
+        }
+        self.run_rows(
+            &Rows::Strided { x, stride: x_stride },
+            rows,
+            out,
+            out_stride,
+            accumulate,
+            ps,
+        )
+    }
+
+    /// [`PackedDense::run_panels`] for `g.starts.len()` rows read in place
+    /// from `g.x` (see [`Gather`]).
+    pub fn run_gathered(
+        &self,
+        g: &Gather,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ps: std::ops::Range<usize>,
+    ) {
+        assert_eq!(g.segments.len() * g.run, self.k, "gathered rows are not K long");
+        let reach = g.segments.iter().max().map_or(0, |s| s + g.run);
+        let last = g.starts.iter().max().map_or(0, |s| s + reach);
+        assert!(g.x.len() >= last, "a gathered row reads past x");
+        self.run_rows(
+            &Rows::Gathered(*g),
+            g.starts.len(),
+            out,
+            out_stride,
+            accumulate,
+            ps,
+        )
+    }
+
+    /// The checks and dispatch of `run_panels` and `run_gathered`, whose
+    /// rows are in bounds.
+    fn run_rows(
+        &self,
+        lhs: &Rows,
+        rows: usize,
+        out: &mut [f32],
+        out_stride: usize,
+        accumulate: bool,
+        ps: std::ops::Range<usize>,
+    ) {
+        let width = self.m.min(ps.end * LANES).saturating_sub(ps.start * LANES);
+        if rows == 0 || width == 0 {
+            return;
+        }
+        assert!(out.len() >= (rows - 1) * out_stride + width, "out is too short");
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F; the callers bound every row
+            // read, the assert above every row written.
+            unsafe { self.run_avx512_range(lhs, rows, out, out_stride, accumulate, (0..self.k, ps), true) };
+            return;
+        }
+        let copied;
+        let (x, x_stride) = match lhs {
+            Rows::Strided { x, stride } => (*x, *stride),
+            Rows::Gathered(g) => {
+                copied = g.copy_rows();
+                (&copied[..], self.k)
+            }
+        };
+        if ps == (0..self.n_panels()) {
+            return self.run_portable(x, x_stride, rows, out, out_stride, accumulate);
+        }
+        let mut full = vec![0f32; rows * self.m];
+        if accumulate {
+            for r in 0..rows {
+                full[r * self.m + ps.start * LANES..][..width]
+                    .copy_from_slice(&out[r * out_stride..][..width]);
+            }
+        }
+        self.run_portable(x, x_stride, rows, &mut full, self.m, accumulate);
+        for r in 0..rows {
+            out[r * out_stride..][..width].copy_from_slice(&full[r * self.m + ps.start * LANES..][..width]);
+        }
+    }
+
+    /// [`PackedDense::run`] for a few rows of a layer too large for the
+    /// cache (the Nature CNN's 3136 x 512 at batch 8), with K split across
+    /// up to `parts` threads: each streams a contiguous block of every
+    /// panel into a partial sum, the partials are added and the activation
+    /// applied after. Memory bound, so each core brings its own bandwidth;
+    /// the batch split (`engine::chunks`) does not cover so few rows.
+    pub fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        let (k, m) = (self.k, self.m);
+        // Only weights past 1 MiB (a quarter of this machine's L2 pair) are
+        // worth a hand-over: smaller ones stay in cache between calls.
+        let threads = match k * m >= SPLIT_K_FLOATS {
+            true => crate::engine::threads::threads_for(rows * k * m),
+            false => 1,
+        };
+        // Blocks of at least 256 rows of W; AVX-512 path only.
+        let block = k.div_ceil(threads.max(1)).div_ceil(16) * 16;
+        #[cfg(target_arch = "x86_64")]
+        if threads > 1 && block >= 256 && block < k && std::is_x86_feature_detected!("avx512f") {
+            assert!(
+                x.len() >= rows * k && out.len() >= rows * m,
+                "x or out is too short"
+            );
+            let parts = k.div_ceil(block);
+            let partials: Vec<std::sync::Mutex<Vec<f32>>> = (1..parts)
+                .map(|_| std::sync::Mutex::new(vec![0f32; rows * m]))
+                .collect();
+            let first = std::sync::Mutex::new(&mut *out);
+            crate::engine::threads::for_each_part(parts, rows * k * m, |i| {
+                let ks = i * block..((i + 1) * block).min(k);
+                let lhs = Rows::Strided { x, stride: k };
+                // SAFETY: the CPU has AVX-512F; x holds rows x k and each
+                // output rows x m (asserted above / allocated so).
+                let run = |dst: &mut [f32], accumulate| unsafe {
+                    self.run_avx512_range(
+                        &lhs,
+                        rows,
+                        dst,
+                        m,
+                        accumulate,
+                        (ks.clone(), 0..self.n_panels()),
+                        false,
+                    )
+                };
+                // The first part starts from the bias in `out`; the others
+                // accumulate into their zeroed partial sums.
+                match i {
+                    0 => run(&mut first.lock().unwrap_or_else(|e| e.into_inner())[..], false),
+                    _ => run(
+                        &mut partials[i - 1].lock().unwrap_or_else(|e| e.into_inner())[..],
+                        true,
+                    ),
+                }
+            });
+            let out = &mut out[..rows * m];
+            for part in partials {
+                let part = part.into_inner().unwrap_or_else(|e| e.into_inner());
+                for (o, p) in out.iter_mut().zip(&part) {
+                    *o += p;
+                }
+            }
+            if let Some(act) = self.act {
+                act.apply_slice(out);
+            }
+            return;
+        }
+        self.run(x, k, rows, out, m);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: &[f32], k: usize, w: &[f32], m: usize, b: &[f32], rows: usize) -> Vec<f32> {
+        let mut out = vec![0f32; rows * m];
+        for r in 0..rows {
+            for j in 0..m {
+                let mut s = b[j] as f64;
+                for i in 0..k {
+                    s += x[r * k + i] as f64 * w[i * m + j] as f64;
+                }
+                out[r * m + j] = (s as f32).max(0.0);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn matches_reference_over_tile_edges() {
+        let mut seed = 1u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(k, m) in &[
+            (4, 120),
+            (120, 84),
+            (84, 2),
+            (1, 1),
+            (17, 65),
+            (64, 64),
+            (33, 130),
+            // Long K: several K blocks, partial sums kept in `out`.
+            (300, 40),
+            (513, 70),
+        ] {
+            for rows in [1, 5, 6, 7, 13, 25, 64] {
+                let x: Vec<f32> = (0..rows * k).map(|_| next()).collect();
+                let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
+                let b: Vec<f32> = (0..m).map(|_| next()).collect();
+                let layer = PackedDense::new(w.clone(), k, m, Some(&b), Some(Activation::Relu));
+                // Strided output with a sentinel column that must survive.
+                let os = m + 1;
+                let mut out = vec![7f32; rows * os];
+                layer.run(&x, k, rows, &mut out, os);
+                let want = reference(&x, k, &w, m, &b, rows);
+                for r in 0..rows {
+                    for j in 0..m {
+                        let (g, e) = (out[r * os + j], want[r * m + j]);
+                        assert!(
+                            (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                            "k={k} m={m} rows={rows}: {g} vs {e}"
+                        );
+                    }
+                    assert_eq!(out[r * os + m], 7.0, "wrote past the row");
+                }
+                // The portable path agrees.
+                let mut port = vec![7f32; rows * os];
+                layer.run_portable(&x, k, rows, &mut port, os, false);
+                for (g, e) in port.iter().zip(&out) {
+                    assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod gathered_tests {
+    use super::*;
+
+    /// Rows read in place give what the same rows copied out give, over K
+    /// blocks that cross segments (run 5 and 48 against blocks of 128),
+    /// tile edges, panel ranges and accumulation; out of bounds is refused.
+    #[test]
+    fn gathered_rows_match_copied_rows() {
+        let mut seed = 7u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(run, n_seg, m, rows) in &[(5, 60, 40, 29), (48, 5, 70, 13), (3, 4, 16, 7), (1, 9, 33, 64)] {
+            let k = run * n_seg;
+            let x: Vec<f32> = (0..4000).map(|_| next()).collect();
+            // Overlapping, out-of-order segments and rows, as a conv's are.
+            let segments: Vec<usize> = (0..n_seg).map(|s| (s * 37) % 500).collect();
+            let starts: Vec<usize> = (0..rows).map(|r| (r * 53) % 300).collect();
+            let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
+            let b: Vec<f32> = (0..m).map(|_| next()).collect();
+            let layer = PackedDense::new(w, k, m, Some(&b), Some(Activation::Relu));
+            let g = Gather {
+                x: &x,
+                starts: &starts,
+                segments: &segments,
+                run,
+            };
+            let copied = g.copy_rows();
+            let ps = 1..layer.n_panels();
+            let width = m - 16;
+            for accumulate in [false, true] {
+                let start: Vec<f32> = (0..rows * width).map(|i| (i % 3) as f32).collect();
+                let (mut got, mut want) = (start.clone(), start);
+                layer.run_gathered(&g, &mut got, width, accumulate, ps.clone());
+                layer.run_panels(&copied, k, rows, &mut want, width, accumulate, ps.clone());
+                for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        "run {run} rows {rows} accumulate {accumulate} at {i}: {g} vs {e}"
+                    );
+                }
+            }
+        }
+        let layer = PackedDense::new(vec![1.0; 8], 4, 2, None, None);
+        let x = [0f32; 10];
+        let g = Gather {
+            x: &x,
+            starts: &[0, 7],
+            segments: &[0, 2],
+            run: 2,
+        };
+        let refused = std::panic::catch_unwind(|| layer.run_gathered(&g, &mut [0.0; 4], 2, false, 0..1));
+        assert!(refused.is_err(), "a row reading past x must be refused");
+    }
+}
+
+#[cfg(test)]
+mod accumulate_tests {
+    use super::*;
+
+    /// `run_panels(.., accumulate, ..)` adds to `out` and skips the bias, across
+    /// K blocks and tile edges, on both paths.
+    #[test]
+    fn accumulate_adds_to_out() {
+        let (k, m, rows) = (300, 37, 29);
+        let x: Vec<f32> = (0..rows * k)
+            .map(|i| ((i * 7919) % 13) as f32 * 0.1 - 0.6)
+            .collect();
+        let w: Vec<f32> = (0..k * m)
+            .map(|i| ((i * 104729) % 11) as f32 * 0.1 - 0.5)
+            .collect();
+        let b: Vec<f32> = (0..m).map(|i| i as f32).collect();
+        let layer = PackedDense::new(w.clone(), k, m, Some(&b), None);
+        let start: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
+        for portable in [false, true] {
+            let mut out = start.clone();
+            if portable {
+                layer.run_portable(&x, k, rows, &mut out, m, true);
+            } else {
+                layer.run_panels(&x, k, rows, &mut out, m, true, 0..layer.n_panels());
+            }
+            for r in 0..rows {
+                for j in 0..m {
+                    let dot: f64 = (0..k).map(|i| x[r * k + i] as f64 * w[i * m + j] as f64).sum();
+                    let want = start[r * m + j] as f64 + dot;
+                    let got = out[r * m + j] as f64;
+                    assert!(
+                        (got - want).abs() < 1e-3,
+                        "portable {portable} ({r}, {j}): {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    /// GMAC/s of the packed kernel on conv-like shapes:
+    /// `cargo test --release --lib engine::dense::timing -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn timing_shapes() {
+        for &(rows, k, m) in &[
+            (4800, 256, 32),
+            (1296, 512, 64),
+            (3136, 576, 64),
+            (3840, 144, 16),
+            (64, 3136, 512),
+        ] {
+            let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
+            let w: Vec<f32> = (0..k * m).map(|i| (i % 5) as f32 * 0.1).collect();
+            let layer = PackedDense::new(w.clone(), k, m, None, Some(Activation::Relu));
+            let mut out = vec![0f32; rows * m];
+            let best = (0..7)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    for _ in 0..5 {
+                        layer.run(&x, k, rows, &mut out, m);
+                    }
+                    t.elapsed().as_secs_f64() / 5.0
+                })
+                .fold(f64::MAX, f64::min);
+            let mut port = vec![0f32; rows * m];
+            let t = std::time::Instant::now();
+            layer.run_portable(&x, k, rows, &mut port, m, false);
+            let g = t.elapsed().as_secs_f64();
+            let macs = (rows * k * m) as f64;
+            println!(
+                "rows {rows:5} k {k:4} m {m:4}: packed {:6.1} GMAC/s ({:8.1} us), gemm crate {:6.1} GMAC/s",
+                macs / best / 1e9,
+                best * 1e6,
+                macs / g / 1e9
+            );
+        }
+    }
+}

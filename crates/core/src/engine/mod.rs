@@ -1,0 +1,11 @@
+//! Engine-wide policies shared by the kernels.
+
+pub mod alloc;
+pub mod chunks;
+pub mod dense;
+pub mod gemv;
+pub mod host;
+pub mod pool;
+pub mod threads;
+pub mod transpose;
+pub mod vmath;

@@ -1,0 +1,370 @@
+//! The paper's quantitative evaluation of the tunnel experiment: `C`-colour
+//! tunnels (C single-colour tunnels sharing obstacles and the agent), the
+//! agent pursuing colour 0 with the legibility head over the `C` policies
+//! of a [`PolicySet`] (one shared network over per-colour views), for each
+//! `alpha`:
+//!
+//! - reward ratio of colour 0: cells of colour 0 entered / the most an
+//!   obstacle-free path from the same start row can enter;
+//! - reward ratio of colours 1..C-1: the same per colour, averaged;
+//! - success: the episode reached the last column without an obstacle;
+//! - `L`: the mean of `P^H(pi_R | s, a)` over all transitions (every
+//!   transition of every episode weighted equally), `L_gain = L / L_{alpha=0}`.
+//!
+//! Every `alpha` runs on the same seeded tunnels and start rows; all
+//! episodes of one `alpha` step together as one batch.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+
+use super::crashes::{classify, Crashes};
+use super::env::{view_channels, Agent, Tunnel, TunnelParams};
+use super::progress::Progress;
+use legible_core::{Error, Result};
+use legible_head::{LegibilityHead, ObserverModel};
+use legible_policy::config::{PolicyConfig, PolicySetConfig, StateConfig, ViewConfig};
+use legible_policy::PolicySet;
+
+/// The pursued policy (the paper's `C_0`).
+pub const PURSUED: usize = 0;
+
+#[derive(Debug, Clone)]
+pub struct EvalConfig {
+    pub params: TunnelParams,
+    pub alphas: Vec<f64>,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Overrides the set file's observer.
+    pub observer: Option<ObserverModel>,
+    /// Sample actions from `softmax(Q_leg / tau)` (the authors' code)
+    /// instead of the argmax (the paper's text).
+    pub sample: Option<f64>,
+    /// Classify the crashes of every alpha (`AlphaResult::crashes`).
+    pub crashes: bool,
+    pub quiet: bool,
+}
+
+/// One column of the paper's tables.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct AlphaResult {
+    pub alpha: f64,
+    pub reward_ratio_own: f64,
+    pub reward_ratio_other: f64,
+    pub success: f64,
+    pub legibility: f64,
+    /// The mean over the same transitions of `max_a P^H(pi_R | s, a)`: the
+    /// `L` of taking the most legible action in every visited state, the
+    /// ceiling this observer allows there.
+    pub legibility_ceiling: f64,
+    /// `L / L_{alpha=0}`; `None` when no `alpha = 0` was run.
+    pub legibility_gain: Option<f64>,
+    /// Why episodes crashed, with `EvalConfig::crashes` (left out of the
+    /// JSON otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crashes: Option<Crashes>,
+}
+
+/// Load a tunnel set file for `colors` colours: its network and observer,
+/// with the state `[2 + C, W, S]` and one policy per colour (view
+/// `[2 + c, 0, 1]`), whatever number of colours the file lists.
+pub fn load_set(path: &Path, colors: usize, device: &Device) -> Result<PolicySet> {
+    let mut cfg = PolicySetConfig::from_file(path)?;
+    let (w, s) = match &cfg.state {
+        Some(st) if st.shape.len() == 3 => (st.shape[1], st.shape[2]),
+        _ => {
+            return Err(Error::config(
+                path,
+                "a tunnel set needs `[state] shape = [2 + C, W, S]`",
+            ))
+        }
+    };
+    cfg.state = Some(StateConfig {
+        shape: vec![2 + colors, w, s],
+        dtype: "i64".to_string(),
+    });
+    cfg.policies = (0..colors)
+        .map(|c| PolicyConfig {
+            name: format!("color{c}"),
+            model: None,
+            arch: None,
+            view: Some(ViewConfig {
+                axis: Some(1),
+                select: Some(view_channels(c).to_vec()),
+                remap: None,
+            }),
+            head: None,
+            table: None,
+        })
+        .collect();
+    cfg.legibility.prior = None;
+    PolicySet::from_config(cfg, path, device)
+}
+
+/// `n` seeded tunnels with their start rows.
+pub fn tunnels(params: &TunnelParams, n: usize, seed: u64) -> Vec<(Tunnel, usize)> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let t = Tunnel::generate(params, &mut rng);
+            let row = t.start_rows[rng.random_range(0..t.start_rows.len())];
+            (t, row)
+        })
+        .collect()
+}
+
+/// Finished agents and the legibility sums of a batch of episodes.
+#[derive(Debug, Clone)]
+pub struct Rollout {
+    pub agents: Vec<Agent>,
+    /// Sum of `P^H(pi_R | s, a)` over all transitions, and their number.
+    pub posterior_sum: f64,
+    /// Sum over the same transitions of `max_a P^H(pi_R | s, a)`.
+    pub best_posterior_sum: f64,
+    pub transitions: u64,
+    /// Per episode, the rows visited, column by column.
+    pub paths: Vec<Vec<usize>>,
+}
+
+/// Run one episode per `(tunnel, start row)` with the legible policy.
+pub fn rollout(
+    set: &PolicySet,
+    head: &LegibilityHead,
+    episodes: &[(&Tunnel, usize)],
+    sample: Option<(f64, &mut StdRng)>,
+    mut progress: Option<(&mut Progress, u64)>,
+) -> Result<Rollout> {
+    let mut sample = sample;
+    let mut agents: Vec<Agent> = episodes.iter().map(|(t, r)| Agent::new(t, *r, PURSUED)).collect();
+    let mut paths: Vec<Vec<usize>> = episodes.iter().map(|(_, r)| vec![*r]).collect();
+    let (mut posterior_sum, mut best_posterior_sum, mut transitions) = (0.0, 0.0, 0u64);
+    let dims = set.state().dims.clone();
+    let row_len: usize = dims.iter().product();
+    let mut buf = vec![0i64; row_len];
+    loop {
+        let alive: Vec<usize> = (0..agents.len()).filter(|&i| !agents[i].done).collect();
+        if alive.is_empty() {
+            break;
+        }
+        let mut flat = Vec::with_capacity(alive.len() * row_len);
+        for &i in &alive {
+            agents[i].observe_into(episodes[i].0, &mut buf);
+            flat.extend_from_slice(&buf);
+        }
+        let mut shape = vec![alive.len()];
+        shape.extend_from_slice(&dims);
+        let states =
+            Tensor::from_vec(flat, shape, set.device()).map_err(|e| Error::tensor("tunnel states", e))?;
+        let q = set.q_values(&states)?;
+        let out = set.legibility(&q, &vec![PURSUED; alive.len()], head)?;
+        let actions: Vec<usize> = match sample.as_mut() {
+            Some((tau, rng)) => out.sample_actions(*tau, *rng)?,
+            None => out.legible_action.clone(),
+        }
+        .into_iter()
+        .map(|a| a as usize)
+        .collect();
+        let post = out.pursued_posterior(&actions)?;
+        posterior_sum += post.iter().sum::<f64>();
+        best_posterior_sum += out.most_legible_posterior()?.iter().sum::<f64>();
+        transitions += alive.len() as u64;
+        for (k, &i) in alive.iter().enumerate() {
+            agents[i].step(episodes[i].0, actions[k]);
+            paths[i].push(agents[i].row);
+        }
+        if let Some((bar, base)) = progress.as_mut() {
+            let col = agents.iter().map(|a| a.col).min().unwrap_or(0) as u64;
+            bar.set(*base + col, "");
+        }
+    }
+    Ok(Rollout {
+        agents,
+        posterior_sum,
+        best_posterior_sum,
+        transitions,
+        paths,
+    })
+}
+
+/// The tables' numbers for one rollout over `episodes`.
+pub fn summarize(alpha: f64, episodes: &[(&Tunnel, usize)], r: &Rollout) -> AlphaResult {
+    let (mut own, mut other, mut n_own, mut n_other, mut success) = (0.0, 0.0, 0, 0, 0);
+    for ((t, start), a) in episodes.iter().zip(&r.agents) {
+        for c in 0..t.params.colors {
+            let best = t.best_from(*start, Some(c)).unwrap_or(0);
+            if best == 0 {
+                continue;
+            }
+            let ratio = a.gathered[c] as f64 / best as f64;
+            if c == PURSUED {
+                own += ratio;
+                n_own += 1;
+            } else {
+                other += ratio;
+                n_other += 1;
+            }
+        }
+        success += a.success() as usize;
+    }
+    let mean = |s: f64, n: usize| if n == 0 { 0.0 } else { s / n as f64 };
+    AlphaResult {
+        alpha,
+        reward_ratio_own: mean(own, n_own),
+        reward_ratio_other: mean(other, n_other),
+        success: mean(success as f64, episodes.len()),
+        legibility: mean(r.posterior_sum, r.transitions as usize),
+        legibility_ceiling: mean(r.best_posterior_sum, r.transitions as usize),
+        legibility_gain: None,
+        crashes: None,
+    }
+}
+
+/// The head for `alpha` with the set's observer, or `observer`.
+pub fn head_for(set: &PolicySet, observer: Option<ObserverModel>, alpha: f64) -> Result<LegibilityHead> {
+    match observer {
+        Some(o) => LegibilityHead::new(o, alpha),
+        None => set.head(Some(alpha)),
+    }
+}
+
+/// Every `alpha` on the same seeded tunnels; `L_gain` against `alpha = 0`.
+pub fn evaluate(set: &PolicySet, cfg: &EvalConfig) -> Result<Vec<AlphaResult>> {
+    if set.n_policies() != cfg.params.colors {
+        return Err(Error::argument(
+            "colors",
+            format!(
+                "{} colours but the set has {} policies",
+                cfg.params.colors,
+                set.n_policies()
+            ),
+        ));
+    }
+    let owned = tunnels(&cfg.params, cfg.episodes, cfg.seed);
+    let eps: Vec<(&Tunnel, usize)> = owned.iter().map(|(t, r)| (t, *r)).collect();
+    let per = cfg.params.length as u64;
+    let mut bar = Progress::new("eval tunnel", per * cfg.alphas.len() as u64, cfg.quiet);
+    let mut results = Vec::with_capacity(cfg.alphas.len());
+    for (k, &alpha) in cfg.alphas.iter().enumerate() {
+        let head = head_for(set, cfg.observer, alpha)?;
+        let mut rng = StdRng::seed_from_u64(cfg.seed ^ 0x5eed_0000 ^ k as u64);
+        let sample = cfg.sample.map(|tau| (tau, &mut rng));
+        let r = rollout(set, &head, &eps, sample, Some((&mut bar, k as u64 * per)))?;
+        let mut summary = summarize(alpha, &eps, &r);
+        if cfg.crashes {
+            let each = eps.iter().zip(&r.agents).zip(&r.paths);
+            summary.crashes = Some(classify(each.map(|(((t, _), a), p)| (*t, a, p.as_slice()))));
+        }
+        results.push(summary);
+    }
+    bar.finish("");
+    let l0 = results.iter().find(|r| r.alpha == 0.0).map(|r| r.legibility);
+    if let Some(l0) = l0.filter(|&l| l > 0.0) {
+        for r in results.iter_mut() {
+            r.legibility_gain = Some(r.legibility / l0);
+        }
+    }
+    Ok(results)
+}
+
+/// The paper's numbers (its two tables), by alpha.
+pub const PAPER: [(f64, [f64; 5]); 6] = [
+    (0.0, [0.8, 0.29, 0.99, 0.30, 1.0]),
+    (0.1, [0.8, 0.21, 0.95, 0.36, 1.2]),
+    (0.5, [0.76, 0.15, 0.96, 0.44, 1.46]),
+    (1.0, [0.76, 0.14, 0.95, 0.48, 1.6]),
+    (2.0, [0.77, 0.13, 0.92, 0.48, 1.6]),
+    (5.0, [0.75, 0.11, 0.87, 0.51, 1.7]),
+];
+
+/// The two tables as Markdown, each cell `measured (paper)`.
+pub fn tables(results: &[AlphaResult], colors: usize) -> String {
+    let paper = |alpha: f64, i: usize| {
+        PAPER
+            .iter()
+            .find(|(a, _)| (a - alpha).abs() < 1e-9)
+            .map(|(_, v)| format!(" (paper {})", v[i]))
+            .unwrap_or_default()
+    };
+    let header = {
+        let cols: Vec<String> = results.iter().map(|r| format!("alpha={}", r.alpha)).collect();
+        format!(
+            "| | {} |\n|---|{}\n",
+            cols.join(" | "),
+            "---|".repeat(results.len())
+        )
+    };
+    let row = |name: &str, i: usize, f: &dyn Fn(&AlphaResult) -> Option<f64>| {
+        let cells: Vec<String> = results
+            .iter()
+            .map(|r| match f(r) {
+                Some(v) => format!("{v:.2}{}", paper(r.alpha, i)),
+                None => format!("-{}", paper(r.alpha, i)),
+            })
+            .collect();
+        format!("| {name} | {} |\n", cells.join(" | "))
+    };
+    let others = if colors > 2 {
+        format!("C1..{}", colors - 1)
+    } else {
+        "C1".to_string()
+    };
+    let mut s = String::from("Reward ratio and success (measured, paper in brackets):\n\n");
+    s += &header;
+    s += &row("reward ratio C0", 0, &|r| Some(r.reward_ratio_own));
+    s += &row(&format!("reward ratio {others}"), 1, &|r| {
+        Some(r.reward_ratio_other)
+    });
+    s += &row("success", 2, &|r| Some(r.success));
+    s += "\nLegibility (measured, paper in brackets):\n\n";
+    s += &header;
+    s += &row("L", 3, &|r| Some(r.legibility));
+    s += &row("L_gain", 4, &|r| r.legibility_gain);
+    let ceiling: Vec<String> = results
+        .iter()
+        .map(|r| format!("{:.2}", r.legibility_ceiling))
+        .collect();
+    // Not in the paper: the L of the most legible action in every visited state.
+    s += &format!("| L ceiling | {} |\n", ceiling.join(" | "));
+    if results.iter().all(|r| r.crashes.is_some()) && !results.is_empty() {
+        s += &crash_table(results);
+    }
+    s
+}
+
+/// Episodes per kind of crash (`--crashes`): see `crashes`.
+fn crash_table(results: &[AlphaResult]) -> String {
+    let cols: Vec<String> = results.iter().map(|r| format!("alpha={}", r.alpha)).collect();
+    let mut s = format!(
+        "\nCrashes (episodes; blind = a move beside the obstacle was safe):\n\n| | {} |\n|---|{}\n",
+        cols.join(" | "),
+        "---|".repeat(results.len())
+    );
+    let rows: Vec<[(&str, String); 7]> = results
+        .iter()
+        .map(|r| r.crashes.clone().unwrap_or_default().rows())
+        .collect();
+    for k in 0..7 {
+        let cells: Vec<&str> = rows.iter().map(|r| r[k].1.as_str()).collect();
+        s += &format!("| {} | {} |\n", rows[0][k].0, cells.join(" | "));
+    }
+    s
+}
+
+/// `n` valid states `[n, 2 + C, W, S]` (flattened): seeded tunnels with the
+/// agent at a random column on a random obstacle-free row.
+pub fn example_states(params: &TunnelParams, n: usize, seed: u64) -> Vec<i64> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    for _ in 0..n {
+        let t = Tunnel::generate(params, &mut rng);
+        let col = rng.random_range(0..params.length - 1);
+        let rows: Vec<usize> = (0..params.width).filter(|&r| !t.is_obstacle(r, col)).collect();
+        let mut a = Agent::new(&t, rows[rng.random_range(0..rows.len())], PURSUED);
+        a.col = col;
+        out.extend(a.observe(&t));
+    }
+    out
+}

@@ -1,0 +1,393 @@
+//! The fused host kernel: the whole head in a few flat passes over
+//! contiguous f32 host memory, f64 arithmetic, no candle ops.
+//!
+//! Probabilities are handled in linear space while they are safely normal
+//! (every product `P(a|pi,s) P(pi)` that matters at least [`TINY`]), which
+//! needs one `exp` per Q-value and one `ln` per `(row, action)`. Anything
+//! smaller (large Q gaps over a small `tau`, a tiny belief) is recomputed
+//! exactly in log space for that `(row, action)` only, so the result is the
+//! log-space one everywhere.
+
+use std::cell::RefCell;
+
+use super::math::{ln_pos, madd};
+use super::observer::ObserverModel;
+use super::probs::{fill_weights, observer_probs};
+use super::rare::Rare;
+use super::select::argmax_lowest;
+
+/// Linear-space values below this are recomputed in log space.
+pub(crate) const TINY: f64 = 1e-250;
+
+/// The prior as the kernel reads it (already validated).
+#[derive(Clone, Copy)]
+pub(crate) enum HostPrior<'a> {
+    Uniform,
+    /// `[B, C]` probabilities.
+    Probs(&'a [f32]),
+    /// `[B, C]` log-probabilities (`-inf` for zero).
+    Log(&'a [f64]),
+}
+
+pub(crate) struct HostInputs<'a> {
+    pub q_r: &'a [f32],
+    pub q_h: &'a [f32],
+    pub dims: (usize, usize, usize),
+    pub pursued: &'a [usize],
+    pub prior: HostPrior<'a>,
+    pub model: ObserverModel,
+    pub alpha: f64,
+}
+
+pub(crate) struct HostOutputs {
+    pub action_probs: Vec<f32>,
+    pub posterior: Vec<f32>,
+    pub q_leg: Vec<f32>,
+    pub legible: Vec<u32>,
+    pub greedy: Vec<u32>,
+}
+
+/// Per-thread scratch, reused across calls so that the hot path allocates
+/// only its outputs.
+#[derive(Default)]
+struct Scratch {
+    /// `P(a | pi, s)` as f64, `[B, C, A]`.
+    p: Vec<f64>,
+    /// `exp` arguments and results, `[B, C]` (the two-action case).
+    e: Vec<f64>,
+    /// Prior weights, `[B, C]`, each row on any positive scale (not for a
+    /// uniform prior).
+    w: Vec<f64>,
+    /// The joint `P(a | pi, s) P(pi)` for a non-uniform prior, `[B, C, A]`.
+    jp: Vec<f64>,
+    /// `1 / sum_pi P(a | pi, s) P(pi)`, `[B, A]`.
+    inv: Vec<f64>,
+    /// Ratios `P(pi_R | s, a)`, then their logs, `[B, A]`.
+    lpost: Vec<f64>,
+    /// `(row, action)` entries that linear space got wrong.
+    rare: Vec<(usize, usize)>,
+    /// Log-space overrides of `lpost`: `(index, log P(pi_R | s, a))`.
+    side: Vec<(usize, f64)>,
+    /// Log-probabilities of one row for the log-space fallback, `[C, A]`.
+    lp: Vec<f64>,
+    /// Log joint of one column for the fallback, `[C]`.
+    lj: Vec<f64>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// Runs the head. The caller has validated everything: slice lengths match
+/// `dims`, Q-values finite, `pursued < C`, prior rows non-negative and
+/// normalised, model and alpha valid.
+pub(crate) fn run(inp: &HostInputs<'_>) -> HostOutputs {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut s) => dispatch(inp, &mut s),
+        Err(_) => dispatch(inp, &mut Scratch::default()),
+    })
+}
+
+/// Whether every value is finite, with the widest vectors the CPU has.
+pub(crate) fn all_finite(q: &[f32]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { all_finite_avx2(q) };
+        }
+    }
+    all_finite_generic(q)
+}
+
+#[inline(always)]
+fn all_finite_generic(q: &[f32]) -> bool {
+    // Not `all`: no early exit, so that it vectorizes.
+    let mut ok = true;
+    for x in q {
+        ok &= x.is_finite();
+    }
+    ok
+}
+
+/// Whether every value of `q` is finite, compiled for AVX2.
+///
+/// # Safety
+/// The CPU supports AVX2 (checked with `is_x86_feature_detected!`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn all_finite_avx2(q: &[f32]) -> bool {
+    all_finite_generic(q)
+}
+
+/// The same kernel compiled three ways: AVX-512 or AVX2 with FMA where the
+/// CPU has them (flat loops of `exp`/`ln` vectorize 8 or 4 wide), the
+/// baseline otherwise.
+fn dispatch(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("fma") {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
+                return unsafe { run_avx512(inp, s) };
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 and FMA, checked just above.
+                return unsafe { run_avx2(inp, s) };
+            }
+        }
+    }
+    by_actions::<false>(inp, s)
+}
+
+/// The fused head compiled for AVX-512.
+///
+/// # Safety
+/// The CPU supports AVX-512F, AVX2 and FMA (checked with `is_x86_feature_detected!`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn run_avx512(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+    by_actions::<true>(inp, s)
+}
+
+/// The fused head compiled for AVX2 and FMA.
+///
+/// # Safety
+/// The CPU supports AVX2 and FMA (checked with `is_x86_feature_detected!`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_avx2(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+    by_actions::<true>(inp, s)
+}
+
+/// Two actions (CartPole, most classic-control tasks) get a build with the
+/// action count known at compile time, so that the short per-row loops unroll.
+#[inline(always)]
+fn by_actions<const FMA: bool>(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+    if inp.dims.2 == 2 {
+        run_with::<FMA, 2>(inp, s)
+    } else {
+        run_with::<FMA, 0>(inp, s)
+    }
+}
+
+/// `A_FIXED`: the action count if known at compile time, 0 otherwise.
+#[inline(always)]
+fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+    let (b, c, _) = inp.dims;
+    let a = if A_FIXED == 0 { inp.dims.2 } else { A_FIXED };
+    let n = b * c * a;
+    let mut action_probs = vec![0f32; n];
+    let mut posterior = vec![0f32; n];
+    let mut q_leg = vec![0f32; b * a];
+    let mut legible = Vec::with_capacity(b);
+    let mut greedy = Vec::with_capacity(b);
+    if n == 0 {
+        return HostOutputs {
+            action_probs,
+            posterior,
+            q_leg,
+            legible,
+            greedy,
+        };
+    }
+
+    // Scratch buffers only grow; every element used is written before it is read.
+    for v in [&mut s.p, &mut s.jp] {
+        if v.len() < n {
+            v.resize(n, 0.0);
+        }
+    }
+    for v in [&mut s.inv, &mut s.lpost] {
+        if v.len() < b * a {
+            v.resize(b * a, 0.0);
+        }
+    }
+    s.side.clear();
+    observer_probs::<FMA>(inp, a, &mut s.p[..n], &mut s.e, &mut action_probs);
+    let p = &s.p[..n];
+    let weighted = fill_weights::<FMA>(inp.prior, b, c, &mut s.w);
+
+    // The joint P(a | pi, s) P(pi) (each row on its own scale): p itself for
+    // a uniform prior.
+    let joint: &[f64] = if weighted {
+        let jp = &mut s.jp[..n];
+        for ((jrow, prow), wrow) in jp
+            .chunks_exact_mut(c * a)
+            .zip(p.chunks_exact(c * a))
+            .zip(s.w.chunks_exact(c))
+        {
+            for ((jk, pk), &wk) in jrow.chunks_exact_mut(a).zip(prow.chunks_exact(a)).zip(wrow) {
+                for (x, &y) in jk.iter_mut().zip(pk) {
+                    *x = y * wk;
+                }
+            }
+        }
+        jp
+    } else {
+        p
+    };
+
+    // Per row: 1 / sum over policies (inf where the sum is 0: fixed below),
+    // the posterior columns, and P(pi_R | s, a) in linear space; the rare
+    // entries where linear space underflows are listed and redone in log
+    // space. (No closures in the hot loops: they would not inherit the
+    // target features.)
+    let zero_ok = zeros_are_exact(inp);
+    s.rare.clear();
+    let per_row = posterior
+        .chunks_exact_mut(c * a)
+        .zip(joint.chunks_exact(c * a))
+        .zip(
+            s.inv[..b * a]
+                .chunks_exact_mut(a)
+                .zip(s.lpost[..b * a].chunks_exact_mut(a)),
+        )
+        .zip(inp.pursued);
+    for (row, (((post, jrow), (iv, l)), &r)) in per_row.enumerate() {
+        iv.copy_from_slice(&jrow[..a]);
+        for jk in jrow[a..].chunks_exact(a) {
+            for (t, &x) in iv.iter_mut().zip(jk) {
+                *t += x;
+            }
+        }
+        for t in iv.iter_mut() {
+            *t = 1.0 / *t;
+        }
+        for (pk, jk) in post.chunks_exact_mut(a).zip(jrow.chunks_exact(a)) {
+            for ((o, &x), &v) in pk.iter_mut().zip(jk).zip(iv.iter()) {
+                *o = (x * v) as f32;
+            }
+        }
+        let jr = &jrow[r * a..(r + 1) * a];
+        for (j, ((l, &v), &x)) in l.iter_mut().zip(iv.iter()).zip(jr).enumerate() {
+            *l = x * v;
+            if !linear_ok(v, x, zero_ok) {
+                if zero_ok && v == f64::INFINITY {
+                    // Every joint exactly zero (a greedy observer whose policies all
+                    // take another action): the posterior is the prior, and
+                    // P(a | pi_R, s) = 0.
+                    let w = if weighted {
+                        &s.w[row * c..(row + 1) * c]
+                    } else {
+                        &[][..]
+                    };
+                    prior_column(w, c, a, j, post);
+                    *l = 0.0;
+                } else {
+                    s.rare.push((row, j));
+                }
+            }
+        }
+    }
+    if !s.rare.is_empty() {
+        let ctx = Rare {
+            inp,
+            p,
+            w: if weighted { &s.w[..b * c] } else { &[] },
+            inv: &s.inv[..b * a],
+        };
+        ctx.fix(
+            &s.rare,
+            &mut posterior,
+            &mut s.lpost[..b * a],
+            &mut s.side,
+            &mut s.lp,
+            &mut s.lj,
+        );
+    }
+
+    // One flat, vectorizable pass of logs (0 -> -inf: P(a | pi_R, s) is
+    // exactly zero), then the log-space overrides.
+    let lpost = &mut s.lpost[..b * a];
+    for x in lpost.iter_mut() {
+        *x = if *x == 0.0 {
+            f64::NEG_INFINITY
+        } else {
+            ln_pos::<FMA>(*x)
+        };
+    }
+    for &(i, l) in &s.side {
+        lpost[i] = l;
+    }
+
+    // Q_leg and the two argmaxes.
+    let alpha = inp.alpha;
+    let lim = f32::MAX as f64;
+    for (row, ((ql, lp), &r)) in q_leg
+        .chunks_exact_mut(a)
+        .zip(lpost.chunks_exact(a))
+        .zip(inp.pursued)
+        .enumerate()
+    {
+        let qr = &inp.q_r[(row * c + r) * a..(row * c + r + 1) * a];
+        if alpha == 0.0 {
+            ql.copy_from_slice(qr);
+        } else {
+            for ((o, &q), &l) in ql.iter_mut().zip(qr).zip(lp) {
+                *o = if l == f64::NEG_INFINITY {
+                    f32::NEG_INFINITY
+                } else {
+                    madd::<FMA>(alpha, l, q as f64).clamp(-lim, lim) as f32
+                };
+            }
+        }
+        let (g, l) = if A_FIXED == 2 {
+            // The same rule, branch-free: the second wins only if strictly larger.
+            let g = (qr[1] > qr[0]) as usize;
+            let none = ql[0] == f32::NEG_INFINITY && ql[1] == f32::NEG_INFINITY;
+            (g, if none { g } else { (ql[1] > ql[0]) as usize })
+        } else {
+            let g = argmax_lowest(qr).unwrap_or(0);
+            (g, argmax_lowest(ql).unwrap_or(g))
+        };
+        greedy.push(g as u32);
+        legible.push(l as u32);
+    }
+
+    HostOutputs {
+        action_probs,
+        posterior,
+        q_leg,
+        legible,
+        greedy,
+    }
+}
+
+/// Writes the prior (`w` normalised, uniform if empty) into column `j` of
+/// one row `[C, A]` of the posterior.
+pub(crate) fn prior_column(w: &[f64], c: usize, a: usize, j: usize, post_row: &mut [f32]) {
+    if w.is_empty() {
+        for k in 0..c {
+            post_row[k * a + j] = 1.0 / c as f32;
+        }
+    } else {
+        let mut sum_w = 0.0;
+        for &x in w {
+            sum_w += x;
+        }
+        for (k, &wk) in w.iter().enumerate() {
+            post_row[k * a + j] = (wk / sum_w) as f32;
+        }
+    }
+}
+
+/// Whether a zero joint `P(a | pi, s) P(pi)` is exactly zero rather than
+/// an underflow: true for the `eps = 0` observers (whose masses are exact)
+/// unless the prior is a belief (whose weights can underflow).
+#[inline(always)]
+pub(crate) fn zeros_are_exact(inp: &HostInputs<'_>) -> bool {
+    inp.model.has_zeros() && !matches!(inp.prior, HostPrior::Log(_))
+}
+
+/// Whether linear space got `(row, action)` right: the column's total is
+/// normal (`inv` finite and not huge) and pi_R's joint `x` normal or an
+/// exact zero (its log is then `-inf`, which the log pass gives for 0).
+#[inline(always)]
+pub(crate) fn linear_ok(inv: f64, x: f64, zero_ok: bool) -> bool {
+    inv <= 1.0 / TINY && (x >= TINY || (zero_ok && x == 0.0))
+}
+
+#[cfg(test)]
+#[path = "fused_tests.rs"]
+mod tests;

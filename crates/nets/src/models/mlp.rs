@@ -1,0 +1,134 @@
+//! A multi-layer perceptron `input -> hidden... -> actions`, as CleanRL's
+//! `QNetwork` (`network.0/2/4`) and SB3's `q_net` (`q_net.q_net.0/2/4`)
+//! write it: an `nn.Sequential` of Linear layers with an activation after
+//! every one but the last, so the Linear layers sit at even indices.
+
+use candle_core::{Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use serde::Deserialize;
+
+use super::layers::DenseStack;
+use legible_core::engine::dense::DenseLayer;
+use legible_onnx::ops::activation::Activation;
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpConfig {
+    /// Observation size.
+    pub input: usize,
+    #[serde(default = "default_hidden")]
+    pub hidden: Vec<usize>,
+    pub actions: usize,
+    #[serde(default)]
+    pub activation: MlpActivation,
+    /// Key prefix of the `nn.Sequential`: "network" (CleanRL, the default),
+    /// "q_net.q_net" (SB3's DQN policy).
+    #[serde(default = "default_prefix")]
+    pub prefix: String,
+    /// Explicit key prefixes of the Linear layers, first to last, for
+    /// models that do not follow the Sequential numbering.
+    pub layers: Option<Vec<String>>,
+}
+
+fn default_hidden() -> Vec<usize> {
+    vec![64, 64]
+}
+
+fn default_prefix() -> String {
+    "network".to_string()
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MlpActivation {
+    #[default]
+    Relu,
+    Tanh,
+    Sigmoid,
+}
+
+impl MlpActivation {
+    pub(crate) fn as_activation(self) -> Activation {
+        match self {
+            MlpActivation::Relu => Activation::Relu,
+            MlpActivation::Tanh => Activation::Tanh,
+            MlpActivation::Sigmoid => Activation::Sigmoid,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: DenseStack,
+    activation: Activation,
+}
+
+impl Mlp {
+    pub fn new(cfg: &MlpConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let sizes: Vec<usize> = std::iter::once(cfg.input)
+            .chain(cfg.hidden.iter().copied())
+            .chain(std::iter::once(cfg.actions))
+            .collect();
+        let n = sizes.len() - 1;
+        let keys: Vec<String> = match &cfg.layers {
+            Some(keys) if keys.len() == n => keys.clone(),
+            Some(keys) => candle_core::bail!(
+                "the spec lists {} layer keys for {n} Linear layers (hidden {:?})",
+                keys.len(),
+                cfg.hidden
+            ),
+            None => sequential_keys(&cfg.prefix, n),
+        };
+        let activation = cfg.activation.as_activation();
+        Ok(Mlp {
+            layers: DenseStack::new(linear_layers(&sizes, &keys, &vb)?, activation, false),
+            activation,
+        })
+    }
+
+    /// Run the packed dense kernel from now on (`models::layers`).
+    pub fn freeze(&self) -> candle_core::Result<()> {
+        self.layers.freeze()
+    }
+
+    /// The layers as `[K, M]` weights for stacking across policies.
+    pub fn dense_layers(&self) -> candle_core::Result<Vec<DenseLayer>> {
+        let last = self.layers.layers().len() - 1;
+        self.layers
+            .layers()
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                Ok(DenseLayer {
+                    weight: l.weight().t()?.contiguous()?,
+                    bias: l.bias().cloned(),
+                    activation: (i < last).then_some(self.activation),
+                })
+            })
+            .collect()
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        self.layers.forward(xs)
+    }
+}
+
+/// Keys of the Linear layers of an `nn.Sequential` that alternates Linear
+/// and activation modules: `prefix.0`, `prefix.2`, ...
+pub(crate) fn sequential_keys(prefix: &str, n: usize) -> Vec<String> {
+    (0..n).map(|i| format!("{prefix}.{}", 2 * i)).collect()
+}
+
+/// Linear layers `sizes[i] -> sizes[i + 1]` at `keys[i]`.
+pub(crate) fn linear_layers(
+    sizes: &[usize],
+    keys: &[String],
+    vb: &VarBuilder,
+) -> candle_core::Result<Vec<Linear>> {
+    keys.iter()
+        .zip(sizes.windows(2))
+        .map(|(key, io)| candle_nn::linear(io[0], io[1], vb.pp(key)))
+        .collect()
+}

@@ -1,0 +1,361 @@
+//! Q-network architectures for weights that come as safetensors (or as a
+//! PyTorch state dict converted by `legible convert`): a small serde spec
+//! per architecture, candle-nn modules built with `new(cfg, vb)`, and the
+//! state-dict key names PyTorch writes (`network.0.weight`, ...).
+//!
+//! The spec sits in the policy set file as `arch = { kind = "mlp", ... }`:
+//!
+//! | `kind` | module | input | keys (defaults) |
+//! |---|---|---|---|
+//! | `mlp` | [`mlp`] | f32 `[N, input]` | `network.0/2/4` (CleanRL), `prefix = "q_net.q_net"` for SB3 |
+//! | `nature_cnn` | [`nature_cnn`] | f32 `[N, 4, 84, 84]` | `network.0/2/4/7/9` (CleanRL) or `layout = "sb3"` |
+//! | `dueling` | [`dueling`] | f32 `[N, input]` | `trunk.0`, `value`, `advantage` |
+//! | `tunnel` | [`tunnel`] | i64 `[N, 3, 12, 20]` | `row_emb`, `col_emb`, `type_emb.k`, `phi.*`, `psi.*` |
+//!
+//! Weights may be f32, f16 or bf16 in the file; they are converted to f32
+//! on load. A tensor the spec needs that the file lacks, or that has
+//! another shape, is an error naming the key (and both shapes); extra
+//! tensors in the file (an SB3 target network, optimiser state) are
+//! ignored.
+
+pub mod dueling;
+pub mod layers;
+pub mod mlp;
+pub mod nature_cnn;
+pub mod paper_tunnel;
+pub mod patch_conv;
+pub mod tunnel;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::safetensors::MmapedSafetensors;
+use candle_core::{DType, Device, Module, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
+use serde::Deserialize;
+
+use crate::network::{conv_chunk_rows, forward_in_chunks, QNetwork, StateSpec};
+use legible_core::engine::dense::DenseLayer;
+use legible_core::error::{Error, Result};
+
+/// Which architecture a safetensors file holds, with its sizes.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ArchSpec {
+    Mlp(mlp::MlpConfig),
+    NatureCnn(nature_cnn::NatureCnnConfig),
+    Dueling(dueling::DuelingConfig),
+    Tunnel(tunnel::TunnelConfig),
+    /// The paper's tunnel Q-network (`models::paper_tunnel`).
+    PaperTunnel(paper_tunnel::PaperTunnelConfig),
+}
+
+impl ArchSpec {
+    /// The per-row input the architecture takes.
+    pub fn input(&self) -> StateSpec {
+        let (dtype, dims) = match self {
+            ArchSpec::Mlp(c) => (DType::F32, vec![c.input]),
+            ArchSpec::NatureCnn(c) => (DType::F32, vec![c.channels, c.height, c.width]),
+            ArchSpec::Dueling(c) => (DType::F32, vec![c.input]),
+            ArchSpec::Tunnel(c) => (DType::I64, vec![c.matrices, c.rows, c.cols]),
+            ArchSpec::PaperTunnel(c) => (DType::I64, vec![c.matrices, c.width, c.sight]),
+        };
+        StateSpec { dtype, dims }
+    }
+
+    pub fn actions(&self) -> usize {
+        match self {
+            ArchSpec::Mlp(c) => c.actions,
+            ArchSpec::NatureCnn(c) => c.actions,
+            ArchSpec::Dueling(c) => c.actions,
+            ArchSpec::Tunnel(c) => c.actions,
+            ArchSpec::PaperTunnel(c) => c.actions,
+        }
+    }
+}
+
+/// The file's tensors behind candle's `VarBuilder`, with errors that name
+/// the key and, for a shape mismatch, both shapes.
+struct Weights {
+    file: MmapedSafetensors,
+    /// Sorted, for the missing-key message.
+    keys: Vec<String>,
+}
+
+impl Weights {
+    fn missing(&self, name: &str) -> candle_core::Error {
+        const SHOWN: usize = 8;
+        let mut list = self
+            .keys
+            .iter()
+            .take(SHOWN)
+            .cloned()
+            .collect::<Vec<_>>()
+            .join(", ");
+        if self.keys.len() > SHOWN {
+            list.push_str(", ...");
+        }
+        candle_core::Error::Msg(format!(
+            "tensor `{name}` is not in the file (check the spec's prefix or layout); \
+             the file holds {} tensors: {list}",
+            self.keys.len()
+        ))
+    }
+}
+
+impl SimpleBackend for Weights {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let view = self.file.get(name).map_err(|_| self.missing(name))?;
+        if view.shape() != s.dims() {
+            return Err(candle_core::Error::Msg(format!(
+                "tensor `{name}` has shape {:?} in the file but the spec needs {:?}",
+                view.shape(),
+                s.dims()
+            )));
+        }
+        self.file.load(name, dev)?.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        if !self.contains_tensor(name) {
+            return Err(self.missing(name));
+        }
+        self.file.load(name, dev)?.to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.file.get(name).is_ok()
+    }
+}
+
+/// A candle error's message without the backtrace `RUST_BACKTRACE` adds
+/// or the path our own error names already.
+fn message(e: candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } | candle_core::Error::WithPath { inner, .. } => {
+            message(*inner)
+        }
+        e => e.to_string(),
+    }
+}
+
+/// A network built from a spec and a (memory-mapped) safetensors file.
+pub struct SafetensorsNetwork {
+    path: PathBuf,
+    device: Device,
+    spec: ArchSpec,
+    input: StateSpec,
+    module: Box<dyn Module + Send + Sync>,
+    dense: Option<Vec<DenseLayer>>,
+}
+
+impl std::fmt::Debug for SafetensorsNetwork {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SafetensorsNetwork")
+            .field("path", &self.path)
+            .field("spec", &self.spec)
+            .finish()
+    }
+}
+
+impl SafetensorsNetwork {
+    /// Memory-map `path` and build `spec` from it on `device`. Errors name
+    /// the file and, for a missing or misshapen tensor, its key.
+    pub fn load(path: &Path, spec: &ArchSpec, device: &Device) -> Result<SafetensorsNetwork> {
+        let invalid = |reason: String| Error::InvalidModel {
+            path: path.to_path_buf(),
+            reason,
+        };
+        std::fs::metadata(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        // SAFETY: the file is mapped read-only; like every mmap it must not
+        // be truncated while the network is alive, which the README says.
+        let file = unsafe { MmapedSafetensors::new(path) }
+            .map_err(|e| invalid(format!("not a readable safetensors file: {}", message(e))))?;
+        let mut keys: Vec<String> = file.tensors().into_iter().map(|(k, _)| k).collect();
+        keys.sort();
+        let vb = VarBuilder::from_backend(Box::new(Weights { file, keys }), DType::F32, device.clone());
+        let bad = |e| invalid(message(e));
+        let host_kernels = legible_core::engine::host::is_host(device);
+        let (module, dense): (Box<dyn Module + Send + Sync>, _) = match spec {
+            ArchSpec::Mlp(cfg) => {
+                let mlp = mlp::Mlp::new(cfg, vb).map_err(bad)?;
+                let dense = Some(mlp.dense_layers().map_err(bad)?);
+                if host_kernels {
+                    mlp.freeze().map_err(bad)?;
+                }
+                (Box::new(mlp), dense)
+            }
+            // Convolutional networks run the engine's host kernels on the
+            // CPU (`models::layers`): loaded here, they are never trained.
+            ArchSpec::NatureCnn(cfg) => {
+                let net = nature_cnn::NatureCnn::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
+            ArchSpec::Dueling(cfg) => {
+                let net = dueling::Dueling::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
+            ArchSpec::Tunnel(cfg) => {
+                let net = tunnel::Tunnel::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
+            ArchSpec::PaperTunnel(cfg) => {
+                let net = paper_tunnel::PaperTunnel::new(cfg, vb).map_err(bad)?;
+                if host_kernels {
+                    net.freeze().map_err(bad)?;
+                }
+                (Box::new(net), None)
+            }
+        };
+        Ok(SafetensorsNetwork {
+            device: device.clone(),
+            path: path.to_path_buf(),
+            input: spec.input(),
+            spec: spec.clone(),
+            module,
+            dense,
+        })
+    }
+}
+
+impl QNetwork for SafetensorsNetwork {
+    fn source(&self) -> &Path {
+        &self.path
+    }
+
+    fn input(&self) -> &StateSpec {
+        &self.input
+    }
+
+    fn output_dims(&self) -> Option<Vec<usize>> {
+        Some(vec![self.spec.actions()])
+    }
+
+    fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        let want = &self.input;
+        if states.dtype() != want.dtype || states.dims().get(1..) != Some(want.dims.as_slice()) {
+            return Err(Error::input(
+                "states",
+                format!("expected {want}, got {:?} {:?}", states.dtype(), states.dims()),
+            ));
+        }
+        forward_in_chunks(states, self.chunk_rows_on(states.device()), |part| {
+            self.module
+                .forward(&part)
+                .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))
+        })
+    }
+
+    fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
+        self.dense.clone()
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.chunk_rows_on(&self.device)
+    }
+}
+
+impl SafetensorsNetwork {
+    fn chunk_rows_on(&self, device: &Device) -> usize {
+        match self.spec {
+            // Convolutions: per-row cost stops falling at a few rows and
+            // rises once a batch's activations leave the cache.
+            ArchSpec::NatureCnn(_) | ArchSpec::Tunnel(_) | ArchSpec::PaperTunnel(_) => {
+                conv_chunk_rows(device)
+            }
+            ArchSpec::Mlp(_) | ArchSpec::Dueling(_) => usize::MAX,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(arch: &str) -> std::result::Result<ArchSpec, toml::de::Error> {
+        #[derive(Deserialize)]
+        struct Entry {
+            arch: ArchSpec,
+        }
+        toml::from_str::<Entry>(&format!("arch = {arch}")).map(|e| e.arch)
+    }
+
+    #[test]
+    fn specs_take_the_fixture_defaults() {
+        let cnn = parse(r#"{ kind = "nature_cnn", actions = 6 }"#).unwrap();
+        assert_eq!(
+            cnn.input(),
+            StateSpec {
+                dtype: DType::F32,
+                dims: vec![4, 84, 84]
+            }
+        );
+        assert_eq!(cnn.actions(), 6);
+        let tunnel = parse(r#"{ kind = "tunnel" }"#).unwrap();
+        assert_eq!(
+            tunnel.input(),
+            StateSpec {
+                dtype: DType::I64,
+                dims: vec![3, 12, 20]
+            }
+        );
+        assert_eq!(tunnel.actions(), 3);
+        let ArchSpec::Tunnel(t) = &tunnel else {
+            unreachable!()
+        };
+        assert_eq!(t.phi_output().unwrap(), [8, 6, 10]);
+        let dueling = parse(r#"{ kind = "dueling", input = 6, actions = 3 }"#).unwrap();
+        assert_eq!(
+            dueling.input(),
+            StateSpec {
+                dtype: DType::F32,
+                dims: vec![6]
+            }
+        );
+    }
+
+    #[test]
+    fn nature_cnn_keys_per_layout() {
+        let ArchSpec::NatureCnn(c) = parse(r#"{ kind = "nature_cnn", actions = 6 }"#).unwrap() else {
+            unreachable!()
+        };
+        assert_eq!(c.keys()[3], "network.7");
+        assert_eq!(c.conv_output().unwrap(), [64, 7, 7]);
+        let sb3 = r#"{ kind = "nature_cnn", actions = 6, layout = "sb3", prefix = "q_net_target" }"#;
+        let ArchSpec::NatureCnn(c) = parse(sb3).unwrap() else {
+            unreachable!()
+        };
+        assert_eq!(c.keys()[0], "q_net_target.features_extractor.cnn.0");
+        assert_eq!(c.keys()[4], "q_net_target.q_net.0");
+    }
+
+    #[test]
+    fn unknown_fields_and_kinds_are_refused() {
+        assert!(parse(r#"{ kind = "nature_cnn", actions = 6, chanels = 3 }"#).is_err());
+        assert!(parse(r#"{ kind = "nature_cnn", actions = 6, layout = "rllib" }"#).is_err());
+        assert!(parse(r#"{ kind = "transformer" }"#).is_err());
+        assert!(
+            parse(r#"{ kind = "dueling", actions = 3 }"#).is_err(),
+            "input is required"
+        );
+    }
+}

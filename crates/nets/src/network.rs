@@ -1,0 +1,145 @@
+//! One Q-network, whatever format it came from: the [`QNetwork`] trait that
+//! the ONNX plan and the safetensors architectures (`crate::models`) both
+//! implement, so a policy set does not care which file a policy came from.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+use legible_core::engine::chunks::chunk_rows;
+use legible_core::engine::dense::DenseLayer;
+use legible_core::error::{Error, Result};
+use legible_onnx::fact::Dim;
+use legible_onnx::OnnxModel;
+
+pub use legible_core::engine::chunks::{conv_chunk_rows, forward_in_chunks};
+
+/// What a network takes per row: the state without the batch axis.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StateSpec {
+    pub dtype: DType,
+    pub dims: Vec<usize>,
+}
+
+impl std::fmt::Display for StateSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:?} [N", self.dtype)?;
+        for d in &self.dims {
+            write!(f, ", {d}")?;
+        }
+        write!(f, "]")
+    }
+}
+
+/// A Q-network: states `[B, ...]` in, Q-values out (`[B, A]`, or `[B, H, A]`
+/// / `[B, H*A]` for a multi-head network).
+pub trait QNetwork: Send + Sync + std::fmt::Debug {
+    /// The file it was loaded from, for error messages.
+    fn source(&self) -> &Path;
+    fn input(&self) -> &StateSpec;
+    /// Output dims per row, when the network declares them.
+    fn output_dims(&self) -> Option<Vec<usize>>;
+    fn forward(&self, states: &Tensor) -> Result<Tensor>;
+    /// The network as a chain of dense layers (`act(x W + b)`), when that is
+    /// all it is: a policy set stacks such chains across policies.
+    fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
+        None
+    }
+    /// The most rows `forward` runs in one piece (it splits larger
+    /// batches): a caller that builds the rows (a set's views) builds them
+    /// a chunk at a time.
+    fn chunk_rows(&self) -> usize {
+        usize::MAX
+    }
+}
+
+/// An ONNX model with one input and one output.
+#[derive(Debug)]
+pub struct OnnxNetwork {
+    path: PathBuf,
+    model: OnnxModel,
+    input: StateSpec,
+}
+
+impl OnnxNetwork {
+    pub fn load(path: &Path, device: &Device) -> Result<OnnxNetwork> {
+        let model = OnnxModel::load(path, device)?;
+        let invalid = |reason: String| Error::InvalidModel {
+            path: path.to_path_buf(),
+            reason,
+        };
+        if model.info.inputs.len() != 1 || model.info.outputs.len() != 1 {
+            return Err(invalid(format!(
+                "a Q-network takes one input and gives one output; this model has {} and {}",
+                model.info.inputs.len(),
+                model.info.outputs.len()
+            )));
+        }
+        let spec = &model.info.inputs[0];
+        let shape = spec.shape.clone().unwrap_or_default();
+        let batched = matches!(shape.first(), Some(Dim::Affine { coeff: 1, offset: 0 }));
+        // A model exported with a fixed batch of 1 still serves one state.
+        let fixed_one = matches!(shape.first(), Some(Dim::Affine { coeff: 0, offset: 1 }));
+        if !(batched || fixed_one) {
+            return Err(invalid(format!(
+                "input '{}' has shape {}: expected the batch as its first axis",
+                spec.name,
+                spec.shape_string()
+            )));
+        }
+        let dims = shape[1..]
+            .iter()
+            .map(|d| match d {
+                Dim::Affine { coeff: 0, offset } if *offset > 0 => Ok(*offset as usize),
+                _ => Err(invalid(format!(
+                    "input '{}' has shape {}: only the batch axis may be symbolic",
+                    spec.name,
+                    spec.shape_string()
+                ))),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let input = StateSpec {
+            dtype: spec.dtype,
+            dims,
+        };
+        Ok(OnnxNetwork {
+            path: path.to_path_buf(),
+            model,
+            input,
+        })
+    }
+
+    pub fn model(&self) -> &OnnxModel {
+        &self.model
+    }
+}
+
+impl QNetwork for OnnxNetwork {
+    fn source(&self) -> &Path {
+        &self.path
+    }
+
+    fn input(&self) -> &StateSpec {
+        &self.input
+    }
+
+    fn output_dims(&self) -> Option<Vec<usize>> {
+        let shape = self.model.info.outputs[0].shape.as_ref()?;
+        shape[1..]
+            .iter()
+            .map(|d| d.as_known().map(|v| v as usize))
+            .collect()
+    }
+
+    fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        self.model.forward_rows(states)
+    }
+
+    fn chunk_rows(&self) -> usize {
+        chunk_rows(self.model.plan.row_bytes(), self.model.plan.device())
+    }
+
+    fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
+        self.model.plan.dense_chain()
+    }
+}

@@ -1,0 +1,344 @@
+//! ONNX operators, one file per family, registered by name.
+//!
+//! Each op has a *builder*, run once at plan time: it reads the node's
+//! attributes, looks at what is known of its inputs (dtype, symbolic shape,
+//! constant or shape-arithmetic value), validates everything, and returns
+//! either the outputs' values outright (`Built::Folded`: shape arithmetic and
+//! ops on constants) or a `Kernel` plus the facts of its outputs. Kernels
+//! capture constant inputs (weights, axes, target shapes) at build time and
+//! receive only the inputs listed in `Built::Kernel::inputs` at run time.
+
+use std::collections::HashMap;
+use std::fmt::Debug;
+
+use candle_core::{DType, Device, Tensor};
+
+use super::attrs::NodeAttrs;
+use super::fact::{Dim, Fact};
+use legible_core::error::{Error, Result};
+
+pub mod activation;
+pub mod conv;
+pub mod elementwise;
+pub mod linear;
+pub mod recurrent;
+pub mod reduce;
+pub mod shape;
+
+/// Per-call context handed to kernels.
+#[derive(Clone, Copy, Debug)]
+pub struct RunCtx {
+    /// The batch size N that symbolic dimensions resolve to in this call.
+    pub batch: usize,
+}
+
+impl RunCtx {
+    /// Resolve a shape template (with symbolic dims) to concrete sizes.
+    pub fn resolve(&self, dims: &[Dim]) -> candle_core::Result<Vec<usize>> {
+        dims.iter()
+            .map(|d| match d.eval(self.batch) {
+                Some(v) if v >= 0 => Ok(v as usize),
+                _ => Err(candle_core::Error::Msg(format!(
+                    "dimension {d} does not resolve to a size at batch {}",
+                    self.batch
+                ))),
+            })
+            .collect()
+    }
+}
+
+/// A compiled operation. `run` gets exactly the inputs the builder asked for,
+/// in that order.
+pub trait Kernel: Send + Sync + Debug {
+    fn run(&self, inputs: &[Tensor], ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>>;
+
+    /// Absorb `output + bias` (bias broadcastable to the output) into this
+    /// kernel. Returns false when the kernel cannot, leaving it unchanged.
+    fn fuse_bias(&mut self, _bias: &Tensor) -> bool {
+        false
+    }
+
+    /// Absorb a multiplication of input 0 by a constant scalar (`x / 255`
+    /// before the first layer of an Atari network): linear kernels scale
+    /// their weights once instead of the input on every call.
+    fn fuse_input_scale(&mut self, _scale: f32) -> bool {
+        false
+    }
+
+    /// Absorb an elementwise activation applied to this kernel's only output.
+    fn fuse_activation(&mut self, _act: activation::Activation) -> bool {
+        false
+    }
+
+    /// Whether this kernel reads input 0 without a copy when it is a
+    /// channels-last view (an NCHW-shaped tensor over NHWC memory).
+    fn reads_channels_last(&self) -> bool {
+        false
+    }
+
+    /// Return output 0 as a channels-last view from now on, because every
+    /// reader prefers it (see [`Kernel::reads_channels_last`]). Returns
+    /// false when the kernel cannot, leaving it unchanged.
+    fn emit_channels_last(&mut self) -> bool {
+        false
+    }
+
+    /// The kernel as a dense layer `act(x W + b)`, if that is what it is:
+    /// lets a policy set stack the layers of several models.
+    fn as_dense(&self) -> Option<legible_core::engine::dense::DenseLayer> {
+        None
+    }
+
+    /// For a Gather of rows of a constant 2-D f32 table (axis 0) by its one
+    /// run-time input: the table `[V, D]`. What an embedding lookup is.
+    fn embedding_table(&self) -> Option<Tensor> {
+        None
+    }
+
+    /// For a Transpose of its one run-time input: the permutation.
+    fn permutation(&self) -> Option<Vec<usize>> {
+        None
+    }
+
+    /// A kernel computing this one from the integer cells of `lookup`
+    /// instead of their NCHW embedding (`conv::EmbeddingLookup`: the plan
+    /// found `Conv(Transpose(Gather(table, cells) + offset))`), or `None`.
+    fn fold_embedding(&self, _lookup: &conv::EmbeddingLookup) -> Option<Box<dyn Kernel>> {
+        None
+    }
+
+    /// Bytes of constant weights this kernel reads on every call. The plan
+    /// runs a step whose weights are past the cache on more rows at a time
+    /// than the cache-sized chunks its convolutions want, so that the
+    /// weights stream from memory fewer times (`Plan::stages`).
+    fn weight_bytes(&self) -> usize {
+        0
+    }
+
+    /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
+    fn label(&self) -> String {
+        format!("{self:?}")
+    }
+}
+
+/// What a builder produced.
+pub enum Built {
+    /// Every output is known at plan time (a constant or dimension
+    /// expressions): no run-time step.
+    Folded(Vec<Fact>),
+    /// A run-time step.
+    Kernel {
+        kernel: Box<dyn Kernel>,
+        /// Indices into the node's inputs that `run` receives, in order.
+        inputs: Vec<usize>,
+        /// One fact per node output.
+        outputs: Vec<Fact>,
+    },
+}
+
+impl Built {
+    pub fn kernel(kernel: impl Kernel + 'static, inputs: Vec<usize>, outputs: Vec<Fact>) -> Self {
+        Built::Kernel {
+            kernel: Box::new(kernel),
+            inputs,
+            outputs,
+        }
+    }
+}
+
+/// Everything a builder may look at.
+pub struct BuildCtx<'a> {
+    pub node: &'a str,
+    pub op: &'a str,
+    /// The opset version of the node's domain in this model.
+    pub opset: i64,
+    pub attrs: NodeAttrs<'a>,
+    /// One per node input; `None` for an absent optional input (empty name).
+    pub inputs: &'a [Option<Fact>],
+    pub n_outputs: usize,
+    pub device: &'a Device,
+}
+
+impl<'a> BuildCtx<'a> {
+    /// An error naming this node.
+    pub fn err(&self, reason: impl Into<String>) -> Error {
+        Error::node(self.node, self.op, reason)
+    }
+
+    pub fn n_inputs(&self) -> usize {
+        self.inputs.len()
+    }
+
+    /// A required input.
+    pub fn input(&self, i: usize) -> Result<&'a Fact> {
+        match self.inputs.get(i) {
+            Some(Some(f)) => Ok(f),
+            _ => Err(self.err(format!("input {i} is required but missing"))),
+        }
+    }
+
+    /// An optional input: `None` when absent or beyond the node's inputs.
+    pub fn opt_input(&self, i: usize) -> Option<&'a Fact> {
+        self.inputs.get(i).and_then(|f| f.as_ref())
+    }
+
+    /// A required input's shape (rank must be known).
+    pub fn shape(&self, i: usize) -> Result<&'a [Dim]> {
+        self.input(i)?
+            .shape
+            .as_deref()
+            .ok_or_else(|| self.err(format!("input {i} has unknown rank")))
+    }
+
+    /// A required input that must be constant at plan time, as i64 values.
+    /// Used for opset >= 13 style inputs that older opsets had as attributes
+    /// (axes, split sizes, pads ...).
+    pub fn const_ints(&self, i: usize, what: &str) -> Result<Vec<i64>> {
+        let f = self.input(i)?;
+        let t = f.as_const().ok_or_else(|| {
+            self.err(format!("input {i} ({what}) must be a constant (initializer or folded): computing it at run time is not supported"))
+        })?;
+        const_to_i64(t).map_err(|e| self.err(format!("input {i} ({what}): {e}")))
+    }
+
+    pub fn opt_const_ints(&self, i: usize, what: &str) -> Result<Option<Vec<i64>>> {
+        match self.opt_input(i) {
+            None => Ok(None),
+            Some(_) => self.const_ints(i, what).map(Some),
+        }
+    }
+
+    /// Normalise a possibly negative axis against `rank` (ONNX allows
+    /// `-rank..rank-1`).
+    pub fn axis(&self, axis: i64, rank: usize) -> Result<usize> {
+        normalize_axis(axis, rank)
+            .ok_or_else(|| self.err(format!("axis {axis} is out of range for rank {rank}")))
+    }
+}
+
+pub fn normalize_axis(axis: i64, rank: usize) -> Option<usize> {
+    let r = rank as i64;
+    let a = if axis < 0 { axis + r } else { axis };
+    (0..r).contains(&a).then_some(a as usize)
+}
+
+/// Flatten any integer constant into i64 values.
+pub fn const_to_i64(t: &Tensor) -> candle_core::Result<Vec<i64>> {
+    let t = t.flatten_all()?;
+    match t.dtype() {
+        DType::I64 => t.to_vec1::<i64>(),
+        DType::U8 | DType::U32 | DType::I16 | DType::I32 => t.to_dtype(DType::I64)?.to_vec1::<i64>(),
+        other => Err(candle_core::Error::Msg(format!(
+            "expected an integer tensor, got {other:?}"
+        ))),
+    }
+}
+
+/// Numpy-style (multidirectional) broadcasting of two symbolic shapes.
+pub fn broadcast_shapes(a: &[Dim], b: &[Dim]) -> std::result::Result<Vec<Dim>, String> {
+    let rank = a.len().max(b.len());
+    let mut out = Vec::with_capacity(rank);
+    for i in 0..rank {
+        let da = if i + a.len() >= rank {
+            a[i + a.len() - rank]
+        } else {
+            Dim::known(1)
+        };
+        let db = if i + b.len() >= rank {
+            b[i + b.len() - rank]
+        } else {
+            Dim::known(1)
+        };
+        let d = match (da.as_known(), db.as_known()) {
+            (Some(1), _) => db,
+            (_, Some(1)) => da,
+            _ if da == db => da,
+            (Some(x), Some(y)) => {
+                return Err(format!(
+                    "shapes {} and {} cannot be broadcast ({x} vs {y})",
+                    super::fact::shape_string(a),
+                    super::fact::shape_string(b)
+                ))
+            }
+            // Two different symbolic expressions: trust the model, the
+            // run-time op checks the concrete sizes.
+            _ => Dim::Unknown,
+        };
+        out.push(d);
+    }
+    Ok(out)
+}
+
+pub type BuildFn = fn(&BuildCtx) -> Result<Built>;
+
+/// Op builders by (domain, op_type).
+pub struct Registry {
+    builders: HashMap<(&'static str, &'static str), BuildFn>,
+}
+
+impl Registry {
+    pub fn add(&mut self, op_type: &'static str, build: BuildFn) {
+        self.builders.insert(("", op_type), build);
+    }
+
+    pub fn get(&self, domain: &str, op_type: &str) -> Option<BuildFn> {
+        let domain = if domain == "ai.onnx" { "" } else { domain };
+        self.builders.get(&(domain, op_type)).copied()
+    }
+
+    pub fn op_types(&self) -> Vec<&'static str> {
+        let mut v: Vec<_> = self.builders.keys().map(|(_, op)| *op).collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// Every op this crate implements.
+    pub fn standard() -> Self {
+        let mut r = Registry {
+            builders: HashMap::new(),
+        };
+        activation::register(&mut r);
+        elementwise::register(&mut r);
+        linear::register(&mut r);
+        conv::register(&mut r);
+        recurrent::register(&mut r);
+        reduce::register(&mut r);
+        shape::register(&mut r);
+        r
+    }
+}
+
+/// Build `Built::Folded` with the outputs of running `kernel` on constants,
+/// for builders that want to fold eagerly.
+pub fn fold_with(kernel: &dyn Kernel, inputs: &[Tensor]) -> candle_core::Result<Built> {
+    let outs = kernel.run(inputs, &RunCtx { batch: 0 })?;
+    Ok(Built::Folded(outs.into_iter().map(Fact::constant).collect()))
+}
+
+/// Tests of every op family: call `f` with a `BuildCtx` for a node named
+/// "n" of type `op` on the CPU.
+#[cfg(any(test, feature = "test-util"))]
+pub(crate) fn with_test_ctx<R>(
+    op: &str,
+    opset: i64,
+    attrs: Vec<candle_onnx::onnx::AttributeProto>,
+    inputs: &[Option<Fact>],
+    n_outputs: usize,
+    f: impl FnOnce(&BuildCtx) -> R,
+) -> R {
+    let attrs = super::attrs::Attrs::new(attrs);
+    let ctx = BuildCtx {
+        node: "n",
+        op,
+        opset,
+        attrs: NodeAttrs {
+            attrs: &attrs,
+            node: "n",
+            op,
+        },
+        inputs,
+        n_outputs,
+        device: &Device::Cpu,
+    };
+    f(&ctx)
+}

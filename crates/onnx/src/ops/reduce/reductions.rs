@@ -1,0 +1,623 @@
+//! `Reduce*` over axes, and `ArgMax` / `ArgMin`.
+
+use candle_core::{DType, Tensor};
+
+use super::{like, reduced_dims, reduced_shape};
+use crate::fact::{Dim, Fact, Known};
+use crate::ops::elementwise::{host_tensor, is_float, with_host_f32};
+use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+use legible_core::error::Result;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Red {
+    Sum,
+    Mean,
+    Max,
+    Min,
+    Prod,
+    L1,
+    L2,
+    SumSquare,
+    LogSumExp,
+}
+
+impl Red {
+    fn of_op(op: &str) -> Option<Red> {
+        Some(match op {
+            "ReduceSum" => Red::Sum,
+            "ReduceMean" => Red::Mean,
+            "ReduceMax" => Red::Max,
+            "ReduceMin" => Red::Min,
+            "ReduceProd" => Red::Prod,
+            "ReduceL1" => Red::L1,
+            "ReduceL2" => Red::L2,
+            "ReduceSumSquare" => Red::SumSquare,
+            "ReduceLogSumExp" => Red::LogSumExp,
+            _ => return None,
+        })
+    }
+
+    /// The opset from which `axes` is an input rather than an attribute.
+    fn axes_input_since(self) -> i64 {
+        if self == Red::Sum {
+            13
+        } else {
+            18
+        }
+    }
+}
+
+/// The largest finite value of a float dtype, as f64.
+fn finite_max(dt: DType) -> f64 {
+    match dt {
+        DType::F64 => f64::MAX,
+        DType::F16 => 65504.0,
+        _ => f32::MAX as f64,
+    }
+}
+
+#[derive(Debug)]
+struct Reduce {
+    kind: Red,
+    /// Sorted, distinct, non-empty.
+    axes: Vec<usize>,
+    keepdims: bool,
+}
+
+impl Reduce {
+    fn max_over(&self, x: &Tensor, min: bool) -> candle_core::Result<Tensor> {
+        let mut r = x.clone();
+        for &a in &self.axes {
+            r = if min { r.min_keepdim(a)? } else { r.max_keepdim(a)? };
+        }
+        Ok(r)
+    }
+
+    fn reduce(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dims = x.dims();
+        let count: usize = self.axes.iter().map(|&a| dims[a]).product();
+        let float = is_float(x.dtype());
+        if count == 0 && matches!(self.kind, Red::Max | Red::Min | Red::LogSumExp) {
+            return Err(candle_core::Error::Msg(format!(
+                "{:?} over an empty axis of shape {dims:?}",
+                self.kind
+            )));
+        }
+        let axes = self.axes.as_slice();
+        match self.kind {
+            Red::Sum => x.sum_keepdim(axes),
+            Red::Mean if float => x.sum_keepdim(axes)? / count as f64,
+            Red::Mean => {
+                if count == 0 {
+                    return Err(candle_core::Error::Msg("integer mean over an empty axis".into()));
+                }
+                let n = Tensor::new(count as i64, x.device())?.to_dtype(x.dtype())?;
+                x.sum_keepdim(axes)?.broadcast_div(&n)
+            }
+            Red::Max => self.max_over(x, false),
+            Red::Min => self.max_over(x, true),
+            Red::Prod => prod(x, axes),
+            Red::L1 => x.abs()?.sum_keepdim(axes),
+            Red::L2 => x.sqr()?.sum_keepdim(axes)?.sqrt(),
+            Red::SumSquare if float => x.sqr()?.sum_keepdim(axes),
+            Red::SumSquare => x.mul(x)?.sum_keepdim(axes),
+            Red::LogSumExp => {
+                // max + ln(sum(exp(x - max))), with the max clamped finite so
+                // that all -inf (or +inf) slices give -inf (+inf), not NaN.
+                let m = self.max_over(x, false)?;
+                let lim = finite_max(x.dtype());
+                let m = m.clamp(-lim, lim)?;
+                x.broadcast_sub(&m)?.exp()?.sum_keepdim(axes)?.log()? + m
+            }
+        }
+    }
+}
+
+/// The reduction of one line of `n` values `at(0..n)` (host path).
+fn reduce_line(kind: Red, n: usize, at: impl Fn(usize) -> f32) -> f32 {
+    let sum = |f: &dyn Fn(f32) -> f32| (0..n).map(|k| f(at(k))).sum::<f32>();
+    match kind {
+        Red::Sum => sum(&|v| v),
+        Red::Mean => sum(&|v| v) / n as f32,
+        Red::Max => (0..n).map(&at).fold(f32::NEG_INFINITY, f32::max),
+        Red::Min => (0..n).map(&at).fold(f32::INFINITY, f32::min),
+        Red::Prod => (0..n).map(&at).product(),
+        Red::L1 => sum(&|v| v.abs()),
+        Red::L2 => sum(&|v| v * v).sqrt(),
+        Red::SumSquare => sum(&|v| v * v),
+        Red::LogSumExp => {
+            let m = (0..n)
+                .map(&at)
+                .fold(f32::NEG_INFINITY, f32::max)
+                .clamp(f32::MIN, f32::MAX);
+            m + sum(&|v| (v - m).exp()).ln()
+        }
+    }
+}
+
+impl Reduce {
+    /// Host path for f32 CPU data when the axes are one contiguous run
+    /// (the input is then (outer, n, inner), reduced over n).
+    fn host(&self, x: &Tensor) -> Option<Vec<f32>> {
+        let (first, last) = (*self.axes.first()?, *self.axes.last()?);
+        if last - first + 1 != self.axes.len() {
+            return None;
+        }
+        let dims = x.dims();
+        let outer: usize = dims[..first].iter().product();
+        let n: usize = dims[first..=last].iter().product();
+        let inner: usize = dims[last + 1..].iter().product();
+        if n == 0 {
+            return None;
+        }
+        with_host_f32(x, |xs| {
+            let mut out = Vec::with_capacity(outer * inner);
+            for o in 0..outer {
+                for i in 0..inner {
+                    out.push(reduce_line(self.kind, n, |k| xs[(o * n + k) * inner + i]));
+                }
+            }
+            out
+        })
+    }
+}
+
+impl Kernel for Reduce {
+    fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
+        let x = &inputs[0];
+        if x.rank() == 0 {
+            // A scalar reduces over nothing: the elementwise part only.
+            let one = Reduce {
+                kind: self.kind,
+                axes: vec![0],
+                keepdims: true,
+            };
+            return Ok(vec![one.reduce(&x.reshape(1)?)?.reshape(())?]);
+        }
+        super::check_rank(x, self.axes.last().map_or(0, |a| a + 1))?;
+        if let Some(v) = self.host(x) {
+            return Ok(vec![host_tensor(
+                v,
+                &reduced_dims(x.dims(), &self.axes, self.keepdims),
+            )?]);
+        }
+        let r = self.reduce(x)?;
+        let r = if self.keepdims {
+            r
+        } else {
+            r.reshape(reduced_dims(x.dims(), &self.axes, false))?
+        };
+        Ok(vec![r])
+    }
+
+    fn label(&self) -> String {
+        format!("Reduce{:?}{:?}", self.kind, self.axes)
+    }
+}
+
+/// Product over `axes` (candle has no product reduction): the kept axes
+/// first, the reduced ones last, then a host pass per output element.
+fn prod(x: &Tensor, axes: &[usize]) -> candle_core::Result<Tensor> {
+    let dims = x.dims();
+    let kept: Vec<usize> = (0..dims.len()).filter(|i| !axes.contains(i)).collect();
+    let perm: Vec<usize> = kept.iter().chain(axes).copied().collect();
+    let inner: usize = axes.iter().map(|&a| dims[a]).product();
+    let outer: usize = kept.iter().map(|&a| dims[a]).product();
+    let out_dims = reduced_dims(dims, axes, true);
+    let xp = x.permute(perm)?.contiguous()?.flatten_all()?;
+    if inner == 0 {
+        return Tensor::ones(out_dims, x.dtype(), x.device());
+    }
+    let t = if is_float(x.dtype()) {
+        let v = xp.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let p: Vec<f64> = v.chunks(inner).map(|c| c.iter().product()).collect();
+        Tensor::from_vec(p, outer, x.device())?
+    } else {
+        let v = xp.to_dtype(DType::I64)?.to_vec1::<i64>()?;
+        let p: Vec<i64> = v
+            .chunks(inner)
+            .map(|c| c.iter().fold(1i64, |a, &b| a.wrapping_mul(b)))
+            .collect();
+        Tensor::from_vec(p, outer, x.device())?
+    };
+    t.to_dtype(x.dtype())?.reshape(out_dims)
+}
+
+#[derive(Debug)]
+struct Identity;
+
+impl Kernel for Identity {
+    fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
+        Ok(vec![inputs[0].clone()])
+    }
+
+    fn label(&self) -> String {
+        "Identity".into()
+    }
+}
+
+/// Sorted, distinct, normalised axes.
+fn norm_axes(ctx: &BuildCtx, axes: &[i64], rank: usize) -> Result<Vec<usize>> {
+    let mut out = axes
+        .iter()
+        .map(|&a| ctx.axis(a, rank))
+        .collect::<Result<Vec<usize>>>()?;
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
+fn build_reduce(ctx: &BuildCtx) -> Result<Built> {
+    let kind = Red::of_op(ctx.op).ok_or_else(|| ctx.err("not a reduction"))?;
+    let x = ctx.input(0)?;
+    let shape = ctx.shape(0)?;
+    let rank = shape.len();
+    if matches!(kind, Red::L2 | Red::LogSumExp) && !is_float(x.dtype) {
+        return Err(ctx.err(format!("expects a float input, got {:?}", x.dtype)));
+    }
+    // Axes: an attribute before `axes_input_since`, the optional input 1
+    // from then on. Either form is honoured whatever the opset (ignoring
+    // input 1 would silently reduce over every axis).
+    let axes = match ctx.opt_input(1) {
+        Some(_) => Some(ctx.const_ints(1, "axes")?),
+        None => ctx.attrs.ints("axes")?,
+    };
+    let keepdims = ctx.attrs.int_or("keepdims", 1)? != 0;
+    let noop = ctx.opset >= kind.axes_input_since() && ctx.attrs.int_or("noop_with_empty_axes", 0)? != 0;
+    let axes = match axes {
+        Some(a) if !a.is_empty() => norm_axes(ctx, &a, rank)?,
+        _ if noop => {
+            return Ok(match x.known {
+                Known::Nothing => Built::kernel(Identity, vec![0], vec![like(x)]),
+                _ => Built::Folded(vec![x.clone()]),
+            })
+        }
+        _ => (0..rank).collect(),
+    };
+    let out_shape = reduced_shape(shape, &axes, keepdims);
+    if let Some(f) = fold_dims(kind, x, &axes, keepdims) {
+        return Ok(Built::Folded(vec![f]));
+    }
+    let out = Fact::new(x.dtype, out_shape);
+    Ok(Built::kernel(Reduce { kind, axes, keepdims }, vec![0], vec![out]))
+}
+
+/// Sum / product of a 1-D shape value (`numel` computations).
+fn fold_dims(kind: Red, x: &Fact, axes: &[usize], keepdims: bool) -> Option<Fact> {
+    let values = match &x.known {
+        Known::Dims(v) if x.rank() == Some(1) && axes == [0] => v,
+        _ => return None,
+    };
+    let r = match kind {
+        Red::Sum => values.iter().fold(Dim::known(0), |a, &b| a.add(b)),
+        Red::Prod => values.iter().fold(Dim::known(1), |a, &b| a.mul(b)),
+        _ => return None,
+    };
+    (r != Dim::Unknown).then(|| Fact::dims(vec![r], !keepdims))
+}
+
+#[derive(Debug)]
+struct ArgReduce {
+    axis: usize,
+    keepdims: bool,
+    min: bool,
+    last: bool,
+}
+
+impl Kernel for ArgReduce {
+    fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
+        let x = &inputs[0];
+        let n = x.dim(self.axis)?;
+        if n == 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "arg-reduction over an empty axis of shape {:?}",
+                x.dims()
+            )));
+        }
+        // candle keeps the first extreme; the last one is the first of the
+        // reversed axis.
+        let src = if self.last {
+            x.flip(&[self.axis])?
+        } else {
+            x.clone()
+        };
+        let idx = if self.min {
+            src.argmin_keepdim(self.axis)?
+        } else {
+            src.argmax_keepdim(self.axis)?
+        };
+        let mut idx = idx.to_dtype(DType::I64)?;
+        if self.last {
+            idx = idx.affine(-1.0, (n - 1) as f64)?;
+        }
+        if !self.keepdims {
+            idx = idx.squeeze(self.axis)?;
+        }
+        Ok(vec![idx])
+    }
+
+    fn label(&self) -> String {
+        format!("Arg{}({})", if self.min { "Min" } else { "Max" }, self.axis)
+    }
+}
+
+fn build_arg(ctx: &BuildCtx) -> Result<Built> {
+    let shape = ctx.shape(0)?;
+    let axis = ctx.axis(ctx.attrs.int_or("axis", 0)?, shape.len())?;
+    let keepdims = ctx.attrs.int_or("keepdims", 1)? != 0;
+    let last = ctx.attrs.int_or("select_last_index", 0)? != 0;
+    let out = Fact::new(DType::I64, reduced_shape(shape, &[axis], keepdims));
+    let k = ArgReduce {
+        axis,
+        keepdims,
+        min: ctx.op == "ArgMin",
+        last,
+    };
+    Ok(Built::kernel(k, vec![0], vec![out]))
+}
+
+pub(super) fn register(r: &mut Registry) {
+    for op in [
+        "ReduceSum",
+        "ReduceMean",
+        "ReduceMax",
+        "ReduceMin",
+        "ReduceProd",
+        "ReduceL1",
+        "ReduceL2",
+        "ReduceSumSquare",
+        "ReduceLogSumExp",
+    ] {
+        r.add(op, build_reduce);
+    }
+    r.add("ArgMax", build_arg);
+    r.add("ArgMin", build_arg);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::elementwise::test_util::*;
+    use candle_core::Device;
+
+    /// [[1, 2, 3], [4, 5, 6]]
+    fn x23() -> In {
+        In::Rt(tn(&[1., 2., 3., 4., 5., 6.], &[2, 3]))
+    }
+
+    fn axes(v: &[i64]) -> In {
+        In::Const(ti(v, &[v.len()]))
+    }
+
+    fn red(
+        op: &str,
+        opset: i64,
+        attrs: Vec<candle_onnx::onnx::AttributeProto>,
+        inputs: &[In],
+    ) -> (Vec<f32>, Vec<usize>) {
+        let t = eval(op, opset, attrs, inputs);
+        (f32s(&t), t.dims().to_vec())
+    }
+
+    #[test]
+    fn reduce_mean_axes_attribute_before_18() {
+        let (v, d) = red("ReduceMean", 13, vec![attr_is("axes", &[1])], &[x23()]);
+        assert_eq!((v, d), (vec![2., 5.], vec![2, 1]));
+        let (v, d) = red(
+            "ReduceMean",
+            13,
+            vec![attr_is("axes", &[0]), attr_i("keepdims", 0)],
+            &[x23()],
+        );
+        assert_eq!((v, d), (vec![2.5, 3.5, 4.5], vec![3]));
+        // No axes: all of them.
+        let (v, d) = red("ReduceMean", 11, vec![], &[x23()]);
+        assert_eq!((v, d), (vec![3.5], vec![1, 1]));
+    }
+
+    #[test]
+    fn reduce_mean_axes_input_from_18() {
+        // The dueling head: mean(A, dim=1) must not reduce over everything.
+        let (v, d) = red("ReduceMean", 18, vec![], &[x23(), axes(&[1])]);
+        assert_eq!((v, d), (vec![2., 5.], vec![2, 1]));
+        let (v, d) = red(
+            "ReduceMean",
+            18,
+            vec![attr_i("keepdims", 0)],
+            &[x23(), axes(&[-1])],
+        );
+        assert_eq!((v, d), (vec![2., 5.], vec![2]));
+        let (v, d) = red("ReduceMean", 18, vec![attr_i("keepdims", 0)], &[x23()]);
+        assert_eq!((v, d), (vec![3.5], vec![]));
+        // noop_with_empty_axes: identity, for an absent or empty axes input.
+        let noop = || vec![attr_i("noop_with_empty_axes", 1)];
+        let (v, d) = red("ReduceMean", 18, noop(), &[x23()]);
+        assert_eq!((v, d), (vec![1., 2., 3., 4., 5., 6.], vec![2, 3]));
+        let (v, _) = red("ReduceMean", 18, noop(), &[x23(), In::Const(ti(&[], &[0]))]);
+        assert_eq!(v, [1., 2., 3., 4., 5., 6.]);
+        // Run-time axes are refused with a clear error.
+        let e = build("ReduceMean", 18, vec![], &[x23(), In::Rt(ti(&[1], &[1]))], 1)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("axes"), "{e}");
+    }
+
+    #[test]
+    fn dueling_head_shapes_are_symbolic() {
+        let a = In::RtShape(
+            tn(&[1., 2., 3., 4., 5., 9.], &[2, 3]),
+            vec![Dim::batch(), Dim::known(3)],
+        );
+        let (out, facts, _) = eval_full("ReduceMean", 18, vec![], &[a, axes(&[1])], 1, 2).unwrap();
+        assert_eq!(
+            facts[0].shape.as_deref(),
+            Some(&[Dim::batch(), Dim::known(1)][..])
+        );
+        assert_eq!(f32s(&out[0]), [2., 6.]);
+    }
+
+    #[test]
+    fn reduce_sum_axes_input_from_13() {
+        let (v, d) = red("ReduceSum", 13, vec![], &[x23(), axes(&[0])]);
+        assert_eq!((v, d), (vec![5., 7., 9.], vec![1, 3]));
+        let (v, d) = red(
+            "ReduceSum",
+            11,
+            vec![attr_is("axes", &[1]), attr_i("keepdims", 0)],
+            &[x23()],
+        );
+        assert_eq!((v, d), (vec![6., 15.], vec![2]));
+        let (v, _) = red("ReduceSum", 13, vec![attr_i("noop_with_empty_axes", 1)], &[x23()]);
+        assert_eq!(v.len(), 6);
+        // Integer sums.
+        let out = eval(
+            "ReduceSum",
+            13,
+            vec![attr_i("keepdims", 0)],
+            &[In::Rt(ti(&[1, 2, 3], &[3]))],
+        );
+        assert_eq!(i64s(&out), [6]);
+    }
+
+    #[test]
+    fn other_reductions() {
+        let x = || In::Rt(tn(&[1., -2., 3., -4.], &[2, 2]));
+        let a1 = || vec![attr_is("axes", &[1]), attr_i("keepdims", 0)];
+        assert_eq!(red("ReduceMax", 13, a1(), &[x()]).0, [1., 3.]);
+        assert_eq!(red("ReduceMin", 13, a1(), &[x()]).0, [-2., -4.]);
+        assert_eq!(red("ReduceProd", 13, a1(), &[x()]).0, [-2., -12.]);
+        assert_eq!(red("ReduceL1", 13, a1(), &[x()]).0, [3., 7.]);
+        assert_close(&red("ReduceL2", 13, a1(), &[x()]).0, &[5f32.sqrt(), 5.], 1e-6);
+        assert_eq!(red("ReduceSumSquare", 13, a1(), &[x()]).0, [5., 25.]);
+        let lse = |a: f32, b: f32| (a.exp() + b.exp()).ln();
+        assert_close(
+            &red("ReduceLogSumExp", 13, a1(), &[x()]).0,
+            &[lse(1., -2.), lse(3., -4.)],
+            1e-6,
+        );
+        // Opset 18: axes input for all of them.
+        assert_eq!(
+            red("ReduceMax", 18, vec![attr_i("keepdims", 0)], &[x(), axes(&[0])]).0,
+            [3., -2.]
+        );
+        assert_eq!(
+            red("ReduceProd", 18, vec![], &[x(), axes(&[0, 1])]),
+            (vec![24.], vec![1, 1])
+        );
+        // Multiple axes with a rank-3 input.
+        let x3 = In::Rt(tn(&(0..8).map(|v| v as f32).collect::<Vec<_>>(), &[2, 2, 2]));
+        let (v, d) = red("ReduceMax", 18, vec![], &[x3, axes(&[0, 2])]);
+        assert_eq!((v, d), (vec![5., 7.], vec![1, 2, 1]));
+    }
+
+    #[test]
+    fn host_path_matches_candle_path() {
+        let v: Vec<f32> = (0..24).map(|i| ((i * 7) % 11) as f32 - 5.).collect();
+        let x = tn(&v, &[2, 3, 4]);
+        let kinds = [
+            Red::Sum,
+            Red::Mean,
+            Red::Max,
+            Red::Min,
+            Red::Prod,
+            Red::L1,
+            Red::L2,
+            Red::SumSquare,
+            Red::LogSumExp,
+        ];
+        for kind in kinds {
+            for axes in [
+                vec![0],
+                vec![1],
+                vec![2],
+                vec![0, 1],
+                vec![1, 2],
+                vec![0, 1, 2],
+                vec![0, 2],
+            ] {
+                for keepdims in [true, false] {
+                    let k = Reduce {
+                        kind,
+                        axes: axes.clone(),
+                        keepdims,
+                    };
+                    let got = k
+                        .run(std::slice::from_ref(&x), &RunCtx { batch: 1 })
+                        .unwrap()
+                        .remove(0);
+                    let want = k.reduce(&x).unwrap();
+                    assert_close(&f32s(&got), &f32s(&want), 1e-5);
+                    assert_eq!(got.dims(), reduced_dims(x.dims(), &axes, keepdims).as_slice());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn log_sum_exp_is_stable() {
+        let x = In::Rt(t1(&[1e4, 1e4, f32::NEG_INFINITY]));
+        assert_close(
+            &red("ReduceLogSumExp", 13, vec![], &[x]).0,
+            &[1e4 + std::f32::consts::LN_2],
+            1e-6,
+        );
+        // The candle-op path too.
+        let k = Reduce {
+            kind: Red::LogSumExp,
+            axes: vec![0],
+            keepdims: false,
+        };
+        let got = f32s(&k.reduce(&t1(&[1e4, 1e4, f32::NEG_INFINITY])).unwrap());
+        assert_close(&got, &[1e4 + std::f32::consts::LN_2], 1e-6);
+        let got = f32s(&k.reduce(&t1(&[f32::NEG_INFINITY, f32::NEG_INFINITY])).unwrap());
+        assert_eq!(got, [f32::NEG_INFINITY]);
+        let x = In::Rt(t1(&[f32::NEG_INFINITY, f32::NEG_INFINITY]));
+        assert_eq!(red("ReduceLogSumExp", 13, vec![], &[x]).0, [f32::NEG_INFINITY]);
+    }
+
+    #[test]
+    fn prod_of_a_shape_folds() {
+        // numel of [N, 64, 7, 7] beyond the batch: ReduceProd of a slice.
+        let d = In::Dims(vec![Dim::batch(), Dim::known(64), Dim::known(7)], false);
+        match build("ReduceProd", 13, vec![attr_i("keepdims", 0)], &[d], 1).unwrap() {
+            Built::Folded(f) => {
+                assert_eq!(
+                    f[0].as_dims().unwrap(),
+                    [Dim::Affine {
+                        coeff: 448,
+                        offset: 0
+                    }]
+                );
+                assert_eq!(f[0].rank(), Some(0));
+            }
+            Built::Kernel { .. } => panic!("should fold"),
+        }
+    }
+
+    #[test]
+    fn argmax_argmin() {
+        let x = || In::Rt(tn(&[1., 3., 3., 0., 5., 5.], &[2, 3]));
+        let out = eval("ArgMax", 13, vec![attr_i("axis", 1)], &[x()]);
+        assert_eq!((out.dtype(), out.dims().to_vec()), (DType::I64, vec![2, 1]));
+        assert_eq!(i64s(&out), [1, 1]);
+        let last = vec![
+            attr_i("axis", 1),
+            attr_i("select_last_index", 1),
+            attr_i("keepdims", 0),
+        ];
+        let out = eval("ArgMax", 13, last, &[x()]);
+        assert_eq!((i64s(&out), out.dims().to_vec()), (vec![2, 2], vec![2]));
+        let out = eval("ArgMin", 13, vec![attr_i("keepdims", 0)], &[x()]);
+        assert_eq!(i64s(&out), [1, 0, 0]);
+        let out = eval(
+            "ArgMin",
+            13,
+            vec![attr_i("axis", -1), attr_i("select_last_index", 1)],
+            &[In::Rt(t1(&[0., 2., 0.]))],
+        );
+        assert_eq!(i64s(&out), [2]);
+        let ints = In::Rt(Tensor::new(&[4i64, 9, 2], &Device::Cpu).unwrap());
+        assert_eq!(i64s(&eval("ArgMax", 11, vec![], &[ints])), [1]);
+    }
+}

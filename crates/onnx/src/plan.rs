@@ -1,0 +1,738 @@
+//! Stage 3: compile a checked `Graph` into a `Plan`: a flat list of kernel
+//! steps over value slots, built once. Constants and shape arithmetic are
+//! folded here, Gemm/MatMul/Conv absorb a following bias Add and activation,
+//! and every intermediate is freed right after its last use.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use candle_core::{DType, Device, Tensor};
+
+use super::attrs::NodeAttrs;
+use super::fact::{shape_string, Dim, Fact, Known};
+use super::model::{Graph, ValueId};
+use super::ops::activation::Activation;
+use super::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+
+mod fusion;
+mod stages;
+use fusion::{fuse, fuse_embedding_convs, fuse_input_scales, prefer_channels_last};
+use legible_core::error::{Error, Result, UnsupportedOp};
+pub use stages::Stage;
+
+#[derive(Debug, Clone)]
+pub struct PlanInput {
+    pub name: String,
+    pub dtype: DType,
+    /// With the symbolic batch dimension as `Dim::batch()`.
+    pub shape: Vec<Dim>,
+    /// The file's f16/bf16, computed in f32: arrays of it are accepted.
+    pub widened_from: Option<DType>,
+    slot: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct PlanOutput {
+    pub name: String,
+    pub fact: Fact,
+    source: Source,
+}
+
+#[derive(Debug, Clone)]
+enum Source {
+    Slot(usize),
+    Const(Tensor),
+    Dims(Vec<Dim>, bool),
+}
+
+#[derive(Debug)]
+struct Step {
+    node: String,
+    label: String,
+    kernel: Box<dyn Kernel>,
+    inputs: Vec<usize>,
+    /// `None` for outputs nothing reads.
+    outputs: Vec<Option<usize>>,
+    /// Slots whose last reader is this step.
+    free: Vec<usize>,
+}
+
+/// Wall time spent in one kernel step over [`Plan::run_profiled`] calls.
+#[derive(Debug, Clone)]
+pub struct StepTime {
+    pub node: String,
+    pub label: String,
+    pub total: Duration,
+    pub calls: u64,
+}
+
+/// A model compiled for one device, ready to run at any batch size.
+#[derive(Debug)]
+pub struct Plan {
+    pub inputs: Vec<PlanInput>,
+    pub outputs: Vec<PlanOutput>,
+    device: Device,
+    /// Constants read by kernels at run time, placed in their slots per call.
+    constants: Vec<(usize, Tensor)>,
+    /// Shape values read by kernels at run time, materialised per call.
+    dims: Vec<(usize, Vec<Dim>, bool)>,
+    steps: Vec<Step>,
+    n_slots: usize,
+    row_bytes: Option<usize>,
+    /// Where a forward pass may be cut into stages (`stages.rs`).
+    cuts: Vec<stages::Cut>,
+    step_sizes: Vec<stages::StepSize>,
+}
+
+/// A kernel step before fusion and liveness.
+struct Draft {
+    node: String,
+    op: String,
+    kernel: Box<dyn Kernel>,
+    inputs: Vec<ValueId>,
+    outputs: Vec<ValueId>,
+    /// The activation this node computes, if a producer may absorb it.
+    activation: Option<Activation>,
+    /// For `Add(x, c)` with a constant `c`: (x, c).
+    bias_add: Option<(ValueId, Tensor)>,
+    /// For `Mul(x, s)` / `Div(x, 1/s)` with a constant float scalar: (x, s).
+    input_scale: Option<(ValueId, f32)>,
+}
+
+impl Plan {
+    /// Compile `graph` with the standard op registry.
+    pub fn build(graph: &Graph, device: &Device) -> Result<Plan> {
+        Plan::build_with(graph, device, &Registry::standard())
+    }
+
+    pub fn build_with(graph: &Graph, device: &Device, registry: &Registry) -> Result<Plan> {
+        let unsupported = unsupported_ops(graph, registry);
+        if !unsupported.is_empty() {
+            return Err(Error::Unsupported { ops: unsupported });
+        }
+
+        let mut facts: Vec<Option<Fact>> = vec![None; graph.values.len()];
+        for (id, t) in &graph.initializers {
+            facts[*id] = Some(Fact::constant(t.clone()));
+        }
+        for inp in &graph.inputs {
+            facts[inp.value] = Some(Fact::new(inp.dtype, inp.shape.clone()));
+        }
+
+        let mut drafts: Vec<Draft> = Vec::new();
+        for node in &graph.nodes {
+            let opset = graph.opset(&node.domain).unwrap_or(1);
+            let build = registry
+                .get(&node.domain, &node.op_type)
+                .expect("checked by unsupported_ops");
+            let inputs: Vec<Option<Fact>> = node
+                .inputs
+                .iter()
+                .map(|v| v.map(|id| facts[id].clone().expect("topological order defines inputs first")))
+                .collect();
+            let ctx = BuildCtx {
+                node: &node.name,
+                op: &node.op_type,
+                opset,
+                attrs: NodeAttrs {
+                    attrs: &node.attrs,
+                    node: &node.name,
+                    op: &node.op_type,
+                },
+                inputs: &inputs,
+                n_outputs: node.outputs.len(),
+                device,
+            };
+            let built = build(&ctx)?;
+            let outs = match built {
+                Built::Folded(outs) => outs,
+                Built::Kernel {
+                    kernel,
+                    inputs: used,
+                    outputs,
+                } => {
+                    let used_ids: Vec<ValueId> = used
+                        .iter()
+                        .map(|&i| match node.inputs.get(i).copied().flatten() {
+                            Some(id) => Ok(id),
+                            None => Err(ctx.err(format!("kernel asked for input {i}, which is absent"))),
+                        })
+                        .collect::<Result<_>>()?;
+                    if let Some(folded) = fold_constants(&ctx, kernel.as_ref(), &used_ids, &facts, &outputs)?
+                    {
+                        folded
+                    } else {
+                        let activation = crate::ops::activation::of_node(&ctx)?;
+                        let bias_add = bias_operand(&node.op_type, &node.inputs, &facts);
+                        let input_scale = scale_operand(&node.op_type, &node.inputs, &facts);
+                        drafts.push(Draft {
+                            node: node.name.clone(),
+                            op: node.op_type.clone(),
+                            kernel,
+                            inputs: used_ids,
+                            outputs: node.outputs.clone(),
+                            activation,
+                            bias_add,
+                            input_scale,
+                        });
+                        outputs
+                    }
+                }
+            };
+            if outs.len() != node.outputs.len() {
+                return Err(ctx.err(format!(
+                    "produced {} outputs for {} declared",
+                    outs.len(),
+                    node.outputs.len()
+                )));
+            }
+            for (&id, f) in node.outputs.iter().zip(outs) {
+                facts[id] = Some(f);
+            }
+        }
+
+        let graph_outputs: Vec<ValueId> = graph.outputs.iter().map(|o| o.value).collect();
+        fuse_input_scales(&mut drafts, &graph_outputs, &facts);
+        fuse(&mut drafts, &graph_outputs, &facts);
+        if legible_core::engine::host::is_host(device) {
+            fuse_embedding_convs(&mut drafts, &graph_outputs, &facts);
+            prefer_channels_last(&mut drafts, &graph_outputs);
+        }
+
+        // Slots: one per value id. Constants and shape values that kernels
+        // read get placed at the start of each call.
+        let mut constants = Vec::new();
+        let mut dims = Vec::new();
+        let mut from_kernel = vec![false; graph.values.len()];
+        for d in &drafts {
+            for &o in &d.outputs {
+                from_kernel[o] = true;
+            }
+        }
+        let is_input: Vec<bool> = {
+            let mut v = vec![false; graph.values.len()];
+            for i in &graph.inputs {
+                v[i.value] = true;
+            }
+            v
+        };
+        let mut placed = vec![false; graph.values.len()];
+        for d in &drafts {
+            for &i in &d.inputs {
+                if from_kernel[i] || is_input[i] || placed[i] {
+                    continue;
+                }
+                placed[i] = true;
+                match &facts[i].as_ref().expect("every read value has a fact").known {
+                    Known::Const(t) => constants.push((
+                        i,
+                        t.to_device(device)
+                            .map_err(|e| Error::tensor("moving a constant to the device", e))?,
+                    )),
+                    Known::Dims(v) => dims.push((
+                        i,
+                        v.clone(),
+                        facts[i].as_ref().map(|f| f.is_scalar_valued()).unwrap_or(false),
+                    )),
+                    Known::Nothing => unreachable!("a value with no producer and no known content"),
+                }
+            }
+        }
+
+        // Liveness: free each slot after its last reader (graph outputs live
+        // to the end).
+        let mut last_use: HashMap<usize, usize> = HashMap::new();
+        for (s, d) in drafts.iter().enumerate() {
+            for &i in &d.inputs {
+                last_use.insert(i, s);
+            }
+        }
+        let mut read_later: Vec<bool> = vec![false; graph.values.len()];
+        for d in &drafts {
+            for &i in &d.inputs {
+                read_later[i] = true;
+            }
+        }
+        for &o in &graph_outputs {
+            read_later[o] = true;
+            last_use.remove(&o);
+        }
+        // The largest intermediate whose size is known; a value of unknown
+        // size (a reshape to `[N, -1]` computed at run time) is usually the
+        // same bytes as its known producer, so it does not void the estimate.
+        let row_bytes = drafts
+            .iter()
+            .flat_map(|d| d.outputs.iter())
+            .filter_map(|&o| facts[o].as_ref())
+            .filter_map(batch_row_bytes)
+            .max();
+        let mut steps: Vec<Step> = drafts
+            .into_iter()
+            .map(|d| Step {
+                label: d.op,
+                node: d.node,
+                kernel: d.kernel,
+                inputs: d.inputs,
+                outputs: d.outputs.iter().map(|&o| read_later[o].then_some(o)).collect(),
+                free: Vec::new(),
+            })
+            .collect();
+        for (slot, s) in last_use {
+            steps[s].free.push(slot);
+        }
+        let input_slots: Vec<usize> = graph.inputs.iter().map(|i| i.value).collect();
+        let cuts = stages::find_cuts(&steps, &input_slots, &graph_outputs, &facts);
+        let step_sizes = stages::step_sizes(&steps, &facts);
+
+        let inputs = graph
+            .inputs
+            .iter()
+            .map(|i| PlanInput {
+                name: i.name.clone(),
+                dtype: i.dtype,
+                shape: i.shape.clone(),
+                widened_from: i.widened_from,
+                slot: i.value,
+            })
+            .collect();
+        let outputs = graph
+            .outputs
+            .iter()
+            .map(|o| {
+                let fact = facts[o.value].clone().expect("graph outputs are produced");
+                let source = if from_kernel[o.value] || is_input[o.value] {
+                    Source::Slot(o.value)
+                } else {
+                    match &fact.known {
+                        Known::Const(t) => Source::Const(t.clone()),
+                        Known::Dims(v) => Source::Dims(v.clone(), fact.is_scalar_valued()),
+                        Known::Nothing => unreachable!("an output with no producer"),
+                    }
+                };
+                PlanOutput {
+                    name: o.name.clone(),
+                    fact,
+                    source,
+                }
+            })
+            .collect();
+
+        Ok(Plan {
+            inputs,
+            outputs,
+            device: device.clone(),
+            constants,
+            dims,
+            steps,
+            n_slots: graph.values.len(),
+            row_bytes,
+            cuts,
+            step_sizes,
+        })
+    }
+
+    /// The largest intermediate value of one batch row, in bytes, when every
+    /// value's size is `N x` a known per-row size (`None` otherwise): what
+    /// a caller splitting a large batch into cache-sized chunks needs.
+    pub fn row_bytes(&self) -> Option<usize> {
+        self.row_bytes
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Kernel labels in execution order (after fusion), for `inspect`.
+    pub fn step_labels(&self) -> Vec<String> {
+        self.steps.iter().map(|s| s.label.clone()).collect()
+    }
+
+    /// The plan as a chain of dense layers (one f32 input `[N, K]`, each
+    /// step a `Linear` reading the previous step's output, the last one
+    /// the only output), or `None` when it is anything else.
+    pub fn dense_chain(&self) -> Option<Vec<legible_core::engine::dense::DenseLayer>> {
+        let [input] = self.inputs.as_slice() else {
+            return None;
+        };
+        let [output] = self.outputs.as_slice() else {
+            return None;
+        };
+        let plain_rows = input.dtype == DType::F32
+            && input.shape.len() == 2
+            && input.shape[0] == Dim::batch()
+            && input.shape[1].as_known().is_some();
+        if !plain_rows || !self.constants.is_empty() || !self.dims.is_empty() || self.steps.is_empty() {
+            return None;
+        }
+        let mut current = input.slot;
+        let mut layers = Vec::with_capacity(self.steps.len());
+        for step in &self.steps {
+            if step.inputs != [current] || step.outputs.len() != 1 {
+                return None;
+            }
+            layers.push(step.kernel.as_dense()?);
+            current = step.outputs[0]?;
+        }
+        match output.source {
+            Source::Slot(s) if s == current => Some(layers),
+            _ => None,
+        }
+    }
+
+    /// The batch size the inputs imply, after checking dtype and shape.
+    pub fn bind(&self, inputs: &[Tensor]) -> Result<usize> {
+        if inputs.len() != self.inputs.len() {
+            return Err(Error::argument(
+                "inputs",
+                format!(
+                    "the model takes {} input(s) ({}), got {}",
+                    self.inputs.len(),
+                    self.inputs
+                        .iter()
+                        .map(|i| i.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    inputs.len()
+                ),
+            ));
+        }
+        let mut batch: Option<usize> = None;
+        for (spec, t) in self.inputs.iter().zip(inputs) {
+            if t.dtype() != spec.dtype && Some(t.dtype()) != spec.widened_from {
+                return Err(Error::input(
+                    &spec.name,
+                    format!("expected dtype {:?}, got {:?}", spec.dtype, t.dtype()),
+                ));
+            }
+            let dims = t.dims();
+            let mismatch = || {
+                Error::input(
+                    &spec.name,
+                    format!(
+                        "expected shape {} (N = batch), got {dims:?}",
+                        shape_string(&spec.shape)
+                    ),
+                )
+            };
+            if dims.len() != spec.shape.len() {
+                return Err(mismatch());
+            }
+            for (&actual, want) in dims.iter().zip(&spec.shape) {
+                match *want {
+                    Dim::Affine { coeff: 0, offset } => {
+                        if actual as i64 != offset {
+                            return Err(mismatch());
+                        }
+                    }
+                    Dim::Affine { coeff, offset } => {
+                        let rest = actual as i64 - offset;
+                        if rest % coeff != 0 || rest / coeff < 1 {
+                            return Err(mismatch());
+                        }
+                        let n = (rest / coeff) as usize;
+                        match batch {
+                            Some(b) if b != n => {
+                                return Err(Error::input(
+                                    &spec.name,
+                                    format!("batch size {n} differs from another input's batch size {b}"),
+                                ))
+                            }
+                            _ => batch = Some(n),
+                        }
+                    }
+                    Dim::Unknown => {}
+                }
+            }
+        }
+        Ok(batch.unwrap_or(1))
+    }
+
+    /// Run one forward pass. Inputs in the order of `self.inputs`.
+    pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        self.run_timed(inputs, None)
+    }
+
+    /// One empty [`StepTime`] per kernel step, for [`Self::run_profiled`].
+    pub fn step_times(&self) -> Vec<StepTime> {
+        self.steps
+            .iter()
+            .map(|s| StepTime {
+                node: s.node.clone(),
+                label: s.label.clone(),
+                total: Duration::ZERO,
+                calls: 0,
+            })
+            .collect()
+    }
+
+    /// [`Self::run`], adding each step's wall time to `times` (from
+    /// [`Self::step_times`]): what `bench --profile` reports.
+    pub fn run_profiled(&self, inputs: &[Tensor], times: &mut [StepTime]) -> Result<Vec<Tensor>> {
+        if times.len() != self.steps.len() {
+            return Err(Error::argument(
+                "times",
+                format!(
+                    "{} step timers for a plan of {} steps",
+                    times.len(),
+                    self.steps.len()
+                ),
+            ));
+        }
+        self.run_timed(inputs, Some(times))
+    }
+
+    fn run_timed(&self, inputs: &[Tensor], times: Option<&mut [StepTime]>) -> Result<Vec<Tensor>> {
+        let batch = self.bind(inputs)?;
+        let mut slots = self.fresh_slots(batch)?;
+        for (spec, t) in self.inputs.iter().zip(inputs) {
+            slots[spec.slot] = Some(self.prepare_input(spec, t)?);
+        }
+        self.run_steps(0..self.steps.len(), &mut slots, batch, times)?;
+        self.outputs
+            .iter()
+            .map(|o| match &o.source {
+                Source::Slot(s) => Ok(slots[*s].clone().expect("graph outputs are kept to the end")),
+                Source::Const(t) => Ok(t.clone()),
+                Source::Dims(v, scalar) => materialize(v, *scalar, batch, &self.device),
+            })
+            .collect()
+    }
+
+    /// Steps `stage.steps` alone, on `x` in the stage's input slot, giving
+    /// the value in its output slot: one stage of a forward pass cut by
+    /// [`Plan::stages`] (the first stage takes the plan's input, checked as
+    /// [`Plan::run`] checks it).
+    pub fn run_stage(&self, stage: &Stage, x: &Tensor, times: Option<&mut [StepTime]>) -> Result<Tensor> {
+        let (batch, x) = match self.inputs.iter().find(|i| i.slot == stage.input) {
+            Some(spec) => (self.bind(std::slice::from_ref(x))?, self.prepare_input(spec, x)?),
+            None => (x.dims().first().copied().unwrap_or(1), x.clone()),
+        };
+        let mut slots = self.fresh_slots(batch)?;
+        slots[stage.input] = Some(x);
+        self.run_steps(stage.steps.clone(), &mut slots, batch, times)?;
+        Ok(slots[stage.output]
+            .take()
+            .expect("a stage's output is kept to its end"))
+    }
+
+    /// An input as the plan computes it: widened from half precision, on
+    /// the plan's device (its dtype and shape checked by `bind`).
+    fn prepare_input(&self, spec: &PlanInput, t: &Tensor) -> Result<Tensor> {
+        let widened;
+        let t = if t.dtype() != spec.dtype {
+            widened = t
+                .to_dtype(spec.dtype)
+                .map_err(|e| Error::tensor(format!("widening input '{}' to f32", spec.name), e))?;
+            &widened
+        } else {
+            t
+        };
+        if t.device().same_device(&self.device) {
+            Ok(t.clone())
+        } else {
+            t.to_device(&self.device)
+                .map_err(|e| Error::tensor(format!("moving input '{}' to the device", spec.name), e))
+        }
+    }
+
+    /// The slots of one call, with the constants and shape values kernels
+    /// read placed in them.
+    fn fresh_slots(&self, batch: usize) -> Result<Vec<Option<Tensor>>> {
+        let mut slots: Vec<Option<Tensor>> = vec![None; self.n_slots];
+        for (slot, t) in &self.constants {
+            slots[*slot] = Some(t.clone());
+        }
+        for (slot, values, scalar) in &self.dims {
+            slots[*slot] = Some(materialize(values, *scalar, batch, &self.device)?);
+        }
+        Ok(slots)
+    }
+
+    fn run_steps(
+        &self,
+        steps: std::ops::Range<usize>,
+        slots: &mut [Option<Tensor>],
+        batch: usize,
+        mut times: Option<&mut [StepTime]>,
+    ) -> Result<()> {
+        let ctx = RunCtx { batch };
+        let mut args: Vec<Tensor> = Vec::with_capacity(8);
+        for (k, step) in self.steps.iter().enumerate().take(steps.end).skip(steps.start) {
+            let started = times.as_ref().map(|_| Instant::now());
+            args.clear();
+            for &i in &step.inputs {
+                args.push(slots[i].clone().expect("planner orders producers before readers"));
+            }
+            let outs = step.kernel.run(&args, &ctx).map_err(|source| Error::Kernel {
+                node: step.node.clone(),
+                op: step.label.clone(),
+                shapes: args
+                    .iter()
+                    .map(|a| format!("{:?}", a.dims()))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                source: Box::new(source),
+            })?;
+            if outs.len() < step.outputs.iter().filter(|o| o.is_some()).count() {
+                return Err(Error::node(
+                    &step.node,
+                    &step.label,
+                    "kernel returned too few outputs",
+                ));
+            }
+            for (slot, t) in step.outputs.iter().zip(outs) {
+                if let Some(s) = slot {
+                    slots[*s] = Some(t);
+                }
+            }
+            for &f in &step.free {
+                slots[f] = None;
+            }
+            if let (Some(times), Some(started)) = (times.as_deref_mut(), started) {
+                times[k].total += started.elapsed();
+                times[k].calls += 1;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Bytes per batch row of a value shaped `[N, known...]`; 0 for a value
+/// without the batch axis (a constant's size does not grow with N); `None`
+/// when the size is unknown.
+fn batch_row_bytes(f: &Fact) -> Option<usize> {
+    let shape = f.shape.as_ref()?;
+    let mut per_row = f.dtype.size_in_bytes();
+    let mut batched = false;
+    for (i, d) in shape.iter().enumerate() {
+        match *d {
+            Dim::Affine { coeff: 0, offset } => per_row *= offset.max(0) as usize,
+            // A batch folded into the first axis (`[3N, ...]` after a
+            // reshape) holds `coeff` rows' worth per batch row.
+            Dim::Affine { coeff, offset: 0 } if i == 0 && coeff > 0 => {
+                per_row *= coeff as usize;
+                batched = true;
+            }
+            _ => return None,
+        }
+    }
+    Some(if batched { per_row } else { 0 })
+}
+
+fn materialize(values: &[Dim], scalar: bool, batch: usize, device: &Device) -> Result<Tensor> {
+    let v: Vec<i64> = values
+        .iter()
+        .map(|d| {
+            d.eval(batch)
+                .ok_or_else(|| Error::argument("shape", format!("dimension {d} has no value")))
+        })
+        .collect::<Result<_>>()?;
+    let t = if scalar {
+        Tensor::new(v[0], device)
+    } else {
+        Tensor::new(v.as_slice(), device)
+    };
+    t.map_err(|e| Error::tensor("materialising a shape value", e))
+}
+
+/// Every node no builder is registered for, reported together.
+pub fn unsupported_ops(graph: &Graph, registry: &Registry) -> Vec<UnsupportedOp> {
+    let mut seen = std::collections::HashSet::new();
+    graph
+        .nodes
+        .iter()
+        .filter(|n| registry.get(&n.domain, &n.op_type).is_none())
+        .filter(|n| seen.insert((n.domain.clone(), n.op_type.clone(), n.name.clone())))
+        .map(|n| UnsupportedOp {
+            op_type: n.op_type.clone(),
+            domain: n.domain.clone(),
+            node: n.name.clone(),
+            opset: graph.opset(&n.domain).unwrap_or(0),
+        })
+        .collect()
+}
+
+/// Run a kernel at plan time when all it reads is constant and its output
+/// shapes do not depend on the batch.
+fn fold_constants(
+    ctx: &BuildCtx,
+    kernel: &dyn Kernel,
+    used: &[ValueId],
+    facts: &[Option<Fact>],
+    outputs: &[Fact],
+) -> Result<Option<Vec<Fact>>> {
+    let consts: Option<Vec<Tensor>> = used
+        .iter()
+        .map(|&id| facts[id].as_ref().and_then(|f| f.as_const().cloned()))
+        .collect();
+    let Some(consts) = consts else { return Ok(None) };
+    if outputs.iter().any(|o| o.known_shape().is_none()) {
+        return Ok(None);
+    }
+    let outs = kernel
+        .run(&consts, &RunCtx { batch: 1 })
+        .map_err(|source| Error::Kernel {
+            node: ctx.node.to_string(),
+            op: ctx.op.to_string(),
+            shapes: consts
+                .iter()
+                .map(|c| format!("{:?}", c.dims()))
+                .collect::<Vec<_>>()
+                .join(" "),
+            source: Box::new(source),
+        })?;
+    Ok(Some(outs.into_iter().map(Fact::constant).collect()))
+}
+
+fn bias_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -> Option<(ValueId, Tensor)> {
+    if op != "Add" || inputs.len() != 2 {
+        return None;
+    }
+    let (a, b) = (inputs[0]?, inputs[1]?);
+    let konst = |id: ValueId| facts[id].as_ref().and_then(|f| f.as_const().cloned());
+    match (konst(a), konst(b)) {
+        (None, Some(c)) => Some((a, c)),
+        (Some(c), None) => Some((b, c)),
+        _ => None,
+    }
+}
+
+/// For `Mul(x, s)`, `Mul(s, x)` or `Div(x, d)` with a constant float scalar:
+/// (x, s) (`s = 1 / d` for Div). Only when the result keeps x's shape.
+fn scale_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -> Option<(ValueId, f32)> {
+    if inputs.len() != 2 {
+        return None;
+    }
+    let (a, b) = (inputs[0]?, inputs[1]?);
+    let scalar = |id: ValueId| -> Option<f32> {
+        let t = facts[id].as_ref()?.as_const()?;
+        if t.elem_count() != 1 || !t.dtype().is_float() {
+            return None;
+        }
+        t.flatten_all()
+            .ok()?
+            .to_dtype(DType::F32)
+            .ok()?
+            .to_vec1::<f32>()
+            .ok()?
+            .first()
+            .copied()
+    };
+    let (x, s) = match op {
+        "Mul" => match (scalar(a), scalar(b)) {
+            (None, Some(s)) => (a, s),
+            (Some(s), None) => (b, s),
+            _ => return None,
+        },
+        "Div" => (a, 1.0 / scalar(b).filter(|d| *d != 0.0)?),
+        _ => return None,
+    };
+    let fx = facts[x].as_ref()?;
+    (fx.dtype == DType::F32 && s.is_finite()).then_some((x, s))
+}
+
+// A plan is shared by the threads that serve requests.
+const _: fn() = || {
+    fn shared<T: Send + Sync>() {}
+    shared::<Plan>();
+};

@@ -1,0 +1,344 @@
+//! Converting ONNX `TensorProto`s (initializers, `Constant` values, tensor
+//! attributes) into candle tensors, once, at load time. Weights stored as
+//! external data (PyTorch's dynamo exporter writes them to `NAME.onnx.data`)
+//! are resolved next to the model file.
+
+use std::collections::HashMap;
+use std::path::{Component, Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_onnx::onnx::{tensor_proto::DataType, TensorProto};
+
+use legible_core::error::{Error, Result};
+
+/// Cache of external data files, so that a model whose hundreds of
+/// initializers live in one `.data` file reads it once.
+#[derive(Default)]
+pub struct ExternalData {
+    base_dir: PathBuf,
+    files: HashMap<PathBuf, Vec<u8>>,
+}
+
+impl ExternalData {
+    pub fn new(base_dir: &Path) -> Self {
+        Self {
+            base_dir: base_dir.to_path_buf(),
+            files: HashMap::new(),
+        }
+    }
+
+    fn bytes(&mut self, tensor: &TensorProto) -> Result<&[u8]> {
+        let name = &tensor.name;
+        let mut location = None;
+        let mut offset = 0usize;
+        let mut length = None;
+        for entry in &tensor.external_data {
+            match entry.key.as_str() {
+                "location" => location = Some(entry.value.clone()),
+                "offset" => offset = parse_usize(name, "offset", &entry.value)?,
+                "length" => length = Some(parse_usize(name, "length", &entry.value)?),
+                _ => {}
+            }
+        }
+        let location = location.ok_or_else(|| init_err(name, "external data without a location"))?;
+        let rel = Path::new(&location);
+        // The spec resolves locations relative to the model's folder; refuse
+        // anything that would read outside it.
+        if rel.is_absolute() || rel.components().any(|c| matches!(c, Component::ParentDir)) {
+            return Err(init_err(
+                name,
+                format!(
+                    "external data location '{location}' must be a relative path inside the model's folder"
+                ),
+            ));
+        }
+        let path = self.base_dir.join(rel);
+        if !self.files.contains_key(&path) {
+            let data = std::fs::read(&path).map_err(|e| {
+                init_err(
+                    name,
+                    format!("cannot read external data file {}: {e}", path.display()),
+                )
+            })?;
+            self.files.insert(path.clone(), data);
+        }
+        let data = &self.files[&path];
+        let end = match length {
+            Some(len) => offset.checked_add(len),
+            None => Some(data.len()),
+        };
+        match end {
+            Some(end) if end <= data.len() && offset <= end => Ok(&data[offset..end]),
+            _ => Err(init_err(
+                name,
+                format!(
+                    "external data range offset {offset} length {length:?} lies outside {} ({} bytes): truncated file?",
+                    path.display(),
+                    data.len()
+                ),
+            )),
+        }
+    }
+}
+
+fn parse_usize(name: &str, key: &str, value: &str) -> Result<usize> {
+    value
+        .parse()
+        .map_err(|_| init_err(name, format!("external data {key} '{value}' is not a number")))
+}
+
+fn init_err(name: &str, reason: impl Into<String>) -> Error {
+    Error::Initializer {
+        name: name.to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// The candle dtype an ONNX element type is held in. Narrow integer types
+/// widen to i64 (shape and index arithmetic is done in i64 anyway); bool is u8.
+pub fn candle_dtype(elem_type: i32) -> Option<DType> {
+    let dt = DataType::try_from(elem_type).ok()?;
+    Some(match dt {
+        DataType::Float => DType::F32,
+        DataType::Double => DType::F64,
+        DataType::Float16 => DType::F16,
+        DataType::Bfloat16 => DType::BF16,
+        DataType::Int64
+        | DataType::Int32
+        | DataType::Int16
+        | DataType::Int8
+        | DataType::Uint16
+        | DataType::Uint32
+        | DataType::Uint64 => DType::I64,
+        DataType::Uint8 | DataType::Bool => DType::U8,
+        _ => return None,
+    })
+}
+
+pub fn elem_type_name(elem_type: i32) -> String {
+    DataType::try_from(elem_type)
+        .map(|d| d.as_str_name().to_string())
+        .unwrap_or_else(|_| format!("unknown({elem_type})"))
+}
+
+/// Convert one tensor proto into a candle tensor on `device`.
+pub fn to_tensor(tensor: &TensorProto, external: &mut ExternalData, device: &Device) -> Result<Tensor> {
+    let name = tensor.name.as_str();
+    let mut dims = Vec::with_capacity(tensor.dims.len());
+    for &d in &tensor.dims {
+        if d < 0 {
+            return Err(init_err(
+                name,
+                format!("negative dimension {d} in {:?}", tensor.dims),
+            ));
+        }
+        dims.push(d as usize);
+    }
+    let count: usize = dims.iter().product();
+    let dtype = DataType::try_from(tensor.data_type)
+        .map_err(|_| init_err(name, format!("unknown element type {}", tensor.data_type)))?;
+    let external_bytes;
+    let raw: &[u8] = if tensor.data_location == 1 || !tensor.external_data.is_empty() {
+        external_bytes = external.bytes(tensor)?;
+        external_bytes
+    } else {
+        &tensor.raw_data
+    };
+    let from_raw = !raw.is_empty() || (count == 0);
+    let t = match dtype {
+        DataType::Float => build(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.float_data,
+            f32::from_le_bytes,
+        )?,
+        DataType::Double => build(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.double_data,
+            f64::from_le_bytes,
+        )?,
+        DataType::Int64 => build(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.int64_data,
+            i64::from_le_bytes,
+        )?,
+        DataType::Int32 => widen(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.int32_data,
+            |b: [u8; 4]| i32::from_le_bytes(b) as i64,
+        )?,
+        DataType::Int16 => widen(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.int32_data,
+            |b: [u8; 2]| i16::from_le_bytes(b) as i64,
+        )?,
+        DataType::Uint16 => widen(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.int32_data,
+            |b: [u8; 2]| u16::from_le_bytes(b) as i64,
+        )?,
+        DataType::Int8 => widen(
+            name,
+            &dims,
+            count,
+            from_raw,
+            raw,
+            &tensor.int32_data,
+            |b: [u8; 1]| b[0] as i8 as i64,
+        )?,
+        DataType::Uint32 => {
+            let v: Vec<i64> = if from_raw {
+                decode(name, count, raw, |b: [u8; 4]| u32::from_le_bytes(b) as i64)?
+            } else {
+                check_len(name, count, tensor.uint64_data.len())?;
+                tensor.uint64_data.iter().map(|&x| x as i64).collect()
+            };
+            Tensor::from_vec(v, dims.as_slice(), &Device::Cpu)
+        }
+        DataType::Uint64 => {
+            let v: Vec<i64> = if from_raw {
+                decode(name, count, raw, |b: [u8; 8]| u64::from_le_bytes(b) as i64)?
+            } else {
+                check_len(name, count, tensor.uint64_data.len())?;
+                tensor.uint64_data.iter().map(|&x| x as i64).collect()
+            };
+            Tensor::from_vec(v, dims.as_slice(), &Device::Cpu)
+        }
+        DataType::Uint8 | DataType::Bool => {
+            let v: Vec<u8> = if from_raw {
+                check_len(name, count, raw.len())?;
+                raw.to_vec()
+            } else {
+                check_len(name, count, tensor.int32_data.len())?;
+                tensor.int32_data.iter().map(|&x| x as u8).collect()
+            };
+            Tensor::from_vec(v, dims.as_slice(), &Device::Cpu)
+        }
+        DataType::Float16 => {
+            let v: Vec<half::f16> = if from_raw {
+                decode(name, count, raw, |b: [u8; 2]| half::f16::from_le_bytes(b))?
+            } else {
+                check_len(name, count, tensor.int32_data.len())?;
+                tensor
+                    .int32_data
+                    .iter()
+                    .map(|&x| half::f16::from_bits(x as u16))
+                    .collect()
+            };
+            Tensor::from_vec(v, dims.as_slice(), &Device::Cpu)
+        }
+        DataType::Bfloat16 => {
+            let v: Vec<half::bf16> = if from_raw {
+                decode(name, count, raw, |b: [u8; 2]| half::bf16::from_le_bytes(b))?
+            } else {
+                check_len(name, count, tensor.int32_data.len())?;
+                tensor
+                    .int32_data
+                    .iter()
+                    .map(|&x| half::bf16::from_bits(x as u16))
+                    .collect()
+            };
+            Tensor::from_vec(v, dims.as_slice(), &Device::Cpu)
+        }
+        other => {
+            return Err(init_err(
+                name,
+                format!("element type {} is not supported", other.as_str_name()),
+            ));
+        }
+    }
+    .map_err(|e| init_err(name, e.to_string()))?;
+    t.to_device(device).map_err(|e| init_err(name, e.to_string()))
+}
+
+fn check_len(name: &str, want: usize, got: usize) -> Result<()> {
+    if want == got {
+        Ok(())
+    } else {
+        Err(init_err(
+            name,
+            format!("holds {got} values but its shape needs {want}"),
+        ))
+    }
+}
+
+fn decode<T, const N: usize>(
+    name: &str,
+    count: usize,
+    raw: &[u8],
+    f: impl Fn([u8; N]) -> T,
+) -> Result<Vec<T>> {
+    if raw.len() != count * N {
+        return Err(init_err(
+            name,
+            format!(
+                "holds {} bytes but its shape needs {} ({count} values of {N} bytes)",
+                raw.len(),
+                count * N
+            ),
+        ));
+    }
+    Ok(raw
+        .chunks_exact(N)
+        .map(|c| f(c.try_into().expect("chunks_exact yields N bytes")))
+        .collect())
+}
+
+fn build<T: candle_core::WithDType + Copy, const N: usize>(
+    name: &str,
+    dims: &[usize],
+    count: usize,
+    from_raw: bool,
+    raw: &[u8],
+    typed: &[T],
+    f: impl Fn([u8; N]) -> T,
+) -> Result<candle_core::Result<Tensor>> {
+    let v = if from_raw {
+        decode(name, count, raw, f)?
+    } else {
+        check_len(name, count, typed.len())?;
+        typed.to_vec()
+    };
+    Ok(Tensor::from_vec(v, dims, &Device::Cpu))
+}
+
+fn widen<const N: usize>(
+    name: &str,
+    dims: &[usize],
+    count: usize,
+    from_raw: bool,
+    raw: &[u8],
+    typed: &[i32],
+    f: impl Fn([u8; N]) -> i64,
+) -> Result<candle_core::Result<Tensor>> {
+    let v: Vec<i64> = if from_raw {
+        decode(name, count, raw, f)?
+    } else {
+        check_len(name, count, typed.len())?;
+        typed.iter().map(|&x| x as i64).collect()
+    };
+    Ok(Tensor::from_vec(v, dims, &Device::Cpu))
+}

@@ -1,0 +1,168 @@
+//! The policy set file (TOML): which policies, where their Q-networks
+//! live, how each sees the state, and the observer and legibility settings
+//! the legibility head uses. See the README's "Policy sets" section for the
+//! format with examples of all four forms.
+//!
+//! Parsing only checks the file's syntax and types; `set::PolicySet::load`
+//! checks that the pieces fit together (views against the network's input,
+//! action counts, files present) and names the policy and file when not.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use legible_core::error::{Error, Result};
+use legible_head::ObserverModel;
+use legible_nets::models::ArchSpec;
+
+/// A whole policy set file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySetConfig {
+    /// Shown by the CLI and the server (`/v2/models/{name}`); defaults to
+    /// the file's stem.
+    pub name: Option<String>,
+    /// The state every policy receives, without the batch axis. Needed when
+    /// per-policy views change the state's shape or for tabular policies;
+    /// otherwise taken from the network's input.
+    pub state: Option<StateConfig>,
+    /// One network shared by every policy (forms 2 and 3). Without it each
+    /// policy names its own `model` or `table` (forms 1 and 4).
+    pub network: Option<NetworkConfig>,
+    #[serde(rename = "policy")]
+    pub policies: Vec<PolicyConfig>,
+    #[serde(default)]
+    pub observer: ObserverConfig,
+    #[serde(default)]
+    pub legibility: LegibilityConfig,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateConfig {
+    pub shape: Vec<usize>,
+    /// "f32" (default) or "i64".
+    #[serde(default = "default_dtype")]
+    pub dtype: String,
+}
+
+fn default_dtype() -> String {
+    "f32".to_string()
+}
+
+/// A Q-network file: ONNX, or safetensors with an architecture spec.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkConfig {
+    pub model: PathBuf,
+    /// Required for safetensors, refused for ONNX (the graph is the spec).
+    pub arch: Option<ArchSpec>,
+    /// For a multi-head network whose output is flat `[B, H*A]`: the number
+    /// of heads `H` (an output `[B, H, A]` needs nothing).
+    pub heads: Option<usize>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    pub name: String,
+    /// Form 1: this policy's own network file.
+    pub model: Option<PathBuf>,
+    /// Architecture of `model` when it is safetensors.
+    pub arch: Option<ArchSpec>,
+    /// Form 2: how this policy sees the state, for the shared network.
+    pub view: Option<ViewConfig>,
+    /// Form 3: which head of the shared multi-head network is this policy.
+    pub head: Option<usize>,
+    /// Form 4: a Q-table `[S, A]` (.npy), indexed by the integer state.
+    pub table: Option<PathBuf>,
+}
+
+/// A per-policy view of the state, applied before the shared network.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewConfig {
+    /// Keep these indices of `axis` (counted with the batch axis as 0, so
+    /// axis 1 is the channel axis of an `[N, C, H, W]` state), in this
+    /// order: `{ axis = 1, select = [4, 0, 1] }`.
+    pub axis: Option<usize>,
+    pub select: Option<Vec<usize>>,
+    /// For integer states: replace each value `from` with `to`, leave the
+    /// others: `{ remap = [[3, 1], [4, 0]] }`.
+    pub remap: Option<Vec<[i64; 2]>>,
+}
+
+/// The observer's action model `g`; Boltzmann with `tau = 1` by default.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(transparent)]
+pub struct ObserverConfig(pub ObserverModel);
+
+impl Default for ObserverConfig {
+    fn default() -> Self {
+        ObserverConfig(ObserverModel::Boltzmann { tau: 1.0 })
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LegibilityConfig {
+    /// Weight of the legibility term; 1 by default, as in the paper.
+    #[serde(default = "default_alpha")]
+    pub alpha: f64,
+    /// The observer's prior over the policies (uniform when absent).
+    pub prior: Option<Vec<f64>>,
+    /// Forgetting factor of the sequential observer, in (0, 1]; 1 keeps
+    /// every past observation at full weight.
+    #[serde(default = "default_forgetting")]
+    pub forgetting: f64,
+}
+
+impl Default for LegibilityConfig {
+    fn default() -> Self {
+        LegibilityConfig {
+            alpha: default_alpha(),
+            prior: None,
+            forgetting: default_forgetting(),
+        }
+    }
+}
+
+fn default_alpha() -> f64 {
+    1.0
+}
+
+fn default_forgetting() -> f64 {
+    1.0
+}
+
+impl PolicySetConfig {
+    pub fn from_file(path: &Path) -> Result<PolicySetConfig> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parse `text`; `path` is only used in error messages.
+    pub fn parse(text: &str, path: &Path) -> Result<PolicySetConfig> {
+        let cfg: PolicySetConfig =
+            toml::from_str(text).map_err(|e| Error::config(path, e.to_string().trim_end().to_string()))?;
+        if cfg.policies.is_empty() {
+            return Err(Error::config(path, "no [[policy]] entries"));
+        }
+        let mut seen = std::collections::HashSet::new();
+        for p in &cfg.policies {
+            if p.name.is_empty() {
+                return Err(Error::config(path, "a policy has an empty name"));
+            }
+            if !seen.insert(p.name.as_str()) {
+                return Err(Error::config(
+                    path,
+                    format!("policy '{}' is listed twice", p.name),
+                ));
+            }
+        }
+        Ok(cfg)
+    }
+}

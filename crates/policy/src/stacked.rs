@@ -1,0 +1,275 @@
+//! C same-architecture MLPs run as one pass. All C policies read the same
+//! state, so the first layer is one wider layer `[K, C*M0]` (the C weight
+//! matrices side by side); every later layer runs policy `c` on its block
+//! of columns of one shared `[B, C*M]` buffer, with strided reads and
+//! writes and no copies. The output `[B, C*A]` is the Q tensor `[B, C, A]`
+//! as it lies in memory.
+//!
+//! On the host each layer is a `PackedDense` (weights packed at load time);
+//! on another device, one matmul for the first layer and a batched matmul
+//! `[C, B, M] x [C, M, M']` for each later one.
+
+use candle_core::{DType, Device, Tensor};
+
+use legible_core::engine::dense::{DenseLayer, PackedDense};
+use legible_core::engine::{host, threads};
+use legible_core::error::{Error, Result};
+use legible_onnx::ops::activation::Activation;
+
+#[derive(Debug)]
+pub struct StackedMlp {
+    policies: usize,
+    input: usize,
+    actions: usize,
+    host: Option<HostLayers>,
+    device: DeviceLayers,
+}
+
+#[derive(Debug)]
+struct HostLayers {
+    first: PackedDense,
+    /// `rest[l][c]`: layer `l + 1` of policy `c`.
+    rest: Vec<Vec<PackedDense>>,
+}
+
+#[derive(Debug)]
+struct DeviceLayers {
+    /// `[K, C*M0]`, `[C*M0]`.
+    first: (Tensor, Tensor, Option<Activation>),
+    /// `[C, M, M']`, `[C, 1, M']`.
+    rest: Vec<(Tensor, Tensor, Option<Activation>)>,
+}
+
+impl StackedMlp {
+    /// Stack `chains[c]` (policy `c`'s layers), or `Ok(None)` when they do
+    /// not share one architecture (sizes and activations).
+    pub fn new(chains: &[Vec<DenseLayer>], device: &Device) -> Result<Option<StackedMlp>> {
+        let Some(first) = chains.first() else {
+            return Ok(None);
+        };
+        let same = chains.iter().all(|c| {
+            c.len() == first.len()
+                && c.iter().zip(first).all(|(a, b)| {
+                    a.weight.dims() == b.weight.dims()
+                        && a.activation == b.activation
+                        && a.weight.dtype() == DType::F32
+                })
+        });
+        if !same || first.is_empty() {
+            return Ok(None);
+        }
+        let ctx = |e| Error::tensor("stacking the policies' layers", e);
+        let policies = chains.len();
+        let layer = |l: usize| chains.iter().map(move |c| &c[l]);
+        let bias_of = |d: &DenseLayer| -> candle_core::Result<Tensor> {
+            match &d.bias {
+                Some(b) => b.to_dtype(DType::F32)?.flatten_all()?.to_device(device),
+                None => Tensor::zeros(d.out_features(), DType::F32, device),
+            }
+        };
+        // Device form.
+        let w0: Vec<Tensor> = layer(0)
+            .map(|d| d.weight.to_device(device))
+            .collect::<candle_core::Result<_>>()
+            .map_err(ctx)?;
+        let b0: Vec<Tensor> = layer(0)
+            .map(bias_of)
+            .collect::<candle_core::Result<_>>()
+            .map_err(ctx)?;
+        let first_dev = (
+            Tensor::cat(&w0, 1).map_err(ctx)?,
+            Tensor::cat(&b0, 0).map_err(ctx)?,
+            first[0].activation,
+        );
+        let mut rest_dev = Vec::new();
+        for (l, spec) in first.iter().enumerate().skip(1) {
+            let w: Vec<Tensor> = layer(l)
+                .map(|d| d.weight.to_device(device))
+                .collect::<candle_core::Result<_>>()
+                .map_err(ctx)?;
+            let b: Vec<Tensor> = layer(l)
+                .map(|d| bias_of(d).and_then(|b| b.unsqueeze(0)))
+                .collect::<candle_core::Result<_>>()
+                .map_err(ctx)?;
+            rest_dev.push((
+                Tensor::stack(&w, 0).map_err(ctx)?,
+                Tensor::stack(&b, 0).map_err(ctx)?,
+                spec.activation,
+            ));
+        }
+        // Host form.
+        let host = if host::is_host(device) {
+            let pack = |w: &Tensor, b: &Tensor, act| -> candle_core::Result<PackedDense> {
+                let (k, m) = w.dims2()?;
+                let b = host::to_f32_vec(b)?;
+                Ok(PackedDense::new(host::to_f32_vec(w)?, k, m, Some(&b), act))
+            };
+            let first = pack(&first_dev.0, &first_dev.1, first_dev.2).map_err(ctx)?;
+            let mut rest = Vec::new();
+            for l in 1..chains[0].len() {
+                let per_policy = layer(l)
+                    .map(|d| pack(&d.weight, &bias_of(d)?, d.activation))
+                    .collect::<candle_core::Result<Vec<_>>>()
+                    .map_err(ctx)?;
+                rest.push(per_policy);
+            }
+            Some(HostLayers { first, rest })
+        } else {
+            None
+        };
+        Ok(Some(StackedMlp {
+            policies,
+            input: first[0].in_features(),
+            actions: first.last().expect("non-empty chain").out_features(),
+            host,
+            device: DeviceLayers {
+                first: first_dev,
+                rest: rest_dev,
+            },
+        }))
+    }
+
+    pub fn actions(&self) -> usize {
+        self.actions
+    }
+
+    /// Q-values `[B, C, A]` for states `[B, K]` (f32, checked by the set).
+    pub fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        let rows = states.dims()[0];
+        let ctx = |e| Error::tensor("running the stacked policies", e);
+        if let (Some(h), DType::F32) = (&self.host, states.dtype()) {
+            let x = states.contiguous().map_err(ctx)?;
+            if let Some(q) = host::with_f32(&x, |xs| self.run_host_split(h, xs, rows)) {
+                return Tensor::from_vec(q, (rows, self.policies, self.actions), states.device())
+                    .map_err(ctx);
+            }
+        }
+        self.run_device(states).map_err(ctx)
+    }
+
+    /// [`Self::run_host`] over row blocks on several threads when
+    /// `engine::threads` allows and the batch carries enough work.
+    fn run_host_split(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
+        let per_row =
+            h.first.k() * h.first.m() + h.rest.iter().flatten().map(|d| d.k() * d.m()).sum::<usize>();
+        // Blocks of whole 6-row tiles, at least two tiles each.
+        let blocks = threads::max_threads().min(rows / 12).max(1);
+        if blocks == 1 {
+            return self.run_host(h, x, rows);
+        }
+        let size = (rows.div_ceil(blocks)).div_ceil(6) * 6;
+        let blocks = rows.div_ceil(size);
+        let parts = threads::map_parts(blocks, rows * per_row, |i| {
+            let lo = i * size;
+            let n = size.min(rows - lo);
+            self.run_host(h, &x[lo * self.input..(lo + n) * self.input], n)
+        });
+        parts.concat()
+    }
+
+    fn run_host(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
+        let c = self.policies;
+        let mut width = h.first.m();
+        let mut cur = vec![0f32; rows * width];
+        h.first.run(x, self.input, rows, &mut cur, width);
+        let mut per_policy = width / c;
+        for layer in &h.rest {
+            let m = layer[0].m();
+            let mut next = vec![0f32; rows * c * m];
+            for (p, dense) in layer.iter().enumerate() {
+                dense.run(&cur[p * per_policy..], width, rows, &mut next[p * m..], c * m);
+            }
+            cur = next;
+            width = c * m;
+            per_policy = m;
+        }
+        cur
+    }
+
+    fn run_device(&self, states: &Tensor) -> candle_core::Result<Tensor> {
+        let rows = states.dims()[0];
+        let (w, b, act) = &self.device.first;
+        let mut x = states.matmul(w)?.broadcast_add(b)?;
+        if let Some(a) = act {
+            x = a.apply(&x)?;
+        }
+        // [B, C*M] -> [C, B, M]
+        let m = x.dims()[1] / self.policies;
+        let mut x = x
+            .reshape((rows, self.policies, m))?
+            .transpose(0, 1)?
+            .contiguous()?;
+        for (w, b, act) in &self.device.rest {
+            x = x.matmul(w)?.broadcast_add(b)?;
+            if let Some(a) = act {
+                x = a.apply(&x)?;
+            }
+        }
+        x.transpose(0, 1)?.contiguous()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chain(sizes: &[usize]) -> Vec<DenseLayer> {
+        let dev = Device::Cpu;
+        let last = sizes.len() - 2;
+        sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, io)| DenseLayer {
+                weight: Tensor::rand(-1f32, 1f32, (io[0], io[1]), &dev).unwrap(),
+                bias: (i % 2 == 0).then(|| Tensor::rand(-1f32, 1f32, io[1], &dev).unwrap()),
+                activation: (i < last).then_some(Activation::Relu),
+            })
+            .collect()
+    }
+
+    /// The host path, the candle-ops path other devices take, and each
+    /// policy's layers run alone all agree.
+    #[test]
+    fn host_device_and_per_policy_paths_agree() {
+        let sizes = [5usize, 17, 9, 3];
+        let chains: Vec<_> = (0..5).map(|_| chain(&sizes)).collect();
+        let set = StackedMlp::new(&chains, &Device::Cpu)
+            .unwrap()
+            .expect("same architecture");
+        let h = set.host.as_ref().unwrap();
+        for rows in [1usize, 6, 13] {
+            let x = Tensor::rand(-1f32, 1f32, (rows, 5), &Device::Cpu).unwrap();
+            let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let host = set.run_host(h, &xs, rows);
+            let dev = set
+                .run_device(&x)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (a, b) in dev.iter().zip(&host) {
+                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+            }
+            for (c, layers) in chains.iter().enumerate() {
+                let mut y = x.clone();
+                for d in layers {
+                    y = y.matmul(&d.weight).unwrap();
+                    if let Some(b) = &d.bias {
+                        y = y.broadcast_add(b).unwrap();
+                    }
+                    if let Some(a) = d.activation {
+                        y = a.apply(&y).unwrap();
+                    }
+                }
+                let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                for r in 0..rows {
+                    for j in 0..3 {
+                        let (got, want) = (host[(r * 5 + c) * 3 + j], y[r * 3 + j]);
+                        assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()));
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,115 @@
+//! [`ServerConfig`]: every knob of `legible serve`, one struct that clap
+//! fills from flags or environment variables (and serde from a file or a
+//! test), checked once by [`ServerConfig::validate`].
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use legible_core::error::{Error, Result};
+
+/// The server's settings. Every flag has an environment variable
+/// (`LEGIBLE_` + the flag in upper snake case).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// The policy set file (TOML) to serve.
+    #[arg(long, env = "LEGIBLE_POLICIES")]
+    pub policies: PathBuf,
+
+    /// Address to listen on (port 0: any free port, printed at start-up).
+    #[arg(long, env = "LEGIBLE_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+
+    /// Most state rows in one engine call (Triton's max_batch_size); 1 turns
+    /// dynamic batching off. A request with more rows is refused.
+    #[arg(long, env = "LEGIBLE_MAX_BATCH", default_value_t = 64)]
+    pub max_batch: usize,
+
+    /// How long the batcher waits for more requests once the engine is free
+    /// and the oldest queued request is younger than this (Triton's
+    /// max_queue_delay_microseconds). 0: run whatever is queued at once.
+    #[arg(long, env = "LEGIBLE_MAX_QUEUE_DELAY_US", default_value_t = 500)]
+    pub max_queue_delay_us: u64,
+
+    /// Most requests waiting for the engine; beyond it, 503 with Retry-After.
+    #[arg(long, env = "LEGIBLE_MAX_QUEUE", default_value_t = 1024)]
+    pub max_queue: usize,
+
+    /// A request not answered within this time gets 504 (and is dropped
+    /// from the queue if it has not run yet).
+    #[arg(long, env = "LEGIBLE_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
+    pub request_timeout_ms: u64,
+
+    /// Largest request body accepted; beyond it, 413.
+    #[arg(long, env = "LEGIBLE_MAX_BODY_BYTES", default_value_t = 4 << 20)]
+    pub max_body_bytes: usize,
+
+    /// Most episodes whose observer belief the server keeps; the least
+    /// recently used one is evicted beyond it.
+    #[arg(long, env = "LEGIBLE_MAX_EPISODES", default_value_t = 100_000)]
+    pub max_episodes: usize,
+
+    /// An episode not seen for this long is forgotten.
+    #[arg(long, env = "LEGIBLE_EPISODE_TTL_S", default_value_t = 900)]
+    pub episode_ttl_s: u64,
+
+    /// On SIGTERM / Ctrl-C, how long in-flight requests get to finish.
+    #[arg(long, env = "LEGIBLE_SHUTDOWN_TIMEOUT_S", default_value_t = 30)]
+    pub shutdown_timeout_s: u64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            policies: PathBuf::new(),
+            addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            max_batch: 64,
+            max_queue_delay_us: 500,
+            max_queue: 1024,
+            request_timeout_ms: 10_000,
+            max_body_bytes: 4 << 20,
+            max_episodes: 100_000,
+            episode_ttl_s: 900,
+            shutdown_timeout_s: 30,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// Checks the values that have a lower bound.
+    pub fn validate(&self) -> Result<()> {
+        let at_least_one = [
+            ("--max-batch", self.max_batch as u64),
+            ("--max-queue", self.max_queue as u64),
+            ("--request-timeout-ms", self.request_timeout_ms),
+            ("--max-body-bytes", self.max_body_bytes as u64),
+            ("--max-episodes", self.max_episodes as u64),
+            ("--episode-ttl-s", self.episode_ttl_s),
+        ];
+        for (flag, v) in at_least_one {
+            if v == 0 {
+                return Err(Error::argument(flag, "must be at least 1"));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn max_queue_delay(&self) -> Duration {
+        Duration::from_micros(self.max_queue_delay_us)
+    }
+
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_millis(self.request_timeout_ms)
+    }
+
+    pub fn episode_ttl(&self) -> Duration {
+        Duration::from_secs(self.episode_ttl_s)
+    }
+
+    pub fn shutdown_timeout(&self) -> Duration {
+        Duration::from_secs(self.shutdown_timeout_s)
+    }
+}

@@ -1,0 +1,340 @@
+//! Episodes for the sequential observer.
+//!
+//! An episode's [`EpisodeState`] is the observer's belief over the policies
+//! plus the one observation not yet folded into it: the observer's
+//! Q-values in the last state and the action the server returned there.
+//! The next request of the episode folds it in, with the action the client
+//! says it actually executed (`previous_action`) or, by default, the one
+//! the server returned. Deferring the update by one step is what lets a
+//! robot that overrode the server's action (a safety stop, a sampled
+//! action) keep the observer's belief true to what was seen.
+//!
+//! The state lives either in the server's [`EpisodeStore`] (keyed by an
+//! episode id, bounded in count with LRU eviction and a time-to-live) or
+//! with the client, which gets it back in every response and sends it
+//! with the next request, so that replicas behind a load balancer stay
+//! stateless. See the README's "Episodes" section for when to use which.
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::metrics::Metrics;
+use legible_core::error::{Error, Result};
+use legible_head::{Belief, SequentialObserver};
+
+/// One episode's observer state (plain data: the client-carried form is
+/// this, as JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeState {
+    /// Steps answered so far.
+    pub step: u64,
+    /// The belief over the policies, every observation but `pending` in it.
+    pub belief: Belief,
+    /// The last step's observation, folded in by the next request.
+    pub pending: Option<Pending>,
+}
+
+/// The observation of one step, not yet in the belief.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pending {
+    /// The observer's Q-values in that state, `[C, A]` row-major.
+    pub q: Vec<f32>,
+    /// The action the server returned.
+    pub action: u32,
+}
+
+impl EpisodeState {
+    pub fn new(prior: Belief) -> Self {
+        EpisodeState {
+            step: 0,
+            belief: prior,
+            pending: None,
+        }
+    }
+
+    /// Folds the pending observation into the belief, with `taken` (the
+    /// action the client executed) or else the action the server returned.
+    /// A `taken` with nothing pending (a new episode) is ignored. Checks a
+    /// client-carried state against the set; unchanged on error.
+    pub fn advance(
+        &mut self,
+        observer: &SequentialObserver,
+        n_actions: usize,
+        taken: Option<u32>,
+    ) -> Result<()> {
+        let c = self.belief.n_policies();
+        if let Some(why) = self.belief.problem(c) {
+            return Err(Error::argument("episode_state", format!("belief: {why}")));
+        }
+        if let Some(p) = &self.pending {
+            let action = taken.unwrap_or(p.action) as usize;
+            if action >= n_actions {
+                let what = if taken.is_some() {
+                    "previous_action"
+                } else {
+                    "episode_state"
+                };
+                return Err(Error::argument(
+                    what,
+                    format!("action {action} out of range for {n_actions} actions"),
+                ));
+            }
+            let mut belief = self.belief.clone();
+            observer
+                .observe(&mut belief, &p.q, n_actions, action)
+                .map_err(|e| Error::argument("episode_state", e.to_string()))?;
+            self.belief = belief;
+            self.pending = None;
+        }
+        Ok(())
+    }
+
+    /// Records this step's observation (Q-values `[C, A]`, returned action).
+    pub fn record(&mut self, q: Vec<f32>, action: u32) {
+        self.pending = Some(Pending { q, action });
+        self.step += 1;
+    }
+
+    /// Checks that a client-carried state fits a set of `c` policies.
+    pub fn check(&self, c: usize, a: usize) -> Result<()> {
+        if let Some(why) = self.belief.problem(c) {
+            return Err(Error::argument("episode_state", format!("belief: {why}")));
+        }
+        if let Some(p) = &self.pending {
+            if p.q.len() != c * a {
+                return Err(Error::argument(
+                    "episode_state",
+                    format!(
+                        "pending.q has {} values, the set has {c} policies x {a} actions",
+                        p.q.len()
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why an episode could not be checked out.
+#[derive(Debug)]
+pub struct Busy;
+
+struct Entry {
+    state: EpisodeState,
+    last_used: Instant,
+    tick: u64,
+    busy: bool,
+}
+
+#[derive(Default)]
+struct Inner {
+    map: HashMap<String, Entry>,
+    /// Use order: tick -> id. The first entry is the least recently used,
+    /// which is also the one that expires first.
+    order: BTreeMap<u64, String>,
+    tick: u64,
+}
+
+/// Server-side episodes: at most `max` entries, each forgotten `ttl` after
+/// its last use; the least recently used one goes when a new one needs room.
+pub struct EpisodeStore {
+    inner: Mutex<Inner>,
+    ttl: Duration,
+    max: usize,
+    metrics: Arc<Metrics>,
+}
+
+impl EpisodeStore {
+    pub fn new(max: usize, ttl: Duration, metrics: Arc<Metrics>) -> Self {
+        EpisodeStore {
+            inner: Mutex::default(),
+            ttl,
+            max: max.max(1),
+            metrics,
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Takes episode `id` for one request: its state, or a new one from
+    /// `prior` if unknown or expired. `Busy` if another request holds it.
+    pub fn checkout(&self, id: &str, prior: &Belief) -> std::result::Result<EpisodeState, Busy> {
+        let now = Instant::now();
+        let mut g = self.lock();
+        self.sweep(&mut g, now);
+        let inner = &mut *g;
+        inner.tick += 1;
+        let tick = inner.tick;
+        if let Some(e) = inner.map.get_mut(id) {
+            if e.busy {
+                return Err(Busy);
+            }
+            inner.order.remove(&e.tick);
+            inner.order.insert(tick, id.to_string());
+            if now.duration_since(e.last_used) > self.ttl {
+                e.state = EpisodeState::new(prior.clone());
+                self.metrics.episodes_expired.fetch_add(1, Ordering::Relaxed);
+            }
+            e.tick = tick;
+            e.last_used = now;
+            e.busy = true;
+            return Ok(e.state.clone());
+        }
+        let state = EpisodeState::new(prior.clone());
+        self.insert(inner, id, state.clone(), now, true);
+        Ok(state)
+    }
+
+    /// Stores the episode's new state and releases it.
+    pub fn finish(&self, id: &str, state: EpisodeState) {
+        let now = Instant::now();
+        let mut g = self.lock();
+        let inner = &mut *g;
+        match inner.map.get_mut(id) {
+            Some(e) => {
+                inner.tick += 1;
+                inner.order.remove(&e.tick);
+                inner.order.insert(inner.tick, id.to_string());
+                e.tick = inner.tick;
+                e.state = state;
+                e.busy = false;
+                e.last_used = now;
+            }
+            // Evicted while the request ran: put it back.
+            None => self.insert(inner, id, state, now, false),
+        }
+    }
+
+    /// Releases the episode unchanged (the request failed or was dropped).
+    pub fn release(&self, id: &str) {
+        if let Some(e) = self.lock().map.get_mut(id) {
+            e.busy = false;
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.lock().map.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn insert(&self, inner: &mut Inner, id: &str, state: EpisodeState, now: Instant, busy: bool) {
+        while inner.map.len() >= self.max {
+            let Some((_, old)) = inner.order.pop_first() else {
+                break;
+            };
+            inner.map.remove(&old);
+            self.metrics.episodes_evicted.fetch_add(1, Ordering::Relaxed);
+        }
+        inner.tick += 1;
+        let tick = inner.tick;
+        inner.order.insert(tick, id.to_string());
+        inner.map.insert(
+            id.to_string(),
+            Entry {
+                state,
+                last_used: now,
+                tick,
+                busy,
+            },
+        );
+        self.metrics.episodes.store(inner.map.len(), Ordering::Relaxed);
+    }
+
+    /// Drops expired episodes, oldest first (use order is expiry order).
+    fn sweep(&self, inner: &mut Inner, now: Instant) {
+        while let Some((&tick, id)) = inner.order.first_key_value() {
+            let expired = inner
+                .map
+                .get(id)
+                .is_none_or(|e| !e.busy && now.duration_since(e.last_used) > self.ttl);
+            if !expired {
+                break;
+            }
+            let id = id.clone();
+            inner.order.remove(&tick);
+            inner.map.remove(&id);
+            self.metrics.episodes_expired.fetch_add(1, Ordering::Relaxed);
+        }
+        self.metrics.episodes.store(inner.map.len(), Ordering::Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use legible_head::{LegibilityHead, ObserverModel};
+
+    fn store(max: usize, ttl_ms: u64) -> EpisodeStore {
+        EpisodeStore::new(max, Duration::from_millis(ttl_ms), Arc::new(Metrics::default()))
+    }
+
+    #[test]
+    fn checkout_is_exclusive_and_finish_stores() {
+        let s = store(10, 60_000);
+        let prior = Belief::uniform(2);
+        let mut st = s.checkout("a", &prior).unwrap();
+        assert!(s.checkout("a", &prior).is_err(), "busy");
+        st.record(vec![1.0, 0.0, 0.0, 1.0], 0);
+        s.finish("a", st);
+        assert_eq!(s.checkout("a", &prior).unwrap().step, 1);
+        s.release("a");
+        assert_eq!(s.checkout("a", &prior).unwrap().step, 1);
+    }
+
+    #[test]
+    fn least_recently_used_is_evicted_and_expired_ones_restart() {
+        let s = store(2, 60_000);
+        let prior = Belief::uniform(2);
+        for id in ["a", "b"] {
+            let mut st = s.checkout(id, &prior).unwrap();
+            st.record(vec![0.0; 4], 0);
+            s.finish(id, st);
+        }
+        s.release("a");
+        let _ = s.checkout("a", &prior).map(|st| s.finish("a", st)); // "a" is now the most recent
+        let st = s.checkout("c", &prior).unwrap();
+        s.finish("c", st);
+        assert_eq!(s.len(), 2);
+        assert_eq!(s.checkout("a", &prior).unwrap().step, 1, "a survived");
+        s.release("a");
+        assert_eq!(s.checkout("b", &prior).unwrap().step, 0, "b was evicted");
+        let short = store(10, 1);
+        let mut st = short.checkout("x", &prior).unwrap();
+        st.record(vec![0.0; 4], 0);
+        short.finish("x", st);
+        std::thread::sleep(Duration::from_millis(5));
+        assert_eq!(short.checkout("x", &prior).unwrap().step, 0, "expired");
+    }
+
+    #[test]
+    fn advance_folds_the_pending_step_with_the_taken_action() {
+        let head = LegibilityHead::new(ObserverModel::Boltzmann { tau: 1.0 }, 1.0).unwrap();
+        let obs = SequentialObserver::new(head, 1.0).unwrap();
+        // Policy 0 prefers action 0, policy 1 action 1.
+        let q = vec![2.0, 0.0, 0.0, 2.0];
+        let mut returned = EpisodeState::new(Belief::uniform(2));
+        returned.record(q.clone(), 0);
+        let mut overridden = returned.clone();
+        returned.advance(&obs, 2, None).unwrap();
+        overridden.advance(&obs, 2, Some(1)).unwrap();
+        let (p, o) = (returned.belief.probs(), overridden.belief.probs());
+        assert!(p[0] > 0.8 && o[1] > 0.8, "{p:?} {o:?}");
+        assert!(returned.pending.is_none());
+        let mut bad = EpisodeState::new(Belief::uniform(2));
+        bad.record(q, 0);
+        assert!(bad.advance(&obs, 2, Some(5)).is_err());
+        assert!(bad.pending.is_some(), "unchanged on error");
+        assert!(bad.check(2, 3).is_err(), "pending q of the wrong size");
+    }
+}

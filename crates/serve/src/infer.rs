@@ -1,0 +1,291 @@
+//! What both protocols share once a request is parsed: the [`Inference`]
+//! (rows of states, pursued policies, alpha, episodes), run through the
+//! episode store and the queue to per-row [`RowResult`]s.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::http::StatusCode;
+use candle_core::DType;
+use tokio::sync::oneshot;
+
+use super::batcher::{Job, Queue, StateData, SubmitError};
+use super::config::ServerConfig;
+use super::episodes::{EpisodeState, EpisodeStore};
+use super::metrics::Metrics;
+use super::reply::ApiError;
+use legible_head::{Belief, LegibilityHead, ObserverModel, SequentialObserver};
+use legible_policy::PolicySet;
+
+/// What the routes need to know about the set (the engine thread owns it).
+#[derive(Debug, Clone)]
+pub struct ModelInfo {
+    pub name: String,
+    pub policies: Vec<String>,
+    pub n_actions: usize,
+    pub dtype: DType,
+    pub dims: Vec<usize>,
+    pub alpha: f64,
+    pub observer: ObserverModel,
+    /// The set's prior as a belief (uniform when it has none).
+    pub prior: Belief,
+    pub sequential: SequentialObserver,
+    pub form: &'static str,
+}
+
+impl ModelInfo {
+    pub fn of(set: &PolicySet) -> legible_core::Result<ModelInfo> {
+        let s = set.settings();
+        let prior = match &s.prior {
+            Some(p) => Belief::from_probs(p)?,
+            None => Belief::uniform(set.n_policies()),
+        };
+        Ok(ModelInfo {
+            name: set.name().to_string(),
+            policies: set.policies().to_vec(),
+            n_actions: set.n_actions(),
+            dtype: set.state().dtype,
+            dims: set.state().dims.clone(),
+            alpha: s.head.alpha(),
+            observer: s.head.observer(),
+            prior,
+            sequential: SequentialObserver::new(s.head, s.forgetting)?,
+            form: set.form().describe(),
+        })
+    }
+
+    pub fn n_policies(&self) -> usize {
+        self.policies.len()
+    }
+
+    /// The index of policy `name`, or a 400 listing the set's policies.
+    pub fn policy(&self, name: &str, what: &str) -> Result<usize, ApiError> {
+        self.policies.iter().position(|p| p == name).ok_or_else(|| {
+            ApiError::bad_request(format!(
+                "{what}: no policy '{name}' in set '{}' (policies: {})",
+                self.name,
+                self.policies.join(", ")
+            ))
+        })
+    }
+
+    /// A request's alpha, checked, or the set's default.
+    pub fn alpha(&self, alpha: Option<f64>) -> Result<f64, ApiError> {
+        match alpha {
+            None => Ok(self.alpha),
+            Some(a) => LegibilityHead::new(self.observer, a)
+                .map(|h| h.alpha())
+                .map_err(|e| ApiError::bad_request(format!("alpha: {e}"))),
+        }
+    }
+}
+
+/// Everything the routes share.
+pub struct AppState {
+    pub config: ServerConfig,
+    pub model: ModelInfo,
+    pub queue: Queue,
+    pub episodes: Arc<EpisodeStore>,
+    pub metrics: Arc<Metrics>,
+    /// False once shutdown has begun.
+    pub ready: AtomicBool,
+}
+
+/// How one row takes part in an episode.
+#[derive(Debug, Clone)]
+pub enum Episode {
+    None,
+    /// Server-side, by id.
+    Server(String),
+    /// Client-carried: the state the previous response gave back (`None`
+    /// for the first step).
+    Client(Option<Box<EpisodeState>>),
+}
+
+/// One parsed request, either protocol.
+#[derive(Debug)]
+pub struct Inference {
+    pub rows: usize,
+    pub states: StateData,
+    pub pursued: Vec<usize>,
+    pub alpha: f64,
+    /// One per row.
+    pub episodes: Vec<Episode>,
+    /// The action each row's episode executed at its previous step, if the
+    /// client says (else the one the server returned is assumed).
+    pub previous_actions: Vec<Option<u32>>,
+}
+
+/// The episode part of a row's answer.
+#[derive(Debug, Clone)]
+pub enum EpisodeOut {
+    Server { id: String, step: u64 },
+    Client(Box<EpisodeState>),
+}
+
+#[derive(Debug, Clone)]
+pub struct RowResult {
+    pub action: u32,
+    pub greedy: u32,
+    /// `[C]` for the returned action.
+    pub posterior: Vec<f32>,
+    pub legibility: f32,
+    /// `[C * A]`.
+    pub q: Vec<f32>,
+    pub episode: Option<EpisodeOut>,
+}
+
+/// Releases checked-out episodes on every path out of [`run`] (errors,
+/// timeouts, a client that hung up and dropped the future).
+struct Checkouts {
+    store: Arc<EpisodeStore>,
+    ids: Vec<String>,
+}
+
+impl Drop for Checkouts {
+    fn drop(&mut self) {
+        for id in &self.ids {
+            self.store.release(id);
+        }
+    }
+}
+
+/// Runs a parsed request: episodes' priors, the queue, the engine, the
+/// episodes' new states.
+pub async fn run(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, ApiError> {
+    let m = &app.model;
+    let (c, a) = (m.n_policies(), m.n_actions);
+    let max = app.config.max_batch;
+    if inf.rows > max {
+        return Err(ApiError::bad_request(format!(
+            "{} states in one request, more than max_batch = {max}: split the request",
+            inf.rows
+        )));
+    }
+    let mut checkouts = Checkouts {
+        store: app.episodes.clone(),
+        ids: Vec::new(),
+    };
+    let mut states: Vec<Option<EpisodeState>> = Vec::with_capacity(inf.rows);
+    for (row, ep) in inf.episodes.iter().enumerate() {
+        let taken = inf.previous_actions.get(row).copied().flatten();
+        let mut st = match ep {
+            Episode::None => {
+                states.push(None);
+                continue;
+            }
+            Episode::Server(id) => {
+                let st = app.episodes.checkout(id, &m.prior).map_err(|_| {
+                    ApiError::new(
+                        StatusCode::CONFLICT,
+                        format!("episode '{id}' is in use by another request: send an episode's steps one at a time"),
+                    )
+                })?;
+                checkouts.ids.push(id.clone());
+                st
+            }
+            Episode::Client(Some(st)) => {
+                st.check(c, a)
+                    .map_err(|e| ApiError::bad_request(format!("row {row}: {e}")))?;
+                (**st).clone()
+            }
+            Episode::Client(None) => EpisodeState::new(m.prior.clone()),
+        };
+        st.advance(&m.sequential, a, taken)
+            .map_err(|e| ApiError::bad_request(format!("row {row}: {e}")))?;
+        states.push(Some(st));
+    }
+    let priors: Vec<Belief> = (0..inf.rows)
+        .map(|r| match states.get(r) {
+            Some(Some(st)) => st.belief.clone(),
+            _ => m.prior.clone(),
+        })
+        .collect();
+
+    let (tx, rx) = oneshot::channel();
+    let job = Job {
+        rows: inf.rows,
+        states: inf.states,
+        pursued: inf.pursued.clone(),
+        priors,
+        alpha: inf.alpha,
+        enqueued: Instant::now(),
+        reply: tx,
+    };
+    match app.queue.submit(job) {
+        Ok(()) => {}
+        Err(SubmitError::Full) => {
+            return Err(ApiError::unavailable(
+                format!(
+                    "the queue is full ({} requests waiting): retry later",
+                    app.config.max_queue
+                ),
+                1,
+            ))
+        }
+        Err(SubmitError::Closed) => return Err(ApiError::unavailable("the server is shutting down", 1)),
+    }
+    app.metrics.in_flight.fetch_add(1, Ordering::Relaxed);
+    let waited = tokio::time::timeout(app.config.request_timeout(), rx).await;
+    app.metrics.in_flight.fetch_sub(1, Ordering::Relaxed);
+    let out = match waited {
+        Err(_) => {
+            return Err(ApiError::new(
+                StatusCode::GATEWAY_TIMEOUT,
+                format!(
+                    "no answer from the engine within {} ms",
+                    app.config.request_timeout_ms
+                ),
+            ))
+        }
+        Ok(Err(_)) => return Err(ApiError::internal("the engine dropped the request")),
+        Ok(Ok(Err(e))) => {
+            let status = if e.user {
+                StatusCode::BAD_REQUEST
+            } else {
+                StatusCode::INTERNAL_SERVER_ERROR
+            };
+            return Err(ApiError::new(status, e.message));
+        }
+        Ok(Ok(Ok(out))) => out,
+    };
+
+    let mut results = Vec::with_capacity(inf.rows);
+    for (r, st) in states
+        .into_iter()
+        .chain(std::iter::repeat(None))
+        .take(inf.rows)
+        .enumerate()
+    {
+        let q = out.q[r * c * a..(r + 1) * c * a].to_vec();
+        let action = out.action[r];
+        let episode = st.map(|mut st| {
+            st.record(q.clone(), action);
+            match &inf.episodes[r] {
+                Episode::Server(id) => {
+                    let step = st.step;
+                    app.episodes.finish(id, st);
+                    EpisodeOut::Server { id: id.clone(), step }
+                }
+                _ => EpisodeOut::Client(Box::new(st)),
+            }
+        });
+        results.push(RowResult {
+            action,
+            greedy: out.greedy[r],
+            posterior: out.posterior[r * c..(r + 1) * c].to_vec(),
+            legibility: out.legibility[r],
+            q,
+            episode,
+        });
+    }
+    // Finished episodes are stored and released; nothing left to undo.
+    checkouts.ids.clear();
+    Ok(results)
+}
+
+/// Whether the server is still taking requests.
+pub fn is_ready(app: &AppState) -> bool {
+    app.ready.load(Ordering::Relaxed)
+}

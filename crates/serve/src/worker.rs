@@ -1,0 +1,210 @@
+//! The engine thread: owns the [`PolicySet`] and the queue's receiving end,
+//! takes the next batch from the [`Batcher`] whenever it is free, computes the Q-values of every row in one call, then the
+//! legibility head once per distinct `alpha` in the batch, and answers each
+//! request on its own channel. It runs on its own OS thread, so engine
+//! calls never block the async runtime.
+//!
+//! A batch that fails is retried request by request, so one request whose
+//! state makes the network give non-finite Q-values fails alone; a panic in
+//! the engine fails its batch with a 500 and the thread keeps serving.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Instant;
+
+use super::batcher::{Batcher, EngineError, Job, JobOutput, JobResult, StateData};
+use super::metrics::Metrics;
+use candle_core::{Device, Tensor};
+use legible_core::engine::host;
+use legible_core::error::{Error, Result};
+use legible_head::{LegibilityHead, LegibilityInputs, Prior};
+use legible_policy::PolicySet;
+
+/// Lets tests and benches hold the engine, as if one call took a long time,
+/// to fill the queue or to have requests in flight at shutdown
+/// deterministically. Open unless [`EngineGate::close`] was called.
+#[derive(Debug, Default)]
+pub struct EngineGate {
+    closed: Mutex<bool>,
+    cv: Condvar,
+}
+
+impl EngineGate {
+    /// The next batch waits (the one running finishes).
+    pub fn close(&self) {
+        *self.closed.lock().unwrap_or_else(|p| p.into_inner()) = true;
+    }
+
+    pub fn open(&self) {
+        *self.closed.lock().unwrap_or_else(|p| p.into_inner()) = false;
+        self.cv.notify_all();
+    }
+
+    fn wait(&self) {
+        let mut closed = self.closed.lock().unwrap_or_else(|p| p.into_inner());
+        while *closed {
+            closed = self.cv.wait(closed).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+}
+
+/// Starts the engine thread: it takes the next batch whenever it is free
+/// and ends when every queue handle is dropped and the queue is drained.
+pub fn spawn(
+    set: PolicySet,
+    mut batcher: Batcher,
+    metrics: Arc<Metrics>,
+    gate: Arc<EngineGate>,
+) -> Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("legible-engine".to_string())
+        .spawn(move || {
+            while let Some(batch) = batcher.next_batch() {
+                gate.wait();
+                let start = Instant::now();
+                let results = match catch_unwind(AssertUnwindSafe(|| compute(&set, &batch.jobs))) {
+                    Ok(r) => r,
+                    Err(_) => batch
+                        .jobs
+                        .iter()
+                        .map(|_| Err(internal("the engine panicked on this batch")))
+                        .collect(),
+                };
+                metrics.compute.observe_duration(start.elapsed());
+                metrics.batch_size.observe(batch.rows as f64);
+                metrics.batch_requests.observe(batch.jobs.len() as f64);
+                for (job, result) in batch.jobs.into_iter().zip(results) {
+                    let _ = job.reply.send(result);
+                }
+            }
+        })
+        .map_err(|e| Error::argument("server", format!("cannot start the engine thread: {e}")))
+}
+
+fn internal(message: &str) -> EngineError {
+    EngineError {
+        user: false,
+        message: message.to_string(),
+    }
+}
+
+fn engine_error(e: Error) -> EngineError {
+    EngineError {
+        user: matches!(e, Error::Argument { .. } | Error::Input { .. }),
+        message: format!("{e:#}"),
+    }
+}
+
+/// One result per job: the whole batch at once, or job by job if that fails.
+pub fn compute(set: &PolicySet, jobs: &[Job]) -> Vec<JobResult> {
+    match compute_batch(set, jobs) {
+        Ok(outs) => outs.into_iter().map(Ok).collect(),
+        Err(e) if jobs.len() == 1 => vec![Err(engine_error(e))],
+        Err(_) => jobs
+            .iter()
+            .map(|j| {
+                compute_batch(set, std::slice::from_ref(j))
+                    .map_err(engine_error)
+                    .map(|mut v| v.remove(0))
+            })
+            .collect(),
+    }
+}
+
+fn compute_batch(set: &PolicySet, jobs: &[Job]) -> Result<Vec<JobOutput>> {
+    let n: usize = jobs.iter().map(|j| j.rows).sum();
+    let mut shape = vec![n];
+    shape.extend_from_slice(&set.state().dims);
+    let states = match &jobs[0].states {
+        StateData::F32(_) => {
+            let mut v = Vec::with_capacity(n * row_len(set));
+            for j in jobs {
+                match &j.states {
+                    StateData::F32(x) => v.extend_from_slice(x),
+                    StateData::I64(_) => return Err(Error::input("state", "mixed dtypes in one batch")),
+                }
+            }
+            Tensor::from_vec(v, shape, &Device::Cpu)
+        }
+        StateData::I64(_) => {
+            let mut v = Vec::with_capacity(n * row_len(set));
+            for j in jobs {
+                match &j.states {
+                    StateData::I64(x) => v.extend_from_slice(x),
+                    StateData::F32(_) => return Err(Error::input("state", "mixed dtypes in one batch")),
+                }
+            }
+            Tensor::from_vec(v, shape, &Device::Cpu)
+        }
+    }
+    .map_err(|e| Error::tensor("building the batch of states", e))?;
+    let q = set.q_values(&states)?;
+    let (c, a) = (set.n_policies(), set.n_actions());
+    let q_host = host::to_f32_vec(&q).map_err(|e| Error::tensor("Q-values to the host", e))?;
+
+    let mut action = vec![0u32; n];
+    let mut greedy = vec![0u32; n];
+    let mut posterior = vec![0f32; n * c];
+    let mut legibility = vec![0f32; n];
+
+    // Rows of each distinct alpha (the set's default or a request's own).
+    let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
+    let mut start = 0;
+    for j in jobs {
+        let rows = start..start + j.rows;
+        match groups
+            .iter_mut()
+            .find(|(al, _)| al.to_bits() == j.alpha.to_bits())
+        {
+            Some((_, r)) => r.extend(rows),
+            None => groups.push((j.alpha, rows.collect())),
+        }
+        start += j.rows;
+    }
+    let pursued: Vec<usize> = jobs.iter().flat_map(|j| j.pursued.iter().copied()).collect();
+    let priors: Vec<_> = jobs.iter().flat_map(|j| j.priors.iter().cloned()).collect();
+    let observer = set.settings().head.observer();
+    for (alpha, rows) in &groups {
+        let head = LegibilityHead::new(observer, *alpha)?;
+        let out = if rows.len() == n {
+            head.compute(&LegibilityInputs::new(&q, &pursued).prior(Prior::Beliefs(&priors)))?
+        } else {
+            let idx: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
+            let sub = Tensor::new(idx.as_slice(), q.device())
+                .and_then(|i| q.index_select(&i, 0))
+                .map_err(|e| Error::tensor("selecting an alpha group's rows", e))?;
+            let p: Vec<usize> = rows.iter().map(|&r| pursued[r]).collect();
+            let b: Vec<_> = rows.iter().map(|&r| priors[r].clone()).collect();
+            head.compute(&LegibilityInputs::new(&sub, &p).prior(Prior::Beliefs(&b)))?
+        };
+        let post = host::to_f32_vec(&out.posterior).map_err(|e| Error::tensor("posterior to the host", e))?;
+        for (k, &r) in rows.iter().enumerate() {
+            let act = out.legible_action[k] as usize;
+            action[r] = out.legible_action[k];
+            greedy[r] = out.greedy_action[k];
+            for pi in 0..c {
+                posterior[r * c + pi] = post[(k * c + pi) * a + act];
+            }
+            legibility[r] = posterior[r * c + pursued[r]];
+        }
+    }
+
+    let mut outs = Vec::with_capacity(jobs.len());
+    let mut r0 = 0;
+    for j in jobs {
+        let r1 = r0 + j.rows;
+        outs.push(JobOutput {
+            q: q_host[r0 * c * a..r1 * c * a].to_vec(),
+            action: action[r0..r1].to_vec(),
+            greedy: greedy[r0..r1].to_vec(),
+            posterior: posterior[r0 * c..r1 * c].to_vec(),
+            legibility: legibility[r0..r1].to_vec(),
+        });
+        r0 = r1;
+    }
+    Ok(outs)
+}
+
+fn row_len(set: &PolicySet) -> usize {
+    set.state().dims.iter().product()
+}

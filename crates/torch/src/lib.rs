@@ -1,0 +1,260 @@
+//! PyTorch `torch.save` files to safetensors, without Python.
+//!
+//! What it reads: the zip archive `torch.save` writes by default (since
+//! PyTorch 1.6) and the legacy stream (`_use_new_zipfile_serialization=False`),
+//! pickle protocol 2 (torch's default), holding a state dict at the top level
+//! or under a key (`{"model": sd, "epoch": 3, ...}`, `{"policy": {"q_net":
+//! sd}}`). Tensors are f32, f64, f16, bf16, i64, i32, i16, i8, u8 or bool,
+//! any strides and offsets (views of shared storages, transposed weights).
+//!
+//! How: [`scan`] checks the pickle's opcodes (sizes, depth, memo copies:
+//! see there), candle's `pickle::Stack` builds the objects, [`value`] reads
+//! them as dicts, tensor views and named-but-never-called code, [`select`]
+//! picks the state dict, [`tensor`] copies each view out of its storage.
+//! Nothing in the file is ever executed: a pickle that calls `os.system`
+//! yields the name "posix.system", which is refused inside a state dict and
+//! ignored outside it.
+//!
+//! What it refuses, with the reason: TorchScript archives, opcodes beyond
+//! protocol 2 (`pickle_protocol=4`; protocol 3's BINBYTES), whole pickled
+//! modules (`torch.save(model)`), stable-baselines3 `model.zip` archives,
+//! quantized / sparse / meta tensors, big-endian files, and anything truncated.
+
+mod archive;
+mod scan;
+pub mod select;
+pub mod tensor;
+pub mod value;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+pub use archive::{Archive, Format};
+pub use tensor::{parse_float_dtype, RawTensor};
+
+use legible_core::error::{Error, Result};
+
+/// A state dict read out of a checkpoint.
+#[derive(Debug)]
+pub struct StateDict {
+    pub format: Format,
+    /// The dotted key it was under; None for the top level.
+    pub key: Option<String>,
+    /// Sorted by name (candle's reader does not keep a dict's order), names
+    /// as in the state dict.
+    pub tensors: Vec<RawTensor>,
+    /// For the user: which key was picked, what was skipped or ignored.
+    pub notes: Vec<String>,
+}
+
+fn err(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Convert {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// Read the state dict of `path`: under the dotted `key`, or found as
+/// [`select::select`] describes.
+pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
+    let mut archive = Archive::open(path)?;
+    let (key, value, note) = select::select(&archive.root, key).map_err(|e| err(path, e))?;
+    let mut refs = Vec::new();
+    let mut skipped = Vec::new();
+    select::flatten(value, "", &mut refs, &mut skipped).map_err(|e| err(path, e))?;
+    if refs.is_empty() {
+        let under = key
+            .as_deref()
+            .map_or("at the top level".to_string(), |k| format!("under key '{k}'"));
+        let keys = match value {
+            value::Value::Dict(d) => select::list_keys(d),
+            _ => "none".into(),
+        };
+        return Err(err(path, format!("no tensors {under}; keys found: {keys}")));
+    }
+    let mut refs: Vec<(String, value::TensorRef)> = refs.into_iter().map(|(n, t)| (n, t.clone())).collect();
+    refs.sort_by(|a, b| a.0.cmp(&b.0));
+    if let Some(w) = refs.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(err(
+            path,
+            format!(
+                "two tensors are named '{}' once nested dicts are flattened",
+                w[0].0
+            ),
+        ));
+    }
+    let mut notes: Vec<String> = note.into_iter().collect();
+    if !skipped.is_empty() {
+        notes.push(format!("skipped what is not a tensor: {}", skipped.join(", ")));
+    }
+    let code: Vec<&String> = archive
+        .globals
+        .iter()
+        .filter(|g| !value::is_data_module(g))
+        .collect();
+    if !code.is_empty() {
+        let mut code: Vec<&str> = code.iter().map(|s| s.as_str()).collect();
+        code.sort();
+        code.dedup();
+        notes.push(format!(
+            "the file also names code outside the state dict, ignored and never run: {}",
+            code.join(", ")
+        ));
+    }
+    let mut tensors = Vec::with_capacity(refs.len());
+    for (name, t) in refs {
+        let bad = |reason: String| err(path, format!("tensor '{name}': {reason}"));
+        let extent = tensor::extent(&t).ok_or_else(|| bad("its size and strides overflow".into()))?;
+        if extent > t.storage_numel {
+            return Err(bad(format!(
+                "the view (offset {}, size {:?}, stride {:?}) reads {extent} elements of a \
+                 storage of {}",
+                t.offset, t.shape, t.stride, t.storage_numel
+            )));
+        }
+        let numel = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        // A view reads no more than its storage unless it repeats elements
+        // (stride 0); cap what such a broadcast may expand to.
+        let out_bytes = numel.and_then(|n| n.checked_mul(tensor::elem_size(t.dtype)));
+        if out_bytes.is_none_or(|b| b > (1 << 30) && numel.unwrap_or(0) > t.storage_numel) {
+            return Err(bad(format!(
+                "a broadcast view of size {:?} is too large to write out",
+                t.shape
+            )));
+        }
+        let storage = archive
+            .storage(&t.storage, t.dtype, t.storage_numel)
+            .map_err(bad)?;
+        tensors.push(RawTensor {
+            data: tensor::gather(&t, storage),
+            name,
+            dtype: t.dtype,
+            shape: t.shape,
+        });
+    }
+    Ok(StateDict {
+        format: archive.format,
+        key,
+        tensors,
+        notes,
+    })
+}
+
+/// Options of [`convert`], as `legible convert` takes them.
+#[derive(Debug, Clone, Default)]
+pub struct Options {
+    /// Dotted key of the state dict (`model`, `policy.q_net`).
+    pub key: Option<String>,
+    /// Cast every float tensor to this dtype; integers are kept.
+    pub dtype: Option<safetensors::Dtype>,
+    /// Keep only the tensors under this key prefix (`q_net` keeps `q_net.*`).
+    pub prefix: Option<String>,
+    /// Drop the prefix from the kept names.
+    pub strip_prefix: bool,
+}
+
+/// What [`convert`] wrote.
+#[derive(Debug)]
+pub struct Summary {
+    pub format: Format,
+    pub key: Option<String>,
+    pub tensors: usize,
+    pub parameters: usize,
+    /// Tensor count per dtype, `F32` -> 6.
+    pub dtypes: BTreeMap<String, usize>,
+    pub out: PathBuf,
+    pub notes: Vec<String>,
+}
+
+/// Keep the tensors under `prefix` (a dotted key prefix: `q_net` keeps
+/// `q_net.0.weight`, not `q_net_target.0.weight`), optionally renamed.
+pub fn filter_prefix(
+    tensors: Vec<RawTensor>,
+    prefix: &str,
+    strip: bool,
+) -> std::result::Result<Vec<RawTensor>, String> {
+    let p = format!("{}.", prefix.trim_end_matches('.'));
+    let mut roots: Vec<String> = tensors
+        .iter()
+        .map(|t| t.name.split('.').next().unwrap_or("").to_string())
+        .collect();
+    roots.sort();
+    roots.dedup();
+    let kept: Vec<RawTensor> = tensors
+        .into_iter()
+        .filter(|t| t.name.starts_with(&p))
+        .map(|mut t| {
+            if strip {
+                t.name = t.name[p.len()..].to_string();
+            }
+            t
+        })
+        .collect();
+    if kept.is_empty() {
+        return Err(format!(
+            "no tensor names start with '{p}'; they start with: {}",
+            roots.join(", ")
+        ));
+    }
+    Ok(kept)
+}
+
+/// Write tensors as safetensors (all at once, so a failure leaves no partial file).
+pub fn write_safetensors(
+    tensors: &[RawTensor],
+    out: &Path,
+    metadata: BTreeMap<String, String>,
+) -> Result<()> {
+    let views = tensors
+        .iter()
+        .map(|t| {
+            safetensors::tensor::TensorView::new(t.dtype, t.shape.clone(), &t.data)
+                .map(|v| (t.name.as_str(), v))
+                .map_err(|e| err(out, format!("tensor '{}': {e}", t.name)))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let bytes = safetensors::tensor::serialize(views, Some(metadata.into_iter().collect()))
+        .map_err(|e| err(out, format!("cannot serialize: {e}")))?;
+    std::fs::write(out, bytes).map_err(|source| Error::Io {
+        path: out.to_path_buf(),
+        source,
+    })
+}
+
+/// Read `input`'s state dict and write it to `out` as safetensors.
+pub fn convert(input: &Path, out: &Path, opts: &Options) -> Result<Summary> {
+    if opts.strip_prefix && opts.prefix.is_none() {
+        return Err(Error::argument("--strip-prefix", "needs --prefix"));
+    }
+    if let (Ok(a), Ok(b)) = (input.canonicalize(), out.canonicalize()) {
+        if a == b {
+            return Err(Error::argument("--out", "is the input file"));
+        }
+    }
+    let sd = read_state_dict(input, opts.key.as_deref())?;
+    let mut tensors = sd.tensors;
+    if let Some(p) = &opts.prefix {
+        tensors = filter_prefix(tensors, p, opts.strip_prefix).map_err(|e| Error::argument("--prefix", e))?;
+    }
+    if let Some(to) = opts.dtype {
+        tensors = tensors.into_iter().map(|t| tensor::cast(t, to)).collect();
+    }
+    let mut dtypes = BTreeMap::new();
+    for t in &tensors {
+        *dtypes.entry(t.dtype.to_string()).or_insert(0) += 1;
+    }
+    let mut metadata = BTreeMap::from([("format".to_string(), "pt".to_string())]);
+    if let Some(k) = &sd.key {
+        metadata.insert("source_key".into(), k.clone());
+    }
+    write_safetensors(&tensors, out, metadata)?;
+    Ok(Summary {
+        format: sd.format,
+        key: sd.key,
+        tensors: tensors.len(),
+        parameters: tensors.iter().map(|t| t.numel()).sum(),
+        dtypes,
+        out: out.to_path_buf(),
+        notes: sd.notes,
+    })
+}
