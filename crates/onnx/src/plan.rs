@@ -3,21 +3,20 @@
 //! folded here, Gemm/MatMul/Conv absorb a following bias Add and activation,
 //! and every intermediate is freed right after its last use.
 
-use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
 
-use super::attrs::NodeAttrs;
-use super::fact::{shape_string, Dim, Fact, Known};
+use super::fact::{shape_string, Dim, Fact};
 use super::model::{Graph, ValueId};
 use super::ops::activation::Activation;
-use super::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+use super::ops::{Kernel, Registry, RunCtx};
 
+mod build;
 mod fusion;
 mod stages;
-use fusion::{fuse, fuse_embedding_convs, fuse_input_scales, prefer_channels_last};
-use legible_core::error::{Error, Result, UnsupportedOp};
+pub use build::unsupported_ops;
+use legible_core::error::{Error, Result};
 pub use stages::Stage;
 
 #[derive(Debug, Clone)]
@@ -105,230 +104,11 @@ impl Plan {
         Plan::build_with(graph, device, &Registry::standard())
     }
 
+    /// Compile `graph` with the ops of `registry`, pass by pass
+    /// (`build.rs`): check every op is known, build each node (folding
+    /// constants), fuse, place constants, schedule and free slots.
     pub fn build_with(graph: &Graph, device: &Device, registry: &Registry) -> Result<Plan> {
-        let unsupported = unsupported_ops(graph, registry);
-        if !unsupported.is_empty() {
-            return Err(Error::Unsupported { ops: unsupported });
-        }
-
-        let mut facts: Vec<Option<Fact>> = vec![None; graph.values.len()];
-        for (id, t) in &graph.initializers {
-            facts[*id] = Some(Fact::constant(t.clone()));
-        }
-        for inp in &graph.inputs {
-            facts[inp.value] = Some(Fact::new(inp.dtype, inp.shape.clone()));
-        }
-
-        let mut drafts: Vec<Draft> = Vec::new();
-        for node in &graph.nodes {
-            let opset = graph.opset(&node.domain).unwrap_or(1);
-            let build = registry
-                .get(&node.domain, &node.op_type)
-                .expect("checked by unsupported_ops");
-            let inputs: Vec<Option<Fact>> = node
-                .inputs
-                .iter()
-                .map(|v| v.map(|id| facts[id].clone().expect("topological order defines inputs first")))
-                .collect();
-            let ctx = BuildCtx {
-                node: &node.name,
-                op: &node.op_type,
-                opset,
-                attrs: NodeAttrs {
-                    attrs: &node.attrs,
-                    node: &node.name,
-                    op: &node.op_type,
-                },
-                inputs: &inputs,
-                n_outputs: node.outputs.len(),
-                device,
-            };
-            let built = build(&ctx)?;
-            let outs = match built {
-                Built::Folded(outs) => outs,
-                Built::Kernel {
-                    kernel,
-                    inputs: used,
-                    outputs,
-                } => {
-                    let used_ids: Vec<ValueId> = used
-                        .iter()
-                        .map(|&i| match node.inputs.get(i).copied().flatten() {
-                            Some(id) => Ok(id),
-                            None => Err(ctx.err(format!("kernel asked for input {i}, which is absent"))),
-                        })
-                        .collect::<Result<_>>()?;
-                    if let Some(folded) = fold_constants(&ctx, kernel.as_ref(), &used_ids, &facts, &outputs)?
-                    {
-                        folded
-                    } else {
-                        let activation = crate::ops::activation::of_node(&ctx)?;
-                        let bias_add = bias_operand(&node.op_type, &node.inputs, &facts);
-                        let input_scale = scale_operand(&node.op_type, &node.inputs, &facts);
-                        drafts.push(Draft {
-                            node: node.name.clone(),
-                            op: node.op_type.clone(),
-                            kernel,
-                            inputs: used_ids,
-                            outputs: node.outputs.clone(),
-                            activation,
-                            bias_add,
-                            input_scale,
-                        });
-                        outputs
-                    }
-                }
-            };
-            if outs.len() != node.outputs.len() {
-                return Err(ctx.err(format!(
-                    "produced {} outputs for {} declared",
-                    outs.len(),
-                    node.outputs.len()
-                )));
-            }
-            for (&id, f) in node.outputs.iter().zip(outs) {
-                facts[id] = Some(f);
-            }
-        }
-
-        let graph_outputs: Vec<ValueId> = graph.outputs.iter().map(|o| o.value).collect();
-        fuse_input_scales(&mut drafts, &graph_outputs, &facts);
-        fuse(&mut drafts, &graph_outputs, &facts);
-        if legible_core::engine::host::is_host(device) {
-            fuse_embedding_convs(&mut drafts, &graph_outputs, &facts);
-            prefer_channels_last(&mut drafts, &graph_outputs);
-        }
-
-        // Slots: one per value id. Constants and shape values that kernels
-        // read get placed at the start of each call.
-        let mut constants = Vec::new();
-        let mut dims = Vec::new();
-        let mut from_kernel = vec![false; graph.values.len()];
-        for d in &drafts {
-            for &o in &d.outputs {
-                from_kernel[o] = true;
-            }
-        }
-        let is_input: Vec<bool> = {
-            let mut v = vec![false; graph.values.len()];
-            for i in &graph.inputs {
-                v[i.value] = true;
-            }
-            v
-        };
-        let mut placed = vec![false; graph.values.len()];
-        for d in &drafts {
-            for &i in &d.inputs {
-                if from_kernel[i] || is_input[i] || placed[i] {
-                    continue;
-                }
-                placed[i] = true;
-                match &facts[i].as_ref().expect("every read value has a fact").known {
-                    Known::Const(t) => constants.push((
-                        i,
-                        t.to_device(device)
-                            .map_err(|e| Error::tensor("moving a constant to the device", e))?,
-                    )),
-                    Known::Dims(v) => dims.push((
-                        i,
-                        v.clone(),
-                        facts[i].as_ref().map(|f| f.is_scalar_valued()).unwrap_or(false),
-                    )),
-                    Known::Nothing => unreachable!("a value with no producer and no known content"),
-                }
-            }
-        }
-
-        // Liveness: free each slot after its last reader (graph outputs live
-        // to the end).
-        let mut last_use: HashMap<usize, usize> = HashMap::new();
-        for (s, d) in drafts.iter().enumerate() {
-            for &i in &d.inputs {
-                last_use.insert(i, s);
-            }
-        }
-        let mut read_later: Vec<bool> = vec![false; graph.values.len()];
-        for d in &drafts {
-            for &i in &d.inputs {
-                read_later[i] = true;
-            }
-        }
-        for &o in &graph_outputs {
-            read_later[o] = true;
-            last_use.remove(&o);
-        }
-        // The largest intermediate whose size is known; a value of unknown
-        // size (a reshape to `[N, -1]` computed at run time) is usually the
-        // same bytes as its known producer, so it does not void the estimate.
-        let row_bytes = drafts
-            .iter()
-            .flat_map(|d| d.outputs.iter())
-            .filter_map(|&o| facts[o].as_ref())
-            .filter_map(batch_row_bytes)
-            .max();
-        let mut steps: Vec<Step> = drafts
-            .into_iter()
-            .map(|d| Step {
-                label: d.op,
-                node: d.node,
-                kernel: d.kernel,
-                inputs: d.inputs,
-                outputs: d.outputs.iter().map(|&o| read_later[o].then_some(o)).collect(),
-                free: Vec::new(),
-            })
-            .collect();
-        for (slot, s) in last_use {
-            steps[s].free.push(slot);
-        }
-        let input_slots: Vec<usize> = graph.inputs.iter().map(|i| i.value).collect();
-        let cuts = stages::find_cuts(&steps, &input_slots, &graph_outputs, &facts);
-        let step_sizes = stages::step_sizes(&steps, &facts);
-
-        let inputs = graph
-            .inputs
-            .iter()
-            .map(|i| PlanInput {
-                name: i.name.clone(),
-                dtype: i.dtype,
-                shape: i.shape.clone(),
-                widened_from: i.widened_from,
-                slot: i.value,
-            })
-            .collect();
-        let outputs = graph
-            .outputs
-            .iter()
-            .map(|o| {
-                let fact = facts[o.value].clone().expect("graph outputs are produced");
-                let source = if from_kernel[o.value] || is_input[o.value] {
-                    Source::Slot(o.value)
-                } else {
-                    match &fact.known {
-                        Known::Const(t) => Source::Const(t.clone()),
-                        Known::Dims(v) => Source::Dims(v.clone(), fact.is_scalar_valued()),
-                        Known::Nothing => unreachable!("an output with no producer"),
-                    }
-                };
-                PlanOutput {
-                    name: o.name.clone(),
-                    fact,
-                    source,
-                }
-            })
-            .collect();
-
-        Ok(Plan {
-            inputs,
-            outputs,
-            device: device.clone(),
-            constants,
-            dims,
-            steps,
-            n_slots: graph.values.len(),
-            row_bytes,
-            cuts,
-            step_sizes,
-        })
+        build::build(graph, device, registry)
     }
 
     /// The largest intermediate value of one batch row, in bytes, when every
@@ -633,102 +413,6 @@ fn materialize(values: &[Dim], scalar: bool, batch: usize, device: &Device) -> R
         Tensor::new(v.as_slice(), device)
     };
     t.map_err(|e| Error::tensor("materialising a shape value", e))
-}
-
-/// Every node no builder is registered for, reported together.
-pub fn unsupported_ops(graph: &Graph, registry: &Registry) -> Vec<UnsupportedOp> {
-    let mut seen = std::collections::HashSet::new();
-    graph
-        .nodes
-        .iter()
-        .filter(|n| registry.get(&n.domain, &n.op_type).is_none())
-        .filter(|n| seen.insert((n.domain.clone(), n.op_type.clone(), n.name.clone())))
-        .map(|n| UnsupportedOp {
-            op_type: n.op_type.clone(),
-            domain: n.domain.clone(),
-            node: n.name.clone(),
-            opset: graph.opset(&n.domain).unwrap_or(0),
-        })
-        .collect()
-}
-
-/// Run a kernel at plan time when all it reads is constant and its output
-/// shapes do not depend on the batch.
-fn fold_constants(
-    ctx: &BuildCtx,
-    kernel: &dyn Kernel,
-    used: &[ValueId],
-    facts: &[Option<Fact>],
-    outputs: &[Fact],
-) -> Result<Option<Vec<Fact>>> {
-    let consts: Option<Vec<Tensor>> = used
-        .iter()
-        .map(|&id| facts[id].as_ref().and_then(|f| f.as_const().cloned()))
-        .collect();
-    let Some(consts) = consts else { return Ok(None) };
-    if outputs.iter().any(|o| o.known_shape().is_none()) {
-        return Ok(None);
-    }
-    let outs = kernel
-        .run(&consts, &RunCtx { batch: 1 })
-        .map_err(|source| Error::Kernel {
-            node: ctx.node.to_string(),
-            op: ctx.op.to_string(),
-            shapes: consts
-                .iter()
-                .map(|c| format!("{:?}", c.dims()))
-                .collect::<Vec<_>>()
-                .join(" "),
-            source: Box::new(source),
-        })?;
-    Ok(Some(outs.into_iter().map(Fact::constant).collect()))
-}
-
-fn bias_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -> Option<(ValueId, Tensor)> {
-    if op != "Add" || inputs.len() != 2 {
-        return None;
-    }
-    let (a, b) = (inputs[0]?, inputs[1]?);
-    let konst = |id: ValueId| facts[id].as_ref().and_then(|f| f.as_const().cloned());
-    match (konst(a), konst(b)) {
-        (None, Some(c)) => Some((a, c)),
-        (Some(c), None) => Some((b, c)),
-        _ => None,
-    }
-}
-
-/// For `Mul(x, s)`, `Mul(s, x)` or `Div(x, d)` with a constant float scalar:
-/// (x, s) (`s = 1 / d` for Div). Only when the result keeps x's shape.
-fn scale_operand(op: &str, inputs: &[Option<ValueId>], facts: &[Option<Fact>]) -> Option<(ValueId, f32)> {
-    if inputs.len() != 2 {
-        return None;
-    }
-    let (a, b) = (inputs[0]?, inputs[1]?);
-    let scalar = |id: ValueId| -> Option<f32> {
-        let t = facts[id].as_ref()?.as_const()?;
-        if t.elem_count() != 1 || !t.dtype().is_float() {
-            return None;
-        }
-        t.flatten_all()
-            .ok()?
-            .to_dtype(DType::F32)
-            .ok()?
-            .to_vec1::<f32>()
-            .ok()?
-            .first()
-            .copied()
-    };
-    let (x, s) = match op {
-        "Mul" => match (scalar(a), scalar(b)) {
-            (None, Some(s)) => (a, s),
-            (Some(s), None) => (b, s),
-            _ => return None,
-        },
-        "Div" => (a, 1.0 / scalar(b).filter(|d| *d != 0.0)?),
-        _ => return None,
-    };
-    let fx = facts[x].as_ref()?;
-    (fx.dtype == DType::F32 && s.is_finite()).then_some((x, s))
 }
 
 // A plan is shared by the threads that serve requests.

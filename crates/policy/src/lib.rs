@@ -11,6 +11,7 @@
 //!   forms.
 
 pub mod config;
+mod load;
 pub mod set;
 pub mod stacked;
 pub mod tabular;

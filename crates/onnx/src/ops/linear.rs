@@ -7,7 +7,7 @@
 use candle_core::{DType, Tensor};
 
 use super::activation::Activation;
-use super::{broadcast_shapes, BuildCtx, Built, Kernel, Registry, RunCtx};
+use super::{broadcast_shapes, Absorb, BuildCtx, Built, Kernel, KernelInfo, Registry, RunCtx};
 use crate::fact::{Dim, Fact};
 use legible_core::engine::dense::{self, DenseLayer, PackedDense};
 use legible_core::engine::gemv::gemv_row;
@@ -155,10 +155,6 @@ impl Linear {
 const SMALL_ROWS: usize = 4;
 
 impl Kernel for Linear {
-    fn weight_bytes(&self) -> usize {
-        self.k * self.m * std::mem::size_of::<f32>()
-    }
-
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = if self.trans_a {
             inputs[0].t()?
@@ -192,19 +188,6 @@ impl Kernel for Linear {
         Ok(vec![y.reshape(out_dims)?])
     }
 
-    fn fuse_bias(&mut self, bias: &Tensor) -> bool {
-        // A bias added after the activation is not ours to absorb.
-        self.act.is_none() && self.set_bias(bias).unwrap_or(false)
-    }
-
-    fn fuse_activation(&mut self, act: Activation) -> bool {
-        if self.act.is_some() {
-            return false;
-        }
-        self.act = Some(act);
-        true
-    }
-
     fn as_dense(&self) -> Option<DenseLayer> {
         (!self.trans_a).then(|| DenseLayer {
             weight: self.weight.clone(),
@@ -213,7 +196,36 @@ impl Kernel for Linear {
         })
     }
 
-    fn fuse_input_scale(&mut self, scale: f32) -> bool {
+    fn absorb(&mut self, what: Absorb) -> bool {
+        match what {
+            Absorb::Bias(b) => self.fuse_bias(b),
+            Absorb::Activation(a) => self.fuse_activation(a),
+            Absorb::InputScale(s) => self.fuse_input_scale(s),
+            _ => false,
+        }
+    }
+
+    fn info(&self) -> KernelInfo {
+        KernelInfo {
+            weight_bytes: self.weight_bytes(),
+            ..KernelInfo::default()
+        }
+    }
+}
+
+impl Linear {
+    pub(crate) fn fuse_bias(&mut self, bias: &Tensor) -> bool {
+        // A bias added after the activation is not ours to absorb.
+        self.act.is_none() && self.set_bias(bias).unwrap_or(false)
+    }
+    pub(crate) fn fuse_activation(&mut self, act: Activation) -> bool {
+        if self.act.is_some() {
+            return false;
+        }
+        self.act = Some(act);
+        true
+    }
+    pub(crate) fn fuse_input_scale(&mut self, scale: f32) -> bool {
         // (s x) W + b = x (s W) + b.
         let Ok(w) = &self.weight * scale as f64 else {
             return false;
@@ -223,6 +235,9 @@ impl Kernel for Linear {
         }
         self.weight = w;
         true
+    }
+    pub(crate) fn weight_bytes(&self) -> usize {
+        self.k * self.m * std::mem::size_of::<f32>()
     }
 }
 

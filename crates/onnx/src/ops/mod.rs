@@ -52,35 +52,24 @@ impl RunCtx {
 pub trait Kernel: Send + Sync + Debug {
     fn run(&self, inputs: &[Tensor], ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>>;
 
-    /// Absorb `output + bias` (bias broadcastable to the output) into this
-    /// kernel. Returns false when the kernel cannot, leaving it unchanged.
-    fn fuse_bias(&mut self, _bias: &Tensor) -> bool {
-        false
+    /// What the planner's passes may ask about this kernel (`KernelInfo`:
+    /// the channels-last, embedding and staging passes read it). The default
+    /// says nothing.
+    fn info(&self) -> KernelInfo {
+        KernelInfo::default()
     }
 
-    /// Absorb a multiplication of input 0 by a constant scalar (`x / 255`
-    /// before the first layer of an Atari network): linear kernels scale
-    /// their weights once instead of the input on every call.
-    fn fuse_input_scale(&mut self, _scale: f32) -> bool {
-        false
-    }
-
-    /// Absorb an elementwise activation applied to this kernel's only output.
-    fn fuse_activation(&mut self, _act: activation::Activation) -> bool {
-        false
-    }
-
-    /// Whether this kernel reads input 0 without a copy when it is a
-    /// channels-last view (an NCHW-shaped tensor over NHWC memory).
-    fn reads_channels_last(&self) -> bool {
-        false
-    }
-
-    /// Return output 0 as a channels-last view from now on, because every
-    /// reader prefers it (see [`Kernel::reads_channels_last`]). Returns
+    /// Absorb a neighbouring computation the planner found ([`Absorb`]: a
+    /// bias, an input scale, an activation, a channels-last output). Returns
     /// false when the kernel cannot, leaving it unchanged.
-    fn emit_channels_last(&mut self) -> bool {
+    fn absorb(&mut self, _what: Absorb) -> bool {
         false
+    }
+
+    /// A kernel computing this one in a different way the planner found
+    /// ([`Rewrite`]), or `None`.
+    fn rewrite(&self, _how: Rewrite) -> Option<Box<dyn Kernel>> {
+        None
     }
 
     /// The kernel as a dense layer `act(x W + b)`, if that is what it is:
@@ -89,36 +78,55 @@ pub trait Kernel: Send + Sync + Debug {
         None
     }
 
-    /// For a Gather of rows of a constant 2-D f32 table (axis 0) by its one
-    /// run-time input: the table `[V, D]`. What an embedding lookup is.
-    fn embedding_table(&self) -> Option<Tensor> {
-        None
-    }
-
-    /// For a Transpose of its one run-time input: the permutation.
-    fn permutation(&self) -> Option<Vec<usize>> {
-        None
-    }
-
-    /// A kernel computing this one from the integer cells of `lookup`
-    /// instead of their NCHW embedding (`conv::EmbeddingLookup`: the plan
-    /// found `Conv(Transpose(Gather(table, cells) + offset))`), or `None`.
-    fn fold_embedding(&self, _lookup: &conv::EmbeddingLookup) -> Option<Box<dyn Kernel>> {
-        None
-    }
-
-    /// Bytes of constant weights this kernel reads on every call. The plan
-    /// runs a step whose weights are past the cache on more rows at a time
-    /// than the cache-sized chunks its convolutions want, so that the
-    /// weights stream from memory fewer times (`Plan::stages`).
-    fn weight_bytes(&self) -> usize {
-        0
-    }
-
     /// A short label for `inspect` and profiling, e.g. "Gemm+Relu".
     fn label(&self) -> String {
         format!("{self:?}")
     }
+}
+
+/// What the planning passes may learn about a kernel ([`Kernel::info`]).
+#[derive(Debug, Default)]
+pub struct KernelInfo {
+    /// The kernel reads input 0 without a copy when it is a channels-last
+    /// view (an NCHW-shaped tensor over NHWC memory).
+    pub reads_channels_last: bool,
+    /// Bytes of constant weights read on every call. The plan runs a step
+    /// whose weights are past the cache on more rows at a time than the
+    /// cache-sized chunks its convolutions want, so that the weights stream
+    /// from memory fewer times (`Plan::stages`).
+    pub weight_bytes: usize,
+    /// For a Gather of rows of a constant 2-D f32 table (axis 0) by its one
+    /// run-time input: the table `[V, D]`. What an embedding lookup is.
+    pub embedding_table: Option<Tensor>,
+    /// For a Transpose of its one run-time input: the permutation.
+    pub permutation: Option<Vec<usize>>,
+}
+
+/// A computation next to a kernel that the planner offers it
+/// ([`Kernel::absorb`]).
+#[derive(Debug, Clone, Copy)]
+pub enum Absorb<'a> {
+    /// `output + bias`, the bias broadcastable to the output.
+    Bias(&'a Tensor),
+    /// Input 0 multiplied by a constant scalar first (`x / 255` before the
+    /// first layer of an Atari network): linear kernels scale their weights
+    /// once instead of the input on every call.
+    InputScale(f32),
+    /// An elementwise activation applied to the kernel's only output.
+    Activation(activation::Activation),
+    /// Return output 0 as a channels-last view from now on, because every
+    /// reader prefers it (see [`KernelInfo::reads_channels_last`]).
+    ChannelsLastOutput,
+}
+
+/// Another way to compute a kernel that the planner found
+/// ([`Kernel::rewrite`]).
+#[derive(Clone, Copy)]
+pub enum Rewrite<'a> {
+    /// The kernel's input is `Transpose(Gather(table, cells) + offset)`
+    /// (`conv::EmbeddingLookup`): compute from the integer cells instead of
+    /// their NCHW embedding.
+    FromEmbedding(&'a conv::EmbeddingLookup<'a>),
 }
 
 /// What a builder produced.

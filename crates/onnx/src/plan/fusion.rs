@@ -6,6 +6,7 @@
 use super::{Draft, Fact};
 use crate::model::ValueId;
 use crate::ops::conv::EmbeddingLookup;
+use crate::ops::{Absorb, Rewrite};
 
 /// Let a kernel absorb a constant scale of its input (`x / 255` into the
 /// first Conv's weights) when it is the scaled value's only reader.
@@ -28,7 +29,7 @@ pub(super) fn fuse_input_scales(drafts: &mut Vec<Draft>, graph_outputs: &[ValueI
             && readers.len() == 1
             && drafts[readers[0]].inputs.first() == Some(&v)
             && drafts[readers[0]].inputs.iter().filter(|&&u| u == v).count() == 1;
-        if fusable && drafts[readers[0]].kernel.fuse_input_scale(scale) {
+        if fusable && drafts[readers[0]].kernel.absorb(Absorb::InputScale(scale)) {
             let j = readers[0];
             drafts[j].inputs[0] = x;
             drafts[j].op = format!("{}*{}", drafts[i].op, drafts[j].op);
@@ -75,9 +76,9 @@ pub(super) fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[
             continue;
         }
         let fused = if let Some((_, bias)) = drafts[j].bias_add.clone().filter(|(x, _)| *x == v) {
-            drafts[i].kernel.fuse_bias(&bias)
+            drafts[i].kernel.absorb(Absorb::Bias(&bias))
         } else if let Some(act) = drafts[j].activation.filter(|_| drafts[j].inputs.len() == 1) {
-            drafts[i].kernel.fuse_activation(act)
+            drafts[i].kernel.absorb(Absorb::Activation(act))
         } else {
             false
         };
@@ -107,9 +108,9 @@ pub(super) fn prefer_channels_last(drafts: &mut [Draft], graph_outputs: &[ValueI
             continue;
         }
         let all_prefer = readers.all(|d| {
-            d.inputs.first() == Some(&v) && !d.inputs[1..].contains(&v) && d.kernel.reads_channels_last()
+            d.inputs.first() == Some(&v) && !d.inputs[1..].contains(&v) && d.kernel.info().reads_channels_last
         });
-        if all_prefer && drafts[i].kernel.emit_channels_last() {
+        if all_prefer && drafts[i].kernel.absorb(Absorb::ChannelsLastOutput) {
             drafts[i].op += "[nhwc]";
         }
     }
@@ -175,7 +176,7 @@ fn embedding_chain(
         return None;
     }
     let t = producer(drafts, x)?;
-    if drafts[t].outputs.len() != 1 || drafts[t].kernel.permutation()? != [0, 3, 1, 2] {
+    if drafts[t].outputs.len() != 1 || drafts[t].kernel.info().permutation? != [0, 3, 1, 2] {
         return None;
     }
     let y = *drafts[t].inputs.first()?;
@@ -199,7 +200,7 @@ fn embedding_chain(
         }
         g => (g, None),
     };
-    let table = drafts[g].kernel.embedding_table()?;
+    let table = drafts[g].kernel.info().embedding_table?;
     if drafts[g].outputs.len() != 1 || drafts[g].inputs.len() != 1 {
         return None;
     }
@@ -218,7 +219,7 @@ fn embedding_chain(
         h,
         w,
     };
-    let fused = drafts[c].kernel.fold_embedding(&lookup)?;
+    let fused = drafts[c].kernel.rewrite(Rewrite::FromEmbedding(&lookup))?;
     chain.insert(0, g);
     Some((chain, fused))
 }

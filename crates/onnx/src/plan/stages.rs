@@ -128,7 +128,7 @@ pub(super) fn step_sizes(steps: &[Step], facts: &[Option<Fact>]) -> Vec<StepSize
                 .flatten()
                 .filter_map(|&o| facts[o].as_ref().and_then(batch_row_bytes))
                 .max(),
-            weight_bytes: s.kernel.weight_bytes(),
+            weight_bytes: s.kernel.info().weight_bytes,
         })
         .collect()
 }

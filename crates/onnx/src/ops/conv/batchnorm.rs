@@ -16,7 +16,7 @@
 use candle_core::{DType, Device, Tensor};
 
 use super::super::activation::Activation;
-use super::super::{BuildCtx, Built, Kernel, RunCtx};
+use super::super::{Absorb, BuildCtx, Built, Kernel, RunCtx};
 use super::{host_ok, is_float, to_host_f64, with_host_f32};
 use crate::fact::{Dim, Fact};
 use legible_core::error::Result;
@@ -233,7 +233,24 @@ impl Kernel for BatchNormKernel {
         Ok(vec![y])
     }
 
-    fn fuse_bias(&mut self, bias: &Tensor) -> bool {
+    fn label(&self) -> String {
+        match self.act {
+            Some(a) => format!("BatchNormalization+{}", a.name()),
+            None => "BatchNormalization".to_string(),
+        }
+    }
+
+    fn absorb(&mut self, what: Absorb) -> bool {
+        match what {
+            Absorb::Bias(b) => self.fuse_bias(b),
+            Absorb::Activation(a) => self.fuse_activation(a),
+            _ => false,
+        }
+    }
+}
+
+impl BatchNormKernel {
+    pub(crate) fn fuse_bias(&mut self, bias: &Tensor) -> bool {
         // After an activation the add no longer commutes into the affine.
         if self.act.is_some() {
             return false;
@@ -278,20 +295,12 @@ impl Kernel for BatchNormKernel {
             Err(_) => false,
         }
     }
-
-    fn fuse_activation(&mut self, act: Activation) -> bool {
+    pub(crate) fn fuse_activation(&mut self, act: Activation) -> bool {
         if self.act.is_some() {
             return false;
         }
         self.act = Some(act);
         true
-    }
-
-    fn label(&self) -> String {
-        match self.act {
-            Some(a) => format!("BatchNormalization+{}", a.name()),
-            None => "BatchNormalization".to_string(),
-        }
     }
 }
 

@@ -6,7 +6,7 @@
 //!   `in_place.rs`), from NCHW input or from a channels-last one (an
 //!   NCHW-shaped view of NHWC memory, which the plan arranges between a
 //!   conv, or a Transpose from NHWC, and the convs reading it; see
-//!   `Kernel::emit_channels_last`);
+//!   `Absorb::ChannelsLastOutput`);
 //! - any other conv runs im2col + `gemm` (below).
 //!
 //! Every path writes NCHW output, or channels-last when the plan asked.
@@ -33,7 +33,7 @@ use std::sync::{Mutex, OnceLock};
 use candle_core::{DType, Device, Tensor};
 
 use super::super::activation::Activation;
-use super::super::{BuildCtx, Built, Kernel, RunCtx};
+use super::super::{Absorb, BuildCtx, Built, Kernel, KernelInfo, Rewrite, RunCtx};
 use super::embedding::{EmbeddingConv, EmbeddingLookup};
 use super::geometry::{Axis, Window};
 use super::im2col::im2col;
@@ -336,7 +336,48 @@ impl Kernel for ConvKernel {
         Ok(vec![y])
     }
 
-    fn fuse_bias(&mut self, bias: &Tensor) -> bool {
+    fn label(&self) -> String {
+        let mut s = String::from("Conv");
+        if let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) {
+            s += &format!("({m}x{cg} {}", self.window.describe());
+            if self.group != 1 {
+                s += &format!(" g{}", self.group);
+            }
+            s += ")";
+        }
+        if let Some(a) = self.act {
+            s += "+";
+            s += a.name();
+        }
+        s
+    }
+
+    fn absorb(&mut self, what: Absorb) -> bool {
+        match what {
+            Absorb::Bias(b) => self.fuse_bias(b),
+            Absorb::Activation(a) => self.fuse_activation(a),
+            Absorb::InputScale(s) => self.fuse_input_scale(s),
+            Absorb::ChannelsLastOutput => self.emit_channels_last(),
+        }
+    }
+
+    fn info(&self) -> KernelInfo {
+        KernelInfo {
+            reads_channels_last: self.reads_channels_last(),
+            weight_bytes: self.weight_bytes(),
+            ..KernelInfo::default()
+        }
+    }
+
+    fn rewrite(&self, how: Rewrite) -> Option<Box<dyn Kernel>> {
+        match how {
+            Rewrite::FromEmbedding(lookup) => self.fold_embedding(lookup),
+        }
+    }
+}
+
+impl ConvKernel {
+    pub(crate) fn fuse_bias(&mut self, bias: &Tensor) -> bool {
         // After an activation the add no longer commutes into the conv.
         if self.act.is_some() || self.runtime_bias {
             return false;
@@ -386,8 +427,7 @@ impl Kernel for ConvKernel {
             Err(_) => false,
         }
     }
-
-    fn fuse_input_scale(&mut self, scale: f32) -> bool {
+    pub(crate) fn fuse_input_scale(&mut self, scale: f32) -> bool {
         // conv(s x) = conv(x) with s W: zero padding stays zero.
         let Some(w) = &self.weight else { return false };
         let Ok(w) = w * scale as f64 else { return false };
@@ -398,8 +438,7 @@ impl Kernel for ConvKernel {
         self.rows = OnceLock::new();
         true
     }
-
-    fn fuse_activation(&mut self, act: Activation) -> bool {
+    pub(crate) fn fuse_activation(&mut self, act: Activation) -> bool {
         if self.act.is_some() {
             return false;
         }
@@ -407,12 +446,20 @@ impl Kernel for ConvKernel {
         self.rows = OnceLock::new();
         true
     }
-
-    fn reads_channels_last(&self) -> bool {
-        ConvKernel::reads_channels_last(self)
+    pub(crate) fn emit_channels_last(&mut self) -> bool {
+        // Both host paths make NHWC output for one group.
+        if self.host_weight.is_none() || self.group != 1 {
+            return false;
+        }
+        self.channels_last_out = true;
+        true
     }
-
-    fn fold_embedding(&self, lookup: &EmbeddingLookup) -> Option<Box<dyn Kernel>> {
+    pub(crate) fn weight_bytes(&self) -> usize {
+        self.host_weight
+            .as_ref()
+            .map_or(0, |w| std::mem::size_of_val(w.as_slice()))
+    }
+    pub(crate) fn fold_embedding(&self, lookup: &EmbeddingLookup) -> Option<Box<dyn Kernel>> {
         // 2-D, ungrouped, constant host weights and bias.
         if self.window.rank != 2 || self.group != 1 || self.runtime_bias || self.force_candle {
             return None;
@@ -431,37 +478,6 @@ impl Kernel for ConvKernel {
             lookup,
         )?;
         Some(Box::new(fused))
-    }
-
-    fn emit_channels_last(&mut self) -> bool {
-        // Both host paths make NHWC output for one group.
-        if self.host_weight.is_none() || self.group != 1 {
-            return false;
-        }
-        self.channels_last_out = true;
-        true
-    }
-
-    fn weight_bytes(&self) -> usize {
-        self.host_weight
-            .as_ref()
-            .map_or(0, |w| std::mem::size_of_val(w.as_slice()))
-    }
-
-    fn label(&self) -> String {
-        let mut s = String::from("Conv");
-        if let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) {
-            s += &format!("({m}x{cg} {}", self.window.describe());
-            if self.group != 1 {
-                s += &format!(" g{}", self.group);
-            }
-            s += ")";
-        }
-        if let Some(a) = self.act {
-            s += "+";
-            s += a.name();
-        }
-        s
     }
 }
 

@@ -25,7 +25,7 @@ use candle_core::{Device, Tensor};
 
 use super::super::activation::Activation;
 use super::super::shape::with_host_indices;
-use super::super::{Kernel, RunCtx};
+use super::super::{Absorb, Kernel, RunCtx};
 use super::geometry::Axis;
 
 /// Largest lookup table `[kh * kw * V, M]` the fold builds, in floats
@@ -358,11 +358,6 @@ impl Kernel for EmbeddingConv {
         Ok(vec![self.run_host(idx)?])
     }
 
-    fn emit_channels_last(&mut self) -> bool {
-        self.channels_last_out = true;
-        true
-    }
-
     fn label(&self) -> String {
         let mut s = format!(
             "EmbeddingConv({}x{} {}x{}",
@@ -377,5 +372,19 @@ impl Kernel for EmbeddingConv {
             s += a.name();
         }
         s
+    }
+
+    fn absorb(&mut self, what: Absorb) -> bool {
+        match what {
+            Absorb::ChannelsLastOutput => self.emit_channels_last(),
+            _ => false,
+        }
+    }
+}
+
+impl EmbeddingConv {
+    pub(crate) fn emit_channels_last(&mut self) -> bool {
+        self.channels_last_out = true;
+        true
     }
 }

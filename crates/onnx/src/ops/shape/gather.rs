@@ -7,6 +7,7 @@
 //! candle ops; everything else normalises the indices at run time and uses
 //! `index_select` on the flattened indices, then reshapes.
 
+use crate::ops::KernelInfo;
 use candle_core::{CpuStorage, DType, Device, Storage, StridedBlocks, Tensor, WithDType};
 
 use super::{msg, out_fact, Operands, Src};
@@ -147,17 +148,6 @@ fn normalized_indices(idx: &Tensor, n: usize) -> candle_core::Result<Vec<i64>> {
 }
 
 impl Kernel for GatherKernel {
-    fn embedding_table(&self) -> Option<Tensor> {
-        match (&self.data, &self.indices, &self.fixed) {
-            (Src::Const(t), Src::Input(0), None)
-                if self.host_table && t.rank() == 2 && t.dtype() == DType::F32 =>
-            {
-                Some(t.clone())
-            }
-            _ => None,
-        }
-    }
-
     fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let data = self.data.get(inputs, rc)?;
         let axis = normalize_axis(self.axis, data.rank()).ok_or_else(|| {
@@ -200,6 +190,26 @@ impl Kernel for GatherKernel {
             (Some(Fixed::Scalar(i)), _) => format!("Gather(axis={}, index={i})", self.axis),
             (_, true) => format!("Gather(axis={}, table)", self.axis),
             _ => format!("Gather(axis={})", self.axis),
+        }
+    }
+
+    fn info(&self) -> KernelInfo {
+        KernelInfo {
+            embedding_table: self.embedding_table(),
+            ..KernelInfo::default()
+        }
+    }
+}
+
+impl GatherKernel {
+    pub(crate) fn embedding_table(&self) -> Option<Tensor> {
+        match (&self.data, &self.indices, &self.fixed) {
+            (Src::Const(t), Src::Input(0), None)
+                if self.host_table && t.rank() == 2 && t.dtype() == DType::F32 =>
+            {
+                Some(t.clone())
+            }
+            _ => None,
         }
     }
 }

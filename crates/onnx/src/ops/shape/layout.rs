@@ -1,5 +1,6 @@
 //! Ops that move data into a new layout: Transpose, Expand, Tile.
 
+use crate::ops::{Absorb, KernelInfo};
 use candle_core::Tensor;
 
 use super::{msg, out_fact, Ints, Operands, Src};
@@ -85,14 +86,36 @@ impl Kernel for TransposeKernel {
         Ok(vec![x.permute(perm)?.contiguous()?])
     }
 
-    fn permutation(&self) -> Option<Vec<usize>> {
+    fn label(&self) -> String {
+        match &self.perm {
+            Some(p) => format!("Transpose{p:?}"),
+            None => "Transpose".into(),
+        }
+    }
+
+    fn absorb(&mut self, what: Absorb) -> bool {
+        match what {
+            Absorb::ChannelsLastOutput => self.emit_channels_last(),
+            _ => false,
+        }
+    }
+
+    fn info(&self) -> KernelInfo {
+        KernelInfo {
+            permutation: self.permutation(),
+            ..KernelInfo::default()
+        }
+    }
+}
+
+impl TransposeKernel {
+    pub(crate) fn permutation(&self) -> Option<Vec<usize>> {
         match self.x {
             Src::Input(0) => self.perm.clone(),
             _ => None,
         }
     }
-
-    fn emit_channels_last(&mut self) -> bool {
+    pub(crate) fn emit_channels_last(&mut self) -> bool {
         // `[N, d1.., C] -> [N, C, d1..]`: the view has channels-last strides.
         let to_channels_first = |p: &[usize]| {
             let r = p.len();
@@ -103,13 +126,6 @@ impl Kernel for TransposeKernel {
         }
         self.as_view = true;
         true
-    }
-
-    fn label(&self) -> String {
-        match &self.perm {
-            Some(p) => format!("Transpose{p:?}"),
-            None => "Transpose".into(),
-        }
     }
 }
 

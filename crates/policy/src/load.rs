@@ -1,0 +1,400 @@
+//! Loading a policy set: the file's parts checked against each other and
+//! against the networks they name (every error names the policy and the
+//! file), then one of the four [`SetForm`]s picked.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+
+use super::config::{NetworkConfig, PolicyConfig, PolicySetConfig};
+use super::network::{OnnxNetwork, QNetwork, StateSpec};
+use super::set::{PolicySet, SetForm, SetSettings};
+use super::stacked::StackedMlp;
+use super::tabular::Tables;
+use super::view::View;
+use legible_core::error::{Error, Result};
+use legible_head::{LegibilityHead, PRIOR_TOLERANCE};
+use legible_nets::models::SafetensorsNetwork;
+
+impl PolicySet {
+    /// Read a policy set file and load every policy onto `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<PolicySet> {
+        let cfg = PolicySetConfig::from_file(path)?;
+        Self::from_config(cfg, path, device)
+    }
+
+    /// Build from a parsed file; relative paths are relative to `path`'s folder.
+    pub fn from_config(cfg: PolicySetConfig, path: &Path, device: &Device) -> Result<PolicySet> {
+        let base = path.parent().unwrap_or(Path::new("."));
+        let name = cfg.name.clone().unwrap_or_else(|| {
+            path.file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "policies".to_string())
+        });
+        let settings = settings(&cfg, path)?;
+        let declared = cfg.state.as_ref().map(|s| state_spec(s, path)).transpose()?;
+        let (form, state, actions) = match &cfg.network {
+            Some(net) => shared_form(&cfg, net, declared, base, path, device)?,
+            None => own_form(&cfg, declared, base, path, device)?,
+        };
+        Ok(PolicySet {
+            name,
+            path: path.to_path_buf(),
+            policies: cfg.policies.iter().map(|p| p.name.clone()).collect(),
+            actions,
+            state,
+            form,
+            device: device.clone(),
+            settings,
+        })
+    }
+}
+
+fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
+    let bad = |e: Error| Error::config(path, e.to_string());
+    let head = LegibilityHead::new(cfg.observer.0, cfg.legibility.alpha).map_err(bad)?;
+    let c = cfg.policies.len();
+    if let Some(p) = &cfg.legibility.prior {
+        if p.len() != c {
+            return Err(Error::config(
+                path,
+                format!("the prior has {} entries for {c} policies", p.len()),
+            ));
+        }
+        if p.iter().any(|&x| !(x.is_finite() && x >= 0.0)) {
+            return Err(Error::config(
+                path,
+                format!("the prior {p:?} has a negative or non-finite entry"),
+            ));
+        }
+        let sum: f64 = p.iter().sum();
+        if (sum - 1.0).abs() > PRIOR_TOLERANCE {
+            return Err(Error::config(path, format!("the prior sums to {sum}, not 1")));
+        }
+    }
+    let forgetting = cfg.legibility.forgetting;
+    if !(forgetting > 0.0 && forgetting <= 1.0) {
+        return Err(Error::config(
+            path,
+            format!("forgetting must be in (0, 1], got {forgetting}"),
+        ));
+    }
+    Ok(SetSettings {
+        head,
+        prior: cfg.legibility.prior.clone(),
+        forgetting,
+    })
+}
+
+fn state_spec(s: &super::config::StateConfig, path: &Path) -> Result<StateSpec> {
+    let dtype = match s.dtype.as_str() {
+        "f32" | "float32" => DType::F32,
+        "i64" | "int64" => DType::I64,
+        other => {
+            return Err(Error::config(
+                path,
+                format!("state dtype '{other}': expected f32 or i64"),
+            ))
+        }
+    };
+    Ok(StateSpec {
+        dtype,
+        dims: s.shape.clone(),
+    })
+}
+
+/// Load one network file: ONNX, or safetensors with its `arch`.
+pub fn load_network(
+    policy: &str,
+    file: &Path,
+    arch: Option<&legible_nets::models::ArchSpec>,
+    device: &Device,
+) -> Result<Box<dyn QNetwork>> {
+    let named = |e: Error| match e {
+        e @ Error::Policy { .. } => e,
+        e => Error::policy(policy, file, format!("{e:#}")),
+    };
+    let ext = file
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    match (ext.as_str(), arch) {
+        ("onnx", None) => Ok(Box::new(OnnxNetwork::load(file, device).map_err(named)?)),
+        ("onnx", Some(_)) => Err(Error::policy(
+            policy,
+            file,
+            "an ONNX model carries its own architecture: remove `arch`",
+        )),
+        ("safetensors", Some(spec)) => Ok(Box::new(
+            SafetensorsNetwork::load(file, spec, device).map_err(named)?,
+        )),
+        ("safetensors", None) => Err(Error::policy(
+            policy,
+            file,
+            "safetensors holds weights only: add `arch = { kind = \"mlp\", ... }` (see the README)",
+        )),
+        ("pt" | "pth" | "bin" | "ckpt", _) => Err(Error::policy(
+            policy,
+            file,
+            "a PyTorch checkpoint: convert it first with `legible convert FILE --out FILE.safetensors`",
+        )),
+        _ => Err(Error::policy(
+            policy,
+            file,
+            "unknown model format: expected .onnx or .safetensors",
+        )),
+    }
+}
+
+type Loaded = (SetForm, StateSpec, usize);
+
+/// Forms 1 and 4: every policy names its own model or table.
+fn own_form(
+    cfg: &PolicySetConfig,
+    declared: Option<StateSpec>,
+    base: &Path,
+    path: &Path,
+    device: &Device,
+) -> Result<Loaded> {
+    for p in &cfg.policies {
+        if p.view.is_some() || p.head.is_some() {
+            return Err(Error::config(
+                path,
+                format!(
+                    "policy '{}' has a view or head but the set has no [network]",
+                    p.name
+                ),
+            ));
+        }
+        if p.model.is_some() == p.table.is_some() {
+            return Err(Error::config(
+                path,
+                format!("policy '{}' needs exactly one of `model` and `table`", p.name),
+            ));
+        }
+    }
+    let tables = cfg.policies.iter().filter(|p| p.table.is_some()).count();
+    if tables > 0 && tables < cfg.policies.len() {
+        return Err(Error::config(
+            path,
+            "a set is either all Q-tables or all networks",
+        ));
+    }
+    if tables > 0 {
+        let files: Vec<(String, PathBuf)> = cfg
+            .policies
+            .iter()
+            .map(|p| {
+                (
+                    p.name.clone(),
+                    base.join(p.table.as_ref().expect("checked above")),
+                )
+            })
+            .collect();
+        let t = Tables::load(&files, device)?;
+        let state = declared.unwrap_or(StateSpec {
+            dtype: DType::I64,
+            dims: vec![],
+        });
+        let actions = t.n_actions();
+        return Ok((SetForm::Tabular(t), state, actions));
+    }
+    let mut networks: Vec<Box<dyn QNetwork>> = Vec::with_capacity(cfg.policies.len());
+    let mut actions = None;
+    for p in &cfg.policies {
+        let file = base.join(p.model.as_ref().expect("checked above"));
+        let net = load_network(&p.name, &file, p.arch.as_ref(), device)?;
+        if let Some(first) = networks.first() {
+            if first.input() != net.input() {
+                return Err(Error::policy(
+                    &p.name,
+                    &file,
+                    format!(
+                        "takes states {} but policy '{}' takes {}: every policy reads the same state",
+                        net.input(),
+                        cfg.policies[0].name,
+                        first.input()
+                    ),
+                ));
+            }
+        }
+        let a = single_head_actions(p, &file, net.as_ref())?;
+        if let Some((a0, first)) = &actions {
+            if *a0 != a {
+                return Err(Error::policy(
+                    &p.name,
+                    &file,
+                    format!("has {a} actions but policy '{first}' has {a0}"),
+                ));
+            }
+        } else {
+            actions = Some((a, p.name.clone()));
+        }
+        networks.push(net);
+    }
+    let state = networks[0].input().clone();
+    if let Some(d) = declared {
+        if d != state {
+            return Err(Error::config(
+                path,
+                format!("[state] declares {d} but the networks take {state}"),
+            ));
+        }
+    }
+    let actions = actions.expect("at least one policy").0;
+    let chains: Option<Vec<_>> = networks.iter().map(|n| n.dense_layers()).collect();
+    let stacked = match chains {
+        Some(chains) if networks.len() > 1 => StackedMlp::new(&chains, device)?,
+        _ => None,
+    };
+    let form = match stacked {
+        Some(stacked) => SetForm::Stacked {
+            stacked: Box::new(stacked),
+            networks,
+        },
+        None => SetForm::Separate(networks),
+    };
+    Ok((form, state, actions))
+}
+
+/// The action count of a single-head network: output `[B, A]`.
+fn single_head_actions(p: &PolicyConfig, file: &Path, net: &dyn QNetwork) -> Result<usize> {
+    match net.output_dims().as_deref() {
+        Some([a]) if *a > 0 => Ok(*a),
+        Some(dims) => Err(Error::policy(
+            &p.name,
+            file,
+            format!("a policy's network gives Q-values [N, A], this one gives [N, {dims:?}]"),
+        )),
+        None => Err(Error::policy(
+            &p.name,
+            file,
+            "the network's output shape is not known at load time",
+        )),
+    }
+}
+
+/// Forms 2 and 3: one `[network]` with per-policy views or heads.
+fn shared_form(
+    cfg: &PolicySetConfig,
+    net_cfg: &NetworkConfig,
+    declared: Option<StateSpec>,
+    base: &Path,
+    path: &Path,
+    device: &Device,
+) -> Result<Loaded> {
+    let file = base.join(&net_cfg.model);
+    for p in &cfg.policies {
+        if p.model.is_some() || p.table.is_some() || p.arch.is_some() {
+            return Err(Error::config(
+                path,
+                format!(
+                    "policy '{}' names its own model but the set has a shared [network]",
+                    p.name
+                ),
+            ));
+        }
+    }
+    let views = cfg.policies.iter().filter(|p| p.view.is_some()).count();
+    let heads = cfg.policies.iter().filter(|p| p.head.is_some()).count();
+    let c = cfg.policies.len();
+    let network = load_network("(shared network)", &file, net_cfg.arch.as_ref(), device)?;
+    let out = network.output_dims();
+    if heads == c && views == 0 {
+        let (n_heads, actions) = match (out.as_deref(), net_cfg.heads) {
+            (Some([h, a]), None) => (*h, *a),
+            (Some([h, a]), Some(n)) if n == *h => (*h, *a),
+            (Some([flat]), Some(n)) if n > 0 && flat % n == 0 => (n, flat / n),
+            (Some([flat]), None) => {
+                return Err(Error::config(
+                    path,
+                    format!(
+                        "the network gives [N, {flat}]: say how many heads with `heads = H` in [network]"
+                    ),
+                ))
+            }
+            (dims, n) => {
+                return Err(Error::policy(
+                    "(shared network)",
+                    &file,
+                    format!(
+                        "output {dims:?} does not split into heads {n:?}: expected [N, H, A] or [N, H*A]"
+                    ),
+                ))
+            }
+        };
+        let mut idx = Vec::with_capacity(c);
+        for p in &cfg.policies {
+            let h = p.head.expect("counted above");
+            if h >= n_heads {
+                return Err(Error::policy(
+                    &p.name,
+                    &file,
+                    format!("head {h} is out of range: the network has {n_heads} heads"),
+                ));
+            }
+            idx.push(h);
+        }
+        let state = network.input().clone();
+        if let Some(d) = declared.filter(|d| *d != state) {
+            return Err(Error::config(
+                path,
+                format!("[state] declares {d} but the network takes {state}"),
+            ));
+        }
+        let form = SetForm::MultiHead {
+            network,
+            heads: idx,
+            n_heads,
+        };
+        return Ok((form, state, actions));
+    }
+    if views != c || heads != 0 {
+        return Err(Error::config(
+            path,
+            "with a shared [network], every policy has a `view` (one network over per-policy views) \
+             or every policy has a `head` (a multi-head network)",
+        ));
+    }
+    let actions = match out.as_deref() {
+        Some([a]) if *a > 0 => *a,
+        other => {
+            return Err(Error::policy(
+                "(shared network)",
+                &file,
+                format!("a shared network gives Q-values [N, A], this one gives {other:?}"),
+            ))
+        }
+    };
+    let state = declared.unwrap_or_else(|| network.input().clone());
+    let mut built = Vec::with_capacity(c);
+    for p in &cfg.policies {
+        let (view, dims) = View::new(p.view.as_ref().expect("counted above"), &state, device)
+            .map_err(|reason| Error::policy(&p.name, path, format!("view: {reason}")))?;
+        let gives = StateSpec {
+            dtype: state.dtype,
+            dims,
+        };
+        if &gives != network.input() {
+            return Err(Error::policy(
+                &p.name,
+                path,
+                format!(
+                    "its view gives {gives} but the network {} takes {}",
+                    file.display(),
+                    network.input()
+                ),
+            ));
+        }
+        built.push(view);
+    }
+    Ok((
+        SetForm::Shared {
+            network,
+            views: built,
+        },
+        state,
+        actions,
+    ))
+}
