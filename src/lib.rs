@@ -18,7 +18,7 @@
 //! | [`policy`] | `legible-policy` | policy sets |
 //! | [`server`] | `legible-serve` | HTTP serving |
 //! | [`experiments`] | `legible-experiments` | the paper's experiments |
-//! | [`bench`] | this crate | timing statistics for `legible bench` |
+//! | [`bench`](mod@bench) | this crate | timing statistics for `legible bench` |
 
 pub mod bench;
 

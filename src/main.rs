@@ -14,7 +14,7 @@ fn main() -> ExitCode {
     match commands::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            eprintln!("error: {}", legible::error::chain(err.as_ref()));
             if err.downcast_ref::<legible::Error>().is_some() {
                 ExitCode::from(2)
             } else {

@@ -98,6 +98,24 @@ fn list_ops(ops: &[UnsupportedOp]) -> String {
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+/// An error and its causes on one line, `error: cause: cause`, each cause
+/// once: a message that already ends with its cause's text (the I/O variant
+/// quotes the OS error) does not repeat it. What the CLI prints and the
+/// Python package raises.
+pub fn chain(err: &(dyn std::error::Error + 'static)) -> String {
+    let mut msg = err.to_string();
+    let mut cause = err.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !msg.ends_with(&text) {
+            msg.push_str(": ");
+            msg.push_str(&text);
+        }
+        cause = c.source();
+    }
+    msg
+}
+
 // Results travel through every builder and kernel call: keep the error
 // small (candle's own error is boxed inside it).
 const _: () = assert!(std::mem::size_of::<Error>() <= 96);

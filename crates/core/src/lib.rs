@@ -2,9 +2,9 @@
 //!
 //! What it is: the library's typed [`Error`], the host kernels every model
 //! format runs (the packed dense tile, GEMV helpers, vector maths, batched
-//! transposes: [`engine`]), the [`activation`] kernels absorb in their
-//! epilogue, the thread policy and pool, and `.npy` / `.npz` arrays
-//! ([`arrays`]).
+//! transposes, convolutions: [`engine`]), the [`activation`] kernels absorb
+//! in their epilogue, the thread policy and pool, and `.npy` / `.npz`
+//! arrays ([`arrays`]).
 //!
 //! What it may use: candle (tensors), gemm, rayon (held to one thread), half,
 //! thiserror, libc. Nothing above it: no model formats, no server, no CLI,

@@ -63,7 +63,7 @@
 //! and one allocation per output. Anything else (another device, another
 //! dtype, a strided view) takes a chain of candle ops on the tensors'
 //! device, in f64 where the device has it. [`LegibilityHead::compute_ops`]
-//! forces the second. Both agree with the f64 [`reference`] implementation
+//! forces the second. Both agree with the f64 [`reference`](mod@reference) implementation
 //! within `1e-5` (relative, for values beyond 1 in magnitude).
 //!
 //! The [`sequential`] observer keeps a belief over `Pi` across an episode

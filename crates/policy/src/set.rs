@@ -192,6 +192,54 @@ impl PolicySet {
             .map_err(|e| Error::tensor("Q-values to f32", e))
     }
 
+    /// [`Self::q_values`] for f32 states held by the caller, `[B, ..state]`
+    /// row-major in `states` with `dims` their shape. A stacked set on the
+    /// CPU reads them in place (no copy into a tensor: what the Python
+    /// package's zero-copy promise rests on); every other form copies them
+    /// into a tensor first.
+    pub fn q_values_f32(&self, states: &[f32], dims: &[usize]) -> Result<Tensor> {
+        self.check_host(DType::F32, states.len(), dims)?;
+        if let SetForm::Stacked { stacked, .. } = &self.form {
+            if let Some(q) = stacked.forward_host(states, dims[0], &self.device)? {
+                return Ok(q);
+            }
+        }
+        let t = Tensor::from_slice(states, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
+        self.q_values(&t)
+    }
+
+    /// [`Self::q_values`] for i64 states held by the caller (copied into a
+    /// tensor).
+    pub fn q_values_i64(&self, states: &[i64], dims: &[usize]) -> Result<Tensor> {
+        self.check_host(DType::I64, states.len(), dims)?;
+        let t = Tensor::from_slice(states, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
+        self.q_values(&t)
+    }
+
+    /// The checks of [`Self::check`] for host states of `dtype`.
+    fn check_host(&self, dtype: DType, len: usize, dims: &[usize]) -> Result<()> {
+        let want = &self.state;
+        let tabular = matches!(self.form, SetForm::Tabular(_));
+        let count = dims.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+        if count != Some(len) {
+            return Err(Error::input(
+                "states",
+                format!("{len} values do not fill the shape {dims:?}"),
+            ));
+        }
+        let dims_ok = dims.len() == want.dims.len() + 1 && dims[1..] == want.dims[..];
+        if !tabular && (!dims_ok || dtype != want.dtype) {
+            return Err(Error::input(
+                "states",
+                format!("set '{}' takes states {want}, got {dtype:?} {dims:?}", self.name),
+            ));
+        }
+        if dims.first().copied().unwrap_or(0) == 0 {
+            return Err(Error::input("states", "the batch is empty"));
+        }
+        Ok(())
+    }
+
     /// The same Q-values computed one policy at a time, as a user of a
     /// per-model engine would: the baseline `bench --policies` compares
     /// the batched pass against.

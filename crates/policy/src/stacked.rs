@@ -147,6 +147,19 @@ impl StackedMlp {
         self.run_device(states).map_err(ctx)
     }
 
+    /// Q-values `[B, C, A]` for host states `[B, K]` read in place, or
+    /// `None` when the set has no host layers (another device).
+    pub fn forward_host(&self, states: &[f32], rows: usize, device: &Device) -> Result<Option<Tensor>> {
+        let Some(h) = &self.host else { return Ok(None) };
+        if !host::is_host(device) {
+            return Ok(None);
+        }
+        let q = self.run_host_split(h, states, rows);
+        Tensor::from_vec(q, (rows, self.policies, self.actions), device)
+            .map(Some)
+            .map_err(|e| Error::tensor("running the stacked policies", e))
+    }
+
     /// [`Self::run_host`] over row blocks on several threads when
     /// `engine::threads` allows and the batch carries enough work.
     fn run_host_split(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {

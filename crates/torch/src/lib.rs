@@ -7,7 +7,7 @@
 //! sd}}`). Tensors are f32, f64, f16, bf16, i64, i32, i16, i8, u8 or bool,
 //! any strides and offsets (views of shared storages, transposed weights).
 //!
-//! How: [`scan`] checks the pickle's opcodes (sizes, depth, memo copies:
+//! How: `scan` checks the pickle's opcodes (sizes, depth, memo copies:
 //! see there), candle's `pickle::Stack` builds the objects, [`value`] reads
 //! them as dicts, tensor views and named-but-never-called code, [`select`]
 //! picks the state dict, [`tensor`] copies each view out of its storage.

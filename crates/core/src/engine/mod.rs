@@ -2,6 +2,7 @@
 
 pub mod alloc;
 pub mod chunks;
+pub mod conv;
 pub mod dense;
 pub mod gemv;
 pub mod host;

@@ -4,7 +4,7 @@
 //! row blocks of one batch). rayon parks idle workers, and waking a parked
 //! thread in a virtual machine took longer than the work: splitting a 52 us
 //! stacked-MLP call in two across rayon's pool made it 71 us. Helpers here
-//! spin for a while after each job ([`SPIN`], `LEGIBLE_SPIN_US`), so a
+//! spin for a while after each job (`SPIN`, `LEGIBLE_SPIN_US`), so a
 //! caller that runs batch after batch (a benchmark, a busy server) hands
 //! work over through one atomic store; a helper that has been idle longer
 //! parks and costs one wake-up, as rayon would.

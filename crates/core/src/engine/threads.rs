@@ -14,7 +14,7 @@
 //! rather than a wake-up. Two kernel-level splits are left, for calls too
 //! small to split by rows: the GEMV of a very wide layer at batch 1
 //! (memory-bound: each core brings bandwidth), and a convolution of two or
-//! more images, whose images are shared out (`onnx::ops::conv::rows`).
+//! more images, whose images are shared out (`engine::conv::rows`).
 //!
 //! Knobs, in order of precedence:
 //! - `threads::set_max_threads(n)` (the CLI's `--threads`),

@@ -23,7 +23,7 @@
 //!   (a step cost of -1 with `gamma = 1` gives the same gap everywhere and
 //!   leaves every interior cell a tie for the observer).
 //!
-//! [`train`] learns the tables, [`eval`] runs them through a
+//! [`train`](mod@train) learns the tables, [`eval`](mod@eval) runs them through a
 //! [`legible_policy::PolicySet`] and the legibility head, [`figure`] draws
 //! them.
 

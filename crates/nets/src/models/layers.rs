@@ -5,7 +5,7 @@
 //! (or [`DenseStack::freeze`]) has been called, which the policy set's
 //! loader does for CPU networks, it runs the engine's host kernels on f32
 //! CPU inputs instead: the ONNX Conv kernel's chunked im2col + gemm with
-//! bias and ReLU fused (`onnx::ops::conv::HostConv2d`), and packed dense
+//! bias and ReLU fused (`engine::conv::HostConv2d`), and packed dense
 //! layers (`engine::dense::PackedDense`). candle's CPU `conv2d` took 3x the
 //! time of the ONNX twin of the same tunnel network.
 //!
@@ -18,10 +18,10 @@ use std::sync::OnceLock;
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Conv2d, Linear};
 
+use legible_core::engine::conv::HostConv2d;
 use legible_core::engine::dense::PackedDense;
 use legible_core::engine::host;
 use legible_onnx::ops::activation::Activation;
-use legible_onnx::ops::conv::HostConv2d;
 
 /// A convolution followed by an optional activation.
 #[derive(Debug)]

@@ -33,8 +33,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{ConvLayer, DenseStack};
 use super::patch_conv::PatchConv;
+use legible_core::engine::conv::HostConv2d;
 use legible_onnx::ops::activation::Activation;
-use legible_onnx::ops::conv::HostConv2d;
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]

@@ -2,10 +2,12 @@
 //! `GlobalAveragePool`, `GlobalMaxPool`, and `BatchNormalization` in
 //! inference mode.
 //!
-//! Conv has a CPU fast path (im2col of a chunk of images into a reused
-//! buffer and one `gemm` call per chunk and group, then bias, a fused
-//! activation and the copy into NCHW); pooling and batch normalisation have
-//! host loops on contiguous f32 data. Every op keeps a candle-op path for
+//! Conv has CPU fast paths, the engine's host kernels
+//! (`legible_core::engine::conv`: receptive fields read in place by the
+//! packed dense kernel, or im2col of a chunk of images into a reused buffer
+//! and one `gemm` call per chunk and group, then bias, a fused activation
+//! and the copy into NCHW); pooling and batch normalisation have host loops
+//! on contiguous f32 data. Every op keeps a candle-op path for
 //! other devices and dtypes, and the tests check the two paths agree.
 //!
 //! A 1-D op is run as a 2-D one whose first spatial axis has size 1.
@@ -14,18 +16,14 @@ mod batchnorm;
 mod convolution;
 mod embedding;
 mod geometry;
-mod im2col;
-mod in_place;
 mod pool;
-mod rows;
 #[cfg(any(test, feature = "test-util"))]
 #[doc(hidden)]
 pub mod test_util;
 
-pub use convolution::HostConv2d;
 pub use embedding::EmbeddingLookup;
 
-use candle_core::{DType, Storage, Tensor};
+use candle_core::{DType, Tensor};
 
 use super::Registry;
 
@@ -40,29 +38,6 @@ pub fn register(r: &mut Registry) {
 
 fn is_float(dt: DType) -> bool {
     matches!(dt, DType::F32 | DType::F64 | DType::F16 | DType::BF16)
-}
-
-/// Whether `t` can take a host fast path: contiguous-able f32 on the CPU.
-fn host_ok(t: &Tensor) -> bool {
-    t.device().is_cpu() && t.dtype() == DType::F32
-}
-
-/// Run `f` on the host f32 data of `t`, which must be a contiguous CPU
-/// tensor (call `.contiguous()` first).
-fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        Storage::Cpu(cpu) => {
-            let data = cpu.as_slice::<f32>()?;
-            let (start, end) = layout
-                .contiguous_offsets()
-                .ok_or_else(|| candle_core::Error::Msg("host fast path needs a contiguous tensor".into()))?;
-            Ok(f(&data[start..end]))
-        }
-        _ => Err(candle_core::Error::Msg(
-            "host fast path needs a CPU tensor".into(),
-        )),
-    }
 }
 
 /// A host copy of a (constant) tensor as f32 values, row-major.

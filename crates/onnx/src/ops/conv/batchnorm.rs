@@ -17,8 +17,9 @@ use candle_core::{DType, Device, Tensor};
 
 use super::super::activation::Activation;
 use super::super::{Absorb, BuildCtx, Built, Kernel, RunCtx};
-use super::{host_ok, is_float, to_host_f64, with_host_f32};
+use super::{is_float, to_host_f64};
 use crate::fact::{Dim, Fact};
+use legible_core::engine::host::{is_cpu_f32, with_contiguous_f32};
 use legible_core::error::Result;
 
 fn msg(s: impl Into<String>) -> candle_core::Error {
@@ -191,7 +192,7 @@ impl BatchNormKernel {
         }
         let plane: usize = dims[2..].iter().product();
         let mut out = vec![0f32; x.elem_count()];
-        with_host_f32(&x, |xs| {
+        with_contiguous_f32(&x, |xs| {
             for (idx, (src, dst)) in xs
                 .chunks_exact(plane.max(1))
                 .zip(out.chunks_exact_mut(plane.max(1)))
@@ -219,7 +220,7 @@ impl Kernel for BatchNormKernel {
                 x.dims()
             )));
         }
-        if let (Some((a, b)), false, true) = (&self.host, self.force_candle, host_ok(x)) {
+        if let (Some((a, b)), false, true) = (&self.host, self.force_candle, is_cpu_f32(x)) {
             if x.dim(1)? == a.len() {
                 return Ok(vec![self.run_host(x, a, b)?]);
             }

@@ -1,86 +1,34 @@
 //! `Conv` (opsets 1, 11, 22: the semantics did not change), 1-D and 2-D.
 //!
-//! CPU paths, chosen per call by the input's memory order:
+//! CPU paths (constant f32 weights, f32 CPU input), chosen per call by the
+//! input's memory order, are the engine's host kernel
+//! (`legible_core::engine::conv::HostConv`, `crates/core/src/engine/conv/`):
 //! - an ungrouped conv with constant weights, where the packed dense kernel
 //!   exists (AVX-512), reads its receptive fields in place (`rows.rs`,
 //!   `in_place.rs`), from NCHW input or from a channels-last one (an
 //!   NCHW-shaped view of NHWC memory, which the plan arranges between a
 //!   conv, or a Transpose from NHWC, and the convs reading it; see
 //!   `Absorb::ChannelsLastOutput`);
-//! - any other conv runs im2col + `gemm` (below).
+//! - any other conv runs im2col + `gemm` (`host.rs`).
 //!
 //! Every path writes NCHW output, or channels-last when the plan asked.
-//!
-//! im2col + gemm: the batch is cut into chunks of a few images, as many as
-//! keep the col buffer within [`COL_CHUNK`] floats. For each chunk and
-//! group, im2col the images side by side into a reused
-//! `[Cg*kh*kw, images*oh*ow]` buffer (skipped for 1x1 stride-1 unpadded
-//! kernels, one image at a time, where the input already has that layout)
-//! and multiply the `[Mg, Cg*kh*kw]` weights by it with one `gemm` call into
-//! a reused `[Mg, images*oh*ow]` buffer pre-filled with the bias; the fused
-//! activation runs over it while it is still in cache, and it is then
-//! copied into the (uninitialised, freshly allocated) NCHW output. Putting
-//! several images in one gemm gives it enough positions to fill its
-//! microkernel tiles (one image of the Nature CNN's last conv has 49).
 //!
 //! Candle path (other devices, other dtypes, run-time weights): explicit
 //! zero padding when the pads are asymmetric, `conv2d`, with unequal
 //! strides emulated by a stride-1 conv and subsampling and unequal
 //! dilations by dilating the kernel with zeros.
 
-use std::sync::{Mutex, OnceLock};
-
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 
 use super::super::activation::Activation;
 use super::super::{Absorb, BuildCtx, Built, Kernel, KernelInfo, Rewrite, RunCtx};
 use super::embedding::{EmbeddingConv, EmbeddingLookup};
-use super::geometry::{Axis, Window};
-use super::im2col::im2col;
-use super::rows::{ConvWeights, Order, RowsConv};
-use super::{host_ok, is_float, to_host_f32, with_host_f32};
+use super::geometry::{out_dims, parse_window};
+use super::{is_float, to_host_f32};
 use crate::fact::{Dim, Fact};
+use legible_core::engine::conv::{Axis, HostConv, Window};
+use legible_core::engine::host::is_cpu_f32;
 use legible_core::error::Result;
-
-#[derive(Default)]
-struct Scratch {
-    /// im2col output, `[Cg*kh*kw, oh*ow]`.
-    col: Vec<f32>,
-    /// The input split into horizontal-stride phases.
-    phases: Vec<f32>,
-    /// gemm output for a chunk of images, `[Mg, images * oh*ow]`.
-    tmp: Vec<f32>,
-    /// Patch rows of the rows path, one block.
-    patches: Vec<f32>,
-    /// The rows path's NHWC output, when the op returns NCHW.
-    nhwc: Vec<f32>,
-}
-
-/// A call's scratch buffers: the kernel's, or its own when another call
-/// holds those.
-enum Buffers<'a> {
-    Shared(std::sync::MutexGuard<'a, Scratch>),
-    Own(Scratch),
-}
-
-impl std::ops::Deref for Buffers<'_> {
-    type Target = Scratch;
-    fn deref(&self) -> &Scratch {
-        match self {
-            Buffers::Shared(g) => g,
-            Buffers::Own(s) => s,
-        }
-    }
-}
-
-impl std::ops::DerefMut for Buffers<'_> {
-    fn deref_mut(&mut self) -> &mut Scratch {
-        match self {
-            Buffers::Shared(g) => g,
-            Buffers::Own(s) => s,
-        }
-    }
-}
 
 pub(super) struct ConvKernel {
     pub(super) window: Window,
@@ -91,22 +39,15 @@ pub(super) struct ConvKernel {
     /// Constant weights `[M, Cg, kh, kw]` (a 1-D kernel gets kh = 1) on the
     /// model's device, or `None` when W is a run-time input.
     weight: Option<Tensor>,
-    /// The same, row-major `[M, Cg*kh*kw]` on the host, for the fast path.
-    host_weight: Option<Vec<f32>>,
-    /// Constant per-output-channel bias `[M]` (device and host copies).
+    /// Constant per-output-channel bias `[M]` on the model's device.
     bias: Option<Tensor>,
-    host_bias: Option<Vec<f32>>,
     runtime_bias: bool,
     act: Option<Activation>,
-    /// The im2col buffers, reused across calls.
-    scratch: Mutex<Scratch>,
-    /// The in-place path's packed weights (`rows.rs`), made on first use
-    /// (after the plan's fusions have changed the weights and bias);
-    /// `None` where it does not apply.
-    rows: OnceLock<Option<RowsConv>>,
-    /// Return the output as a channels-last view (NHWC memory, NCHW
-    /// shape): set by the plan when every reader is a conv that reads it so.
-    channels_last_out: bool,
+    /// The host path (`legible_core::engine::conv::HostConv`): the same
+    /// weights row-major `[M, Cg*kh*kw]` on the host, the host bias and
+    /// activation, its scratch buffers and packed weights, and whether it
+    /// returns channels-last output; `None` without constant f32 weights.
+    host: Option<HostConv>,
     /// Tests: take the candle path even where the fast path applies.
     pub(super) force_candle: bool,
 }
@@ -190,7 +131,7 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Ve
             })
             .collect::<Result<_>>()?,
     };
-    let window = Window::parse(ctx, spatial, &kernel, false)?;
+    let window = parse_window(ctx, spatial, &kernel, false)?;
     let group = ctx.attrs.int_or("group", 1)?;
     if group < 1 {
         return Err(ctx.err(format!("group must be positive, got {group}")));
@@ -277,27 +218,28 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Ve
     out_shape.push(x_shape.map(|s| s[0]).unwrap_or(Dim::Unknown));
     out_shape.push(c_out.map(|m| Dim::known(m as i64)).unwrap_or(Dim::Unknown));
     match x_shape {
-        Some(s) => out_shape.extend(
-            window
-                .out_dims(&s[2..])
-                .map_err(|e| ctx.err(format!("X {}: {e}", x.shape_string())))?,
-        ),
+        Some(s) => out_shape
+            .extend(out_dims(&window, &s[2..]).map_err(|e| ctx.err(format!("X {}: {e}", x.shape_string())))?),
         None => out_shape.extend(std::iter::repeat_n(Dim::Unknown, spatial)),
     }
+    // The host path, with the weights' own shape (known: they are constant).
+    let host = match (host_weight, &weight) {
+        (Some(hw), Some(t)) => {
+            let (m, cg, _, _) = t.dims4().map_err(|e| ctx.err(format!("W: {e}")))?;
+            Some(HostConv::new(window.clone(), group, (m, cg), hw, host_bias, None))
+        }
+        _ => None,
+    };
     let kernel = ConvKernel {
         window,
         group,
         c_out,
         c_in_group,
         weight,
-        host_weight,
         bias,
-        host_bias,
         runtime_bias,
         act: None,
-        scratch: Mutex::new(Scratch::default()),
-        rows: OnceLock::new(),
-        channels_last_out: false,
+        host,
         force_candle: false,
     };
     Ok((kernel, inputs, vec![Fact::new(x.dtype, out_shape)]))
@@ -329,8 +271,8 @@ impl Kernel for ConvKernel {
                 x.dims()
             )));
         }
-        let y = match (&self.host_weight, b_rt) {
-            (Some(hw), None) if !self.force_candle && host_ok(x) => self.run_host(x, hw)?,
+        let y = match (&self.host, b_rt) {
+            (Some(host), None) if !self.force_candle && is_cpu_f32(x) => host.run(x)?,
             _ => self.run_candle(x, w_rt, b_rt)?,
         };
         Ok(vec![y])
@@ -410,7 +352,7 @@ impl ConvKernel {
                 Some(b) => (b + &add)?,
                 None => add,
             };
-            let host = if self.host_weight.is_some() {
+            let host = if self.host.is_some() {
                 Some(to_host_f32(&total)?)
             } else {
                 None
@@ -420,8 +362,9 @@ impl ConvKernel {
         match fused {
             Ok((b, host)) => {
                 self.bias = Some(b);
-                self.rows = OnceLock::new();
-                self.host_bias = host;
+                if let (Some(h), Some(v)) = (&mut self.host, host) {
+                    h.set_bias(v);
+                }
                 true
             }
             Err(_) => false,
@@ -431,11 +374,10 @@ impl ConvKernel {
         // conv(s x) = conv(x) with s W: zero padding stays zero.
         let Some(w) = &self.weight else { return false };
         let Ok(w) = w * scale as f64 else { return false };
-        if let Some(h) = &mut self.host_weight {
-            h.iter_mut().for_each(|v| *v *= scale);
+        if let Some(h) = &mut self.host {
+            h.scale_weights(scale);
         }
         self.weight = Some(w);
-        self.rows = OnceLock::new();
         true
     }
     pub(crate) fn fuse_activation(&mut self, act: Activation) -> bool {
@@ -443,37 +385,42 @@ impl ConvKernel {
             return false;
         }
         self.act = Some(act);
-        self.rows = OnceLock::new();
+        if let Some(h) = &mut self.host {
+            h.set_activation(Some(act));
+        }
         true
     }
     pub(crate) fn emit_channels_last(&mut self) -> bool {
         // Both host paths make NHWC output for one group.
-        if self.host_weight.is_none() || self.group != 1 {
-            return false;
+        match &mut self.host {
+            Some(h) if self.group == 1 => h.set_channels_last_output(true),
+            _ => false,
         }
-        self.channels_last_out = true;
-        true
+    }
+    /// Whether the host path would read a channels-last input without a
+    /// copy (and can make channels-last output): the in-place path.
+    pub(super) fn reads_channels_last(&self) -> bool {
+        self.host.as_ref().is_some_and(HostConv::reads_channels_last)
     }
     pub(crate) fn weight_bytes(&self) -> usize {
-        self.host_weight
+        self.host
             .as_ref()
-            .map_or(0, |w| std::mem::size_of_val(w.as_slice()))
+            .map_or(0, |h| std::mem::size_of_val(h.weight()))
     }
     pub(crate) fn fold_embedding(&self, lookup: &EmbeddingLookup) -> Option<Box<dyn Kernel>> {
         // 2-D, ungrouped, constant host weights and bias.
         if self.window.rank != 2 || self.group != 1 || self.runtime_bias || self.force_candle {
             return None;
         }
-        let (Some(m), Some(d), Some(w)) = (self.c_out, self.c_in_group, self.host_weight.as_deref()) else {
-            return None;
-        };
+        let host = self.host.as_ref()?;
+        let (m, d) = host.dims();
         let [kh, kw] = self.window.kernel;
         let [ah, aw] = self.window.axes(lookup.h, lookup.w).ok()?;
         let fused = EmbeddingConv::new(
-            w,
+            host.weight(),
             (m, d, kh, kw),
-            self.host_bias.as_deref(),
-            self.act,
+            host.bias(),
+            host.activation(),
             (ah, aw),
             lookup,
         )?;
@@ -481,312 +428,7 @@ impl ConvKernel {
     }
 }
 
-/// A 2-D convolution with constant f32 weights, run by the Conv kernel's
-/// host path (chunked im2col and one gemm per chunk, bias and activation
-/// fused): what the safetensors convolutional architectures
-/// (`crate::models`) run at inference instead of candle's `conv2d`.
-#[derive(Debug)]
-pub struct HostConv2d(ConvKernel);
-
-impl HostConv2d {
-    /// `weight` `[M, C/groups, kh, kw]`, `bias` `[M]`; symmetric `padding`,
-    /// the same `stride` and `dilation` on both axes (candle's
-    /// `Conv2dConfig`), and an optional activation applied in place.
-    pub fn new(
-        weight: &Tensor,
-        bias: Option<&Tensor>,
-        cfg: &candle_nn::Conv2dConfig,
-        act: Option<Activation>,
-    ) -> candle_core::Result<HostConv2d> {
-        let (m, cg, kh, kw) = weight.dims4()?;
-        let weight = weight.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
-        let host_weight = Some(to_host_f32(&weight)?);
-        let (bias, host_bias) = match bias {
-            Some(b) => {
-                let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?.flatten_all()?;
-                if b.elem_count() != m {
-                    return Err(msg(format!("bias {:?} for {m} output channels", b.dims())));
-                }
-                let host = to_host_f32(&b)?;
-                (Some(b), Some(host))
-            }
-            None => (None, None),
-        };
-        let p = cfg.padding;
-        let window = Window {
-            rank: 2,
-            kernel: [kh, kw],
-            stride: [cfg.stride; 2],
-            dilation: [cfg.dilation; 2],
-            pads: [[p, p], [p, p]],
-            auto_pad: super::geometry::AutoPad::NotSet,
-            ceil_mode: false,
-        };
-        Ok(HostConv2d(ConvKernel {
-            window,
-            group: cfg.groups,
-            c_out: Some(m),
-            c_in_group: Some(cg),
-            weight: Some(weight),
-            host_weight,
-            bias,
-            host_bias,
-            runtime_bias: false,
-            act,
-            scratch: Mutex::new(Scratch::default()),
-            rows: OnceLock::new(),
-            channels_last_out: false,
-            force_candle: false,
-        }))
-    }
-
-    /// Return outputs as channels-last views (NHWC memory, NCHW shape), for
-    /// a next layer that is a convolution too: it reads them without a copy
-    /// (see `rows.rs`). Grouped convolutions keep NCHW.
-    pub fn with_channels_last_output(mut self) -> HostConv2d {
-        self.0.channels_last_out = self.0.group == 1;
-        self
-    }
-
-    /// `x` `[N, C, H, W]` f32 on the CPU (any layout) to `[N, M, OH, OW]`.
-    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if x.rank() != 4 || !host_ok(x) {
-            return Err(msg(format!(
-                "HostConv2d takes a 4-D f32 CPU tensor, got {:?} {:?} on {:?}",
-                x.dtype(),
-                x.dims(),
-                x.device()
-            )));
-        }
-        let hw = self.0.host_weight.as_deref().expect("built with host weights");
-        self.0.run_host(x, hw)
-    }
-}
-
 impl ConvKernel {
-    /// Input sizes as `(n, c, h, w)` with `h = 1` for 1-D.
-    fn nchw(&self, x: &Tensor) -> (usize, usize, usize, usize) {
-        let d = x.dims();
-        if self.window.rank == 1 {
-            (d[0], d[1], 1, d[2])
-        } else {
-            (d[0], d[1], d[2], d[3])
-        }
-    }
-
-    /// The reused buffers; a concurrent call gets fresh ones of its own.
-    fn buffers(&self) -> Buffers<'_> {
-        match self.scratch.try_lock() {
-            Ok(guard) => Buffers::Shared(guard),
-            Err(_) => Buffers::Own(Scratch::default()),
-        }
-    }
-
-    /// The in-place path's weights, if it applies: no groups, constant
-    /// host weights, the packed dense kernel on this CPU.
-    fn rows_conv(&self) -> Option<&RowsConv> {
-        self.rows
-            .get_or_init(|| {
-                let (Some(m), Some(cg), Some(w)) = (self.c_out, self.c_in_group, self.host_weight.as_deref())
-                else {
-                    return None;
-                };
-                let [kh, kw] = self.window.kernel;
-                (self.group == 1 && legible_core::engine::dense::has_packed_kernel()).then(|| {
-                    RowsConv::new(ConvWeights {
-                        weight: w,
-                        dims: (m, cg, kh, kw),
-                        bias: self.host_bias.as_deref(),
-                        act: self.act,
-                    })
-                })
-            })
-            .as_ref()
-    }
-
-    /// Whether the host path would read a channels-last input without a
-    /// copy (and can make channels-last output): the in-place path.
-    pub(super) fn reads_channels_last(&self) -> bool {
-        self.host_weight.is_some() && self.group == 1 && legible_core::engine::dense::has_packed_kernel()
-    }
-
-    /// The in-place path: NCHW or channels-last input, NHWC result
-    /// returned as a channels-last view or transposed to NCHW.
-    fn run_rows(&self, x: &Tensor, rows: &RowsConv, channels_last: bool) -> candle_core::Result<Tensor> {
-        let x = if channels_last { x.clone() } else { x.contiguous()? };
-        let (n, c, h, w) = self.nchw(&x);
-        let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
-        let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) else {
-            return Err(msg("Conv fast path without known weight shapes"));
-        };
-        if c != cg {
-            return Err(msg(format!(
-                "input {:?} has {c} channels; the weights expect {cg}",
-                x.dims()
-            )));
-        }
-        let order = if channels_last { Order::Nhwc } else { Order::Nchw };
-        let p = ah.out * aw.out;
-        let mut buffers = self.buffers();
-        let scratch: &mut Scratch = &mut buffers;
-        let (storage, layout) = x.storage_and_layout();
-        let candle_core::Storage::Cpu(cpu) = &*storage else {
-            return Err(msg("host fast path needs a CPU tensor"));
-        };
-        let data = &cpu.as_slice::<f32>()?[layout.start_offset()..][..n * c * h * w];
-        let spatial = if self.window.rank == 1 {
-            vec![aw.out]
-        } else {
-            vec![ah.out, aw.out]
-        };
-        if self.channels_last_out {
-            let mut out = vec![0f32; n * p * m];
-            rows.run(data, order, n, cg, (&ah, &aw), &mut out, &mut scratch.patches);
-            let mut dims = vec![n];
-            dims.extend(&spatial);
-            dims.push(m);
-            let y = Tensor::from_vec(out, dims, &Device::Cpu)?;
-            return if self.window.rank == 1 {
-                y.permute((0, 2, 1))
-            } else {
-                y.permute((0, 3, 1, 2))
-            };
-        }
-        if scratch.nhwc.len() < n * p * m {
-            scratch.nhwc.resize(n * p * m, 0.0);
-        }
-        let Scratch { patches, nhwc, .. } = scratch;
-        rows.run(data, order, n, cg, (&ah, &aw), &mut nhwc[..n * p * m], patches);
-        let mut out = vec![0f32; n * p * m];
-        legible_core::engine::transpose::transpose_batched(nhwc, n, p, m, &mut out);
-        let mut dims = vec![n, m];
-        dims.extend(&spatial);
-        Tensor::from_vec(out, dims, &Device::Cpu)
-    }
-
-    fn run_host(&self, x: &Tensor, weight: &[f32]) -> candle_core::Result<Tensor> {
-        let channels_last = is_channels_last(x);
-        if let Some(rows) = self.rows_conv() {
-            return self.run_rows(x, rows, channels_last);
-        }
-        let x = x.contiguous()?;
-        let (n, c, h, w) = self.nchw(&x);
-        let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
-        let g = self.group;
-        let (Some(m), Some(cg)) = (self.c_out, self.c_in_group) else {
-            return Err(msg("Conv fast path without known weight shapes"));
-        };
-        if c != cg * g {
-            return Err(msg(format!(
-                "input {:?} has {c} channels; the weights expect {} (group {g})",
-                x.dims(),
-                cg * g
-            )));
-        }
-        let kk = cg * ah.kernel * aw.kernel;
-        if weight.len() != m * kk {
-            return Err(msg(format!(
-                "Conv weights hold {} values, expected {m}x{kk}",
-                weight.len()
-            )));
-        }
-        let mg = m / g;
-        let p = ah.out * aw.out;
-        let direct = ah.kernel == 1
-            && aw.kernel == 1
-            && ah.stride == 1
-            && aw.stride == 1
-            && ah.pad_begin + ah.pad_end + aw.pad_begin + aw.pad_end == 0;
-        // Images per gemm: enough that the positions fill gemm's tiles, few
-        // enough that the col buffer stays in L2.
-        let nb = if direct { 1 } else { images_per_chunk(n, kk * p) };
-        let ld = nb * p;
-        let mut buffers = self.buffers();
-        let scratch: &mut Scratch = &mut buffers;
-        if !direct && scratch.col.len() < kk * ld {
-            scratch.col.resize(kk * ld, 0.0);
-        }
-        if scratch.tmp.len() < mg * ld {
-            scratch.tmp.resize(mg * ld, 0.0);
-        }
-        let total = n * m * p;
-        // Channels-last output (group 1 only: see `emit_channels_last`)
-        // goes to `nhwc`, NCHW output to the uninitialised `out`.
-        let channels_last = self.channels_last_out && g == 1;
-        let mut nhwc = if channels_last {
-            vec![0f32; total]
-        } else {
-            Vec::new()
-        };
-        let mut out: Vec<f32> = Vec::with_capacity(if channels_last { 0 } else { total });
-        let dst_base = out.spare_capacity_mut().as_mut_ptr().cast::<f32>();
-        with_host_f32(&x, |xs| {
-            let mut b0 = 0;
-            while b0 < n {
-                let nbc = nb.min(n - b0);
-                let ldc = nbc * p;
-                for gi in 0..g {
-                    let Scratch { col, phases, tmp, .. } = &mut *scratch;
-                    let cols: &[f32] = if direct {
-                        &xs[(b0 * c + gi * cg) * h * w..][..cg * h * w]
-                    } else {
-                        for bi in 0..nbc {
-                            let xg = &xs[((b0 + bi) * c + gi * cg) * h * w..][..cg * h * w];
-                            let span = (kk - 1) * ldc + p;
-                            im2col(xg, cg, &ah, &aw, &mut col[bi * p..][..span], ldc, phases);
-                        }
-                        &col[..kk * ldc]
-                    };
-                    let tmp = &mut tmp[..mg * ldc];
-                    let wg = &weight[gi * mg * kk..][..mg * kk];
-                    let bias = self.host_bias.as_deref().map(|bv| &bv[gi * mg..][..mg]);
-                    // One thread: the engine splits batches by rows.
-                    let par = gemm::Parallelism::None;
-                    matmul_bias(tmp, wg, cols, bias, (mg, ldc, kk), par);
-                    if let Some(act) = self.act {
-                        act.apply_slice(tmp);
-                    }
-                    if channels_last {
-                        // `[m, nbc * p]` -> the chunk's `[nbc * p, m]` rows.
-                        let dst = &mut nhwc[b0 * p * m..][..ldc * m];
-                        legible_core::engine::transpose::transpose_batched(tmp, 1, mg, ldc, dst);
-                        continue;
-                    }
-                    // Scatter `[mg, nbc, p]` into the NCHW output.
-                    for (ch, row) in tmp.chunks_exact(ldc).enumerate() {
-                        for (bi, seg) in row.chunks_exact(p).enumerate() {
-                            let at = ((b0 + bi) * m + gi * mg + ch) * p;
-                            assert!(at + p <= total);
-                            // SAFETY: `at + p <= total`, the capacity of
-                            // `out`, and `seg` is scratch, not `out`.
-                            unsafe {
-                                std::ptr::copy_nonoverlapping(seg.as_ptr(), dst_base.add(at), p);
-                            }
-                        }
-                    }
-                }
-                b0 += nbc;
-            }
-        })?;
-        if channels_last {
-            let y = if self.window.rank == 1 {
-                Tensor::from_vec(nhwc, (n, aw.out, m), &Device::Cpu)?.permute((0, 2, 1))?
-            } else {
-                Tensor::from_vec(nhwc, (n, ah.out, aw.out, m), &Device::Cpu)?.permute((0, 3, 1, 2))?
-            };
-            return Ok(y);
-        }
-        // SAFETY: the loops above wrote every `(image, channel, position)`
-        // of the `n x m x p` output exactly once.
-        unsafe { out.set_len(total) };
-        let shape = if self.window.rank == 1 {
-            vec![n, m, aw.out]
-        } else {
-            vec![n, m, ah.out, aw.out]
-        };
-        Tensor::from_vec(out, shape, &Device::Cpu)
-    }
-
     fn run_candle(
         &self,
         x: &Tensor,
@@ -863,85 +505,6 @@ impl ConvKernel {
             y = y.squeeze(2)?;
         }
         Ok(y)
-    }
-}
-
-/// Whether `x` (`[N, C, ...]`) is an NCHW-shaped view of channels-last
-/// memory (`[N, ..., C]` contiguous), as a conv's channels-last output or
-/// a Transpose left as a view is. Strides of size-1 axes do not matter.
-fn is_channels_last(x: &Tensor) -> bool {
-    let dims = x.dims();
-    let stride = x.layout().stride();
-    if dims.len() < 3 || x.is_contiguous() {
-        return false;
-    }
-    // Memory order: N, the spatial axes, then C.
-    let mut order = vec![0];
-    order.extend(2..dims.len());
-    order.push(1);
-    let mut want = 1;
-    for &a in order.iter().rev() {
-        if dims[a] > 1 && stride[a] != want {
-            return false;
-        }
-        want *= dims[a];
-    }
-    true
-}
-
-/// The col buffer size, in floats, that the images of one gemm may fill.
-const COL_CHUNK: usize = 128 * 1024;
-
-/// How many of `n` images to im2col into one buffer and multiply with one
-/// gemm, each image's col taking `per_image` floats: as many as fit
-/// [`COL_CHUNK`], spread evenly over the chunks.
-fn images_per_chunk(n: usize, per_image: usize) -> usize {
-    let most = (COL_CHUNK / per_image.max(1)).clamp(1, n.max(1));
-    let chunks = n.div_ceil(most).max(1);
-    n.div_ceil(chunks).max(1)
-}
-
-/// `dst[mg, p] = bias + w[mg, kk] x col[kk, p]`, all row-major.
-fn matmul_bias(
-    dst: &mut [f32],
-    w: &[f32],
-    col: &[f32],
-    bias: Option<&[f32]>,
-    (mg, p, kk): (usize, usize, usize),
-    par: gemm::Parallelism,
-) {
-    assert!(dst.len() >= mg * p && w.len() >= mg * kk && col.len() >= kk * p);
-    if let Some(bias) = bias {
-        for (row, &bv) in dst.chunks_exact_mut(p).zip(bias) {
-            row.fill(bv);
-        }
-    }
-    // SAFETY: the three buffers are distinct slices holding at least the
-    // `mg x p`, `mg x kk` and `kk x p` row-major matrices described by the
-    // strides (checked above); gemm reads lhs/rhs and writes dst only within
-    // them.
-    unsafe {
-        gemm::gemm(
-            mg,
-            p,
-            kk,
-            dst.as_mut_ptr(),
-            1,
-            p as isize,
-            bias.is_some(),
-            w.as_ptr(),
-            1,
-            kk as isize,
-            col.as_ptr(),
-            1,
-            p as isize,
-            1.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            par,
-        );
     }
 }
 

@@ -3,7 +3,9 @@
 
 use super::super::test_util::*;
 use super::*;
+use candle_core::Device;
 use candle_onnx::onnx::AttributeProto;
+use legible_core::engine::conv::is_channels_last;
 
 /// Build a Conv with constant W (and B) and run it on `x`.
 fn conv(x: &Tensor, w: &Tensor, b: Option<&Tensor>, attrs: Vec<AttributeProto>) -> (Tensor, Fact) {
@@ -286,10 +288,10 @@ fn check_paths(x_dims: &[usize], w_dims: &[usize], bias: bool, attrs: Vec<Attrib
         assert!(is_channels_last(&nhwc), "{what}: the view is not channels-last");
     }
     for out_nhwc in [false, true] {
-        k.channels_last_out = out_nhwc && k.group == 1;
+        set_channels_last(&mut k, out_nhwc);
         for (input, layout) in [(&x, "nchw"), (&nhwc, "nhwc")] {
             let fast = run1(&k, input);
-            if k.channels_last_out {
+            if channels_last_out(&k) {
                 assert!(
                     is_channels_last(&fast) || fast.is_contiguous(),
                     "{what}: output layout"
@@ -303,10 +305,24 @@ fn check_paths(x_dims: &[usize], w_dims: &[usize], bias: bool, attrs: Vec<Attrib
             );
         }
     }
-    k.channels_last_out = false;
+    set_channels_last(&mut k, false);
     k.force_candle = true;
     let slow = run1(&k, &x);
     assert_close(&slow, &want, 1e-4, &format!("candle path {what}"));
+}
+
+/// Ask `k`'s host path for channels-last output (grouped convs keep NCHW),
+/// or for NCHW output.
+fn set_channels_last(k: &mut ConvKernel, on: bool) {
+    k.host
+        .as_mut()
+        .expect("host weights")
+        .set_channels_last_output(on);
+}
+
+/// Whether `k`'s host path returns channels-last output.
+fn channels_last_out(k: &ConvKernel) -> bool {
+    k.host.as_ref().is_some_and(|h| h.channels_last_output())
 }
 
 /// `x` `[N, C, ...]` as a view of the same values in `[N, ..., C]` memory.
@@ -712,7 +728,7 @@ mod timing_batch {
                 let gemm = time(&k, &x);
                 // Channels-last in.
                 let rows_nhwc = time(&k, &nhwc);
-                k.channels_last_out = true;
+                super::set_channels_last(&mut k, true);
                 let chained = time(&k, &nhwc);
                 let gemm_nhwc_out = time(&k, &x);
                 println!(

@@ -14,9 +14,11 @@
 use candle_core::{DType, Device, Tensor};
 
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
-use super::geometry::{Axis, Window};
-use super::{host_ok, is_float, with_host_f32};
+use super::geometry::{out_dims, parse_window};
+use super::is_float;
 use crate::fact::{Dim, Fact};
+use legible_core::engine::conv::{Axis, Window};
+use legible_core::engine::host::{is_cpu_f32, with_contiguous_f32};
 use legible_core::error::Result;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -80,7 +82,7 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(PoolKernel, Vec<Fact>)> {
     if spatial == 3 {
         return Err(ctx.err("3-D pooling (rank-5 input) is not supported; only 1-D and 2-D"));
     }
-    let window = Window::parse(ctx, spatial, &kernel, true)?;
+    let window = parse_window(ctx, spatial, &kernel, true)?;
     if !window.pads_below_extent() {
         return Err(ctx.err(format!(
             "pads {:?} must be smaller than the kernel {kernel:?} (a window would lie entirely in the padding)",
@@ -91,9 +93,7 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(PoolKernel, Vec<Fact>)> {
         Some(s) => {
             let mut o = vec![s[0], s[1]];
             o.extend(
-                window
-                    .out_dims(&s[2..])
-                    .map_err(|e| ctx.err(format!("X {}: {e}", x.shape_string())))?,
+                out_dims(&window, &s[2..]).map_err(|e| ctx.err(format!("X {}: {e}", x.shape_string())))?,
             );
             o
         }
@@ -128,7 +128,7 @@ impl Kernel for PoolKernel {
         let (_, _, h, w) = x4.dims4()?;
         let axes = self.window.axes(h, w).map_err(msg)?;
         let dilated = axes.iter().any(|a| a.dilation != 1);
-        let y = if !self.force_candle && host_ok(&x4) {
+        let y = if !self.force_candle && is_cpu_f32(&x4) {
             self.run_host(&x4, &axes)?
         } else if dilated {
             // candle's pools have no dilation: compute on the host.
@@ -181,7 +181,7 @@ impl PoolKernel {
                 v
             }
         };
-        with_host_f32(&x, |xs| {
+        with_contiguous_f32(&x, |xs| {
             for (plane, dst) in xs.chunks_exact(h * w).zip(out.chunks_exact_mut(oh * ow)) {
                 for i in 0..oh {
                     let (kh_lo, kh_hi) = taps_h[i];

@@ -15,7 +15,7 @@ use std::ops::Range;
 
 use super::geometry::Axis;
 use super::rows::{panel_width, Order};
-use legible_core::engine::dense::{Gather, PackedDense};
+use crate::engine::dense::{Gather, PackedDense};
 
 /// Where a conv's positions and taps are in one (padded) image.
 #[derive(Debug)]

@@ -26,9 +26,9 @@ use std::sync::{Arc, Mutex};
 
 use super::geometry::Axis;
 use super::in_place::InPlace;
-use crate::ops::activation::Activation;
-use legible_core::engine::dense::PackedDense;
-use legible_core::engine::threads;
+use crate::activation::Activation;
+use crate::engine::dense::PackedDense;
+use crate::engine::threads;
 
 /// Input shapes whose geometry a conv keeps.
 const GEOMETRIES: usize = 8;

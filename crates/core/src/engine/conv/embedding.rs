@@ -1,0 +1,346 @@
+//! A convolution over embedded cells, folded into table lookups: the host
+//! computation of the ONNX importer's embedding conv
+//! (`onnx::ops::conv::embedding`, which finds the chain and reads the
+//! cells).
+//!
+//! Grid-world Q-networks (the paper's tunnel net, MiniGrid agents) embed
+//! every cell of an integer grid and convolve the result. The conv is
+//! linear in its input and zero padding stays zero, so
+//!
+//! ```text
+//! out[oy, ox, m] = bias[m] + sum over taps (i, j) inside the input of
+//!                  T[i, j, I[iy, ix], m]  +  sum over the same taps of (W * P)
+//! with T[i, j, v, m] = sum_d W[m, d, i, j] E[v, d]
+//! ```
+//!
+//! with `E` `[V, D]` the table, `I` the cells and `P` an optional constant
+//! added per cell (positional embeddings). The second sum does not depend
+//! on the cells: one constant map `[OH, OW, M]` (bias included), made once.
+//! A position then costs `taps x M` additions of table rows instead of
+//! `taps x D x M` multiply-adds, and the embedded grid is never
+//! materialised.
+
+use candle_core::{Device, Tensor};
+
+use super::geometry::Axis;
+use crate::activation::Activation;
+
+/// Largest lookup table `[kh * kw * V, M]` the fold builds, in floats
+/// (16 MiB): past that a vocabulary is a language model's, not a grid's.
+const MAX_TABLE_FLOATS: usize = 4 << 20;
+
+/// The fused kernel: integer cells `[N, H, W]` in, the conv's output out.
+#[derive(Debug)]
+pub struct HostEmbeddingConv {
+    ah: Axis,
+    aw: Axis,
+    vocab: usize,
+    m: usize,
+    /// `[kh * kw, V, M]`.
+    taps: Vec<f32>,
+    /// `[OH, OW, M]`: the bias plus the offset's share.
+    base: Vec<f32>,
+    act: Option<Activation>,
+    channels_last_out: bool,
+}
+
+fn msg(s: impl Into<String>) -> candle_core::Error {
+    candle_core::Error::Msg(s.into())
+}
+
+impl HostEmbeddingConv {
+    /// Whether [`HostEmbeddingConv::new`] builds tables for a conv with
+    /// `weight_len` host weights `[M, D, kh, kw]` over a `[vocab, dim]`
+    /// table: the shapes fit and the tables stay within their size limit.
+    /// Checked before the table is copied to the host.
+    pub fn fits(
+        weight_len: usize,
+        (m, d, kh, kw): (usize, usize, usize, usize),
+        (vocab, dim): (usize, usize),
+    ) -> bool {
+        !(dim != d || vocab == 0 || weight_len != m * d * kh * kw || kh * kw * vocab * m > MAX_TABLE_FLOATS)
+    }
+
+    /// For a conv with host weights `[M, D, kh, kw]` (row-major), bias
+    /// `[M]` and resolved axes over the grid, reading `table` `[V, D]`
+    /// (row-major, `V = vocab`) and adding `offset` `[H, W, D]` to every
+    /// looked-up row; `None` when they do not fit
+    /// ([`HostEmbeddingConv::fits`], the table's and offset's lengths).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        weight: &[f32],
+        (m, d, kh, kw): (usize, usize, usize, usize),
+        bias: Option<&[f32]>,
+        act: Option<Activation>,
+        (ah, aw): (Axis, Axis),
+        table: &[f32],
+        vocab: usize,
+        offset: Option<&[f32]>,
+    ) -> Option<HostEmbeddingConv> {
+        let (h, w) = (ah.input, aw.input);
+        if !Self::fits(weight.len(), (m, d, kh, kw), (vocab, d))
+            || table.len() != vocab * d
+            || offset.is_some_and(|p| p.len() != h * w * d)
+        {
+            return None;
+        }
+        let at = |o: usize, c: usize, i: usize, j: usize| weight[((o * d + c) * kh + i) * kw + j] as f64;
+        // T[i, j, v, o], summed in f64 and rounded once.
+        let mut taps = vec![0f32; kh * kw * vocab * m];
+        for i in 0..kh {
+            for j in 0..kw {
+                for v in 0..vocab {
+                    let row = &table[v * d..][..d];
+                    for o in 0..m {
+                        let s: f64 = (0..d).map(|c| at(o, c, i, j) * row[c] as f64).sum();
+                        taps[((i * kw + j) * vocab + v) * m + o] = s as f32;
+                    }
+                }
+            }
+        }
+        let mut base = vec![0f32; ah.out * aw.out * m];
+        for oy in 0..ah.out {
+            for ox in 0..aw.out {
+                for o in 0..m {
+                    let mut s = bias.map_or(0.0, |b| b[o] as f64);
+                    if let Some(p) = &offset {
+                        for_each_tap(&ah, &aw, oy, ox, |i, j, iy, ix| {
+                            let cell = &p[(iy * w + ix) * d..][..d];
+                            s += (0..d).map(|c| at(o, c, i, j) * cell[c] as f64).sum::<f64>();
+                        });
+                    }
+                    base[(oy * aw.out + ox) * m + o] = s as f32;
+                }
+            }
+        }
+        Some(HostEmbeddingConv {
+            ah,
+            aw,
+            vocab,
+            m,
+            taps,
+            base,
+            act,
+            channels_last_out: false,
+        })
+    }
+
+    /// The two resolved axes (their `input` is the grid's size).
+    pub fn axes(&self) -> (&Axis, &Axis) {
+        (&self.ah, &self.aw)
+    }
+
+    /// `(output channels, vocabulary size)`.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.m, self.vocab)
+    }
+
+    /// The activation applied to the output, if any.
+    pub fn activation(&self) -> Option<Activation> {
+        self.act
+    }
+
+    /// Return outputs as channels-last views (NHWC memory, NCHW shape).
+    pub fn set_channels_last_output(&mut self) {
+        self.channels_last_out = true;
+    }
+
+    /// Every tap's contribution to every output row it reaches, as runs
+    /// of positions (`valid_outputs` per tap: no divisions per position),
+    /// for the two image loops below.
+    #[inline(always)]
+    fn tap_runs(&self, mut f: impl FnMut(TapRun)) {
+        let (ah, aw) = (&self.ah, &self.aw);
+        let tap_rows = self.vocab * self.m;
+        for i in 0..ah.kernel {
+            let (ylo, yhi) = ah.valid_outputs(i);
+            for j in 0..aw.kernel {
+                let (xlo, xhi) = aw.valid_outputs(j);
+                if xlo >= xhi {
+                    continue;
+                }
+                for oy in ylo..yhi {
+                    let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
+                    // The input column of output `xlo` (inside: `valid_outputs`).
+                    let ix = xlo * aw.stride + j * aw.dilation - aw.pad_begin;
+                    f(TapRun {
+                        table: (i * aw.kernel + j) * tap_rows,
+                        out: oy * aw.out + xlo,
+                        count: xhi - xlo,
+                        cell: iy * aw.input + ix,
+                    });
+                }
+            }
+        }
+    }
+
+    /// One image: `cells` `[H, W]` already turned into row offsets
+    /// (`v * M`), `out` `[OH, OW, M]`.
+    fn image(&self, cells: &[u32], out: &mut [f32]) {
+        let (m, stride) = (self.m, self.aw.stride);
+        out.copy_from_slice(&self.base);
+        self.tap_runs(|r| {
+            for o in 0..r.count {
+                let at = r.table + cells[r.cell + o * stride] as usize;
+                add_row(&mut out[(r.out + o) * m..][..m], &self.taps[at..at + m]);
+            }
+        });
+        if let Some(a) = self.act {
+            a.apply_slice(out);
+        }
+    }
+
+    /// The cells of `n` images, each checked against `V` (negative ones
+    /// wrap, as Gather's do) and turned into its row offset (`v * M`).
+    fn cell_offsets(&self, n: usize, blocks: &[&[i64]]) -> candle_core::Result<Vec<u32>> {
+        let (h, w, m) = (self.ah.input, self.aw.input, self.m);
+        let vocab = self.vocab;
+        // Every cell checked and turned into its row offset once
+        // (branch-free, so that it vectorises; the offender is looked for
+        // only when there is one).
+        let mut cells: Vec<u32> = Vec::with_capacity(n * h * w);
+        let mut inside = true;
+        for b in blocks {
+            cells.extend(b.iter().map(|&v| {
+                let j = v + ((v >> 63) & vocab as i64);
+                inside &= (j as u64) < vocab as u64;
+                (j as u32).wrapping_mul(m as u32)
+            }));
+        }
+        match inside {
+            true => Ok(cells),
+            false => {
+                let v = blocks
+                    .iter()
+                    .flat_map(|b| b.iter())
+                    .find(|&&v| !(-(vocab as i64)..vocab as i64).contains(&v))
+                    .copied()
+                    .unwrap_or_default();
+                Err(msg(format!(
+                    "Gather index {v} is out of range for an axis of size {vocab}"
+                )))
+            }
+        }
+    }
+
+    /// `n` images of integer cells `[N, H, W]`, as row-major `blocks` of
+    /// indices (checked against `V`; negative ones wrap, as Gather's do),
+    /// to the conv's output `[N, M, OH, OW]` (a channels-last view when
+    /// asked).
+    pub fn run(&self, n: usize, blocks: &[&[i64]]) -> candle_core::Result<Tensor> {
+        let cells = self.cell_offsets(n, blocks)?;
+        let (h, w) = (self.ah.input, self.aw.input);
+        let (oh, ow, m) = (self.ah.out, self.aw.out, self.m);
+        if cells.len() != n * h * w {
+            return Err(msg(format!("cells {:?} hold {} values", [n, h, w], cells.len())));
+        }
+        let per_out = oh * ow * m;
+        let mut nhwc = vec![0f32; n * per_out];
+        for (img, out) in nhwc.chunks_exact_mut(per_out.max(1)).enumerate() {
+            run_image(self, &cells[img * h * w..][..h * w], out);
+        }
+        if self.channels_last_out {
+            return Tensor::from_vec(nhwc, (n, oh, ow, m), &Device::Cpu)?.permute((0, 3, 1, 2));
+        }
+        let mut out = vec![0f32; n * per_out];
+        crate::engine::transpose::transpose_batched(&nhwc, n, oh * ow, m, &mut out);
+        Tensor::from_vec(out, (n, m, oh, ow), &Device::Cpu)
+    }
+}
+
+/// [`HostEmbeddingConv::image`], or its AVX-512 form where the CPU has it
+/// and `M` is a multiple of 16.
+fn run_image(k: &HostEmbeddingConv, cells: &[u32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if k.m.is_multiple_of(16) && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has the feature `image_avx512` is compiled for.
+        return unsafe { image_avx512(k, cells, out) };
+    }
+    k.image(cells, out)
+}
+
+/// One image, tap by tap: each tap's table rows are added to the outputs
+/// whose window it falls inside, a row of outputs at a time, so the inner
+/// loop is load, load, add, store with no dependency between positions
+/// (per position, one chain of `kh * kw` adds was latency bound).
+///
+/// # Safety
+/// The CPU supports AVX-512F (checked with `is_x86_feature_detected!`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn image_avx512(k: &HostEmbeddingConv, cells: &[u32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (m, stride) = (k.m, k.aw.stride);
+    assert!(out.len() == k.base.len() && cells.len() >= k.ah.input * k.aw.input);
+    out.copy_from_slice(&k.base);
+    let (dst, taps) = (out.as_mut_ptr(), k.taps.as_ptr());
+    k.tap_runs(|r| {
+        let cells = cells[r.cell..].iter().step_by(stride).take(r.count);
+        // SAFETY: output position `r.out + o` is inside the
+        // image (`valid_outputs`), so its `M` values lie inside `out`;
+        // `cell` is a checked offset below `V * M` (`cell_offsets`), so its
+        // row lies inside this tap's `V * M` block.
+        unsafe {
+            let (outs, table) = (dst.add(r.out * m), taps.add(r.table));
+            if m == 16 {
+                for (o, &cell) in cells.enumerate() {
+                    let o = outs.add(o * 16);
+                    let row = _mm512_loadu_ps(table.add(cell as usize));
+                    _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), row));
+                }
+            } else {
+                for (o, &cell) in cells.enumerate() {
+                    for lane in (0..m).step_by(16) {
+                        let o = outs.add(o * m + lane);
+                        let row = _mm512_loadu_ps(table.add(cell as usize + lane));
+                        _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), row));
+                    }
+                }
+            }
+        }
+    });
+    if let Some(a) = k.act {
+        a.apply_slice(out);
+    }
+}
+
+/// One tap over one output row: outputs `out..out + count` (positions in
+/// the image) add the tap's table rows (from `table`) picked by the cells at
+/// `cell`, `cell + stride`, ...
+struct TapRun {
+    table: usize,
+    out: usize,
+    count: usize,
+    cell: usize,
+}
+
+/// `dst += src`, 16 lanes at a time.
+#[inline(always)]
+fn add_row(dst: &mut [f32], src: &[f32]) {
+    let mut d = dst.chunks_exact_mut(16);
+    let mut s = src.chunks_exact(16);
+    for (d, s) in (&mut d).zip(&mut s) {
+        let d: &mut [f32; 16] = d.try_into().expect("16 lanes");
+        let s: &[f32; 16] = s.try_into().expect("16 lanes");
+        for k in 0..16 {
+            d[k] += s[k];
+        }
+    }
+    for (d, s) in d.into_remainder().iter_mut().zip(s.remainder()) {
+        *d += s;
+    }
+}
+
+/// Calls `f(i, j, iy, ix)` for the taps of output `(oy, ox)` that read
+/// inside the input.
+#[inline(always)]
+fn for_each_tap(ah: &Axis, aw: &Axis, oy: usize, ox: usize, mut f: impl FnMut(usize, usize, usize, usize)) {
+    let (ilo, ihi) = ah.valid_taps(oy);
+    let (jlo, jhi) = aw.valid_taps(ox);
+    for i in ilo..ihi {
+        let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
+        for j in jlo..jhi {
+            f(i, j, iy, aw.dilation * j + ox * aw.stride - aw.pad_begin);
+        }
+    }
+}
