@@ -1,6 +1,10 @@
 //! The legibility head (Mirror Agent Model): properties over random inputs,
 //! hand-worked cases for each observer model, the sequential observer, the
 //! metrics, and every bad-input error.
+//!
+//! Why one file of ~900 lines: the property tests and the hand-worked cases
+//! share the generators and the f64 reference comparisons; it is one
+//! integration-test binary (one link) instead of three.
 
 use candle_core::{DType, Device, Tensor};
 use legible::legibility::reference::{reference, ReferenceOutput};

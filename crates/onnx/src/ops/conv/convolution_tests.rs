@@ -1,5 +1,9 @@
 //! Tests of the Conv kernel: every host path and layout against a direct
 //! reference, fusion, errors, and (ignored) timings.
+//!
+//! Why one file of ~740 lines: every case goes through the same builder and
+//! reference helpers (the first 300 lines); split them and each half
+//! repeats the harness.
 
 use super::super::test_util::*;
 use super::*;

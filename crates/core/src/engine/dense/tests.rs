@@ -1,0 +1,207 @@
+//! Unit tests of the packed dense kernel.
+
+mod tiles {
+    use super::super::*;
+
+    fn reference(x: &[f32], k: usize, w: &[f32], m: usize, b: &[f32], rows: usize) -> Vec<f32> {
+        let mut out = vec![0f32; rows * m];
+        for r in 0..rows {
+            for j in 0..m {
+                let mut s = b[j] as f64;
+                for i in 0..k {
+                    s += x[r * k + i] as f64 * w[i * m + j] as f64;
+                }
+                out[r * m + j] = (s as f32).max(0.0);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn matches_reference_over_tile_edges() {
+        let mut seed = 1u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(k, m) in &[
+            (4, 120),
+            (120, 84),
+            (84, 2),
+            (1, 1),
+            (17, 65),
+            (64, 64),
+            (33, 130),
+            // Long K: several K blocks, partial sums kept in `out`.
+            (300, 40),
+            (513, 70),
+        ] {
+            for rows in [1, 5, 6, 7, 13, 25, 64] {
+                let x: Vec<f32> = (0..rows * k).map(|_| next()).collect();
+                let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
+                let b: Vec<f32> = (0..m).map(|_| next()).collect();
+                let layer = PackedDense::new(w.clone(), k, m, Some(&b), Some(Activation::Relu));
+                // Strided output with a sentinel column that must survive.
+                let os = m + 1;
+                let mut out = vec![7f32; rows * os];
+                layer.run(&x, k, rows, &mut out, os);
+                let want = reference(&x, k, &w, m, &b, rows);
+                for r in 0..rows {
+                    for j in 0..m {
+                        let (g, e) = (out[r * os + j], want[r * m + j]);
+                        assert!(
+                            (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                            "k={k} m={m} rows={rows}: {g} vs {e}"
+                        );
+                    }
+                    assert_eq!(out[r * os + m], 7.0, "wrote past the row");
+                }
+                // The portable path agrees.
+                let mut port = vec![7f32; rows * os];
+                layer.run_portable(&x, k, rows, &mut port, os, false);
+                for (g, e) in port.iter().zip(&out) {
+                    assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()));
+                }
+            }
+        }
+    }
+}
+
+mod gathered_tests {
+    use super::super::*;
+
+    /// Rows read in place give what the same rows copied out give, over K
+    /// blocks that cross segments (run 5 and 48 against blocks of 128),
+    /// tile edges, panel ranges and accumulation; out of bounds is refused.
+    #[test]
+    fn gathered_rows_match_copied_rows() {
+        let mut seed = 7u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(run, n_seg, m, rows) in &[(5, 60, 40, 29), (48, 5, 70, 13), (3, 4, 16, 7), (1, 9, 33, 64)] {
+            let k = run * n_seg;
+            let x: Vec<f32> = (0..4000).map(|_| next()).collect();
+            // Overlapping, out-of-order segments and rows, as a conv's are.
+            let segments: Vec<usize> = (0..n_seg).map(|s| (s * 37) % 500).collect();
+            let starts: Vec<usize> = (0..rows).map(|r| (r * 53) % 300).collect();
+            let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
+            let b: Vec<f32> = (0..m).map(|_| next()).collect();
+            let layer = PackedDense::new(w, k, m, Some(&b), Some(Activation::Relu));
+            let g = Gather {
+                x: &x,
+                starts: &starts,
+                segments: &segments,
+                run,
+            };
+            let copied = g.copy_rows();
+            let ps = 1..layer.n_panels();
+            let width = m - 16;
+            for accumulate in [false, true] {
+                let start: Vec<f32> = (0..rows * width).map(|i| (i % 3) as f32).collect();
+                let (mut got, mut want) = (start.clone(), start);
+                layer.run_gathered(&g, &mut got, width, accumulate, ps.clone());
+                layer.run_panels(&copied, k, rows, &mut want, width, accumulate, ps.clone());
+                for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        "run {run} rows {rows} accumulate {accumulate} at {i}: {g} vs {e}"
+                    );
+                }
+            }
+        }
+        let layer = PackedDense::new(vec![1.0; 8], 4, 2, None, None);
+        let x = [0f32; 10];
+        let g = Gather {
+            x: &x,
+            starts: &[0, 7],
+            segments: &[0, 2],
+            run: 2,
+        };
+        let refused = std::panic::catch_unwind(|| layer.run_gathered(&g, &mut [0.0; 4], 2, false, 0..1));
+        assert!(refused.is_err(), "a row reading past x must be refused");
+    }
+}
+
+mod accumulate_tests {
+    use super::super::*;
+
+    /// `run_panels(.., accumulate, ..)` adds to `out` and skips the bias, across
+    /// K blocks and tile edges, on both paths.
+    #[test]
+    fn accumulate_adds_to_out() {
+        let (k, m, rows) = (300, 37, 29);
+        let x: Vec<f32> = (0..rows * k)
+            .map(|i| ((i * 7919) % 13) as f32 * 0.1 - 0.6)
+            .collect();
+        let w: Vec<f32> = (0..k * m)
+            .map(|i| ((i * 104729) % 11) as f32 * 0.1 - 0.5)
+            .collect();
+        let b: Vec<f32> = (0..m).map(|i| i as f32).collect();
+        let layer = PackedDense::new(w.clone(), k, m, Some(&b), None);
+        let start: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
+        for portable in [false, true] {
+            let mut out = start.clone();
+            if portable {
+                layer.run_portable(&x, k, rows, &mut out, m, true);
+            } else {
+                layer.run_panels(&x, k, rows, &mut out, m, true, 0..layer.n_panels());
+            }
+            for r in 0..rows {
+                for j in 0..m {
+                    let dot: f64 = (0..k).map(|i| x[r * k + i] as f64 * w[i * m + j] as f64).sum();
+                    let want = start[r * m + j] as f64 + dot;
+                    let got = out[r * m + j] as f64;
+                    assert!(
+                        (got - want).abs() < 1e-3,
+                        "portable {portable} ({r}, {j}): {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+mod timing {
+    use super::super::*;
+
+    /// GMAC/s of the packed kernel on conv-like shapes:
+    /// `cargo test --release --lib engine::dense::timing -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn timing_shapes() {
+        for &(rows, k, m) in &[
+            (4800, 256, 32),
+            (1296, 512, 64),
+            (3136, 576, 64),
+            (3840, 144, 16),
+            (64, 3136, 512),
+        ] {
+            let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
+            let w: Vec<f32> = (0..k * m).map(|i| (i % 5) as f32 * 0.1).collect();
+            let layer = PackedDense::new(w.clone(), k, m, None, Some(Activation::Relu));
+            let mut out = vec![0f32; rows * m];
+            let best = (0..7)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    for _ in 0..5 {
+                        layer.run(&x, k, rows, &mut out, m);
+                    }
+                    t.elapsed().as_secs_f64() / 5.0
+                })
+                .fold(f64::MAX, f64::min);
+            let mut port = vec![0f32; rows * m];
+            let t = std::time::Instant::now();
+            layer.run_portable(&x, k, rows, &mut port, m, false);
+            let g = t.elapsed().as_secs_f64();
+            let macs = (rows * k * m) as f64;
+            println!(
+                "rows {rows:5} k {k:4} m {m:4}: packed {:6.1} GMAC/s ({:8.1} us), gemm crate {:6.1} GMAC/s",
+                macs / best / 1e9,
+                best * 1e6,
+                macs / g / 1e9
+            );
+        }
+    }
+}
