@@ -168,6 +168,7 @@ def main():
     ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--serve", help="the legible binary, to time `legible serve` over HTTP and `legible bench`")
     ap.add_argument("--out", help="also write the tables (markdown) here")
+    ap.add_argument("--png", help="also plot the per-step medians and p99 here (needs matplotlib)")
     args = ap.parse_args()
 
     tmp = tempfile.mkdtemp()
@@ -245,6 +246,34 @@ def main():
     print(text)
     if args.out:
         pathlib.Path(args.out).write_text(text + "\n")
+    if args.png:
+        plot(cases, results, lines[0], args.png)
+
+
+def plot(cases, results, subtitle, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(case, name) for case, engines in cases.items() for name, _ in engines]
+    med = [statistics.median(m for m, _ in results[r]) for r in rows]
+    p99 = [statistics.median(p for _, p in results[r]) for r in rows]
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(rows) + 1.6))
+    y = list(range(len(rows)))[::-1]
+    colours = ["#2b6cb0" if name.startswith("legible") and "serve" not in name else "#a0aec0" for _, name in rows]
+    ax.barh(y, med, color=colours, label="median")
+    ax.scatter(p99, y, marker="|", s=200, color="black", label="p99")
+    for yi, m in zip(y, med):
+        ax.text(m * 1.08, yi, f"{m:.1f} us", va="center", fontsize=8)
+    ax.set_yticks(y)
+    ax.set_yticklabels([f"{case}: {name}" for case, name in rows], fontsize=8)
+    ax.set_xscale("log")
+    ax.set_xlabel("microseconds per step (B = 1), log scale")
+    ax.set_title("One legible action from Python\n" + subtitle.split(", 2 passes")[0], fontsize=9)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
 
 
 def tunnel_ort_step(path, views, tau=0.1, alpha=1.0, pursued=0):

@@ -3,22 +3,35 @@
 
 use std::time::{Duration, Instant};
 
+/// Order statistics of the timed calls, in microseconds per call; every
+/// statistic is NaN when no call was timed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stats {
+    /// Calls timed (warm-up calls not counted).
     pub iters: usize,
+    /// The median (the mean of the middle two for an even count).
     pub median_us: f64,
+    /// The 99th percentile: the sorted sample at index `round(0.99 * (n - 1))`.
     pub p99_us: f64,
+    /// The arithmetic mean: the one an outlier moves.
     pub mean_us: f64,
+    /// The fastest call.
     pub min_us: f64,
 }
 
+/// How long [`measure`] and [`measure_pair`] warm up and time; the default
+/// is 200 ms of warm-up, then at least 50 calls and 1 s, at most 200 000
+/// calls.
 #[derive(Debug, Clone, Copy)]
 pub struct BenchConfig {
-    /// Calls made before timing starts.
+    /// Calls made before timing starts, for this long (at least one call).
     pub warmup: Duration,
     /// Timing goes on until both limits are reached (or `max_iters`).
     pub min_iters: usize,
+    /// The time limit of [`measure`]; [`measure_pair`] times for twice
+    /// this, so that each function gets about as long.
     pub min_time: Duration,
+    /// Timed calls never exceed this, whatever the other limits say.
     pub max_iters: usize,
 }
 
@@ -33,7 +46,8 @@ impl Default for BenchConfig {
     }
 }
 
-/// Time `f` per call. Stops at the first error.
+/// Time `f` per call, after the warm-up. Stops at the first error and
+/// returns it.
 pub fn measure<E>(cfg: &BenchConfig, mut f: impl FnMut() -> Result<(), E>) -> Result<Stats, E> {
     let start = Instant::now();
     f()?;
@@ -80,7 +94,7 @@ pub fn measure_pair<E>(
 }
 
 /// Order statistics of samples in microseconds (sorts them).
-pub fn stats(samples: &mut [f64]) -> Stats {
+pub(crate) fn stats(samples: &mut [f64]) -> Stats {
     samples.sort_by(|a, b| a.total_cmp(b));
     let n = samples.len();
     if n == 0 {

@@ -19,6 +19,31 @@
 //! | [`server`] | `legible-serve` | HTTP serving |
 //! | [`experiments`] | `legible-experiments` | the paper's experiments |
 //! | [`bench`](mod@bench) | this crate | timing statistics for `legible bench` |
+//!
+//! # Example
+//!
+//! Load a policy set of four CartPole policies, compute their Q-values
+//! `[B, C, A]` for a batch of states, and the legible action of each state
+//! for an agent that pursues the "left" target:
+//!
+//! ```rust
+//! use candle_core::Device;
+//! use legible::policy::PolicySet;
+//! use std::path::Path;
+//!
+//! let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/models/cartpole-targets"));
+//! let set = PolicySet::load(&dir.join("set.toml"), &Device::Cpu)?;
+//! let states = legible::arrays::read(&dir.join("states.npy"))?.remove(0).1; // f32 [64, 4]
+//! let q = set.q_values(&states)?;
+//! assert_eq!(q.dims(), [64, set.n_policies(), set.n_actions()]);
+//!
+//! let pursued = vec![set.policy_index("left")?; 64];
+//! let out = set.legibility(&q, &pursued, &set.head(None)?)?;
+//! assert_eq!(out.legible_action.len(), 64);
+//! # Ok::<(), legible::Error>(())
+//! ```
+
+#![warn(missing_docs)]
 
 pub mod bench;
 

@@ -20,8 +20,10 @@ pub struct Args {
     /// States: a .npy array `[N, ...]` of the set's state shape.
     #[arg(long, short)]
     input: PathBuf,
-    /// Write the actions: .npy (legible actions, int64) or .npz (legible and
-    /// greedy actions, Q-values, the posteriors for both).
+    /// Write the results, by extension: .npy (the legible actions, int64),
+    /// or every array (legible and greedy actions, Q-values [N, C, A],
+    /// Q_leg, the posteriors for both) as .npz, .csv (one row per state) or
+    /// .json.
     #[arg(long, short)]
     output: Option<PathBuf>,
     /// Per state: greedy and legible action and the posterior over policies for both.
@@ -40,6 +42,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
+    if let Some(path) = &args.output {
+        super::output::Format::of(path)?;
+    }
     let set = PolicySet::load(&args.policies, device)?;
     let pursued_index = set.policy_index(&args.policy)?;
     let states = read_states(&set, &args.input)?;
@@ -62,10 +67,15 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     }
     let names = set.policies();
     if args.json {
+        let (_, c, a) = q.dims3()?;
+        let qs = q.flatten_all()?.to_vec1::<f32>()?;
         for (row, &action) in actions.iter().enumerate() {
+            let q_row: Vec<&[f32]> = (0..c).map(|pi| &qs[(row * c + pi) * a..][..a]).collect();
             println!(
                 "{}",
                 serde_json::json!({
+                    "state": row,
+                    "q_values": q_row,
                     "greedy_action": out.greedy_action[row],
                     "legible_action": action,
                     "posterior_greedy": posterior.greedy_row(row),
@@ -202,10 +212,6 @@ fn write_output(
     let b = actions.len();
     let as_i64 = |v: &[u32]| Tensor::new(v.iter().map(|&x| x as i64).collect::<Vec<_>>().as_slice(), &dev);
     let legible = as_i64(actions).map_err(ctx)?;
-    let is_npz = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
-    if !is_npz {
-        return arrays::write(path, &[("legible_action".to_string(), legible)]);
-    }
     let named = vec![
         ("legible_action".to_string(), legible),
         (
@@ -223,5 +229,5 @@ fn write_output(
             Tensor::from_vec(post.legible.clone(), (b, post.c), &dev).map_err(ctx)?,
         ),
     ];
-    arrays::write(path, &named)
+    super::output::write(path, &named, true)
 }

@@ -34,8 +34,8 @@ pub struct GridworldArgs {
     /// Start cells of the trajectories, as states row * 7 + col.
     #[arg(long, value_delimiter = ',', default_values_t = [CORNER_START, CENTRE_START])]
     start: Vec<usize>,
-    /// Where to write the figure.
-    #[arg(long, default_value = "gridworld.png")]
+    /// Where to write the figure (its folder is created).
+    #[arg(long, default_value = "runs/gridworld.png")]
     out: PathBuf,
 }
 
@@ -53,6 +53,12 @@ pub fn run(e: Experiment, device: &Device) -> Result<()> {
             };
             let eval = gridworld::evaluate(&set, &head)?;
             print!("{}", eval.text(&a.start)?);
+            if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).map_err(|source| legible::Error::Io {
+                    path: dir.to_path_buf(),
+                    source,
+                })?;
+            }
             figure::render(&eval, &a.start)?.write_png(&a.out)?;
             println!("\nwrote {}", a.out.display());
             Ok(())

@@ -6,6 +6,7 @@ mod bench;
 mod convert;
 mod eval;
 mod inspect;
+mod output;
 mod qvalues;
 mod serve;
 mod train;

@@ -12,12 +12,14 @@ pub struct Args {
     /// States: a .npy array (single-input models) or a .npz with one array per model input.
     #[arg(long, short)]
     input: PathBuf,
-    /// Where to write the outputs: .npy (single output) or .npz (named by output).
+    /// Where to write the outputs, by extension: .npy (one output), .npz
+    /// (named by output), .csv (one row per state) or .json.
     #[arg(long, short)]
     output: PathBuf,
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
+    super::output::Format::of(&args.output)?;
     let model = OnnxModel::load(&args.model, device)?;
     let arrays_in = arrays::read(&args.input)?;
     let inputs = match_inputs(&model, arrays_in, &args.input)?;
@@ -29,7 +31,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         .map(|o| o.name.clone())
         .zip(outputs)
         .collect();
-    arrays::write(&args.output, &named)?;
+    super::output::write(&args.output, &named, false)?;
     for (name, t) in &named {
         eprintln!(
             "{name}: {:?} {:?} -> {}",

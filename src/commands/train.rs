@@ -25,8 +25,9 @@ pub struct GridworldArgs {
     /// Q-learning episodes per goal.
     #[arg(long, default_value_t = TrainConfig::default().episodes)]
     episodes: usize,
-    /// The folder to write the policy set into.
-    #[arg(long, default_value = "models/gridworld")]
+    /// The folder to write the policy set into (the shipped set is
+    /// `models/gridworld`: name it to replace it).
+    #[arg(long, default_value = "runs/gridworld")]
     out: PathBuf,
 }
 

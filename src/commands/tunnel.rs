@@ -52,8 +52,9 @@ impl TunnelFlags {
 pub struct TrainArgs {
     #[command(flatten)]
     tunnel: TunnelFlags,
-    /// Output folder: tunnel.safetensors, set.toml, train_log.csv.
-    #[arg(long, default_value = "models/tunnel")]
+    /// Output folder: tunnel.safetensors, set.toml, train_log.csv (the
+    /// shipped weights are `models/tunnel`: name it to replace them).
+    #[arg(long, default_value = "runs/tunnel")]
     out: PathBuf,
     /// Embedding size (the paper: 100).
     #[arg(long, default_value_t = 100)]
@@ -209,8 +210,8 @@ pub struct EvalArgs {
     /// Sample actions from softmax(Q_leg / TAU) (the authors' code) instead of the argmax (the paper's text).
     #[arg(long, value_name = "TAU")]
     sample: Option<f64>,
-    /// Folder for the trajectory figures.
-    #[arg(long, default_value = "docs/figures")]
+    /// Folder for the trajectory figures (the README's are `docs/figures`).
+    #[arg(long, default_value = "runs/figures")]
     figures: PathBuf,
     /// Alphas to draw figures for.
     #[arg(long, value_delimiter = ',', default_value = "0,1")]

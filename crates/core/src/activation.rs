@@ -4,17 +4,26 @@
 
 use candle_core::Tensor;
 
+/// An elementwise activation a dense or conv kernel fuses after its
+/// matrix product, on any tensor ([`Activation::apply`]) or in place on
+/// host f32 values ([`Activation::apply_slice`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Activation {
+    /// `max(x, 0)`.
     Relu,
+    /// `x` for `x >= 0`, `alpha * x` below (the field is `alpha`).
     LeakyRelu(f32),
+    /// `1 / (1 + e^-x)`.
     Sigmoid,
+    /// The hyperbolic tangent.
     Tanh,
     /// Clip with constant bounds (ReLU6 is `Clip(0, 6)`).
     Clip(f32, f32),
 }
 
 impl Activation {
+    /// Apply it with candle ops (any device, any dtype candle supports);
+    /// candle's error when an op fails.
     pub fn apply(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match *self {
             Activation::Relu => x.relu(),
@@ -45,6 +54,8 @@ impl Activation {
         }
     }
 
+    /// The ONNX op type it came from (`Relu`, `Clip`), without parameters:
+    /// what plan labels show (`Relu`, the suffix of `Conv(...)+Relu`).
     pub fn name(&self) -> &'static str {
         match self {
             Activation::Relu => "Relu",

@@ -7,9 +7,13 @@ use std::path::PathBuf;
 /// One op the importer cannot run, as reported at load time.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct UnsupportedOp {
+    /// The node's ONNX operator name (`Conv`, `Einsum`).
     pub op_type: String,
+    /// The operator's domain; empty for the default `ai.onnx` domain.
     pub domain: String,
+    /// The node's name in the graph (may be empty in files that leave it so).
     pub node: String,
+    /// The model's opset for that domain; 0 when the model imports none.
     pub opset: i64,
 }
 
@@ -28,65 +32,142 @@ impl std::fmt::Display for UnsupportedOp {
     }
 }
 
+/// Every error of the engine crates, from reading a file to running a
+/// kernel. Its `Display` is one self-contained line naming the file, node,
+/// input or argument at fault; [`chain`] appends the causes.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// A file could not be read or written: the only variant that is not
+    /// the caller's fault ([`Error::is_user_error`]).
     #[error("cannot read {path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
 
+    /// An ONNX file whose protobuf does not decode.
     #[error("{path} is not a valid ONNX model (truncated or corrupt protobuf): {reason}")]
-    Decode { path: PathBuf, reason: String },
-
-    #[error("invalid model {path}: {reason}")]
-    InvalidModel { path: PathBuf, reason: String },
-
-    #[error("initializer '{name}': {reason}")]
-    Initializer { name: String, reason: String },
-
-    #[error("{} unsupported op(s): {}", .ops.len(), list_ops(.ops))]
-    Unsupported { ops: Vec<UnsupportedOp> },
-
-    #[error("node '{node}' ({op}): {reason}")]
-    Node {
-        node: String,
-        op: String,
+    Decode {
+        /// The model file.
+        path: PathBuf,
+        /// The decoder's message.
         reason: String,
     },
 
+    /// A model file that decodes but is inconsistent (ONNX or safetensors):
+    /// a dangling value, a missing or misshapen weight.
+    #[error("invalid model {path}: {reason}")]
+    InvalidModel {
+        /// The model file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+
+    /// An ONNX initializer (a stored weight) that cannot become a tensor.
+    #[error("initializer '{name}': {reason}")]
+    Initializer {
+        /// The initializer's name in the graph.
+        name: String,
+        /// Why it cannot be read (dtype, size, external data).
+        reason: String,
+    },
+
+    /// Ops of an ONNX model no kernel is registered for, all of them at
+    /// once, reported at load time before anything runs.
+    #[error("{} unsupported op(s): {}", .ops.len(), list_ops(.ops))]
+    Unsupported {
+        /// One entry per distinct (domain, op, node).
+        ops: Vec<UnsupportedOp>,
+    },
+
+    /// An ONNX node whose attributes or input facts its builder refuses, at
+    /// load time ([`Error::node`]).
+    #[error("node '{node}' ({op}): {reason}")]
+    Node {
+        /// The node's name.
+        node: String,
+        /// Its op type.
+        op: String,
+        /// What the builder refused.
+        reason: String,
+    },
+
+    /// A kernel that failed at run time, with the shapes it was given.
     #[error("node '{node}' ({op}) failed on input shapes {shapes}: {source}")]
     Kernel {
+        /// The node's name.
         node: String,
+        /// The kernel's label (its op type, or the fused ops).
         op: String,
+        /// The input dims, space separated (`[64, 4] [4, 120]`).
         shapes: String,
+        /// candle's error.
         #[source]
         source: Box<candle_core::Error>,
     },
 
+    /// A model input (a state array) of the wrong shape, dtype or values
+    /// ([`Error::input`]).
     #[error("input '{name}': {reason}")]
-    Input { name: String, reason: String },
-
-    #[error("invalid argument '{arg}': {reason}")]
-    Argument { arg: String, reason: String },
-
-    #[error("policy set {file}: {reason}")]
-    Config { file: PathBuf, reason: String },
-
-    #[error("policy '{policy}' ({file}): {reason}")]
-    Policy {
-        policy: String,
-        file: PathBuf,
+    Input {
+        /// The input's name.
+        name: String,
+        /// What is wrong with it.
         reason: String,
     },
 
-    #[error("cannot convert {path}: {reason}")]
-    Convert { path: PathBuf, reason: String },
+    /// A bad argument of an API call, CLI flag or request field
+    /// ([`Error::argument`]).
+    #[error("invalid argument '{arg}': {reason}")]
+    Argument {
+        /// The argument, as the caller spelled it (`--threads`, `alpha`).
+        arg: String,
+        /// Why it is refused.
+        reason: String,
+    },
 
+    /// A policy-set TOML file that does not parse or is inconsistent
+    /// ([`Error::config`]).
+    #[error("policy set {file}: {reason}")]
+    Config {
+        /// The set file.
+        file: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+
+    /// One policy of a set that does not load or does not fit the others
+    /// ([`Error::policy`]).
+    #[error("policy '{policy}' ({file}): {reason}")]
+    Policy {
+        /// The policy's name in the set.
+        policy: String,
+        /// Its model file.
+        file: PathBuf,
+        /// Why it was refused.
+        reason: String,
+    },
+
+    /// A `torch.save` checkpoint that `legible-torch` refuses to convert.
+    #[error("cannot convert {path}: {reason}")]
+    Convert {
+        /// The checkpoint (or the output file, for a write failure).
+        path: PathBuf,
+        /// Why, in the user's terms.
+        reason: String,
+    },
+
+    /// A candle tensor operation that failed outside a kernel
+    /// ([`Error::tensor`]).
     #[error("{context}: {source}")]
     Tensor {
+        /// What was being done (`building the batch of states`).
         context: String,
+        /// candle's error.
         #[source]
         source: Box<candle_core::Error>,
     },
@@ -96,6 +177,7 @@ fn list_ops(ops: &[UnsupportedOp]) -> String {
     ops.iter().map(|o| o.to_string()).collect::<Vec<_>>().join(", ")
 }
 
+/// `std::result::Result` with [`Error`] as the default error type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// An error and its causes on one line, `error: cause: cause`, each cause
@@ -121,6 +203,7 @@ pub fn chain(err: &(dyn std::error::Error + 'static)) -> String {
 const _: () = assert!(std::mem::size_of::<Error>() <= 96);
 
 impl Error {
+    /// [`Error::Node`] for the node named `node` of op type `op`.
     pub fn node(node: &str, op: &str, reason: impl Into<String>) -> Self {
         Error::Node {
             node: node.to_string(),
@@ -129,6 +212,7 @@ impl Error {
         }
     }
 
+    /// [`Error::Input`] for the model input `name`.
     pub fn input(name: &str, reason: impl Into<String>) -> Self {
         Error::Input {
             name: name.to_string(),
@@ -136,6 +220,7 @@ impl Error {
         }
     }
 
+    /// [`Error::Argument`] for the argument `arg` (a flag, a field).
     pub fn argument(arg: &str, reason: impl Into<String>) -> Self {
         Error::Argument {
             arg: arg.to_string(),
@@ -143,6 +228,7 @@ impl Error {
         }
     }
 
+    /// [`Error::Config`] for the policy-set file `file`.
     pub fn config(file: &std::path::Path, reason: impl Into<String>) -> Self {
         Error::Config {
             file: file.to_path_buf(),
@@ -150,6 +236,7 @@ impl Error {
         }
     }
 
+    /// [`Error::Policy`] for the set's policy `policy`, loaded from `file`.
     pub fn policy(policy: &str, file: &std::path::Path, reason: impl Into<String>) -> Self {
         Error::Policy {
             policy: policy.to_string(),
@@ -158,6 +245,7 @@ impl Error {
         }
     }
 
+    /// [`Error::Tensor`]: candle's `source` error, boxed, under `context`.
     pub fn tensor(context: impl Into<String>, source: candle_core::Error) -> Self {
         Error::Tensor {
             context: context.into(),
@@ -166,8 +254,7 @@ impl Error {
     }
 
     /// Whether the error is the caller's fault (bad model, bad input, bad
-    /// argument) rather than an I/O failure; the CLI maps both to exit 2 but
-    /// the server uses it to pick 4xx against 5xx.
+    /// argument): every variant but [`Error::Io`].
     pub fn is_user_error(&self) -> bool {
         !matches!(self, Error::Io { .. })
     }

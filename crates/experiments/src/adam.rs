@@ -37,6 +37,7 @@ struct Moments {
     v: Vec<f32>,
 }
 
+/// Adam over a fixed list of f32 variables, moments kept on the host.
 #[derive(Debug)]
 pub struct FusedAdam {
     vars: Vec<Moments>,
@@ -68,6 +69,7 @@ impl FusedAdam {
         })
     }
 
+    /// The learning rate of the next steps.
     pub fn set_learning_rate(&mut self, lr: f64) {
         self.params.lr = lr;
     }
@@ -78,6 +80,7 @@ impl FusedAdam {
         self.step(&grads)
     }
 
+    /// One Adam update of every variable that has a gradient in `grads`.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step += 1;
         let p = self.params;

@@ -14,6 +14,8 @@ pub type Rgb = [u8; 3];
 /// `[i, i + 1) x [j, j + 1)`, its centre at `(i + 0.5, j + 0.5)`).
 pub type Point = (f64, f64);
 
+/// An RGB image being drawn: every drawing call clips at the edges and
+/// mixes its colour into the pixels it covers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Canvas {
     width: usize,
@@ -23,6 +25,7 @@ pub struct Canvas {
 }
 
 impl Canvas {
+    /// A `width` x `height` pixel image filled with `background`.
     pub fn new(width: usize, height: usize, background: Rgb) -> Canvas {
         let data = background
             .iter()
@@ -33,15 +36,17 @@ impl Canvas {
         Canvas { width, height, data }
     }
 
+    /// Width in pixels.
     pub fn width(&self) -> usize {
         self.width
     }
 
+    /// Height in pixels.
     pub fn height(&self) -> usize {
         self.height
     }
 
-    /// The colour of pixel `(x, y)`.
+    /// The colour of pixel `(x, y)`; `None` outside the image.
     pub fn pixel(&self, x: usize, y: usize) -> Option<Rgb> {
         (x < self.width && y < self.height).then(|| {
             let i = (y * self.width + x) * 3;

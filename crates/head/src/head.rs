@@ -59,10 +59,13 @@ impl LegibilityHead {
         Ok(LegibilityHead { observer, alpha })
     }
 
+    /// The observer's action model `g` (validated).
     pub fn observer(&self) -> ObserverModel {
         self.observer
     }
 
+    /// The regularisation strength `alpha` (finite, `>= 0`; 0 makes the
+    /// legible action the greedy one).
     pub fn alpha(&self) -> f64 {
         self.alpha
     }

@@ -70,8 +70,7 @@
 //! and uses it as the prior; [`metrics`] accumulates the paper's `L` and
 //! `L_gain`.
 
-// `legible_core::Error` is large (its `Kernel` variant carries a candle error) and
-// every `Result` in the crate trips this lint; boxing belongs in error.rs.
+#![warn(missing_docs)]
 
 mod fused;
 mod head;
@@ -90,7 +89,8 @@ use candle_core::Tensor;
 pub use head::{LegibilityHead, PRIOR_TOLERANCE};
 pub use metrics::{legibility_gain, LegibilityAccumulator};
 pub use observer::ObserverModel;
-pub use select::{argmax_lowest, sample_softmax};
+pub use select::argmax_lowest;
+use select::sample_softmax;
 pub use sequential::{Belief, SequentialObserver};
 
 /// The pursued policy `pi_R`, one index into `Pi` per row.

@@ -25,6 +25,7 @@ pub struct LegibilityAccumulator {
 }
 
 impl LegibilityAccumulator {
+    /// No steps and no closed episodes (the same as [`Default`]).
     pub fn new() -> Self {
         Self::default()
     }

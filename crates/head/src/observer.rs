@@ -16,11 +16,18 @@ use legible_core::{Error, Result};
 pub enum ObserverModel {
     /// `softmax(Q / tau)`, computed as a log-softmax (`tau > 0`). Every action
     /// has a non-zero probability, however large the Q gaps.
-    Boltzmann { tau: f64 },
+    Boltzmann {
+        /// The temperature: small `tau` concentrates the mass on the
+        /// argmax, large `tau` spreads it toward uniform.
+        tau: f64,
+    },
     /// `1 - eps + eps/|A|` on the argmax, `eps/|A|` elsewhere (`eps` in
     /// `[0, 1]`). With `k` tied maxima each gets `(1 - eps)/k + eps/|A|`.
     /// With `eps = 0` every non-maximal action has probability exactly zero.
-    EpsilonGreedy { eps: f64 },
+    EpsilonGreedy {
+        /// The mass spread uniformly over all `|A|` actions.
+        eps: f64,
+    },
     /// `EpsilonGreedy { eps: 0 }`: ties share the mass, the rest get zero.
     Greedy,
 }
@@ -63,7 +70,7 @@ impl ObserverModel {
 
     /// Whether `g` can give an action probability exactly zero (the
     /// epsilon-greedy family with `eps = 0`).
-    pub fn has_zeros(&self) -> bool {
+    pub(crate) fn has_zeros(&self) -> bool {
         self.eps() == Some(0.0)
     }
 

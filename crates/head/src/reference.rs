@@ -7,15 +7,21 @@ use super::observer::ObserverModel;
 /// The head's outputs in f64, flat row-major (`[B, C, A]` and `[B, A]`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReferenceOutput {
+    /// `P^H(a | pi, s)`, `[B, C, A]`.
     pub action_probs: Vec<f64>,
+    /// `P^H(pi | s, a)`, `[B, C, A]`; the prior where every policy rules
+    /// `a` out.
     pub posterior: Vec<f64>,
+    /// `Q_leg(s, a)`, `[B, A]`; `-inf` where `pi_R` rules `a` out.
     pub q_leg: Vec<f64>,
+    /// `argmax_a Q_leg` per row, `[B]` (the greedy action if all `-inf`).
     pub legible: Vec<usize>,
+    /// `argmax_a Q_R(pi_R, s, a)` per row, `[B]`.
     pub greedy: Vec<usize>,
 }
 
 /// `log g(q)`: the observer's log action probabilities for one policy.
-pub fn log_action_probs(model: ObserverModel, q: &[f64]) -> Vec<f64> {
+pub(crate) fn log_action_probs(model: ObserverModel, q: &[f64]) -> Vec<f64> {
     let max = q.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     match model {
         ObserverModel::Boltzmann { tau } => {

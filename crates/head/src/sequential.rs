@@ -70,6 +70,7 @@ impl Belief {
         self.log_p.iter().map(|x| x.exp()).collect()
     }
 
+    /// `C`, the number of policies the belief is over.
     pub fn n_policies(&self) -> usize {
         self.log_p.len()
     }
@@ -122,10 +123,13 @@ impl SequentialObserver {
         Ok(SequentialObserver { head, forgetting })
     }
 
+    /// The head behind [`Self::legibility`]; [`Self::observe`] updates
+    /// beliefs with its observer model.
     pub fn head(&self) -> &LegibilityHead {
         &self.head
     }
 
+    /// The forgetting factor `lambda`, in `[0, 1]`.
     pub fn forgetting(&self) -> f64 {
         self.forgetting
     }

@@ -12,12 +12,19 @@ use legible_core::error::{Error, Result};
 use legible_onnx::fact::Dim;
 use legible_onnx::OnnxModel;
 
-pub use legible_core::engine::chunks::{conv_chunk_rows, forward_in_chunks};
+pub(crate) use legible_core::engine::chunks::{conv_chunk_rows, forward_in_chunks};
 
 /// What a network takes per row: the state without the batch axis.
+///
+/// A batch of `B` states is a `[B, ..dims]` tensor of `dtype`. Displays as
+/// `F32 [N, 4]`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StateSpec {
+    /// Element type: f32 for observations, i64 for the integer grids of the
+    /// tunnel networks and Q-table states.
     pub dtype: DType,
+    /// Per-row shape, batch axis excluded: `[4]` for CartPole, `[4, 84, 84]`
+    /// for stacked Atari frames, `[]` for a scalar state index.
     pub dims: Vec<usize>,
 }
 
@@ -36,9 +43,14 @@ impl std::fmt::Display for StateSpec {
 pub trait QNetwork: Send + Sync + std::fmt::Debug {
     /// The file it was loaded from, for error messages.
     fn source(&self) -> &Path;
+    /// The per-row input [`forward`](Self::forward) checks its states against.
     fn input(&self) -> &StateSpec;
     /// Output dims per row, when the network declares them.
     fn output_dims(&self) -> Option<Vec<usize>>;
+    /// Runs the network on states `[B, ..input().dims]`, in chunks of at
+    /// most [`chunk_rows`](Self::chunk_rows) rows, on the tensor's device.
+    /// Errors if the states do not match [`input`](Self::input) or a kernel
+    /// fails.
     fn forward(&self, states: &Tensor) -> Result<Tensor>;
     /// The network as a chain of dense layers (`act(x W + b)`), when that is
     /// all it is: a policy set stacks such chains across policies.
@@ -62,6 +74,10 @@ pub struct OnnxNetwork {
 }
 
 impl OnnxNetwork {
+    /// Loads and plans an ONNX file for `device`. Errors
+    /// ([`Error::InvalidModel`]) unless the graph has exactly one input and
+    /// one output and the input's first axis is the batch (symbolic, or
+    /// fixed at 1) with every other axis fixed.
     pub fn load(path: &Path, device: &Device) -> Result<OnnxNetwork> {
         let model = OnnxModel::load(path, device)?;
         let invalid = |reason: String| Error::InvalidModel {
@@ -109,6 +125,8 @@ impl OnnxNetwork {
         })
     }
 
+    /// The planned ONNX model underneath (graph info, plan), for callers
+    /// that need more than Q-values.
     pub fn model(&self) -> &OnnxModel {
         &self.model
     }

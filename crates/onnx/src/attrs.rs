@@ -4,16 +4,23 @@ use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto, TensorPr
 
 use legible_core::error::{Error, Result};
 
+/// A node's attributes as the file gives them, looked up by name. The
+/// typed getters return `Ok(None)` for an attribute the node omits and
+/// `Err` (a message that names the expected and actual ONNX types, not the
+/// node: [`NodeAttrs`] adds it) for one of another type.
 #[derive(Clone, Debug, Default)]
 pub struct Attrs {
     list: Vec<AttributeProto>,
 }
 
 impl Attrs {
+    /// Wrap a node's attribute protos (after `widen` rewrote any
+    /// half-precision ones).
     pub fn new(list: Vec<AttributeProto>) -> Self {
         Attrs { list }
     }
 
+    /// The attribute names, in file order.
     pub fn names(&self) -> impl Iterator<Item = &str> {
         self.list.iter().map(|a| a.name.as_str())
     }
@@ -22,6 +29,7 @@ impl Attrs {
         self.list.iter().find(|a| a.name == name)
     }
 
+    /// Whether the node sets `name`, whatever its type.
     pub fn has(&self, name: &str) -> bool {
         self.get(name).is_some()
     }
@@ -40,28 +48,35 @@ impl Attrs {
         }
     }
 
+    /// An `INT` attribute.
     pub fn int(&self, name: &str) -> Result<Option<i64>, String> {
         Ok(self.typed(name, AttributeType::Int)?.map(|a| a.i))
     }
 
+    /// A `FLOAT` attribute.
     pub fn float(&self, name: &str) -> Result<Option<f32>, String> {
         Ok(self.typed(name, AttributeType::Float)?.map(|a| a.f))
     }
 
+    /// An `INTS` attribute (axes, pads, kernel shapes ...).
     pub fn ints(&self, name: &str) -> Result<Option<Vec<i64>>, String> {
         Ok(self.typed(name, AttributeType::Ints)?.map(|a| a.ints.clone()))
     }
 
+    /// A `FLOATS` attribute.
     pub fn floats(&self, name: &str) -> Result<Option<Vec<f32>>, String> {
         Ok(self.typed(name, AttributeType::Floats)?.map(|a| a.floats.clone()))
     }
 
+    /// A `STRING` attribute, decoded as UTF-8 (invalid bytes replaced).
     pub fn string(&self, name: &str) -> Result<Option<String>, String> {
         Ok(self
             .typed(name, AttributeType::String)?
             .map(|a| String::from_utf8_lossy(&a.s).into_owned()))
     }
 
+    /// A `STRINGS` attribute (an RNN's `activations`), each decoded as
+    /// UTF-8 (invalid bytes replaced).
     pub fn strings(&self, name: &str) -> Result<Option<Vec<String>>, String> {
         Ok(self.typed(name, AttributeType::Strings)?.map(|a| {
             a.strings
@@ -71,6 +86,8 @@ impl Attrs {
         }))
     }
 
+    /// A `TENSOR` attribute (`Constant`'s `value`) as its unconverted
+    /// proto; `Ok(None)` also when the attribute carries no tensor.
     pub fn tensor(&self, name: &str) -> Result<Option<&TensorProto>, String> {
         Ok(self
             .typed(name, AttributeType::Tensor)?
@@ -78,11 +95,16 @@ impl Attrs {
     }
 }
 
-/// Attribute getters bound to a node, so ops can write
-/// `ctx.attr_int("axis", 1)?` and get an error naming the node.
+/// Attribute getters bound to a node, so builders can write
+/// `ctx.attrs.int_or("axis", 1)?` and get an error naming the node: each is
+/// its [`Attrs`] namesake with a wrong type reported as [`Error::Node`];
+/// the `_or` ones fill in the op's default for an omitted attribute.
 pub struct NodeAttrs<'a> {
+    /// The node's attributes.
     pub attrs: &'a Attrs,
+    /// The node's name, as errors give it.
     pub node: &'a str,
+    /// The node's `op_type`, as errors give it.
     pub op: &'a str,
 }
 
@@ -91,40 +113,49 @@ impl NodeAttrs<'_> {
         r.map_err(|reason| Error::node(self.node, self.op, reason))
     }
 
+    /// An `INT` attribute, `default` when omitted.
     pub fn int_or(&self, name: &str, default: i64) -> Result<i64> {
         Ok(self.wrap(self.attrs.int(name))?.unwrap_or(default))
     }
 
+    /// An `INT` attribute, `None` when omitted.
     pub fn int(&self, name: &str) -> Result<Option<i64>> {
         self.wrap(self.attrs.int(name))
     }
 
+    /// A `FLOAT` attribute, `default` when omitted.
     pub fn float_or(&self, name: &str, default: f32) -> Result<f32> {
         Ok(self.wrap(self.attrs.float(name))?.unwrap_or(default))
     }
 
+    /// A `FLOAT` attribute, `None` when omitted.
     pub fn float(&self, name: &str) -> Result<Option<f32>> {
         self.wrap(self.attrs.float(name))
     }
 
+    /// An `INTS` attribute, `None` when omitted.
     pub fn ints(&self, name: &str) -> Result<Option<Vec<i64>>> {
         self.wrap(self.attrs.ints(name))
     }
 
+    /// A `FLOATS` attribute, `None` when omitted.
     pub fn floats(&self, name: &str) -> Result<Option<Vec<f32>>> {
         self.wrap(self.attrs.floats(name))
     }
 
+    /// A `STRING` attribute (UTF-8, lossy), `default` when omitted.
     pub fn string_or(&self, name: &str, default: &str) -> Result<String> {
         Ok(self
             .wrap(self.attrs.string(name))?
             .unwrap_or_else(|| default.to_string()))
     }
 
+    /// A `STRINGS` attribute (UTF-8, lossy), `None` when omitted.
     pub fn strings(&self, name: &str) -> Result<Option<Vec<String>>> {
         self.wrap(self.attrs.strings(name))
     }
 
+    /// A `TENSOR` attribute's proto, unconverted; `None` when omitted.
     pub fn tensor(&self, name: &str) -> Result<Option<&TensorProto>> {
         self.wrap(self.attrs.tensor(name))
     }

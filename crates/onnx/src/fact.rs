@@ -12,7 +12,16 @@ use candle_core::{DType, Tensor};
 /// at run time instead of folding it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Dim {
-    Affine { coeff: i64, offset: i64 },
+    /// `coeff * N + offset`.
+    Affine {
+        /// How many times the batch size N counts (0 for a fixed size,
+        /// 3 for `[3N, ...]` after a reshape folded three rows per sample).
+        coeff: i64,
+        /// The constant part: the size itself when `coeff` is 0.
+        offset: i64,
+    },
+    /// Not affine in N, or not known at plan time: only the run-time
+    /// tensor has the size.
     Unknown,
 }
 
@@ -20,14 +29,18 @@ pub enum Dim {
 // (anything non-affine becomes `Unknown`), which operators would hide.
 #[allow(clippy::should_implement_trait)]
 impl Dim {
+    /// A fixed size `n`, whatever the batch.
     pub const fn known(n: i64) -> Self {
         Dim::Affine { coeff: 0, offset: n }
     }
 
+    /// The batch size N itself: what an input's symbolic (or anonymous
+    /// axis-0) dimension becomes, printed `N`.
     pub const fn batch() -> Self {
         Dim::Affine { coeff: 1, offset: 0 }
     }
 
+    /// The size, when it does not depend on N.
     pub fn as_known(self) -> Option<i64> {
         match self {
             Dim::Affine { coeff: 0, offset } => Some(offset),
@@ -35,6 +48,7 @@ impl Dim {
         }
     }
 
+    /// Whether the size is not fixed: it depends on N, or is [`Dim::Unknown`].
     pub fn is_symbolic(self) -> bool {
         !matches!(self, Dim::Affine { coeff: 0, .. })
     }
@@ -47,6 +61,7 @@ impl Dim {
         }
     }
 
+    /// `self + o`; [`Dim::Unknown`] if either is.
     pub fn add(self, o: Dim) -> Dim {
         match (self, o) {
             (Dim::Affine { coeff: a, offset: b }, Dim::Affine { coeff: c, offset: d }) => Dim::Affine {
@@ -57,6 +72,7 @@ impl Dim {
         }
     }
 
+    /// `-self`.
     pub fn neg(self) -> Dim {
         match self {
             Dim::Affine { coeff, offset } => Dim::Affine {
@@ -67,10 +83,13 @@ impl Dim {
         }
     }
 
+    /// `self - o`; [`Dim::Unknown`] if either is.
     pub fn sub(self, o: Dim) -> Dim {
         self.add(o.neg())
     }
 
+    /// `self * o`, affine when at least one side is fixed; N times N is
+    /// [`Dim::Unknown`].
     pub fn mul(self, o: Dim) -> Dim {
         match (self.as_known(), o.as_known()) {
             (Some(a), Some(b)) => Dim::known(a * b),
@@ -116,6 +135,8 @@ impl std::fmt::Display for Dim {
     }
 }
 
+/// A shape as messages and `inspect` print it: `[N, 64, 7, 7]`, `[3N, 4]`,
+/// `?` for an unknown dimension.
 pub fn shape_string(shape: &[Dim]) -> String {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     format!("[{}]", dims.join(", "))
@@ -136,13 +157,18 @@ pub enum Known {
 /// A value as the planner sees it.
 #[derive(Clone, Debug)]
 pub struct Fact {
+    /// The value's candle dtype (ONNX's narrower integers are held as I64,
+    /// bool as U8).
     pub dtype: DType,
     /// `None` when even the rank is unknown.
     pub shape: Option<Vec<Dim>>,
+    /// What is known of its contents.
     pub known: Known,
 }
 
 impl Fact {
+    /// A value of known rank and (possibly symbolic) shape whose contents
+    /// are only known at run time: most kernels' outputs.
     pub fn new(dtype: DType, shape: Vec<Dim>) -> Self {
         Fact {
             dtype,
@@ -151,6 +177,7 @@ impl Fact {
         }
     }
 
+    /// A run-time value of which only the dtype is known, not even the rank.
     pub fn unknown_shape(dtype: DType) -> Self {
         Fact {
             dtype,
@@ -159,6 +186,8 @@ impl Fact {
         }
     }
 
+    /// A constant: dtype and (fixed) shape read from `t`, contents
+    /// [`Known::Const`].
     pub fn constant(t: Tensor) -> Self {
         let shape = t.dims().iter().map(|&d| Dim::known(d as i64)).collect();
         Fact {
@@ -168,7 +197,10 @@ impl Fact {
         }
     }
 
-    /// A 1-D i64 value holding dimension expressions (`scalar` makes it 0-D).
+    /// A 1-D i64 value holding dimension expressions (`scalar` makes it 0-D),
+    /// the output of `Shape` and of arithmetic on it. When every expression
+    /// is fixed it is a plain [`Fact::constant`] instead, so that everything
+    /// can fold it.
     pub fn dims(values: Vec<Dim>, scalar: bool) -> Self {
         // Fully known values are plain constants: everything can fold them.
         if values.iter().all(|d| d.as_known().is_some()) {
@@ -196,10 +228,13 @@ impl Fact {
         }
     }
 
+    /// The number of axes, when known.
     pub fn rank(&self) -> Option<usize> {
         self.shape.as_ref().map(|s| s.len())
     }
 
+    /// The tensor, when the value is a constant (not for [`Known::Dims`]:
+    /// see [`Fact::as_dims`]).
     pub fn as_const(&self) -> Option<&Tensor> {
         match &self.known {
             Known::Const(t) => Some(t),
@@ -220,6 +255,7 @@ impl Fact {
         }
     }
 
+    /// Whether the value is 0-D (a scalar), as far as the plan knows.
     pub fn is_scalar_valued(&self) -> bool {
         self.rank() == Some(0)
     }
@@ -233,6 +269,7 @@ impl Fact {
             .collect()
     }
 
+    /// The shape as [`shape_string`] prints it, `[?]` when the rank is unknown.
     pub fn shape_string(&self) -> String {
         match &self.shape {
             Some(s) => shape_string(s),

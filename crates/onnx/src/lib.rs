@@ -1,41 +1,82 @@
 //! ONNX import, in three stages (see ARCHITECTURE.md):
-//! protobuf with external data (`tensor_proto`) -> checked `model::Graph`
-//! -> prepared `plan::Plan` of candle kernels (`ops`, one file per family).
+//! protobuf with external data (`tensor_proto`) -> checked [`Graph`]
+//! -> prepared [`Plan`] of candle kernels ([`ops`], one file per family).
+//!
+//! [`OnnxModel::load`] runs all three and is what most callers want: one
+//! plan serves every batch size, the batch being the inputs' symbolic first
+//! dimension (`N` in shapes). [`OnnxModel::inspect`] reports a model even
+//! when some of its ops are unsupported.
+//!
+//! ```rust
+//! use candle_core::{Device, Tensor};
+//! use legible_onnx::OnnxModel;
+//!
+//! // A CartPole DQN: obs [N, 4] -> q [N, 2].
+//! let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cartpole/cartpole.onnx");
+//! let model = OnnxModel::load(path.as_ref(), &Device::Cpu)?;
+//! assert_eq!(model.info.inputs[0].shape_string(), "[N, 4]");
+//!
+//! // Three states: cart position, cart velocity, pole angle, pole angular velocity.
+//! let states = Tensor::new(
+//!     &[[0.0f32, 0.0, 0.0, 0.0], [0.02, 0.4, -0.05, -0.6], [-0.1, -0.3, 0.08, 0.5]],
+//!     &Device::Cpu,
+//! )?;
+//! let q = model.forward_rows(&states)?;
+//! assert_eq!(q.dims(), &[3, 2]);
+//! let actions: Vec<u32> = q.argmax(1)?.to_vec1()?; // 0 = push left, 1 = push right
+//! assert_eq!(actions.len(), 3);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+#![warn(missing_docs)]
 
 pub mod attrs;
 pub mod fact;
 pub mod model;
 pub mod ops;
 pub mod plan;
-pub mod tensor_proto;
-pub mod widen;
+pub(crate) mod tensor_proto;
+pub(crate) mod widen;
+
+pub use fact::Dim;
+pub use model::Graph;
+pub use ops::Registry;
+pub use plan::{Plan, PlanInput, PlanOutput, Stage, StepTime};
 
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 
-use fact::{shape_string, Dim};
+use fact::shape_string;
 use legible_core::error::{Result, UnsupportedOp};
-use model::Graph;
-use ops::Registry;
-use plan::Plan;
 
 /// A loaded ONNX model: what `inspect` reports, and the plan that runs it.
 #[derive(Debug)]
 pub struct OnnxModel {
+    /// What the file declares and the planner inferred (inputs, output
+    /// shapes, op counts, parameters), for `inspect` and for callers that
+    /// check a model's interface before running it.
     pub info: ModelInfo,
+    /// The compiled model; [`OnnxModel::run`] and
+    /// [`OnnxModel::forward_rows`] run it.
     pub plan: Plan,
 }
 
-/// A value's declared name, dtype and (symbolic) shape.
+/// A graph input's or output's name, dtype and (symbolic) shape.
 #[derive(Debug, Clone)]
 pub struct ValueSpec {
+    /// The name the file gives it (`obs`, `q`, ...).
     pub name: String,
+    /// The dtype the plan takes or gives: f32 for a half-precision input
+    /// of a widened file (which still accepts f16/bf16 arrays).
     pub dtype: DType,
+    /// Axis sizes with the batch as [`Dim::batch`] (`N`); `None` when
+    /// the planner could not infer an output's rank, or did not run.
     pub shape: Option<Vec<Dim>>,
 }
 
 impl ValueSpec {
+    /// The shape as `inspect` prints it, e.g. `[N, 4]`; `[?]` when unknown.
     pub fn shape_string(&self) -> String {
         self.shape
             .as_deref()
@@ -44,18 +85,37 @@ impl ValueSpec {
     }
 }
 
+/// What `legible inspect` reports of a model file: its header, interface,
+/// ops and size, gathered from the checked [`Graph`] and the [`Plan`].
 #[derive(Debug, Clone)]
 pub struct ModelInfo {
+    /// The file it was read from.
     pub path: std::path::PathBuf,
+    /// The file's `producer_name producer_version` (e.g. `pytorch 2.5.1`);
+    /// empty when the file names none.
     pub producer: String,
+    /// The ONNX IR version the file declares.
     pub ir_version: i64,
+    /// `(domain, version)` per imported opset; the default domain
+    /// (`ai.onnx`) is `""`.
     pub opsets: Vec<(String, i64)>,
+    /// The run-time inputs, in the order [`OnnxModel::run`] takes them
+    /// (initializers the file also lists as inputs are left out).
     pub inputs: Vec<ValueSpec>,
-    /// Output shapes are those the planner inferred (empty before planning).
+    /// In the order [`OnnxModel::run`] returns them. Dtypes and shapes are
+    /// those the planner inferred; without a plan (an unsupported op,
+    /// [`OnnxModel::inspect`]) every output reads f32 with no shape.
     pub outputs: Vec<ValueSpec>,
+    /// `(op_type, node count)`, most frequent first, ties by name.
     pub op_histogram: Vec<(String, usize)>,
+    /// Floating-point values held in initializers (the weights; integer
+    /// initializers are shapes and indices).
     pub parameter_count: usize,
+    /// Every node no builder exists for; empty for a model that loads.
     pub unsupported: Vec<UnsupportedOp>,
+    /// The symbolic batch dimension's name as the inputs declare it
+    /// (`batch_size`, or `batch` for an anonymous axis 0); `None` when every
+    /// input has a fixed shape.
     pub batch_dim_name: Option<String>,
     /// The file's f16/bf16 values are computed in f32 (`widen`).
     pub widened: bool,
@@ -96,7 +156,10 @@ impl ModelInfo {
 }
 
 impl OnnxModel {
-    /// Read, check and compile a model for `device`.
+    /// Read, check and compile a model for `device`. External data
+    /// (`NAME.onnx.data`) is read from the model's folder. Errors when the
+    /// file cannot be read or decoded, fails the graph checks, or uses an op
+    /// no builder exists for (all such ops reported together).
     pub fn load(path: &Path, device: &Device) -> Result<OnnxModel> {
         let graph = Graph::load(path, device)?;
         let registry = Registry::standard();
@@ -135,6 +198,10 @@ impl OnnxModel {
         Ok((info, plan))
     }
 
+    /// One plan call on the whole batch, whatever its size: `inputs` in the
+    /// order of `info.inputs`, each shaped as declared with `N` the batch,
+    /// outputs in the order of `info.outputs`. Errors on a wrong input
+    /// count, dtype or shape, or batch sizes that differ between inputs.
     pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
         self.plan.run(inputs)
     }
@@ -149,12 +216,15 @@ impl OnnxModel {
         }
     }
 
-    /// A model with one input and one output, both batch-major: `rows`
-    /// through the plan in cache-sized chunks (`engine::chunks`), in
-    /// parallel when more than one thread is allowed. A stage whose weights
-    /// are past the cache (the Nature CNN's dense layer) runs on larger
-    /// chunks than the convolutions before it (`Plan::stages`). What a
-    /// Q-network's caller wants; `run` is one plan call whatever the batch.
+    /// `rows` (`[N, ...]`) through a model with one input and one output,
+    /// in cache-sized chunks of rows (`engine::chunks`), in parallel when
+    /// more than one thread is allowed, the chunks' outputs joined along
+    /// axis 0. A stage whose weights are past the cache (the Nature CNN's
+    /// dense layer) runs on larger chunks than the convolutions before it
+    /// (`Plan::stages`); an output whose first axis is not the batch is
+    /// computed in one chunk. What a Q-network's caller wants; `run` is one
+    /// plan call whatever the batch. Errors for a model with more inputs or
+    /// outputs, and where [`Self::run`] would.
     pub fn forward_rows(&self, rows: &Tensor) -> Result<Tensor> {
         let chunk = self.chunk_rows(rows)?;
         let Some(stages) = self.stages(rows, chunk) else {

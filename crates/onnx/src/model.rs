@@ -19,47 +19,78 @@ use legible_core::error::{Error, Result};
 /// Index of a value (graph input, initializer or node output) in `Graph::values`.
 pub type ValueId = usize;
 
+/// One node of a checked graph, its inputs and outputs named by [`ValueId`].
 #[derive(Debug, Clone)]
 pub struct Node {
+    /// As the file names it, or `OPTYPE_i` (`i` its index in the file) when
+    /// the file leaves it empty: what errors name.
     pub name: String,
+    /// The ONNX operator, e.g. `Gemm`.
     pub op_type: String,
+    /// The operator's domain; `""` is the default one (`ai.onnx` is
+    /// written as `""`).
     pub domain: String,
     /// `None` for an omitted optional input (an empty name in the file).
     pub inputs: Vec<Option<ValueId>>,
+    /// One per declared output; an omitted optional output gets a private
+    /// value named `NODE::unusedK`.
     pub outputs: Vec<ValueId>,
+    /// Its attributes, half-precision values widened to f32 (`widen`).
     pub attrs: Attrs,
 }
 
+/// A run-time input of the graph (not an initializer the file also lists
+/// as an input: that is a constant).
 #[derive(Debug, Clone)]
 pub struct GraphInput {
+    /// As the file names it.
     pub name: String,
+    /// The value it fills.
     pub value: ValueId,
+    /// The dtype the plan computes it in: f32 for a half-precision input.
     pub dtype: DType,
     /// The ONNX element type as written in the file, for messages.
     pub elem_type: String,
+    /// The declared shape: each axis a fixed size, or [`Dim::batch`] for
+    /// the symbolic batch dimension (or an anonymous axis 0).
     pub shape: Vec<Dim>,
     /// Declared f16/bf16 in the file, computed in f32 (`onnx::widen`):
     /// arrays of this dtype are accepted and widened on the way in.
     pub widened_from: Option<DType>,
 }
 
+/// A graph output, in the order the file declares them.
 #[derive(Debug, Clone)]
 pub struct GraphOutput {
+    /// As the file names it.
     pub name: String,
+    /// The value it returns (some node's output, an input or an initializer).
     pub value: ValueId,
 }
 
+/// A checked ONNX graph: every value named by a [`ValueId`], the nodes in
+/// topological order, initializers converted to tensors once (on the load
+/// device, half precision widened to f32), and the inputs' one symbolic
+/// dimension, the batch, identified. What [`crate::Plan::build`] compiles.
 #[derive(Debug)]
 pub struct Graph {
+    /// The file it was read from (for [`Graph::from_proto`], the path it
+    /// was given, for messages).
     pub path: PathBuf,
+    /// The file's `producer_name producer_version`, trimmed (empty when
+    /// it names none).
     pub producer: String,
+    /// The ONNX IR version the file declares.
     pub ir_version: i64,
     /// (domain, version); the default domain is "".
     pub opsets: Vec<(String, i64)>,
     /// The name of every value, indexed by `ValueId`.
     pub values: Vec<String>,
+    /// The run-time inputs, in file order.
     pub inputs: Vec<GraphInput>,
+    /// In file order; at least one.
     pub outputs: Vec<GraphOutput>,
+    /// The constants, in file order, with the value each fills.
     pub initializers: Vec<(ValueId, Tensor)>,
     /// In topological order.
     pub nodes: Vec<Node>,
@@ -71,7 +102,9 @@ pub struct Graph {
 }
 
 impl Graph {
-    /// Read and check an ONNX model file.
+    /// Read and check an ONNX model file; external data is looked up in
+    /// its folder. Errors when the file cannot be read or decoded as an
+    /// ONNX model, and as [`Graph::from_proto`] does.
     pub fn load(path: &Path, device: &Device) -> Result<Graph> {
         let bytes = std::fs::read(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
@@ -85,7 +118,11 @@ impl Graph {
         Graph::from_proto(model, path, base, device)
     }
 
-    /// Check a decoded model. `base_dir` is where external data is looked up.
+    /// Check a decoded model. `path` names it in messages; `base_dir` is
+    /// where external data is looked up. Errors when the graph is empty,
+    /// a value is read but never produced or produced twice, the nodes form
+    /// a cycle, an initializer cannot be converted, or an input is not a
+    /// tensor with a declared shape whose only dynamic axis is the batch.
     pub fn from_proto(model: ModelProto, path: &Path, base_dir: &Path, device: &Device) -> Result<Graph> {
         let invalid = |reason: String| Error::InvalidModel {
             path: path.to_path_buf(),

@@ -15,13 +15,16 @@ use super::ops::{Kernel, Registry, RunCtx};
 mod build;
 mod fusion;
 mod stages;
-pub use build::unsupported_ops;
+pub(crate) use build::unsupported_ops;
 use legible_core::error::{Error, Result};
 pub use stages::Stage;
 
+/// An input of a plan, in the order [`Plan::run`] takes them.
 #[derive(Debug, Clone)]
 pub struct PlanInput {
+    /// As the file names it.
     pub name: String,
+    /// The dtype the plan computes it in (f32 for a half-precision input).
     pub dtype: DType,
     /// With the symbolic batch dimension as `Dim::batch()`.
     pub shape: Vec<Dim>,
@@ -30,9 +33,14 @@ pub struct PlanInput {
     slot: usize,
 }
 
+/// An output of a plan, in the order [`Plan::run`] returns them.
 #[derive(Debug, Clone)]
 pub struct PlanOutput {
+    /// As the file names it.
     pub name: String,
+    /// What the planner inferred of it: dtype, shape with `N` the batch,
+    /// and its value when known at plan time (an output folded to a
+    /// constant is returned without a kernel running).
     pub fact: Fact,
     source: Source,
 }
@@ -59,16 +67,23 @@ struct Step {
 /// Wall time spent in one kernel step over [`Plan::run_profiled`] calls.
 #[derive(Debug, Clone)]
 pub struct StepTime {
+    /// The node whose kernel the step runs (fused neighbours are folded
+    /// into it).
     pub node: String,
+    /// The step's label after fusion, e.g. `Gemm+Relu` or `Mul*Conv`.
     pub label: String,
+    /// Wall time summed over the calls.
     pub total: Duration,
+    /// How many times the step ran: once per chunk of each forward pass.
     pub calls: u64,
 }
 
 /// A model compiled for one device, ready to run at any batch size.
 #[derive(Debug)]
 pub struct Plan {
+    /// In the order [`Plan::run`] takes them.
     pub inputs: Vec<PlanInput>,
+    /// In the graph's order, as [`Plan::run`] returns them.
     pub outputs: Vec<PlanOutput>,
     device: Device,
     /// Constants read by kernels at run time, placed in their slots per call.
@@ -99,7 +114,9 @@ struct Draft {
 }
 
 impl Plan {
-    /// Compile `graph` with the standard op registry.
+    /// Compile `graph` with the standard op registry ([`Registry::standard`]).
+    /// Errors on ops no builder exists for (reported together) and on
+    /// whatever a builder refuses (attributes, dtypes, shapes), naming the node.
     pub fn build(graph: &Graph, device: &Device) -> Result<Plan> {
         Plan::build_with(graph, device, &Registry::standard())
     }
@@ -118,6 +135,8 @@ impl Plan {
         self.row_bytes
     }
 
+    /// Where the constants live and the kernels run; inputs on another
+    /// device are copied here.
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -159,7 +178,10 @@ impl Plan {
         }
     }
 
-    /// The batch size the inputs imply, after checking dtype and shape.
+    /// The batch size the inputs imply, after checking dtype and shape:
+    /// an error names the input whose count, dtype or shape does not match
+    /// the declaration, or whose batch size differs from another's. 1 for
+    /// a model without a batch dimension.
     pub fn bind(&self, inputs: &[Tensor]) -> Result<usize> {
         if inputs.len() != self.inputs.len() {
             return Err(Error::argument(
@@ -227,7 +249,9 @@ impl Plan {
         Ok(batch.unwrap_or(1))
     }
 
-    /// Run one forward pass. Inputs in the order of `self.inputs`.
+    /// Run one forward pass. Inputs in the order of `self.inputs`, outputs
+    /// in that of `self.outputs`. Errors as [`Plan::bind`] does, or when a
+    /// kernel fails (naming its node and input shapes).
     pub fn run(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
         self.run_timed(inputs, None)
     }

@@ -20,6 +20,8 @@ pub struct ExternalData {
 }
 
 impl ExternalData {
+    /// An empty cache resolving locations against `base_dir`, the model's
+    /// folder.
     pub fn new(base_dir: &Path) -> Self {
         Self {
             base_dir: base_dir.to_path_buf(),
@@ -115,6 +117,8 @@ pub fn candle_dtype(elem_type: i32) -> Option<DType> {
     })
 }
 
+/// An ONNX element type's name as the spec writes it (`FLOAT16`), or
+/// `unknown(N)`, for messages.
 pub fn elem_type_name(elem_type: i32) -> String {
     DataType::try_from(elem_type)
         .map(|d| d.as_str_name().to_string())

@@ -16,6 +16,7 @@ use candle_onnx::onnx::{tensor_proto::DataType, AttributeProto, TensorProto};
 use super::tensor_proto::{self, ExternalData};
 use legible_core::error::{Error, Result};
 
+/// Whether `dtype` is one of the half-precision types widened at load.
 pub fn is_half(dtype: DType) -> bool {
     matches!(dtype, DType::F16 | DType::BF16)
 }

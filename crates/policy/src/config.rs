@@ -3,9 +3,10 @@
 //! the legibility head uses. See the README's "Policy sets" section for the
 //! format with examples of all four forms.
 //!
-//! Parsing only checks the file's syntax and types; `set::PolicySet::load`
-//! checks that the pieces fit together (views against the network's input,
-//! action counts, files present) and names the policy and file when not.
+//! Parsing only checks the file's syntax and types;
+//! [`PolicySet::load`](crate::PolicySet::load) checks that the pieces fit
+//! together (views against the network's input, action counts, files
+//! present) and names the policy and file when not.
 
 use std::path::{Path, PathBuf};
 
@@ -29,17 +30,23 @@ pub struct PolicySetConfig {
     /// One network shared by every policy (forms 2 and 3). Without it each
     /// policy names its own `model` or `table` (forms 1 and 4).
     pub network: Option<NetworkConfig>,
+    /// The `[[policy]]` entries, in the order of the Q tensor's `C` axis:
+    /// at least one, names unique and non-empty ([`Self::parse`] checks).
     #[serde(rename = "policy")]
     pub policies: Vec<PolicyConfig>,
+    /// `[observer]`: the observer's action model `g`.
     #[serde(default)]
     pub observer: ObserverConfig,
+    /// `[legibility]`: `alpha`, the prior and the forgetting factor.
     #[serde(default)]
     pub legibility: LegibilityConfig,
 }
 
+/// `[state]`: the state every policy receives, without the batch axis.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateConfig {
+    /// Per-row shape, e.g. `[3, 12, 20]` (`[]` for a scalar state index).
     pub shape: Vec<usize>,
     /// "f32" (default) or "i64".
     #[serde(default = "default_dtype")]
@@ -54,6 +61,8 @@ fn default_dtype() -> String {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NetworkConfig {
+    /// The network file, `.onnx` or `.safetensors`, relative to the set
+    /// file's folder.
     pub model: PathBuf,
     /// Required for safetensors, refused for ONNX (the graph is the spec).
     pub arch: Option<ArchSpec>,
@@ -62,11 +71,16 @@ pub struct NetworkConfig {
     pub heads: Option<usize>,
 }
 
+/// One `[[policy]]` entry: a name and what the form needs (`model`, `view`,
+/// `head` or `table`); which combinations are valid is checked at load.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
+    /// How callers pick this policy as `pi_R`
+    /// ([`PolicySet::policy_index`](crate::PolicySet::policy_index)).
     pub name: String,
-    /// Form 1: this policy's own network file.
+    /// Form 1: this policy's own network file (relative to the set file's
+    /// folder).
     pub model: Option<PathBuf>,
     /// Architecture of `model` when it is safetensors.
     pub arch: Option<ArchSpec>,
@@ -86,6 +100,7 @@ pub struct ViewConfig {
     /// axis 1 is the channel axis of an `[N, C, H, W]` state), in this
     /// order: `{ axis = 1, select = [4, 0, 1] }`.
     pub axis: Option<usize>,
+    /// The indices of `axis` to keep (axis 1 when `axis` is absent).
     pub select: Option<Vec<usize>>,
     /// For integer states: replace each value `from` with `to`, leave the
     /// others: `{ remap = [[3, 1], [4, 0]] }`.
@@ -95,7 +110,10 @@ pub struct ViewConfig {
 /// The observer's action model `g`; Boltzmann with `tau = 1` by default.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(transparent)]
-pub struct ObserverConfig(pub ObserverModel);
+pub struct ObserverConfig(
+    /// The model, as the head takes it.
+    pub ObserverModel,
+);
 
 impl Default for ObserverConfig {
     fn default() -> Self {
@@ -103,6 +121,7 @@ impl Default for ObserverConfig {
     }
 }
 
+/// `[legibility]`: the head's `alpha` and the observer's prior and memory.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LegibilityConfig {
@@ -136,6 +155,8 @@ fn default_forgetting() -> f64 {
 }
 
 impl PolicySetConfig {
+    /// Reads and parses the file at `path` ([`Self::parse`]); an unreadable
+    /// file is [`Error::Io`].
     pub fn from_file(path: &Path) -> Result<PolicySetConfig> {
         let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
@@ -144,7 +165,9 @@ impl PolicySetConfig {
         Self::parse(&text, path)
     }
 
-    /// Parse `text`; `path` is only used in error messages.
+    /// Parse `text`; `path` is only used in error messages. Errors
+    /// ([`Error::Config`]) on bad TOML, unknown keys, no `[[policy]]`, or an
+    /// empty or repeated policy name.
     pub fn parse(text: &str, path: &Path) -> Result<PolicySetConfig> {
         let cfg: PolicySetConfig =
             toml::from_str(text).map_err(|e| Error::config(path, e.to_string().trim_end().to_string()))?;

@@ -6,33 +6,42 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
-use super::network::{forward_in_chunks, QNetwork, StateSpec};
+use super::network::{QNetwork, StateSpec};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
+use legible_core::engine::chunks::forward_in_chunks;
 use legible_core::error::{Error, Result};
 use legible_head::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior};
 
 /// How the set computes its Q-values (the four forms of the set file).
+/// Every `Vec` with one entry per policy is in policy order.
 #[derive(Debug)]
 pub enum SetForm {
     /// One network per policy, same architecture: stacked into one pass.
     /// The networks stay for [`PolicySet::q_values_sequential`].
     Stacked {
+        /// The policies' dense layers side by side, run as one pass.
         stacked: Box<StackedMlp>,
+        /// Each policy's own network.
         networks: Vec<Box<dyn QNetwork>>,
     },
     /// One network per policy, run one after another.
     Separate(Vec<Box<dyn QNetwork>>),
     /// One network over C views of the state, as one pass of B*C rows.
     Shared {
+        /// The network every policy shares; it reads the views' output.
         network: Box<dyn QNetwork>,
+        /// Each policy's view of the set's state.
         views: Vec<View>,
     },
     /// One network with H heads; `heads[c]` is policy c's.
     MultiHead {
+        /// The network, with output `[B, H, A]` or `[B, H*A]`.
         network: Box<dyn QNetwork>,
+        /// Each policy's head index, `< n_heads`.
         heads: Vec<usize>,
+        /// `H`, the network's number of heads.
         n_heads: usize,
     },
     /// One Q-table per policy.
@@ -40,6 +49,8 @@ pub enum SetForm {
 }
 
 impl SetForm {
+    /// A short phrase for logs, `legible bench` and the server's model
+    /// metadata, e.g. `"one multi-head network"`.
     pub fn describe(&self) -> &'static str {
         match self {
             SetForm::Stacked { .. } => "separate networks, stacked into one pass",
@@ -54,12 +65,18 @@ impl SetForm {
 /// The observer and legibility settings from the set file.
 #[derive(Debug, Clone)]
 pub struct SetSettings {
+    /// The head from `[observer]` and `[legibility] alpha`, validated.
     pub head: LegibilityHead,
     /// The observer's prior over the policies; `None` is uniform.
     pub prior: Option<Vec<f64>>,
+    /// The sequential observer's forgetting factor `lambda`, in `(0, 1]`.
     pub forgetting: f64,
 }
 
+/// `C` policies loaded from a set file ([`Self::load`]), answering "the
+/// Q-values of every policy for these `B` states" with one `[B, C, A]`
+/// tensor ([`Self::q_values`]), the input of the legibility head
+/// ([`Self::legibility`]).
 #[derive(Debug)]
 pub struct PolicySet {
     pub(crate) name: String,
@@ -73,22 +90,28 @@ pub struct PolicySet {
 }
 
 impl PolicySet {
+    /// The file's `name`, else the file's stem.
     pub fn name(&self) -> &str {
         &self.name
     }
 
+    /// The set file it was loaded from.
     pub fn path(&self) -> &Path {
         &self.path
     }
 
+    /// The policies' names in file order: `policies()[c]` is index `c` of
+    /// the Q tensor's `C` axis.
     pub fn policies(&self) -> &[String] {
         &self.policies
     }
 
+    /// `C`, at least 1.
     pub fn n_policies(&self) -> usize {
         self.policies.len()
     }
 
+    /// `A`, the same for every policy.
     pub fn n_actions(&self) -> usize {
         self.actions
     }
@@ -98,14 +121,18 @@ impl PolicySet {
         &self.state
     }
 
+    /// Which of the four forms the file loaded into.
     pub fn form(&self) -> &SetForm {
         &self.form
     }
 
+    /// Where the networks run and the Q-values land; states are moved
+    /// here first.
     pub fn device(&self) -> &Device {
         &self.device
     }
 
+    /// The `[observer]` and `[legibility]` settings, validated at load.
     pub fn settings(&self) -> &SetSettings {
         &self.settings
     }
@@ -124,7 +151,10 @@ impl PolicySet {
         })
     }
 
-    /// Q-values of every policy, `[B, C, A]` f32, on the set's device.
+    /// Q-values of every policy, `[B, C, A]` f32, on the set's device, for
+    /// states `[B, ..state().dims]` of `state().dtype` (a tabular set takes
+    /// integer states `[B]` or `[B, 1]`). Errors on another shape or dtype,
+    /// or an empty batch.
     pub fn q_values(&self, states: &Tensor) -> Result<Tensor> {
         let states = self.check(states)?;
         let b = states.dims()[0];

@@ -16,6 +16,10 @@ use legible_core::engine::{host, threads};
 use legible_core::error::{Error, Result};
 use legible_onnx::ops::activation::Activation;
 
+/// The MLPs of a [`SetForm::Stacked`](crate::SetForm::Stacked) set: `C`
+/// chains of dense layers of one shape, run as one pass from shared states
+/// `[B, K]` to Q-values `[B, C, A]`. The loader builds it when every
+/// policy's network is such a chain.
 #[derive(Debug)]
 pub struct StackedMlp {
     policies: usize,
@@ -43,7 +47,7 @@ struct DeviceLayers {
 impl StackedMlp {
     /// Stack `chains[c]` (policy `c`'s layers), or `Ok(None)` when they do
     /// not share one architecture (sizes and activations).
-    pub fn new(chains: &[Vec<DenseLayer>], device: &Device) -> Result<Option<StackedMlp>> {
+    pub(crate) fn new(chains: &[Vec<DenseLayer>], device: &Device) -> Result<Option<StackedMlp>> {
         let Some(first) = chains.first() else {
             return Ok(None);
         };
@@ -129,12 +133,13 @@ impl StackedMlp {
         }))
     }
 
+    /// `A`, the Q-values per policy.
     pub fn actions(&self) -> usize {
         self.actions
     }
 
     /// Q-values `[B, C, A]` for states `[B, K]` (f32, checked by the set).
-    pub fn forward(&self, states: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(&self, states: &Tensor) -> Result<Tensor> {
         let rows = states.dims()[0];
         let ctx = |e| Error::tensor("running the stacked policies", e);
         if let (Some(h), DType::F32) = (&self.host, states.dtype()) {
@@ -149,7 +154,12 @@ impl StackedMlp {
 
     /// Q-values `[B, C, A]` for host states `[B, K]` read in place, or
     /// `None` when the set has no host layers (another device).
-    pub fn forward_host(&self, states: &[f32], rows: usize, device: &Device) -> Result<Option<Tensor>> {
+    pub(crate) fn forward_host(
+        &self,
+        states: &[f32],
+        rows: usize,
+        device: &Device,
+    ) -> Result<Option<Tensor>> {
         let Some(h) = &self.host else { return Ok(None) };
         if !host::is_host(device) {
             return Ok(None);

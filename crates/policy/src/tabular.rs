@@ -10,6 +10,9 @@ use legible_core::arrays;
 use legible_core::engine::host;
 use legible_core::error::{Error, Result};
 
+/// The Q-tables of a [`SetForm::Tabular`](crate::SetForm::Tabular) set,
+/// held as one `[S, C, A]` f32 tensor: a batch of integer states is one
+/// row lookup.
 #[derive(Debug)]
 pub struct Tables {
     /// `[S, C, A]`, f32.
@@ -19,7 +22,7 @@ pub struct Tables {
 
 impl Tables {
     /// Read one `.npy` table per policy: `(policy name, file)`.
-    pub fn load(files: &[(String, std::path::PathBuf)], device: &Device) -> Result<Tables> {
+    pub(crate) fn load(files: &[(String, std::path::PathBuf)], device: &Device) -> Result<Tables> {
         let mut tables = Vec::with_capacity(files.len());
         let mut shape: Option<(usize, usize, &str)> = None;
         for (name, path) in files {
@@ -45,16 +48,18 @@ impl Tables {
         Ok(Tables { q, states })
     }
 
+    /// `S`: the valid states are `0..S`.
     pub fn n_states(&self) -> usize {
         self.states
     }
 
+    /// `A`, the same in every table.
     pub fn n_actions(&self) -> usize {
         self.q.dims()[2]
     }
 
     /// Q-values `[B, C, A]` for integer states `[B]` or `[B, 1]`.
-    pub fn lookup(&self, states: &Tensor) -> Result<Tensor> {
+    pub(crate) fn lookup(&self, states: &Tensor) -> Result<Tensor> {
         let rows = states.elem_count();
         let ok_shape = matches!(states.dims(), [_] | [_, 1]);
         if !ok_shape {

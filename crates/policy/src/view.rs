@@ -10,7 +10,9 @@ use super::network::StateSpec;
 use legible_core::engine::host;
 use legible_core::error::{Error, Result};
 
-/// A checked view: remap values, then keep some indices of one axis.
+/// One policy's view of the state in a
+/// [`SetForm::Shared`](crate::SetForm::Shared) set, from its `view` table,
+/// checked at load: remap values, then keep some indices of one axis.
 #[derive(Debug, Clone)]
 pub struct View {
     remap: Vec<[i64; 2]>,
@@ -21,7 +23,7 @@ pub struct View {
 impl View {
     /// Check `cfg` against the state it will see; `Ok((view, dims the view
     /// gives per row))`, or the reason it does not fit.
-    pub fn new(
+    pub(crate) fn new(
         cfg: &ViewConfig,
         state: &StateSpec,
         device: &Device,
@@ -67,18 +69,18 @@ impl View {
         Ok((View { remap, select }, dims))
     }
 
-    /// Apply the view to states `[B, ...]`.
     /// The indices, when the view only selects along the axis right after
     /// the batch: several such views are one `index_select` of all their
     /// indices (the set's batched pass).
-    pub fn first_axis_select(&self) -> Option<&Tensor> {
+    pub(crate) fn first_axis_select(&self) -> Option<&Tensor> {
         match &self.select {
             Some((1, idx)) if self.remap.is_empty() => Some(idx),
             _ => None,
         }
     }
 
-    pub fn apply(&self, states: &Tensor) -> Result<Tensor> {
+    /// Apply the view to states `[B, ...]`.
+    pub(crate) fn apply(&self, states: &Tensor) -> Result<Tensor> {
         let ctx = |e| Error::tensor("applying a policy view", e);
         let mut x = if self.remap.is_empty() {
             states.clone()

@@ -79,7 +79,11 @@ impl Default for ServerConfig {
 }
 
 impl ServerConfig {
-    /// Checks the values that have a lower bound.
+    /// Checks the values that have a lower bound: `max_batch`, `max_queue`,
+    /// `request_timeout_ms`, `max_body_bytes`, `max_episodes` and
+    /// `episode_ttl_s` must be at least 1 (`max_queue_delay_us` and
+    /// `shutdown_timeout_s` may be 0). The error is an `Error::Argument`
+    /// naming the flag; [`Server::bind`](crate::Server::bind) calls this.
     pub fn validate(&self) -> Result<()> {
         let at_least_one = [
             ("--max-batch", self.max_batch as u64),
@@ -97,18 +101,22 @@ impl ServerConfig {
         Ok(())
     }
 
+    /// `max_queue_delay_us` as a [`Duration`].
     pub fn max_queue_delay(&self) -> Duration {
         Duration::from_micros(self.max_queue_delay_us)
     }
 
+    /// `request_timeout_ms` as a [`Duration`].
     pub fn request_timeout(&self) -> Duration {
         Duration::from_millis(self.request_timeout_ms)
     }
 
+    /// `episode_ttl_s` as a [`Duration`].
     pub fn episode_ttl(&self) -> Duration {
         Duration::from_secs(self.episode_ttl_s)
     }
 
+    /// `shutdown_timeout_s` as a [`Duration`].
     pub fn shutdown_timeout(&self) -> Duration {
         Duration::from_secs(self.shutdown_timeout_s)
     }

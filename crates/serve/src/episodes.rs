@@ -220,12 +220,10 @@ impl EpisodeStore {
         }
     }
 
-    pub fn len(&self) -> usize {
+    /// Episodes held (the tests' view; `legible_episodes` in the metrics).
+    #[cfg(test)]
+    fn len(&self) -> usize {
         self.lock().map.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 
     fn insert(&self, inner: &mut Inner, id: &str, state: EpisodeState, now: Instant, busy: bool) {

@@ -1,32 +1,82 @@
 //! `legible serve`: an HTTP inference server for a policy set, with
 //! dynamic batching.
 //!
-//! Layers, from the socket inward (the README's "Serving" section has the
-//! protocol, ARCHITECTURE.md the data flow):
+//! The public API is small: [`ServerConfig`] (every knob, as clap flags,
+//! environment variables or serde), [`Server`] (bind, then run until a
+//! shutdown future completes), [`shutdown_signal`] (Ctrl-C or SIGTERM),
+//! [`Metrics`] and [`Histogram`] (what `GET /metrics` exports) and
+//! [`EngineGate`] (holds the engine, for tests and benches). The README's
+//! "Serving" section has the protocol.
 //!
-//! - [`routes`]: axum routes, the body limit, metrics per route and status;
-//! - [`kserve`] and [`act`]: the two protocols' JSON, parsed into one
-//!   [`infer::Inference`] (states converted by [`state`]);
-//! - [`infer`]: episodes in, the queue, the answer, episodes out;
-//! - [`episodes`]: the sequential observer's per-episode state, server-side
+//! Inside, from the socket inward (ARCHITECTURE.md has the data flow):
+//!
+//! - `routes`: axum routes, the body limit, metrics per route and status;
+//! - `kserve` and `act`: the two protocols' JSON, parsed into one
+//!   `Inference` (states converted by `state`);
+//! - `infer`: episodes in, the queue, the answer, episodes out;
+//! - `episodes`: the sequential observer's per-episode state, server-side
 //!   (TTL, LRU bound) or client-carried;
-//! - [`batcher`]: the bounded queue and the rule that coalesces requests
+//! - `batcher`: the bounded queue and the rule that coalesces requests
 //!   into batches (Triton's dynamic batcher semantics);
-//! - [`worker`]: the engine (policy set and legibility head) on its own OS
+//! - `worker`: the engine (policy set and legibility head) on its own OS
 //!   thread, which owns the queue's receiving end;
-//! - [`metrics`]: Prometheus text at `/metrics`.
+//! - `metrics`: Prometheus text at `/metrics`.
+//!
+//! # Example
+//!
+//! Serve the shipped CartPole set on a free loopback port, ask it whether
+//! it is live, and shut it down:
+//!
+//! ```rust
+//! use std::io::{Read, Write};
+//!
+//! use candle_core::Device;
+//! use legible_policy::PolicySet;
+//! use legible_serve::{Server, ServerConfig};
+//!
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let config = ServerConfig {
+//!     policies: concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cartpole-targets/set.toml").into(),
+//!     addr: "127.0.0.1:0".parse()?,
+//!     ..ServerConfig::default()
+//! };
+//! let set = PolicySet::load(&config.policies, &Device::Cpu)?;
+//! let rt = tokio::runtime::Runtime::new()?;
+//! let server = rt.block_on(Server::bind(config, set))?;
+//! let addr = server.local_addr(); // the real port, not 0
+//! assert_eq!(server.model_name(), "cartpole-targets");
+//!
+//! let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+//! let serving = rt.spawn(server.run(async {
+//!     let _ = stopped.await;
+//! }));
+//!
+//! let mut http = std::net::TcpStream::connect(addr)?;
+//! http.write_all(b"GET /v2/health/live HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")?;
+//! let mut reply = String::new();
+//! http.read_to_string(&mut reply)?;
+//! assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
+//! assert!(reply.ends_with(r#"{"live":true}"#), "{reply}");
+//!
+//! stop.send(()).ok();
+//! rt.block_on(serving)??; // requests drained, engine thread stopped
+//! # Ok(())
+//! # }
+//! ```
 
-pub mod act;
-pub mod batcher;
-pub mod config;
-pub mod episodes;
-pub mod infer;
-pub mod kserve;
-pub mod metrics;
-pub mod reply;
-pub mod routes;
-pub mod state;
-pub mod worker;
+#![warn(missing_docs)]
+
+mod act;
+mod batcher;
+mod config;
+mod episodes;
+mod infer;
+mod kserve;
+mod metrics;
+mod reply;
+mod routes;
+mod state;
+mod worker;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -36,7 +86,7 @@ use std::sync::Arc;
 use tokio::net::TcpListener;
 
 pub use config::ServerConfig;
-pub use metrics::Metrics;
+pub use metrics::{Histogram, Metrics};
 pub use worker::EngineGate;
 
 use episodes::EpisodeStore;
@@ -44,7 +94,8 @@ use infer::{AppState, ModelInfo};
 use legible_core::error::{Error, Result};
 use legible_policy::PolicySet;
 
-/// A bound, not yet running server.
+/// A bound, not yet running server: the socket is listening and the engine
+/// thread is up, but no request is answered until [`Server::run`].
 pub struct Server {
     listener: TcpListener,
     app: Arc<AppState>,
@@ -54,7 +105,14 @@ pub struct Server {
 
 impl Server {
     /// Binds `config.addr` and starts the engine thread and the batcher
-    /// (call inside a tokio runtime).
+    /// (call inside a tokio runtime). `config.policies` is not read here:
+    /// `set` is what gets served.
+    ///
+    /// Errors: an [`Error::Argument`] when `config` fails
+    /// [`ServerConfig::validate`], the address cannot be bound (`--addr`)
+    /// or the engine thread cannot start; an error naming the setting when
+    /// the set's prior or forgetting factor does not make a valid
+    /// sequential observer.
     pub async fn bind(config: ServerConfig, set: PolicySet) -> Result<Server> {
         config.validate()?;
         let model = ModelInfo::of(&set)?;
@@ -96,22 +154,31 @@ impl Server {
         self.listener.local_addr().unwrap_or(self.app.config.addr)
     }
 
+    /// The live metrics (shared with the running server, so a handle taken
+    /// before [`Server::run`] keeps counting while it serves).
     pub fn metrics(&self) -> Arc<Metrics> {
         self.app.metrics.clone()
     }
 
-    /// Holds the engine (for tests and benches).
+    /// The gate in front of the engine thread: close it to hold every batch
+    /// (for tests and benches that need a full queue or requests in flight).
     pub fn engine_gate(&self) -> Arc<EngineGate> {
         self.gate.clone()
     }
 
+    /// The set's name: the one model this server serves, as it appears in
+    /// `/v2/models/{name}` (any other name gets 404).
     pub fn model_name(&self) -> &str {
         &self.app.model.name
     }
 
-    /// Serves until `shutdown` completes, then stops accepting, lets the
-    /// requests in flight finish (at most `shutdown_timeout`), drains the
-    /// queue and stops the engine thread.
+    /// Serves until `shutdown` completes, then stops accepting (readiness
+    /// turns 503), lets the requests in flight finish (at most
+    /// `shutdown_timeout_s`), drains the queue and stops the engine thread.
+    ///
+    /// Returns `Ok` also when the grace period runs out (it then returns at
+    /// once, with a note on stderr, leaving the engine thread behind); an
+    /// error only when accepting connections fails.
     pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
         let Server {
             listener,
@@ -154,7 +221,9 @@ impl Server {
     }
 }
 
-/// Completes on Ctrl-C or SIGTERM.
+/// Completes on Ctrl-C or (on Unix) SIGTERM: the `shutdown` future that
+/// `legible serve` gives [`Server::run`]. If the SIGTERM handler cannot be
+/// installed, only Ctrl-C counts.
 pub async fn shutdown_signal() {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;

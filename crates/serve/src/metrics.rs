@@ -18,7 +18,9 @@ const LATENCY_BUCKETS: &[f64] = &[
 /// Batch-size buckets, rows.
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0];
 
-/// A cumulative histogram with fixed bucket bounds.
+/// A cumulative histogram with fixed bucket bounds (Prometheus
+/// semantics: bucket `le` counts observations `<= le`). Lock-free;
+/// [`Metrics`] holds the server's, which only the server records into.
 #[derive(Debug)]
 pub struct Histogram {
     bounds: &'static [f64],
@@ -39,7 +41,8 @@ impl Histogram {
         }
     }
 
-    pub fn observe(&self, v: f64) {
+    /// Records one observation `v` (in the histogram's unit).
+    pub(crate) fn observe(&self, v: f64) {
         let i = self
             .bounds
             .iter()
@@ -54,14 +57,18 @@ impl Histogram {
             });
     }
 
-    pub fn observe_duration(&self, d: Duration) {
+    /// Records a duration, in seconds.
+    pub(crate) fn observe_duration(&self, d: Duration) {
         self.observe(d.as_secs_f64());
     }
 
+    /// The sum of every observation so far (seconds for the latency
+    /// histograms, rows or requests for the batch ones).
     pub fn sum(&self) -> f64 {
         f64::from_bits(self.sum.load(Ordering::Relaxed))
     }
 
+    /// How many observations there have been; `sum() / count()` is the mean.
     pub fn count(&self) -> u64 {
         self.count.load(Ordering::Relaxed)
     }
@@ -88,14 +95,17 @@ impl Histogram {
     }
 }
 
-/// Every metric the server exports.
+/// Every metric the server exports: the histograms are readable here, all
+/// of it (per-route counters and latencies, gauges) through
+/// [`Metrics::render`]. [`Server::metrics`](crate::Server::metrics) hands
+/// out the live one.
 #[derive(Debug)]
 pub struct Metrics {
     /// Requests answered, by route template and status code.
     requests: Mutex<BTreeMap<(String, u16), u64>>,
     /// End-to-end latency of the inference routes, by route.
     latency: Mutex<BTreeMap<String, std::sync::Arc<Histogram>>>,
-    /// Enqueue to hand-over to the engine.
+    /// Enqueue to hand-over to the engine, seconds.
     pub queue_wait: Histogram,
     /// Rows per engine call.
     pub batch_size: Histogram,
@@ -104,15 +114,17 @@ pub struct Metrics {
     /// One engine call (Q-values and head), seconds.
     pub compute: Histogram,
     /// Requests waiting for the engine.
-    pub queue_depth: AtomicUsize,
+    pub(crate) queue_depth: AtomicUsize,
     /// Requests accepted and not yet answered (queued or running).
-    pub in_flight: AtomicUsize,
+    pub(crate) in_flight: AtomicUsize,
     /// Requests that timed out before the engine reached them.
-    pub dropped_timed_out: AtomicU64,
-    /// Episodes in the store, and evictions by reason.
-    pub episodes: AtomicUsize,
-    pub episodes_expired: AtomicU64,
-    pub episodes_evicted: AtomicU64,
+    pub(crate) dropped_timed_out: AtomicU64,
+    /// Episodes in the store.
+    pub(crate) episodes: AtomicUsize,
+    /// Episodes forgotten after the TTL.
+    pub(crate) episodes_expired: AtomicU64,
+    /// Episodes evicted to make room (least recently used first).
+    pub(crate) episodes_evicted: AtomicU64,
 }
 
 impl Default for Metrics {
@@ -136,13 +148,13 @@ impl Default for Metrics {
 
 impl Metrics {
     /// Counts one answered request.
-    pub fn record_request(&self, route: &str, status: u16) {
+    pub(crate) fn record_request(&self, route: &str, status: u16) {
         let mut m = self.requests.lock().unwrap_or_else(|p| p.into_inner());
         *m.entry((route.to_string(), status)).or_insert(0) += 1;
     }
 
     /// Observes the latency of one inference request.
-    pub fn record_latency(&self, route: &str, d: Duration) {
+    pub(crate) fn record_latency(&self, route: &str, d: Duration) {
         let h = {
             let mut m = self.latency.lock().unwrap_or_else(|p| p.into_inner());
             m.entry(route.to_string())
@@ -152,7 +164,8 @@ impl Metrics {
         h.observe_duration(d);
     }
 
-    /// The Prometheus text exposition.
+    /// The Prometheus text exposition (format 0.0.4): exactly what
+    /// `GET /metrics` answers, every metric with its `# HELP` and `# TYPE`.
     pub fn render(&self) -> String {
         let mut out = String::with_capacity(8192);
         let load = |a: &AtomicUsize| a.load(Ordering::Relaxed);

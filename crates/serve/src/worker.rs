@@ -30,11 +30,14 @@ pub struct EngineGate {
 }
 
 impl EngineGate {
-    /// The next batch waits (the one running finishes).
+    /// Holds the engine: the next batch waits until [`EngineGate::open`]
+    /// (the batch already running finishes). Requests keep queueing, up to
+    /// `max_queue`, and time out as usual.
     pub fn close(&self) {
         *self.closed.lock().unwrap_or_else(|p| p.into_inner()) = true;
     }
 
+    /// Lets the engine take batches again, waking it if it waits.
     pub fn open(&self) {
         *self.closed.lock().unwrap_or_else(|p| p.into_inner()) = false;
         self.cv.notify_all();

@@ -19,9 +19,15 @@ const LEGACY_MAGIC: [u8; 15] = [
     0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19, 0x2e,
 ];
 
+/// Which of the two containers a file is; its `Display` names it for the
+/// user ("torch.save zip archive").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
+    /// A zip of `NAME/data.pkl` and one `NAME/data/<key>` entry per storage
+    /// (`torch.save`'s default since PyTorch 1.6).
     Zip,
+    /// Pickles back to back followed by the raw storages
+    /// (`_use_new_zipfile_serialization=False`).
     Legacy,
 }
 
@@ -46,8 +52,12 @@ enum Storages {
 
 /// A `torch.save` file with its object tree; storages are read on demand.
 pub struct Archive {
+    /// The file it was opened from, for error messages.
     pub path: PathBuf,
+    /// Zip or legacy.
     pub format: Format,
+    /// The unpickled top-level object (`data.pkl`): for a state dict, a
+    /// [`Value::Dict`] of [`Value::Tensor`] views.
     pub root: Value,
     /// Every class or function the pickle names, as `module.name`.
     pub globals: Vec<String>,
@@ -88,6 +98,12 @@ fn first_bytes(path: &Path) -> Result<(Vec<u8>, u64)> {
 }
 
 impl Archive {
+    /// Open a `torch.save` file: check and unpickle its object tree (a
+    /// legacy file's storages are read too, a zip's wait for
+    /// [`Archive::storage`]). [`Error::Convert`] with the reason for what is
+    /// not a readable `torch.save` file (a TorchScript archive, a plain
+    /// pickle, a safetensors file, a truncated one), [`Error::Io`] when it
+    /// cannot be read.
     pub fn open(path: &Path) -> Result<Archive> {
         let (head, len) = first_bytes(path)?;
         if head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06") {

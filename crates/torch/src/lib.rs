@@ -19,6 +19,32 @@
 //! protocol 2 (`pickle_protocol=4`; protocol 3's BINBYTES), whole pickled
 //! modules (`torch.save(model)`), stable-baselines3 `model.zip` archives,
 //! quantized / sparse / meta tensors, big-endian files, and anything truncated.
+//!
+//! The entry points are [`convert`] (what `legible convert` runs) and
+//! [`read_state_dict`], for the tensors without writing them.
+//!
+//! # Example
+//!
+//! Read a CleanRL-style `QNetwork` state dict, then write it as safetensors:
+//!
+//! ```rust
+//! use legible_torch::{convert, read_state_dict, Options};
+//! use std::path::Path;
+//!
+//! let pt = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/pytorch/qnet.pt"));
+//! let sd = read_state_dict(pt, None)?;
+//! assert_eq!(sd.key, None); // the state dict is the top-level object
+//! assert_eq!(sd.tensors[0].name, "network.0.bias"); // sorted by name
+//!
+//! let out = std::env::temp_dir().join(format!("legible-torch-doc-{}.safetensors", std::process::id()));
+//! let summary = convert(pt, &out, &Options::default())?;
+//! assert_eq!(summary.tensors, 6); // network.{0,2,4}.{weight,bias}
+//! assert_eq!(summary.dtypes["F32"], 6);
+//! std::fs::remove_file(&out).unwrap();
+//! # Ok::<(), legible_core::Error>(())
+//! ```
+
+#![warn(missing_docs)]
 
 mod archive;
 mod scan;
@@ -31,12 +57,14 @@ use std::path::{Path, PathBuf};
 
 pub use archive::{Archive, Format};
 pub use tensor::{parse_float_dtype, RawTensor};
+pub use value::{Key, TensorRef, Value};
 
 use legible_core::error::{Error, Result};
 
 /// A state dict read out of a checkpoint.
 #[derive(Debug)]
 pub struct StateDict {
+    /// The container the file is.
     pub format: Format,
     /// The dotted key it was under; None for the top level.
     pub key: Option<String>,
@@ -55,7 +83,11 @@ fn err(path: &Path, reason: impl Into<String>) -> Error {
 }
 
 /// Read the state dict of `path`: under the dotted `key`, or found as
-/// [`select::select`] describes.
+/// [`select::select`] describes, tensors copied out contiguous. An
+/// [`Error::Convert`] that says why for a file it refuses (see the crate
+/// docs), a key that is not there, an ambiguous choice, pickled code inside
+/// the state dict, or a view past its storage; [`Error::Io`] when the file
+/// cannot be read.
 pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
     let mut archive = Archive::open(path)?;
     let (key, value, note) = select::select(&archive.root, key).map_err(|e| err(path, e))?;
@@ -156,19 +188,25 @@ pub struct Options {
 /// What [`convert`] wrote.
 #[derive(Debug)]
 pub struct Summary {
+    /// The container the input file is.
     pub format: Format,
+    /// The dotted key the state dict was under; None for the top level.
     pub key: Option<String>,
+    /// Tensors written (after `--prefix`).
     pub tensors: usize,
+    /// Elements over all tensors written.
     pub parameters: usize,
     /// Tensor count per dtype, `F32` -> 6.
     pub dtypes: BTreeMap<String, usize>,
+    /// The safetensors file written.
     pub out: PathBuf,
+    /// [`StateDict::notes`]: which key was picked, what was skipped.
     pub notes: Vec<String>,
 }
 
 /// Keep the tensors under `prefix` (a dotted key prefix: `q_net` keeps
 /// `q_net.0.weight`, not `q_net_target.0.weight`), optionally renamed.
-pub fn filter_prefix(
+pub(crate) fn filter_prefix(
     tensors: Vec<RawTensor>,
     prefix: &str,
     strip: bool,
@@ -200,7 +238,7 @@ pub fn filter_prefix(
 }
 
 /// Write tensors as safetensors (all at once, so a failure leaves no partial file).
-pub fn write_safetensors(
+pub(crate) fn write_safetensors(
     tensors: &[RawTensor],
     out: &Path,
     metadata: BTreeMap<String, String>,
@@ -221,7 +259,11 @@ pub fn write_safetensors(
     })
 }
 
-/// Read `input`'s state dict and write it to `out` as safetensors.
+/// Read `input`'s state dict and write it to `out` as safetensors, with
+/// `{"format": "pt"}` (and `source_key`) in its metadata; `out` is
+/// overwritten. The errors of [`read_state_dict`], and
+/// [`Error::Argument`] for `strip_prefix` without `prefix`, an `out` that
+/// is the input file, or a `prefix` no tensor name has.
 pub fn convert(input: &Path, out: &Path, opts: &Options) -> Result<Summary> {
     if opts.strip_prefix && opts.prefix.is_none() {
         return Err(Error::argument("--strip-prefix", "needs --prefix"));

@@ -4,7 +4,7 @@
 use super::value::{is_data_module, Key, TensorRef, Value};
 
 /// Keys that hold the model in common checkpoints, best first.
-pub const PREFERRED_KEYS: &[&str] = &[
+pub(crate) const PREFERRED_KEYS: &[&str] = &[
     "state_dict",
     "model_state_dict",
     "model",
@@ -22,7 +22,8 @@ pub const PREFERRED_KEYS: &[&str] = &[
 /// How deep the search for a state dict looks.
 const MAX_SEARCH_DEPTH: usize = 6;
 
-pub fn each_tensor(v: &Value, f: &mut impl FnMut(&TensorRef)) {
+/// Call `f` on every tensor under `v`, through nested dicts.
+pub(crate) fn each_tensor(v: &Value, f: &mut impl FnMut(&TensorRef)) {
     match v {
         Value::Tensor(t) => f(t),
         Value::Dict(d) => d.iter().for_each(|(_, v)| each_tensor(v, f)),
@@ -92,7 +93,7 @@ fn rank(path: &[Key]) -> Vec<usize> {
 }
 
 /// `a (int), b (dict of 2), ...`: what a dict holds, for error messages.
-pub fn list_keys(d: &[(Key, Value)]) -> String {
+pub(crate) fn list_keys(d: &[(Key, Value)]) -> String {
     const SHOWN: usize = 16;
     // candle's reader does not keep a dict's order (it reverses each
     // SETITEMS batch): list keys sorted.
@@ -162,6 +163,13 @@ fn resolve<'a>(root: &'a Value, key: &str) -> Result<&'a Value, String> {
 
 /// The dict to convert: its dotted key (None for the top level), the value,
 /// and a note for the user when it was found by looking.
+///
+/// With `key`, the dict under that dotted path. Without, the top level if
+/// it is a flat dict of tensors, else the one such dict found up to 6 levels
+/// down (optimizer, scheduler and scaler states never count), or among
+/// several the one under the best-ranked key (`state_dict`,
+/// `model_state_dict`, `model`, `q_network`, ...). The error says which
+/// keys there are when none or several equally good ones are found.
 pub fn select<'a>(
     root: &'a Value,
     key: Option<&str>,

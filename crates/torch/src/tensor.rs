@@ -8,25 +8,31 @@ use super::value::TensorRef;
 /// A tensor with its data laid out contiguously (row-major), little-endian.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RawTensor {
+    /// Its dotted name in the state dict (`network.0.weight`).
     pub name: String,
+    /// The element type, as safetensors names it.
     pub dtype: Dtype,
+    /// Dims, outermost first; empty for a 0-d scalar.
     pub shape: Vec<usize>,
+    /// `numel() * dtype size` bytes.
     pub data: Vec<u8>,
 }
 
 impl RawTensor {
+    /// Elements: the product of `shape` (1 for a scalar).
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }
 }
 
-pub fn elem_size(dtype: Dtype) -> usize {
+/// Bytes per element (1 for bool).
+pub(crate) fn elem_size(dtype: Dtype) -> usize {
     dtype.bitsize() / 8
 }
 
 /// The lowest storage element count that holds the view, checked against
 /// overflow: `offset + sum((size - 1) * stride) + 1`, or 0 when empty.
-pub fn extent(t: &TensorRef) -> Option<usize> {
+pub(crate) fn extent(t: &TensorRef) -> Option<usize> {
     if t.shape.contains(&0) {
         return Some(0);
     }
@@ -40,7 +46,7 @@ pub fn extent(t: &TensorRef) -> Option<usize> {
 /// Copy the view `t` out of `storage` (the storage's bytes, at least
 /// [`extent`] elements) into row-major order. Handles any strides: a
 /// transposed weight, a slice of a shared storage, a broadcast (stride 0).
-pub fn gather(t: &TensorRef, storage: &[u8]) -> Vec<u8> {
+pub(crate) fn gather(t: &TensorRef, storage: &[u8]) -> Vec<u8> {
     let es = elem_size(t.dtype);
     let numel: usize = t.shape.iter().product();
     if numel == 0 {
@@ -86,7 +92,8 @@ pub fn gather(t: &TensorRef, storage: &[u8]) -> Vec<u8> {
     }
 }
 
-pub fn is_float(dtype: Dtype) -> bool {
+/// F16, BF16, F32 or F64: the dtypes [`cast`] converts.
+pub(crate) fn is_float(dtype: Dtype) -> bool {
     matches!(dtype, Dtype::F16 | Dtype::BF16 | Dtype::F32 | Dtype::F64)
 }
 
@@ -101,7 +108,7 @@ fn decode(dtype: Dtype, b: &[u8]) -> f64 {
 
 /// Cast a float tensor to another float dtype (round to nearest even, as
 /// PyTorch's `.to()`); anything else is returned as is.
-pub fn cast(t: RawTensor, to: Dtype) -> RawTensor {
+pub(crate) fn cast(t: RawTensor, to: Dtype) -> RawTensor {
     if t.dtype == to || !is_float(t.dtype) || !is_float(to) {
         return t;
     }

@@ -10,19 +10,25 @@ use safetensors::Dtype;
 pub struct TensorRef {
     /// The storage's key: the zip entry `data/<key>`, or the legacy file's record.
     pub storage: String,
+    /// The storage's element type (`torch.FloatStorage` is F32).
     pub dtype: Dtype,
     /// Elements in the whole storage (other tensors may share it).
     pub storage_numel: usize,
     /// Where the view starts, in elements.
     pub offset: usize,
+    /// PyTorch's `size()`.
     pub shape: Vec<usize>,
     /// In elements, as PyTorch's `stride()`.
     pub stride: Vec<usize>,
 }
 
+/// A pickled object, read as far as a checkpoint needs.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Value {
+    /// A tensor or `nn.Parameter`: its view, not yet its data.
     Tensor(TensorRef),
+    /// A dict (`OrderedDict` too), in no particular order: candle's reader
+    /// does not keep it.
     Dict(Vec<(Key, Value)>),
     /// A pickled call of `module.name` that is not a tensor (never run).
     Call(String),
@@ -34,8 +40,10 @@ pub enum Value {
     Other(String),
 }
 
+/// A dict key; its `Display` is the key as written.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Key {
+    /// A str key: what state dicts use.
     Str(String),
     /// A non-string key (an optimizer's parameter index), as written.
     Other(String),
@@ -70,7 +78,7 @@ impl Value {
 /// Modules whose objects are plain data in checkpoints (numbers, bytes,
 /// containers, dtypes): harmless to skip. A call to anything else inside a
 /// state dict is refused rather than skipped.
-pub fn is_data_module(name: &str) -> bool {
+pub(crate) fn is_data_module(name: &str) -> bool {
     let module = name.rsplit_once('.').map_or(name, |(m, _)| m);
     let root = module.split('.').next().unwrap_or(module);
     matches!(
@@ -217,7 +225,8 @@ fn call(callable: Object, args: Object) -> Value {
     }
 }
 
-pub fn describe_object(o: &Object) -> String {
+/// What a raw pickle object is, for messages: "an int", "a list of 3".
+pub(crate) fn describe_object(o: &Object) -> String {
     match o {
         Object::Class {
             module_name,
@@ -244,7 +253,7 @@ pub fn describe_object(o: &Object) -> String {
 }
 
 /// Turn candle's object into a [`Value`], consuming it.
-pub fn from_object(o: Object) -> Value {
+pub(crate) fn from_object(o: Object) -> Value {
     match o {
         Object::Reduce { callable, args } => call(*callable, *args),
         Object::Dict(items) => Value::Dict(

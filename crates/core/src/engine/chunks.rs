@@ -21,6 +21,11 @@ const MIN_CHUNK_ROWS: usize = 16;
 /// CartPole-size MLP takes ~7 us for 32 rows, well above the hand-over.
 const MIN_SPLIT_ROWS: usize = 32;
 
+/// Rows per chunk for a network whose largest per-row intermediate takes
+/// `row_bytes` bytes: the budget (256 KiB, or `LEGIBLE_CHUNK_BYTES`) over
+/// `row_bytes`, at least 16 rows. `usize::MAX` (never split) for `None`
+/// or 0 bytes, a zero budget, or a device other than the CPU. What
+/// [`forward_in_chunks`] takes as `chunk`.
 pub fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
     static BUDGET: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     let budget = *BUDGET.get_or_init(|| {

@@ -11,7 +11,7 @@ use super::threads;
 /// traffic (a 3136 x 512 layer streams 6.4 MB of weights per call, ~25 GB/s
 /// on one core here), which is why large layers split their rows across
 /// threads (`gemv_row`): each core brings its own bandwidth.
-pub fn gemv_accumulate(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
+pub(crate) fn gemv_accumulate(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
     debug_assert!(col0 + out.len() <= stride && w.len() >= x.len() * stride);
     #[cfg(target_arch = "x86_64")]
     {

@@ -6,7 +6,7 @@ pub mod conv;
 pub mod dense;
 pub mod gemv;
 pub mod host;
-pub mod pool;
+pub(crate) mod pool;
 pub mod threads;
 pub mod transpose;
 pub mod vmath;

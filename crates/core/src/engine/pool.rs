@@ -53,6 +53,8 @@ struct Slot {
 // READY (Acquire, pairing with the caller's Release store).
 unsafe impl Sync for Slot {}
 
+/// Helper threads that spin between jobs, for [`super::threads`]'
+/// parallel calls; one process-wide instance ([`Pool::global`]).
 pub struct Pool {
     slots: Vec<Arc<Slot>>,
     busy: AtomicBool,

@@ -112,7 +112,7 @@ impl Drop for PartGuard {
 }
 
 /// How many threads a kernel doing `work` multiply-adds should use.
-pub fn threads_for(work: usize) -> usize {
+pub(crate) fn threads_for(work: usize) -> usize {
     let max = max_threads();
     if max <= 1 || IN_PART.with(|p| p.get()) {
         return 1;
@@ -125,7 +125,7 @@ pub fn threads_for(work: usize) -> usize {
 /// thread: the engine's coarse-grained parallelism (independent row
 /// blocks of a batch), which pays one hand-over per call where splitting
 /// every kernel pays one per kernel. The calling thread runs the first
-/// share; helpers that spin between calls ([`super::pool`]) run the rest.
+/// share; helpers that spin between calls (`engine::pool`) run the rest.
 pub fn map_parts<T: Send>(parts: usize, work: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
     let threads = threads_for(work).min(parts);
     if threads <= 1 {
@@ -149,7 +149,7 @@ pub fn map_parts<T: Send>(parts: usize, work: usize, f: impl Fn(usize) -> T + Sy
 }
 
 /// [`map_parts`] for parts that write their results themselves.
-pub fn for_each_part(parts: usize, work: usize, f: impl Fn(usize) + Sync) {
+pub(crate) fn for_each_part(parts: usize, work: usize, f: impl Fn(usize) + Sync) {
     let threads = threads_for(work).min(parts);
     if threads <= 1 {
         return (0..parts).for_each(f);

@@ -31,6 +31,7 @@ pub struct GoalPolicies {
 /// A rollout with its legibility.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scored {
+    /// The rollout (see [`rollout`]).
     pub trajectory: Trajectory,
     /// `L`: the mean of `P^H(pi_R | s_t, a_t)` over the steps (`None` for
     /// a start in the goal).
@@ -86,7 +87,7 @@ impl GoalPolicies {
 }
 
 /// A start cell must be one of the 49 states.
-pub fn check_start(start: usize) -> Result<()> {
+pub(crate) fn check_start(start: usize) -> Result<()> {
     if start < N_STATES {
         Ok(())
     } else {
@@ -103,8 +104,11 @@ pub fn check_start(start: usize) -> Result<()> {
 /// Both policies of every goal, and the head that made them.
 #[derive(Debug, Clone)]
 pub struct Evaluation {
+    /// The policy set's `name`.
     pub set_name: String,
+    /// The observer and `alpha` the legible policies were computed with.
     pub head: LegibilityHead,
+    /// One entry per goal, in goal order (`g0`, `g1`, `g2`).
     pub goals: Vec<GoalPolicies>,
 }
 

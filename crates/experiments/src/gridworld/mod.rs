@@ -52,13 +52,18 @@ pub const CENTRE_START: usize = (SIZE / 2) * SIZE + SIZE / 2;
 /// The four moves, in table column order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Action {
+    /// Row - 1 (column 0).
     Up = 0,
+    /// Row + 1 (column 1).
     Down = 1,
+    /// Column - 1 (column 2).
     Left = 2,
+    /// Column + 1 (column 3).
     Right = 3,
 }
 
 impl Action {
+    /// Every action, in table column order.
     pub const ALL: [Action; N_ACTIONS] = [Action::Up, Action::Down, Action::Left, Action::Right];
 
     /// The action of table column `i`.
@@ -66,6 +71,7 @@ impl Action {
         Action::ALL.get(i).copied()
     }
 
+    /// The action's table column (the inverse of [`Action::from_index`]).
     pub fn index(self) -> usize {
         self as usize
     }

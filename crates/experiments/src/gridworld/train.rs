@@ -48,10 +48,13 @@ pub const OBSERVER_TAU: f64 = 0.1;
 /// Q-learning hyperparameters.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainConfig {
+    /// Goal `i` learns from `StdRng::seed_from_u64(seed + i)`.
     pub seed: u64,
     /// Episodes per goal.
     pub episodes: usize,
+    /// Step size `lr` of the update, in `(0, 1]`.
     pub learning_rate: f64,
+    /// Discount `gamma`, in `(0, 1)`.
     pub discount: f64,
     /// Probability of a uniformly random action.
     pub epsilon: f64,
@@ -100,7 +103,9 @@ impl TrainConfig {
 /// One goal's learned table, `[N_STATES * N_ACTIONS]` row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct QTable {
+    /// The goal cell (a state) the table was learned for.
     pub goal: usize,
+    /// `Q(s, a)` at `s * N_ACTIONS + a`.
     pub values: Vec<f32>,
 }
 
@@ -124,7 +129,10 @@ pub struct TrainReport {
     pub success: Vec<f64>,
 }
 
-/// Learn the three tables (goal order `g0`, `g1`, `g2`).
+/// Learn the three tables (goal order `g0`, `g1`, `g2`). Errors (naming
+/// the field) when a hyperparameter is out of range: no episodes or
+/// steps, `learning_rate` outside `(0, 1]`, `discount` outside `(0, 1)`,
+/// `epsilon` outside `[0, 1]`.
 pub fn train(cfg: &TrainConfig) -> Result<(Vec<QTable>, TrainReport)> {
     cfg.validate()?;
     let mut tables = Vec::with_capacity(GOALS.len());

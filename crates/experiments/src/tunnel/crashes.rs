@@ -18,19 +18,25 @@ use super::env::{Agent, Tunnel};
 /// Crashes of one rollout, by kind and by the shape hit.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct Crashes {
+    /// Episodes that ended in an obstacle: `blind + dead_end`.
     pub crashes: usize,
+    /// Crashes where another move from the cell before was still safe.
     pub blind: usize,
+    /// Crashes after entering a cell from which every path hits an obstacle.
     pub dead_end: usize,
     /// Mean steps from entering the dead end to the crash (0 with none).
     pub dead_end_steps: f64,
+    /// Crashes into a 2 x 2 or 3 x 3 square.
     pub square: usize,
+    /// Crashes into a vertical line.
     pub vertical: usize,
+    /// Crashes into a horizontal line.
     pub horizontal: usize,
 }
 
 impl Crashes {
     /// The counts as `(row name, cell)`, in table order.
-    pub fn rows(&self) -> [(&'static str, String); 7] {
+    pub(crate) fn rows(&self) -> [(&'static str, String); 7] {
         [
             ("crashes", self.crashes.to_string()),
             ("blind", self.blind.to_string()),
@@ -45,7 +51,9 @@ impl Crashes {
 
 /// Classify the crashes of finished `agents`, each with the rows it
 /// visited column by column (`paths`, as `eval::rollout` records them).
-pub fn classify<'a>(episodes: impl IntoIterator<Item = (&'a Tunnel, &'a Agent, &'a [usize])>) -> Crashes {
+pub(crate) fn classify<'a>(
+    episodes: impl IntoIterator<Item = (&'a Tunnel, &'a Agent, &'a [usize])>,
+) -> Crashes {
     let mut out = Crashes::default();
     let mut steps = 0usize;
     for (t, agent, path) in episodes {

@@ -17,10 +17,14 @@
 
 use rand::Rng;
 
-/// Action indices, the order of the network's Q-values.
+/// Action index 0 (the network's first Q-value): one row up, `row - 1`,
+/// clamped at row 0.
 pub const UP: usize = 0;
+/// Action index 1: one row down, `row + 1`, clamped at the last row.
 pub const DOWN: usize = 1;
+/// Action index 2: keep the row.
 pub const STAY: usize = 2;
+/// Number of actions (the network's Q-values per policy).
 pub const ACTIONS: usize = 3;
 
 /// The environment's parameters. Defaults are the paper's text; the
@@ -28,12 +32,17 @@ pub const ACTIONS: usize = 3;
 /// length 170 and a 0.1 cost per up/down move.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TunnelParams {
+    /// Columns `L`; an episode is `L - 1` steps unless it crashes.
     pub length: usize,
+    /// Rows `W`.
     pub width: usize,
+    /// Columns `S` the agent sees, its own included (the state's last axis).
     pub sight: usize,
+    /// Colour layers `C`; the state has `2 + C` channels.
     pub colors: usize,
     /// Coloured rectangles per colour.
     pub rects: usize,
+    /// Obstacle shapes placed (shared by every colour).
     pub obstacles: usize,
     /// Reward for entering a cell of the pursued colour.
     pub color_reward: f64,
@@ -62,7 +71,9 @@ impl Default for TunnelParams {
 /// One generated tunnel. Cells are row-major: `cell(row, col) = row * length + col`.
 #[derive(Debug, Clone)]
 pub struct Tunnel {
+    /// The parameters it was made with.
     pub params: TunnelParams,
+    /// `width * length` cells, true where an obstacle is.
     pub obstacle: Vec<bool>,
     /// One layer per colour.
     pub color: Vec<Vec<bool>>,
@@ -77,27 +88,37 @@ pub struct Tunnel {
 /// Cells `row..row + height` by `col..col + len`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Rect {
+    /// The top row.
     pub row: usize,
+    /// The first column.
     pub col: usize,
+    /// Rows covered.
     pub height: usize,
+    /// Columns covered.
     pub len: usize,
 }
 
 impl Rect {
+    /// Whether cell `(row, col)` is inside.
     pub fn contains(&self, row: usize, col: usize) -> bool {
         (self.row..self.row + self.height).contains(&row) && (self.col..self.col + self.len).contains(&col)
     }
 }
 
 impl Tunnel {
+    /// The index of cell `(row, col)` in the row-major layers,
+    /// `row * length + col` (unchecked).
     pub fn cell(&self, row: usize, col: usize) -> usize {
         row * self.params.length + col
     }
 
+    /// Whether `(row, col)` is an obstacle; panics outside the tunnel.
     pub fn is_obstacle(&self, row: usize, col: usize) -> bool {
         self.obstacle[self.cell(row, col)]
     }
 
+    /// Whether `(row, col)` has colour `c`; panics outside the tunnel or
+    /// for `c >= colors`.
     pub fn is_color(&self, c: usize, row: usize, col: usize) -> bool {
         self.color[c][self.cell(row, col)]
     }
@@ -238,16 +259,22 @@ fn fill(layer: &mut [bool], l: usize, r0: usize, c0: usize, h: usize, len: usize
 pub struct Step {
     /// Reward for the pursued colour (with the steering cost).
     pub reward: f64,
+    /// The episode ended on this step (an obstacle, or the last column).
     pub done: bool,
 }
 
 /// An agent in a tunnel, pursuing one colour.
 #[derive(Debug, Clone)]
 pub struct Agent {
+    /// The current row, 0 at the top.
     pub row: usize,
+    /// The current column; starts at 0, one more per step.
     pub col: usize,
+    /// The colour whose cells are rewarded.
     pub pursued: usize,
+    /// The episode is over: no more [`Agent::step`]s.
     pub done: bool,
+    /// The episode ended in an obstacle.
     pub crashed: bool,
     /// Cells of each colour entered so far.
     pub gathered: Vec<u32>,
@@ -256,6 +283,8 @@ pub struct Agent {
 }
 
 impl Agent {
+    /// An agent at `(row, 0)` pursuing colour `pursued`, nothing gathered;
+    /// already `done` in a tunnel of one column.
     pub fn new(tunnel: &Tunnel, row: usize, pursued: usize) -> Agent {
         Agent {
             row,
@@ -273,6 +302,9 @@ impl Agent {
         self.done && !self.crashed
     }
 
+    /// Takes `action` ([`UP`], [`DOWN`] or [`STAY`]) and advances one
+    /// column. Panics on another action or when the episode is already
+    /// [`done`](Agent::done).
     pub fn step(&mut self, tunnel: &Tunnel, action: usize) -> Step {
         assert!(!self.done, "step after the episode ended");
         let p = &tunnel.params;
@@ -338,6 +370,8 @@ impl Agent {
         out[plane + self.row * s] = 1;
     }
 
+    /// [`Agent::observe_into`] into a new vector of `(2 + C) * W * S`
+    /// values.
     pub fn observe(&self, tunnel: &Tunnel) -> Vec<i64> {
         let p = &tunnel.params;
         let mut v = vec![0; (2 + p.colors) * p.width * p.sight];

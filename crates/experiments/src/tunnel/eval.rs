@@ -32,11 +32,16 @@ use legible_policy::PolicySet;
 /// The pursued policy (the paper's `C_0`).
 pub const PURSUED: usize = 0;
 
+/// What [`evaluate`] runs.
 #[derive(Debug, Clone)]
 pub struct EvalConfig {
+    /// The tunnels; `colors` must be the set's number of policies.
     pub params: TunnelParams,
+    /// The `alpha`s to evaluate, in table order (include 0 for `L_gain`).
     pub alphas: Vec<f64>,
+    /// Episodes (tunnels) per `alpha`, the same for every `alpha`.
     pub episodes: usize,
+    /// Seeds the tunnels, their start rows and the sampled actions.
     pub seed: u64,
     /// Overrides the set file's observer.
     pub observer: Option<ObserverModel>,
@@ -45,16 +50,24 @@ pub struct EvalConfig {
     pub sample: Option<f64>,
     /// Classify the crashes of every alpha (`AlphaResult::crashes`).
     pub crashes: bool,
+    /// No progress bar on stderr.
     pub quiet: bool,
 }
 
 /// One column of the paper's tables.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct AlphaResult {
+    /// The legibility weight of this column.
     pub alpha: f64,
+    /// Cells of the pursued colour entered over the most any obstacle-free
+    /// path from the start row could enter, averaged over the episodes
+    /// where that most is above 0.
     pub reward_ratio_own: f64,
+    /// The same for the other colours, averaged over colours and episodes.
     pub reward_ratio_other: f64,
+    /// Fraction of episodes that reached the last column, in `[0, 1]`.
     pub success: f64,
+    /// `L`: the mean `P^H(pi_R | s, a)` over every transition taken.
     pub legibility: f64,
     /// The mean over the same transitions of `max_a P^H(pi_R | s, a)`: the
     /// `L` of taking the most legible action in every visited state, the
@@ -105,7 +118,7 @@ pub fn load_set(path: &Path, colors: usize, device: &Device) -> Result<PolicySet
 }
 
 /// `n` seeded tunnels with their start rows.
-pub fn tunnels(params: &TunnelParams, n: usize, seed: u64) -> Vec<(Tunnel, usize)> {
+pub(crate) fn tunnels(params: &TunnelParams, n: usize, seed: u64) -> Vec<(Tunnel, usize)> {
     let mut rng = StdRng::seed_from_u64(seed);
     (0..n)
         .map(|_| {
@@ -118,19 +131,19 @@ pub fn tunnels(params: &TunnelParams, n: usize, seed: u64) -> Vec<(Tunnel, usize
 
 /// Finished agents and the legibility sums of a batch of episodes.
 #[derive(Debug, Clone)]
-pub struct Rollout {
-    pub agents: Vec<Agent>,
+pub(crate) struct Rollout {
+    pub(crate) agents: Vec<Agent>,
     /// Sum of `P^H(pi_R | s, a)` over all transitions, and their number.
-    pub posterior_sum: f64,
+    pub(crate) posterior_sum: f64,
     /// Sum over the same transitions of `max_a P^H(pi_R | s, a)`.
-    pub best_posterior_sum: f64,
-    pub transitions: u64,
+    pub(crate) best_posterior_sum: f64,
+    pub(crate) transitions: u64,
     /// Per episode, the rows visited, column by column.
-    pub paths: Vec<Vec<usize>>,
+    pub(crate) paths: Vec<Vec<usize>>,
 }
 
 /// Run one episode per `(tunnel, start row)` with the legible policy.
-pub fn rollout(
+pub(crate) fn rollout(
     set: &PolicySet,
     head: &LegibilityHead,
     episodes: &[(&Tunnel, usize)],
@@ -190,7 +203,7 @@ pub fn rollout(
 }
 
 /// The tables' numbers for one rollout over `episodes`.
-pub fn summarize(alpha: f64, episodes: &[(&Tunnel, usize)], r: &Rollout) -> AlphaResult {
+pub(crate) fn summarize(alpha: f64, episodes: &[(&Tunnel, usize)], r: &Rollout) -> AlphaResult {
     let (mut own, mut other, mut n_own, mut n_other, mut success) = (0.0, 0.0, 0, 0, 0);
     for ((t, start), a) in episodes.iter().zip(&r.agents) {
         for c in 0..t.params.colors {
@@ -223,14 +236,22 @@ pub fn summarize(alpha: f64, episodes: &[(&Tunnel, usize)], r: &Rollout) -> Alph
 }
 
 /// The head for `alpha` with the set's observer, or `observer`.
-pub fn head_for(set: &PolicySet, observer: Option<ObserverModel>, alpha: f64) -> Result<LegibilityHead> {
+pub(crate) fn head_for(
+    set: &PolicySet,
+    observer: Option<ObserverModel>,
+    alpha: f64,
+) -> Result<LegibilityHead> {
     match observer {
         Some(o) => LegibilityHead::new(o, alpha),
         None => set.head(Some(alpha)),
     }
 }
 
-/// Every `alpha` on the same seeded tunnels; `L_gain` against `alpha = 0`.
+/// Every `alpha` on the same seeded tunnels, one [`AlphaResult`] per
+/// `alpha` in `cfg.alphas` order; `L_gain` against `alpha = 0` when it is
+/// among them. Errors when `cfg.params.colors` is not the set's number of
+/// policies, for an invalid `alpha` or observer, and on the engine's
+/// errors.
 pub fn evaluate(set: &PolicySet, cfg: &EvalConfig) -> Result<Vec<AlphaResult>> {
     if set.n_policies() != cfg.params.colors {
         return Err(Error::argument(
@@ -270,7 +291,7 @@ pub fn evaluate(set: &PolicySet, cfg: &EvalConfig) -> Result<Vec<AlphaResult>> {
 }
 
 /// The paper's numbers (its two tables), by alpha.
-pub const PAPER: [(f64, [f64; 5]); 6] = [
+pub(crate) const PAPER: [(f64, [f64; 5]); 6] = [
     (0.0, [0.8, 0.29, 0.99, 0.30, 1.0]),
     (0.1, [0.8, 0.21, 0.95, 0.36, 1.2]),
     (0.5, [0.76, 0.15, 0.96, 0.44, 1.46]),

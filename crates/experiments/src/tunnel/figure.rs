@@ -27,7 +27,7 @@ fn mix(a: [u8; 3], b: [u8; 3], f: f64) -> [u8; 3] {
 }
 
 /// Draw `tunnel` and the visit frequency `visits[row * L + col]` (in `[0, 1]`).
-pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Canvas {
+pub(crate) fn draw(tunnel: &Tunnel, visits: &[f64]) -> Canvas {
     let p = &tunnel.params;
     let (l, w) = (p.length, p.width);
     let mut img = Canvas::new(l * CELL, w * CELL + 2, [40, 40, 40]);
@@ -64,7 +64,7 @@ pub fn draw(tunnel: &Tunnel, visits: &[f64]) -> Canvas {
 }
 
 /// Visit frequencies of `paths` (rows per column) on an `L`-column tunnel.
-pub fn visit_frequency(tunnel: &Tunnel, paths: &[Vec<usize>]) -> Vec<f64> {
+pub(crate) fn visit_frequency(tunnel: &Tunnel, paths: &[Vec<usize>]) -> Vec<f64> {
     let l = tunnel.params.length;
     let mut v = vec![0.0; tunnel.params.width * l];
     for path in paths {

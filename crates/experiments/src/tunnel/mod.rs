@@ -3,13 +3,20 @@
 //! (`train`, the network itself is `legible_nets::models::paper_tunnel`), the
 //! legible evaluation on `C`-colour tunnels (`eval`) and the trajectory
 //! figures (`figure`, drawn on `experiments::raster`).
+//!
+//! The main types are re-exported here: the environment's [`Tunnel`],
+//! [`TunnelParams`] and [`Agent`], the evaluation's [`EvalConfig`],
+//! [`AlphaResult`], [`evaluate`] and [`load_set`].
 
 pub mod crashes;
 pub mod env;
 pub mod eval;
 pub mod figure;
-pub mod progress;
+pub(crate) mod progress;
 pub mod train;
+
+pub use env::{Agent, Tunnel, TunnelParams};
+pub use eval::{evaluate, load_set, AlphaResult, EvalConfig};
 
 use legible_nets::models::paper_tunnel::PaperTunnelConfig;
 

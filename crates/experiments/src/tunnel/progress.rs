@@ -25,10 +25,6 @@ impl Progress {
         }
     }
 
-    pub fn elapsed(&self) -> Duration {
-        self.start.elapsed()
-    }
-
     /// Set the position and redraw (throttled).
     pub fn set(&mut self, done: u64, msg: &str) {
         self.done = done.min(self.total);

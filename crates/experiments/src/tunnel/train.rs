@@ -31,16 +31,24 @@ use super::env::{view_channels, Agent, Step, Tunnel, TunnelParams, ACTIONS};
 use super::progress::Progress;
 use legible_nets::models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 
+/// Everything one [`train`] run uses.
 #[derive(Debug, Clone)]
 pub struct TrainConfig {
+    /// The network; its `width` and `sight` must be the tunnel's.
     pub net: PaperTunnelConfig,
     /// Single-colour tunnels (`colors` is forced to 1).
     pub env: TunnelParams,
+    /// Adam's initial learning rate.
     pub lr: f64,
+    /// The learning rate at gradient step `t` is `lr / (1 + lr_decay * t)`.
     pub lr_decay: f64,
+    /// Replay buffer capacity, transitions (the oldest is overwritten).
     pub buffer: usize,
+    /// Transitions per gradient step.
     pub batch: usize,
+    /// Discount factor of the double-DQN target.
     pub gamma: f64,
+    /// Probability of a uniformly random action.
     pub epsilon: f64,
     /// Tunnels stepped side by side.
     pub envs: usize,
@@ -58,10 +66,14 @@ pub struct TrainConfig {
     pub tunnels: usize,
     /// ... or after this much wall time, whichever comes first.
     pub max_time: Duration,
+    /// Seconds between saves of `tunnel.safetensors` (and lines of
+    /// `train_log.csv`).
     pub checkpoint_secs: u64,
     /// Keep a copy of the checkpoint this often, as
     /// `checkpoints/tunnel-step<N>.safetensors` (`N`: gradient steps).
     pub keep_every: Option<Duration>,
+    /// Seeds the tunnels, the exploration, the sampled batches and (through
+    /// its own stream) the initial weights.
     pub seed: u64,
     /// Where `tunnel.safetensors` and `train_log.csv` go.
     pub out: PathBuf,
@@ -70,18 +82,24 @@ pub struct TrainConfig {
     pub init: Option<PathBuf>,
     /// Gradient steps already taken (continues the learning-rate decay).
     pub start_step: u64,
+    /// No progress bar on stderr.
     pub quiet: bool,
 }
 
 /// What a run did.
 #[derive(Debug, Clone)]
 pub struct TrainReport {
+    /// Episodes (tunnels) finished.
     pub tunnels: usize,
+    /// Environment steps taken (the untaken actions' copies not counted).
     pub transitions: u64,
+    /// Gradient steps, `start_step` included.
     pub updates: u64,
+    /// Wall time of the run.
     pub seconds: f64,
-    /// Mean return and success rate of the last 100 finished tunnels.
+    /// Mean return of the last 100 finished tunnels.
     pub recent_return: f64,
+    /// Success rate of the last 100 finished tunnels, in `[0, 1]`.
     pub recent_success: f64,
 }
 
@@ -184,7 +202,7 @@ fn snapshot(varmap: &VarMap, cfg: &PaperTunnelConfig, dev: &Device) -> candle_co
 }
 
 /// Save the online weights atomically (write, then rename).
-pub fn save_weights(varmap: &VarMap, path: &Path) -> candle_core::Result<()> {
+pub(crate) fn save_weights(varmap: &VarMap, path: &Path) -> candle_core::Result<()> {
     let tmp = path.with_extension("safetensors.tmp");
     varmap.save(&tmp)?;
     std::fs::rename(&tmp, path).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))
@@ -234,6 +252,11 @@ fn huber(d: &Tensor) -> candle_core::Result<Tensor> {
     ((q.sqr()? * 0.5)? + (a - q)?)?.mean_all()
 }
 
+/// Trains the tunnel Q-network on `dev` until `cfg.tunnels` episodes have
+/// finished or `cfg.max_time` has passed, writing `tunnel.safetensors` and
+/// `train_log.csv` into `cfg.out` (appending to the log when continuing
+/// from `cfg.init`). Errors when the network's width and sight are not the
+/// tunnel's, on I/O errors and on tensor errors.
 pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
     let mut env = cfg.env.clone();
     env.colors = 1;

@@ -19,6 +19,8 @@ use serde::Deserialize;
 use super::layers::DenseStack;
 use super::mlp::{linear_layers, sequential_keys, MlpActivation};
 
+/// The spec of a dueling network (`arch = { kind = "dueling", input = 6,
+/// actions = 3 }`); the output is `[N, actions]`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DuelingConfig {
@@ -34,13 +36,19 @@ pub struct DuelingConfig {
     /// Hidden widths of the advantage stream before its `actions` outputs.
     #[serde(default)]
     pub advantage_hidden: Vec<usize>,
+    /// Number of actions `A`: outputs of the advantage stream.
     pub actions: usize,
+    /// The activation between the Linear layers of every part (ReLU by
+    /// default).
     #[serde(default)]
     pub activation: MlpActivation,
+    /// Key prefix of the trunk's `nn.Sequential` (`"trunk"`).
     #[serde(default = "default_trunk")]
     pub trunk_prefix: String,
+    /// Key prefix of the value stream (`"value"`).
     #[serde(default = "default_value")]
     pub value_prefix: String,
+    /// Key prefix of the advantage stream (`"advantage"`).
     #[serde(default = "default_advantage")]
     pub advantage_prefix: String,
 }
@@ -61,8 +69,9 @@ fn default_advantage() -> String {
     "advantage".to_string()
 }
 
+/// The candle-nn module [`DuelingConfig`] describes.
 #[derive(Debug, Clone)]
-pub struct Dueling {
+pub(crate) struct Dueling {
     /// The activation follows every trunk layer, the last included.
     trunk: DenseStack,
     value: DenseStack,

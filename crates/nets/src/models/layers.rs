@@ -56,6 +56,8 @@ impl ConvLayer {
     }
 
     /// Switch to the host kernel for CPU f32 inputs (weights copied now).
+    // Only the tests freeze a lone layer: the networks use `freeze_chain`.
+    #[allow(dead_code)]
     pub fn freeze(&self) -> candle_core::Result<()> {
         self.freeze_with(false)
     }

@@ -11,14 +11,21 @@ use super::layers::DenseStack;
 use legible_core::engine::dense::DenseLayer;
 use legible_onnx::ops::activation::Activation;
 
+/// The spec of an MLP (`arch = { kind = "mlp", input = 4, actions = 2 }`):
+/// `input -> hidden[0] -> ... -> actions` Linear layers.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MlpConfig {
     /// Observation size.
     pub input: usize,
+    /// Widths of the hidden layers, first to last; `[64, 64]` by default
+    /// (CleanRL's DQN), `[]` for a single Linear layer.
     #[serde(default = "default_hidden")]
     pub hidden: Vec<usize>,
+    /// Number of actions `A`: the output is `[N, A]`.
     pub actions: usize,
+    /// The activation after every hidden layer (none after the output);
+    /// ReLU by default.
     #[serde(default)]
     pub activation: MlpActivation,
     /// Key prefix of the `nn.Sequential`: "network" (CleanRL, the default),
@@ -38,12 +45,17 @@ fn default_prefix() -> String {
     "network".to_string()
 }
 
+/// The hidden-layer activation of an MLP or dueling network, written in the
+/// spec as `"relu"`, `"tanh"` or `"sigmoid"`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MlpActivation {
+    /// `max(x, 0)`; the default.
     #[default]
     Relu,
+    /// `tanh(x)`.
     Tanh,
+    /// `1 / (1 + exp(-x))`.
     Sigmoid,
 }
 
@@ -57,8 +69,9 @@ impl MlpActivation {
     }
 }
 
+/// The candle-nn module [`MlpConfig`] describes.
 #[derive(Debug, Clone)]
-pub struct Mlp {
+pub(crate) struct Mlp {
     layers: DenseStack,
     activation: Activation,
 }

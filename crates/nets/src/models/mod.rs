@@ -19,11 +19,11 @@
 //! ignored.
 
 pub mod dueling;
-pub mod layers;
+pub(crate) mod layers;
 pub mod mlp;
 pub mod nature_cnn;
 pub mod paper_tunnel;
-pub mod patch_conv;
+pub(crate) mod patch_conv;
 pub mod tunnel;
 
 use std::path::{Path, PathBuf};
@@ -38,15 +38,24 @@ use crate::network::{conv_chunk_rows, forward_in_chunks, QNetwork, StateSpec};
 use legible_core::engine::dense::DenseLayer;
 use legible_core::error::{Error, Result};
 
-/// Which architecture a safetensors file holds, with its sizes.
+/// Which architecture a safetensors file holds, with its sizes: the
+/// `arch = { kind = "...", ... }` table of a policy set file (unknown kinds
+/// and unknown fields are refused).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ArchSpec {
+    /// `kind = "mlp"`: an MLP over f32 `[N, input]` ([`mlp`]).
     Mlp(mlp::MlpConfig),
+    /// `kind = "nature_cnn"`: the Atari DQN network over f32 frames
+    /// `[N, channels, height, width]` ([`nature_cnn`]).
     NatureCnn(nature_cnn::NatureCnnConfig),
+    /// `kind = "dueling"`: a dueling MLP over f32 `[N, input]` ([`dueling`]).
     Dueling(dueling::DuelingConfig),
+    /// `kind = "tunnel"`: the embedding + shared-conv network over i64
+    /// `[N, matrices, rows, cols]` cells ([`tunnel`]).
     Tunnel(tunnel::TunnelConfig),
-    /// The paper's tunnel Q-network (`models::paper_tunnel`).
+    /// `kind = "paper_tunnel"`: the paper's tunnel Q-network over 0/1 i64
+    /// `[N, matrices, width, sight]` ([`paper_tunnel`]).
     PaperTunnel(paper_tunnel::PaperTunnelConfig),
 }
 
@@ -63,6 +72,7 @@ impl ArchSpec {
         StateSpec { dtype, dims }
     }
 
+    /// `A`, the width of the network's output `[N, A]`.
     pub fn actions(&self) -> usize {
         match self {
             ArchSpec::Mlp(c) => c.actions,
@@ -146,7 +156,11 @@ fn message(e: candle_core::Error) -> String {
     }
 }
 
-/// A network built from a spec and a (memory-mapped) safetensors file.
+/// A network built from a spec and a (memory-mapped) safetensors file: the
+/// [`QNetwork`] for the `.safetensors` entries of a policy set. On the CPU
+/// it runs the engine's host kernels (the weights are frozen at load time);
+/// an MLP also offers its [`dense_layers`](QNetwork::dense_layers) for
+/// stacking.
 pub struct SafetensorsNetwork {
     path: PathBuf,
     device: Device,

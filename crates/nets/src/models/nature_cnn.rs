@@ -26,23 +26,29 @@ use super::layers::{ConvLayer, DenseStack};
 use legible_onnx::ops::activation::Activation;
 use serde::Deserialize;
 
+/// The spec of a Nature CNN (`arch = { kind = "nature_cnn", actions = 6 }`);
+/// only `actions` is required, the rest default to the Atari sizes.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NatureCnnConfig {
     /// Stacked frames (input channels).
     #[serde(default = "default_channels")]
     pub channels: usize,
+    /// Frame height in pixels (84).
     #[serde(default = "default_side")]
     pub height: usize,
+    /// Frame width in pixels (84).
     #[serde(default = "default_side")]
     pub width: usize,
     /// Width of the fully connected layer after the convolutions.
     #[serde(default = "default_features")]
     pub features: usize,
+    /// Number of actions `A`: the output is `[N, A]`.
     pub actions: usize,
     /// The input is multiplied by this before the first convolution.
     #[serde(default = "default_scale")]
     pub scale: f64,
+    /// Which key names the file uses (`cleanrl` by default).
     #[serde(default)]
     pub layout: CnnLayout,
     /// First key component: "network" (cleanrl) or "q_net" (sb3) when absent.
@@ -69,8 +75,11 @@ fn default_scale() -> f64 {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CnnLayout {
+    /// CleanRL's `dqn_atari.py`: one `nn.Sequential` under `network`.
     #[default]
     Cleanrl,
+    /// Stable-Baselines3's DQN `CnnPolicy`: `q_net.features_extractor.*`
+    /// and `q_net.q_net.0`.
     Sb3,
 }
 
@@ -116,8 +125,9 @@ impl NatureCnnConfig {
     }
 }
 
+/// The candle-nn module [`NatureCnnConfig`] describes.
 #[derive(Debug, Clone)]
-pub struct NatureCnn {
+pub(crate) struct NatureCnn {
     /// The first one has `scale` folded into its weights.
     convs: Vec<ConvLayer>,
     /// fc (ReLU) and the output layer.

@@ -36,6 +36,9 @@ use super::patch_conv::PatchConv;
 use legible_core::engine::conv::HostConv2d;
 use legible_onnx::ops::activation::Activation;
 
+/// The spec of [`PaperTunnel`] (`arch = { kind = "paper_tunnel", ... }`);
+/// [`Default`] and every missing field give the paper's sizes. Serializes
+/// too, so a trainer can write the spec of the weights it saved.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PaperTunnelConfig {
@@ -57,13 +60,16 @@ pub struct PaperTunnelConfig {
     /// Stride of each convolution (same length as `phi`).
     #[serde(default = "default_stride")]
     pub stride: Vec<usize>,
+    /// Side of every convolution's square kernel (3).
     #[serde(default = "default_kernel")]
     pub kernel: usize,
+    /// Zero padding of every convolution (1).
     #[serde(default = "default_padding")]
     pub padding: usize,
     /// Hidden sizes of `psi`.
     #[serde(default = "default_psi")]
     pub psi: Vec<usize>,
+    /// Number of actions `A` (3: up, down, stay): the output is `[N, A]`.
     #[serde(default = "default_actions")]
     pub actions: usize,
 }
@@ -150,6 +156,10 @@ impl PaperTunnelConfig {
     }
 }
 
+/// The paper's tunnel Q-network as a candle-nn [`Module`]: states
+/// `[N, matrices, width, sight]` i64 (0/1 cells) in, Q-values `[N, actions]`
+/// f32 out. Trainable as built; [`PaperTunnel::freeze`] switches it to the
+/// inference kernels.
 #[derive(Debug)]
 pub struct PaperTunnel {
     /// Set by `freeze`: `phi`'s first convolution folded through the
@@ -184,6 +194,11 @@ impl Clone for PaperTunnel {
 }
 
 impl PaperTunnel {
+    /// Builds the network from `vb` under the keys of the module docs:
+    /// over a `VarMap` it creates fresh trainable weights (embeddings drawn
+    /// from a normal distribution with standard deviation 0.5), over a file
+    /// it reads them. Errors if the convolutions do not fit the
+    /// `width x sight` matrix or a tensor is missing or misshapen.
     pub fn new(cfg: &PaperTunnelConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let e = cfg.embedding;
         let init = candle_nn::Init::Randn {
@@ -235,6 +250,7 @@ impl PaperTunnel {
         })
     }
 
+    /// The spec the network was built from.
     pub fn config(&self) -> &PaperTunnelConfig {
         &self.cfg
     }
@@ -305,7 +321,8 @@ impl PaperTunnel {
     /// The differentiable forward pass that training runs: the embedding
     /// folded into the first convolution (as [`PaperTunnel::freeze`] does,
     /// but in candle ops, so the gradients reach `w`, `s`, `t` and the
-    /// kernel), every convolution a channels-last [`PatchConv`]. The same
+    /// kernel), every convolution a channels-last patch gather and one
+    /// matmul (candle ops whose backward is cheap on the CPU). The same
     /// function as embedding every cell and running candle's `conv2d`
     /// ([`PaperTunnel::forward_embedded`]), in a fraction of the time.
     pub fn forward_trainable(&self, xs: &Tensor) -> candle_core::Result<Tensor> {

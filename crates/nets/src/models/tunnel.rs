@@ -30,13 +30,19 @@ use super::layers::{ConvLayer, DenseStack};
 use super::mlp::{linear_layers, sequential_keys};
 use legible_onnx::ops::activation::Activation;
 
+/// The spec of the embedding + shared-conv tunnel network
+/// (`arch = { kind = "tunnel" }`); every field defaults to the fixture's
+/// size.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TunnelConfig {
+    /// Occupancy matrices per state (3), each run through the shared `phi`.
     #[serde(default = "default_matrices")]
     pub matrices: usize,
+    /// Rows of each matrix (12).
     #[serde(default = "default_rows")]
     pub rows: usize,
+    /// Columns of each matrix (20).
     #[serde(default = "default_cols")]
     pub cols: usize,
     /// Values a cell may take: rows of each `type_emb` table.
@@ -51,6 +57,7 @@ pub struct TunnelConfig {
     /// Hidden widths of `psi`.
     #[serde(default = "default_hidden")]
     pub hidden: Vec<usize>,
+    /// Number of actions `A` (3): the output is `[N, A]`.
     #[serde(default = "default_actions")]
     pub actions: usize,
 }
@@ -60,10 +67,14 @@ pub struct TunnelConfig {
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TunnelConv {
+    /// Output channels.
     pub channels: usize,
+    /// Side of the square kernel.
     pub kernel: usize,
+    /// Stride along both axes (1).
     #[serde(default = "one")]
     pub stride: usize,
+    /// Zero padding on every side (0).
     #[serde(default)]
     pub padding: usize,
 }
@@ -139,8 +150,9 @@ impl TunnelConfig {
     }
 }
 
+/// The candle-nn module [`TunnelConfig`] describes.
 #[derive(Debug, Clone)]
-pub struct Tunnel {
+pub(crate) struct Tunnel {
     cfg: TunnelConfig,
     /// `[matrices * types * rows * cols, E]`: row `((k * types + t) * rows
     /// + i) * cols + j` is `type_emb[k][t] + (row_emb[i] + col_emb[j])`.

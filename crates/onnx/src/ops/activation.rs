@@ -11,7 +11,7 @@ pub use legible_core::activation::Activation;
 
 /// The activation a node computes, if it is one a kernel can absorb.
 /// `Clip` qualifies only with constant bounds.
-pub fn of_node(ctx: &BuildCtx) -> Result<Option<Activation>> {
+pub(crate) fn of_node(ctx: &BuildCtx) -> Result<Option<Activation>> {
     Ok(Some(match ctx.op {
         "Relu" => Activation::Relu,
         "LeakyRelu" => Activation::LeakyRelu(ctx.attrs.float_or("alpha", 0.01)?),
@@ -126,7 +126,8 @@ fn build(ctx: &BuildCtx) -> Result<Built> {
     }
 }
 
-pub fn register(r: &mut Registry) {
+/// Register `Relu`, `LeakyRelu`, `Sigmoid`, `Tanh` and `Clip`.
+pub(crate) fn register(r: &mut Registry) {
     for op in ["Relu", "LeakyRelu", "Sigmoid", "Tanh", "Clip"] {
         r.add(op, build);
     }

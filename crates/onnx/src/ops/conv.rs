@@ -27,7 +27,8 @@ use candle_core::{DType, Tensor};
 
 use super::Registry;
 
-pub fn register(r: &mut Registry) {
+/// Register the conv, pooling and batch-normalisation ops.
+pub(crate) fn register(r: &mut Registry) {
     r.add("Conv", convolution::build);
     r.add("MaxPool", pool::build_max);
     r.add("AveragePool", pool::build_avg);

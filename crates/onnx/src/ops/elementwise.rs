@@ -18,7 +18,8 @@ use super::{broadcast_shapes, BuildCtx, Registry};
 use crate::fact::{Dim, Fact};
 use legible_core::error::Result;
 
-pub fn register(r: &mut Registry) {
+/// Register the binary, variadic and unary elementwise ops.
+pub(crate) fn register(r: &mut Registry) {
     binary::register(r);
     unary::register(r);
 }

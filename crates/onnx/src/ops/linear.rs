@@ -417,7 +417,8 @@ fn build_gemm(ctx: &BuildCtx) -> Result<Built> {
     ))
 }
 
-pub fn register(r: &mut Registry) {
+/// Register `MatMul` and `Gemm`.
+pub(crate) fn register(r: &mut Registry) {
     r.add("MatMul", build_matmul);
     r.add("Gemm", build_gemm);
 }

@@ -19,11 +19,11 @@ use legible_core::error::{Error, Result};
 
 pub mod activation;
 pub mod conv;
-pub mod elementwise;
-pub mod linear;
-pub mod recurrent;
-pub mod reduce;
-pub mod shape;
+pub(crate) mod elementwise;
+pub(crate) mod linear;
+pub(crate) mod recurrent;
+pub(crate) mod reduce;
+pub(crate) mod shape;
 
 /// Per-call context handed to kernels.
 #[derive(Clone, Copy, Debug)]
@@ -50,6 +50,10 @@ impl RunCtx {
 /// A compiled operation. `run` gets exactly the inputs the builder asked for,
 /// in that order.
 pub trait Kernel: Send + Sync + Debug {
+    /// Compute one output per node output, in order, from the run-time
+    /// inputs the builder listed; `ctx` gives the call's batch size. The
+    /// plan wraps an error in `Error::Kernel` with the node and the input
+    /// shapes.
     fn run(&self, inputs: &[Tensor], ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>>;
 
     /// What the planner's passes may ask about this kernel (`KernelInfo`:
@@ -136,6 +140,7 @@ pub enum Built {
     Folded(Vec<Fact>),
     /// A run-time step.
     Kernel {
+        /// The step the plan runs on every call.
         kernel: Box<dyn Kernel>,
         /// Indices into the node's inputs that `run` receives, in order.
         inputs: Vec<usize>,
@@ -145,6 +150,7 @@ pub enum Built {
 }
 
 impl Built {
+    /// [`Built::Kernel`] with `kernel` boxed.
     pub fn kernel(kernel: impl Kernel + 'static, inputs: Vec<usize>, outputs: Vec<Fact>) -> Self {
         Built::Kernel {
             kernel: Box::new(kernel),
@@ -156,14 +162,19 @@ impl Built {
 
 /// Everything a builder may look at.
 pub struct BuildCtx<'a> {
+    /// The node's name, as errors give it.
     pub node: &'a str,
+    /// The node's `op_type` (one builder may serve several ops).
     pub op: &'a str,
     /// The opset version of the node's domain in this model.
     pub opset: i64,
+    /// The node's attributes; a wrong type is an error naming the node.
     pub attrs: NodeAttrs<'a>,
     /// One per node input; `None` for an absent optional input (empty name).
     pub inputs: &'a [Option<Fact>],
+    /// How many outputs the node declares: the builder gives one fact each.
     pub n_outputs: usize,
+    /// Where the plan runs: a kernel puts the constants it captures there.
     pub device: &'a Device,
 }
 
@@ -173,6 +184,7 @@ impl<'a> BuildCtx<'a> {
         Error::node(self.node, self.op, reason)
     }
 
+    /// The node's input count as written, absent optional ones included.
     pub fn n_inputs(&self) -> usize {
         self.inputs.len()
     }
@@ -209,6 +221,7 @@ impl<'a> BuildCtx<'a> {
         const_to_i64(t).map_err(|e| self.err(format!("input {i} ({what}): {e}")))
     }
 
+    /// [`Self::const_ints`] for an optional input: `Ok(None)` when absent.
     pub fn opt_const_ints(&self, i: usize, what: &str) -> Result<Option<Vec<i64>>> {
         match self.opt_input(i) {
             None => Ok(None),
@@ -224,6 +237,8 @@ impl<'a> BuildCtx<'a> {
     }
 }
 
+/// `axis` in ONNX's `-rank..rank` as an index in `0..rank`; `None` when
+/// out of range.
 pub fn normalize_axis(axis: i64, rank: usize) -> Option<usize> {
     let r = rank as i64;
     let a = if axis < 0 { axis + r } else { axis };
@@ -277,6 +292,9 @@ pub fn broadcast_shapes(a: &[Dim], b: &[Dim]) -> std::result::Result<Vec<Dim>, S
     Ok(out)
 }
 
+/// An op's builder, run once per node at plan time: it validates the node
+/// against its input facts and returns a [`Built`], or an error naming the
+/// node ([`BuildCtx::err`]).
 pub type BuildFn = fn(&BuildCtx) -> Result<Built>;
 
 /// Op builders by (domain, op_type).
@@ -285,15 +303,20 @@ pub struct Registry {
 }
 
 impl Registry {
+    /// Register `build` for `op_type` in the default domain, replacing any
+    /// builder it had.
     pub fn add(&mut self, op_type: &'static str, build: BuildFn) {
         self.builders.insert(("", op_type), build);
     }
 
+    /// The builder of `op_type` in `domain` (`""` or `"ai.onnx"` for the
+    /// default one); `None` for an op the plan will report as unsupported.
     pub fn get(&self, domain: &str, op_type: &str) -> Option<BuildFn> {
         let domain = if domain == "ai.onnx" { "" } else { domain };
         self.builders.get(&(domain, op_type)).copied()
     }
 
+    /// Every registered op type, sorted: what `legible ops` lists.
     pub fn op_types(&self) -> Vec<&'static str> {
         let mut v: Vec<_> = self.builders.keys().map(|(_, op)| *op).collect();
         v.sort_unstable();

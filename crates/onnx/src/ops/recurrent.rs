@@ -693,7 +693,8 @@ fn build_lstm(ctx: &BuildCtx) -> Result<Built> {
     build(ctx, Cell::Lstm { input_forget })
 }
 
-pub fn register(r: &mut Registry) {
+/// Register `GRU` and `LSTM`.
+pub(crate) fn register(r: &mut Registry) {
     r.add("GRU", build_gru);
     r.add("LSTM", build_lstm);
 }

@@ -9,7 +9,8 @@ mod softmax;
 use super::Registry;
 use crate::fact::{Dim, Fact, Known};
 
-pub fn register(r: &mut Registry) {
+/// Register the reductions, the softmax family and the normalisations.
+pub(crate) fn register(r: &mut Registry) {
     reductions::register(r);
     softmax::register(r);
     norm::register(r);

@@ -59,7 +59,7 @@ fn check_supported(graph: &Graph, registry: &Registry) -> Result<()> {
 }
 
 /// Every node no builder is registered for, reported together.
-pub fn unsupported_ops(graph: &Graph, registry: &Registry) -> Vec<UnsupportedOp> {
+pub(crate) fn unsupported_ops(graph: &Graph, registry: &Registry) -> Vec<UnsupportedOp> {
     let mut seen = std::collections::HashSet::new();
     graph
         .nodes

@@ -65,7 +65,7 @@ impl Axis {
     /// Output positions `o` whose tap `k` reads inside the input:
     /// `0 <= o*stride + k*dilation - pad_begin < input`.
     #[inline]
-    pub fn valid_outputs(&self, k: usize) -> (usize, usize) {
+    pub(crate) fn valid_outputs(&self, k: usize) -> (usize, usize) {
         let off = (k * self.dilation) as isize - self.pad_begin as isize;
         let s = self.stride as isize;
         let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };

@@ -27,14 +27,17 @@ pub struct DenseLayer {
     pub weight: Tensor,
     /// `[M]`, f32.
     pub bias: Option<Tensor>,
+    /// Applied after the bias; `None` for a linear layer.
     pub activation: Option<Activation>,
 }
 
 impl DenseLayer {
+    /// `K`, the width of an input row (dim 0 of `weight`).
     pub fn in_features(&self) -> usize {
         self.weight.dims()[0]
     }
 
+    /// `M`, the width of an output row (dim 1 of `weight`).
     pub fn out_features(&self) -> usize {
         self.weight.dims()[1]
     }
@@ -57,9 +60,14 @@ const LANES: usize = 16;
 
 /// The left operand of a call: where each row's K values are.
 #[derive(Clone, Copy)]
-pub enum Rows<'a> {
+pub(crate) enum Rows<'a> {
     /// Row `r` is `x[r * stride..][..K]`.
-    Strided { x: &'a [f32], stride: usize },
+    Strided {
+        /// The buffer holding every row.
+        x: &'a [f32],
+        /// Floats from one row's start to the next (at least `K`).
+        stride: usize,
+    },
     /// Row `r` is read in place from runs of `x` (see [`Gather`]).
     Gathered(Gather<'a>),
 }
@@ -70,10 +78,15 @@ pub enum Rows<'a> {
 /// per channel and kernel row of an NCHW image, `kw * C` per kernel row of
 /// an NHWC one), so it multiplies its weights without copying patches.
 #[derive(Clone, Copy)]
-pub struct Gather<'a> {
+pub(crate) struct Gather<'a> {
+    /// The buffer the runs are read from (a conv's input image).
     pub x: &'a [f32],
+    /// Offset in `x` of each row's first run: one entry per row.
     pub starts: &'a [usize],
+    /// Offset of each run from its row's start; `K` is
+    /// `segments.len() * run`.
     pub segments: &'a [usize],
+    /// Floats per run.
     pub run: usize,
 }
 
@@ -160,10 +173,12 @@ impl PackedDense {
         }
     }
 
+    /// `K`, the width of an input row.
     pub fn k(&self) -> usize {
         self.k
     }
 
+    /// `M`, the width of an output row.
     pub fn m(&self) -> usize {
         self.m
     }
@@ -313,7 +328,7 @@ impl PackedDense {
 
     /// Column panels of the output (16 columns each, the last one partial
     /// when `M` is not a multiple of 16).
-    pub fn n_panels(&self) -> usize {
+    pub(crate) fn n_panels(&self) -> usize {
         self.m.div_ceil(LANES)
     }
 
@@ -323,7 +338,7 @@ impl PackedDense {
     /// the bias (the activation is applied to the sum). Without AVX-512 a
     /// part of the panels is computed whole and its columns copied out.
     #[allow(clippy::too_many_arguments)]
-    pub fn run_panels(
+    pub(crate) fn run_panels(
         &self,
         x: &[f32],
         x_stride: usize,
@@ -348,7 +363,7 @@ impl PackedDense {
 
     /// [`PackedDense::run_panels`] for `g.starts.len()` rows read in place
     /// from `g.x` (see [`Gather`]).
-    pub fn run_gathered(
+    pub(crate) fn run_gathered(
         &self,
         g: &Gather,
         out: &mut [f32],

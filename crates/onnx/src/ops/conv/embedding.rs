@@ -37,8 +37,9 @@ pub struct EmbeddingLookup<'a> {
     pub table: &'a Tensor,
     /// Added to every looked-up row: broadcastable to `[H, W, D]`.
     pub offset: Option<&'a Tensor>,
-    /// The grid's size.
+    /// The grid's height: the cells are `[N, h, w]`.
     pub h: usize,
+    /// The grid's width.
     pub w: usize,
 }
 

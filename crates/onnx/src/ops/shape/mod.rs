@@ -31,7 +31,8 @@ pub(crate) use gather::with_host_indices;
 #[cfg(test)]
 mod tests;
 
-pub fn register(r: &mut Registry) {
+/// Register the shape and data-movement ops.
+pub(crate) fn register(r: &mut Registry) {
     info::register(r);
     constant::register(r);
     reshape::register(r);
