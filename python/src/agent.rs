@@ -7,7 +7,7 @@ use legible_head::{Belief, LegibilityHead, SequentialObserver};
 use pyo3::prelude::*;
 
 use crate::arrays;
-use crate::errors::{engine, to_py, LegibleValueError};
+use crate::errors::{engine, LegibleValueError};
 use crate::policy_set::PyPolicySet;
 
 /// A legible agent pursuing one policy of a set, with SB3's
@@ -48,12 +48,7 @@ impl Agent {
         let pursued = set.policy_index(policy)?;
         let head = set.head(alpha, observer)?;
         let sequential = if sequential {
-            let settings = set.set.settings();
-            let obs = SequentialObserver::new(head, settings.forgetting).map_err(to_py)?;
-            let prior = match &settings.prior {
-                Some(p) => Belief::from_probs(p).map_err(to_py)?,
-                None => Belief::uniform(set.set.n_policies()),
-            };
+            let (obs, prior) = set.sequential(head, None)?;
             Some((obs, prior, Mutex::new(Vec::new())))
         } else {
             None

@@ -8,7 +8,7 @@ use pyo3::prelude::*;
 
 use crate::act::ActResult;
 use crate::arrays;
-use crate::errors::{engine, to_py, LegibleValueError};
+use crate::errors::{engine, LegibleValueError};
 use crate::policy_set::PyPolicySet;
 
 /// The sequential observer for ``n`` episodes at once: each step's legible
@@ -43,14 +43,7 @@ impl Episode {
             return Err(LegibleValueError::new_err("episode: n must be at least 1"));
         }
         let pursued = set.policy_index(policy)?;
-        let head = set.head(alpha, observer)?;
-        let settings = set.set.settings();
-        let observer =
-            SequentialObserver::new(head, forgetting.unwrap_or(settings.forgetting)).map_err(to_py)?;
-        let prior = match &settings.prior {
-            Some(p) => Belief::from_probs(p).map_err(to_py)?,
-            None => Belief::uniform(set.set.n_policies()),
-        };
+        let (observer, prior) = set.sequential(set.head(alpha, observer)?, forgetting)?;
         Ok(Episode {
             set: PyPolicySet { set: set.set.clone() },
             pursued,

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
-use legible_head::{LegibilityHead, ObserverModel};
+use legible_head::{Belief, LegibilityHead, ObserverModel, SequentialObserver};
 use legible_policy::{PolicySet, PolicySetConfig, SetForm};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
@@ -87,6 +87,24 @@ impl PyPolicySet {
         Err(LegibleTypeError::new_err(
             "policy must be a policy name (str) or an index (int)",
         ))
+    }
+
+    /// A sequential observer over `head` (forgetting from the set file unless
+    /// given) and the belief every episode starts from: the set's prior, or
+    /// uniform.
+    pub(crate) fn sequential(
+        &self,
+        head: LegibilityHead,
+        forgetting: Option<f64>,
+    ) -> PyResult<(SequentialObserver, Belief)> {
+        let settings = self.set.settings();
+        let observer =
+            SequentialObserver::new(head, forgetting.unwrap_or(settings.forgetting)).map_err(to_py)?;
+        let prior = match &settings.prior {
+            Some(p) => Belief::from_probs(p).map_err(to_py)?,
+            None => Belief::uniform(self.set.n_policies()),
+        };
+        Ok((observer, prior))
     }
 
     /// The set's head, with `alpha` and the observer overridden when given.

@@ -1,3 +1,5 @@
+//! **legible-experiments**: the paper's experiments. May use: legible-policy and everything below it, candle-nn (training), rand, png (figures), anyhow. Nothing of the server or the CLI.
+//!
 //! The paper's experiments, run through the same engine that serves users:
 //! each experiment trains (or ships) its policies as an ordinary policy set,
 //! loads it with [`legible_policy::PolicySet`], and asks the legibility head

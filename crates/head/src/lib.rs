@@ -1,3 +1,5 @@
+//! **legible-head**: the legibility head. May use: legible-core (host helpers, error), candle, rand, serde. It knows nothing of how the Q-values were computed: no model formats, no policy sets, no server.
+//!
 //! The Mirror Agent Model (Persiani & Hellstrom, "Policy regularization for
 //! legible behavior", Method section): legible action selection on top of
 //! the Q-values of a set of pretrained policies.

@@ -1,3 +1,5 @@
+//! **legible-onnx**: the ONNX importer, stage by stage. May use: legible-core (kernels, error), candle, candle-onnx (the protobuf types), prost. Nothing above it: no network architectures, policy sets, server or CLI.
+//!
 //! ONNX import, in three stages (see ARCHITECTURE.md):
 //! protobuf with external data (`tensor_proto`) -> checked [`Graph`]
 //! -> prepared [`Plan`] of candle kernels ([`ops`], one file per family).

@@ -1,3 +1,5 @@
+//! **legible-policy**: policy sets. May use: legible-core, legible-onnx, legible-nets, legible-head, candle, serde, toml. No server, no CLI, no training: the Python package stands on this crate.
+//!
 //! Policy sets: C pretrained policies behind one call that turns B states
 //! into the Q tensor `[B, C, A]` the legibility head reads.
 //!

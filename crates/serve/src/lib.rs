@@ -1,3 +1,5 @@
+//! **legible-serve**: the HTTP server. May use: legible-policy and everything below it, axum, tokio, clap (the flags), serde_json. Nothing of the experiments or the CLI.
+//!
 //! `legible serve`: an HTTP inference server for a policy set, with
 //! dynamic batching.
 //!

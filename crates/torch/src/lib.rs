@@ -1,3 +1,5 @@
+//! **legible-torch**: the PyTorch checkpoint reader. May use: legible-core (error), candle (tensors, its pickle reader), safetensors, zip. Nothing above it.
+//!
 //! PyTorch `torch.save` files to safetensors, without Python.
 //!
 //! What it reads: the zip archive `torch.save` writes by default (since
