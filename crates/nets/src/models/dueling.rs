@@ -138,3 +138,23 @@ impl Module for Dueling {
         v.broadcast_add(&a)?.broadcast_sub(&a.mean_keepdim(1)?)
     }
 }
+
+impl super::Architecture for DuelingConfig {
+    fn input(&self) -> crate::network::StateSpec {
+        let (dtype, dims) = (candle_core::DType::F32, vec![self.input]);
+        crate::network::StateSpec { dtype, dims }
+    }
+
+    fn actions(&self) -> usize {
+        self.actions
+    }
+
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
+        use super::BuiltNetwork;
+        let net = Dueling::new(self, vb)?;
+        if host_kernels {
+            net.freeze()?;
+        }
+        Ok(BuiltNetwork::opaque(net))
+    }
+}

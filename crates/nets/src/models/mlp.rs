@@ -145,3 +145,27 @@ pub(crate) fn linear_layers(
         .map(|(key, io)| candle_nn::linear(io[0], io[1], vb.pp(key)))
         .collect()
 }
+
+impl super::Architecture for MlpConfig {
+    fn input(&self) -> crate::network::StateSpec {
+        let (dtype, dims) = (candle_core::DType::F32, vec![self.input]);
+        crate::network::StateSpec { dtype, dims }
+    }
+
+    fn actions(&self) -> usize {
+        self.actions
+    }
+
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
+        use super::BuiltNetwork;
+        let net = Mlp::new(self, vb)?;
+        let dense = Some(net.dense_layers()?);
+        if host_kernels {
+            net.freeze()?;
+        }
+        Ok(BuiltNetwork {
+            module: Box::new(net),
+            dense,
+        })
+    }
+}

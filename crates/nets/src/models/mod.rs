@@ -59,28 +59,64 @@ pub enum ArchSpec {
     PaperTunnel(paper_tunnel::PaperTunnelConfig),
 }
 
+/// What a safetensors architecture provides. Each architecture is one file
+/// whose config type implements this trait; registering it is a variant of
+/// [`ArchSpec`] (its serde `kind`) and an arm of [`ArchSpec::architecture`],
+/// the one place the enum is matched.
+pub trait Architecture {
+    /// The per-row input the network takes.
+    fn input(&self) -> StateSpec;
+    /// A, the Q-values per row.
+    fn actions(&self) -> usize;
+    /// Whether the network is convolutional: a set runs it in the
+    /// cache-sized chunks of [`conv_chunk_rows`] instead of whole batches.
+    fn convolutional(&self) -> bool {
+        false
+    }
+    /// The network built from `vb` (PyTorch's key names), frozen onto the
+    /// engine's host kernels when `host_kernels` (the CPU at inference).
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<BuiltNetwork>;
+}
+
+/// What [`Architecture::build`] makes.
+pub struct BuiltNetwork {
+    /// The forward pass, states in, Q-values `[N, A]` out.
+    pub module: Box<dyn Module + Send + Sync>,
+    /// The network as a chain of dense layers, when it is one (an MLP): what
+    /// a policy set stacks across policies.
+    pub dense: Option<Vec<DenseLayer>>,
+}
+
+impl BuiltNetwork {
+    /// A network a set cannot stack.
+    pub fn opaque(module: impl Module + Send + Sync + 'static) -> BuiltNetwork {
+        BuiltNetwork {
+            module: Box::new(module),
+            dense: None,
+        }
+    }
+}
+
 impl ArchSpec {
+    /// The architecture behind the spec: the registry of `kind`s.
+    pub fn architecture(&self) -> &dyn Architecture {
+        match self {
+            ArchSpec::Mlp(c) => c,
+            ArchSpec::NatureCnn(c) => c,
+            ArchSpec::Dueling(c) => c,
+            ArchSpec::Tunnel(c) => c,
+            ArchSpec::PaperTunnel(c) => c,
+        }
+    }
+
     /// The per-row input the architecture takes.
     pub fn input(&self) -> StateSpec {
-        let (dtype, dims) = match self {
-            ArchSpec::Mlp(c) => (DType::F32, vec![c.input]),
-            ArchSpec::NatureCnn(c) => (DType::F32, vec![c.channels, c.height, c.width]),
-            ArchSpec::Dueling(c) => (DType::F32, vec![c.input]),
-            ArchSpec::Tunnel(c) => (DType::I64, vec![c.matrices, c.rows, c.cols]),
-            ArchSpec::PaperTunnel(c) => (DType::I64, vec![c.matrices, c.width, c.sight]),
-        };
-        StateSpec { dtype, dims }
+        self.architecture().input()
     }
 
     /// `A`, the width of the network's output `[N, A]`.
     pub fn actions(&self) -> usize {
-        match self {
-            ArchSpec::Mlp(c) => c.actions,
-            ArchSpec::NatureCnn(c) => c.actions,
-            ArchSpec::Dueling(c) => c.actions,
-            ArchSpec::Tunnel(c) => c.actions,
-            ArchSpec::PaperTunnel(c) => c.actions,
-        }
+        self.architecture().actions()
     }
 }
 
@@ -200,46 +236,7 @@ impl SafetensorsNetwork {
         let vb = VarBuilder::from_backend(Box::new(Weights { file, keys }), DType::F32, device.clone());
         let bad = |e| invalid(message(e));
         let host_kernels = legible_core::engine::host::is_host(device);
-        let (module, dense): (Box<dyn Module + Send + Sync>, _) = match spec {
-            ArchSpec::Mlp(cfg) => {
-                let mlp = mlp::Mlp::new(cfg, vb).map_err(bad)?;
-                let dense = Some(mlp.dense_layers().map_err(bad)?);
-                if host_kernels {
-                    mlp.freeze().map_err(bad)?;
-                }
-                (Box::new(mlp), dense)
-            }
-            // Convolutional networks run the engine's host kernels on the
-            // CPU (`models::layers`): loaded here, they are never trained.
-            ArchSpec::NatureCnn(cfg) => {
-                let net = nature_cnn::NatureCnn::new(cfg, vb).map_err(bad)?;
-                if host_kernels {
-                    net.freeze().map_err(bad)?;
-                }
-                (Box::new(net), None)
-            }
-            ArchSpec::Dueling(cfg) => {
-                let net = dueling::Dueling::new(cfg, vb).map_err(bad)?;
-                if host_kernels {
-                    net.freeze().map_err(bad)?;
-                }
-                (Box::new(net), None)
-            }
-            ArchSpec::Tunnel(cfg) => {
-                let net = tunnel::Tunnel::new(cfg, vb).map_err(bad)?;
-                if host_kernels {
-                    net.freeze().map_err(bad)?;
-                }
-                (Box::new(net), None)
-            }
-            ArchSpec::PaperTunnel(cfg) => {
-                let net = paper_tunnel::PaperTunnel::new(cfg, vb).map_err(bad)?;
-                if host_kernels {
-                    net.freeze().map_err(bad)?;
-                }
-                (Box::new(net), None)
-            }
-        };
+        let BuiltNetwork { module, dense } = spec.architecture().build(vb, host_kernels).map_err(bad)?;
         Ok(SafetensorsNetwork {
             device: device.clone(),
             path: path.to_path_buf(),
@@ -290,13 +287,12 @@ impl QNetwork for SafetensorsNetwork {
 
 impl SafetensorsNetwork {
     fn chunk_rows_on(&self, device: &Device) -> usize {
-        match self.spec {
-            // Convolutions: per-row cost stops falling at a few rows and
-            // rises once a batch's activations leave the cache.
-            ArchSpec::NatureCnn(_) | ArchSpec::Tunnel(_) | ArchSpec::PaperTunnel(_) => {
-                conv_chunk_rows(device)
-            }
-            ArchSpec::Mlp(_) | ArchSpec::Dueling(_) => usize::MAX,
+        // Convolutions: per-row cost stops falling at a few rows and rises
+        // once a batch's activations leave the cache.
+        if self.spec.architecture().convolutional() {
+            conv_chunk_rows(device)
+        } else {
+            usize::MAX
         }
     }
 }

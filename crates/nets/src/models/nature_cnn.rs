@@ -182,3 +182,30 @@ impl Module for NatureCnn {
         self.head.forward(&x.flatten_from(1)?)
     }
 }
+
+impl super::Architecture for NatureCnnConfig {
+    fn input(&self) -> crate::network::StateSpec {
+        let (dtype, dims) = (
+            candle_core::DType::F32,
+            vec![self.channels, self.height, self.width],
+        );
+        crate::network::StateSpec { dtype, dims }
+    }
+
+    fn actions(&self) -> usize {
+        self.actions
+    }
+
+    fn convolutional(&self) -> bool {
+        true
+    }
+
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
+        use super::BuiltNetwork;
+        let net = NatureCnn::new(self, vb)?;
+        if host_kernels {
+            net.freeze()?;
+        }
+        Ok(BuiltNetwork::opaque(net))
+    }
+}

@@ -427,6 +427,33 @@ impl FoldedEmbedding {
     }
 }
 
+impl super::Architecture for PaperTunnelConfig {
+    fn input(&self) -> crate::network::StateSpec {
+        let (dtype, dims) = (
+            candle_core::DType::I64,
+            vec![self.matrices, self.width, self.sight],
+        );
+        crate::network::StateSpec { dtype, dims }
+    }
+
+    fn actions(&self) -> usize {
+        self.actions
+    }
+
+    fn convolutional(&self) -> bool {
+        true
+    }
+
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
+        use super::BuiltNetwork;
+        let net = PaperTunnel::new(self, vb)?;
+        if host_kernels {
+            net.freeze()?;
+        }
+        Ok(BuiltNetwork::opaque(net))
+    }
+}
+
 #[cfg(test)]
 #[path = "paper_tunnel_tests.rs"]
 mod tests;

@@ -267,3 +267,27 @@ impl Module for Tunnel {
         self.psi.forward(&x.reshape((n, ()))?)
     }
 }
+
+impl super::Architecture for TunnelConfig {
+    fn input(&self) -> crate::network::StateSpec {
+        let (dtype, dims) = (candle_core::DType::I64, vec![self.matrices, self.rows, self.cols]);
+        crate::network::StateSpec { dtype, dims }
+    }
+
+    fn actions(&self) -> usize {
+        self.actions
+    }
+
+    fn convolutional(&self) -> bool {
+        true
+    }
+
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
+        use super::BuiltNetwork;
+        let net = Tunnel::new(self, vb)?;
+        if host_kernels {
+            net.freeze()?;
+        }
+        Ok(BuiltNetwork::opaque(net))
+    }
+}
