@@ -51,6 +51,12 @@ fn server_side_episodes_accumulate_evidence() {
         .expect(400, "one per row");
     s.act(json!({"states": [0, 0], "policy": "left", "episode": ["e9", "e9"]}))
         .expect(409, "episode 'e9' is in use");
+    // Ids are bounded: 256 bytes are kept, 257 refused before anything runs.
+    let longest = "x".repeat(256);
+    s.act(json!({"state": 0, "policy": "left", "episode": longest}))
+        .expect(200, "");
+    s.act(json!({"state": 0, "policy": "left", "episode": "x".repeat(257)}))
+        .expect(400, "the episode id is 257 bytes; at most 256");
     s.stop().unwrap();
 }
 

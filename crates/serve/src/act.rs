@@ -201,7 +201,9 @@ fn parse(app: &AppState, req: ActRequest) -> Result<(bool, Inference), ApiError>
     for (i, (id, st)) in ids.into_iter().zip(carried).enumerate() {
         episodes.push(match (id, st) {
             (Value::Null, Value::Null) => Episode::None,
-            (Value::String(id), Value::Null) if !id.is_empty() => Episode::Server(id),
+            (Value::String(id), Value::Null) if !id.is_empty() => {
+                Episode::server(id, &format!("episode[{i}]"))?
+            }
             (Value::Null, Value::Object(o)) if o.is_empty() => Episode::Client(None),
             (Value::Null, st @ Value::Object(_)) => {
                 let st: EpisodeState = serde_json::from_value(st)

@@ -92,6 +92,10 @@ pub struct AppState {
     pub ready: AtomicBool,
 }
 
+/// The longest episode id the server keeps, in bytes (UTF-8): ids are held
+/// for the episode's life, so one request cannot park megabytes in the store.
+pub const MAX_EPISODE_ID_BYTES: usize = 256;
+
 /// How one row takes part in an episode.
 #[derive(Debug, Clone)]
 pub enum Episode {
@@ -101,6 +105,23 @@ pub enum Episode {
     /// Client-carried: the state the previous response gave back (`None`
     /// for the first step).
     Client(Option<Box<EpisodeState>>),
+}
+
+impl Episode {
+    /// A server-side episode by `id`; `what` names the request field for a
+    /// 400 when the id is empty or longer than [`MAX_EPISODE_ID_BYTES`].
+    pub(crate) fn server(id: String, what: &str) -> Result<Episode, ApiError> {
+        if id.is_empty() {
+            return Err(ApiError::bad_request(format!("{what}: empty episode id")));
+        }
+        if id.len() > MAX_EPISODE_ID_BYTES {
+            return Err(ApiError::bad_request(format!(
+                "{what}: the episode id is {} bytes; at most {MAX_EPISODE_ID_BYTES}",
+                id.len()
+            )));
+        }
+        Ok(Episode::Server(id))
+    }
 }
 
 /// One parsed request, either protocol.

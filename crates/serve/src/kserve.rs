@@ -267,7 +267,9 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
             .into_iter()
             .enumerate()
             .map(|(i, v)| match (e.datatype.as_str(), v) {
-                ("BYTES", Value::String(id)) if !id.is_empty() => Ok(Episode::Server(id)),
+                ("BYTES", Value::String(id)) if !id.is_empty() => {
+                    Episode::server(id, &format!("input 'episode'.data[{i}]"))
+                }
                 (_, v) => Err(ApiError::bad_request(format!(
                     "input 'episode'.data[{i}]: expected a non-empty BYTES id, got {} {}",
                     e.datatype,
