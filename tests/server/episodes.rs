@@ -57,6 +57,13 @@ fn server_side_episodes_accumulate_evidence() {
         .expect(200, "");
     s.act(json!({"state": 0, "policy": "left", "episode": "x".repeat(257)}))
         .expect(400, "the episode id is 257 bytes; at most 256");
+    // alpha is finite, >= 0 and at most 1e6.
+    s.act(json!({"state": 0, "policy": "left", "alpha": 1e308}))
+        .expect(400, "alpha: 1e308 is past the largest a request may ask for, 1e6");
+    s.act(json!({"state": 0, "policy": "left", "alpha": -1.0}))
+        .expect(400, "alpha");
+    s.act(json!({"state": 0, "policy": "left", "alpha": 1e6}))
+        .expect(200, "");
     s.stop().unwrap();
 }
 

@@ -74,6 +74,10 @@ impl ModelInfo {
     pub fn alpha(&self, alpha: Option<f64>) -> Result<f64, ApiError> {
         match alpha {
             None => Ok(self.alpha),
+            Some(a) if a > MAX_REQUEST_ALPHA => Err(ApiError::bad_request(format!(
+                "alpha: {a:e} is past the largest a request may ask for, {MAX_REQUEST_ALPHA:e} \
+                 (beyond it the Q-values no longer count)"
+            ))),
             Some(a) => LegibilityHead::new(self.observer, a)
                 .map(|h| h.alpha())
                 .map_err(|e| ApiError::bad_request(format!("alpha: {e}"))),
@@ -91,6 +95,11 @@ pub struct AppState {
     /// False once shutdown has begun.
     pub ready: AtomicBool,
 }
+
+/// The largest `alpha` a request may set (the set file's own is not bound):
+/// past it the legibility term outweighs any Q-value difference a network
+/// makes, so a larger one is a client's mistake, not a setting.
+pub const MAX_REQUEST_ALPHA: f64 = 1e6;
 
 /// The longest episode id the server keeps, in bytes (UTF-8): ids are held
 /// for the episode's life, so one request cannot park megabytes in the store.
