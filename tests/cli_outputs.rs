@@ -46,19 +46,24 @@ fn act(extra: &[&str]) -> Output {
     legible(&args)
 }
 
-#[test]
-fn qvalues_csv_has_a_header_and_one_row_per_state() {
-    let out = tmp("q.csv");
+/// `legible qvalues` on the shipped CartPole policy and states, into `out`.
+fn cartpole_qvalues(out: &std::path::Path) -> Output {
     let model = root().join("models/cartpole/cartpole.onnx");
     let states = root().join("models/cartpole/states.npy");
-    let o = legible(&[
+    legible(&[
         "qvalues",
         path(&model),
         "--input",
         path(&states),
         "--output",
-        path(&out),
-    ]);
+        path(out),
+    ])
+}
+
+#[test]
+fn qvalues_csv_has_a_header_and_one_row_per_state() {
+    let out = tmp("q.csv");
+    let o = cartpole_qvalues(&out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = std::fs::read_to_string(&out).unwrap();
     let lines: Vec<&str> = text.lines().collect();
@@ -86,16 +91,7 @@ fn qvalues_csv_has_a_header_and_one_row_per_state() {
 #[test]
 fn unknown_output_extension_is_refused_before_running() {
     let out = tmp("q.txt");
-    let model = root().join("models/cartpole/cartpole.onnx");
-    let states = root().join("models/cartpole/states.npy");
-    let o = legible(&[
-        "qvalues",
-        path(&model),
-        "--input",
-        path(&states),
-        "--output",
-        path(&out),
-    ]);
+    let o = cartpole_qvalues(&out);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(

@@ -140,12 +140,7 @@ impl ActResult {
     #[getter]
     fn q_values<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let (b, c, a) = (self.b, self.c, self.a);
-        let mut v = Vec::with_capacity(b * c * a);
-        for pi in 0..c {
-            for row in 0..b {
-                v.extend_from_slice(&self.q[(row * c + pi) * a..][..a]);
-            }
-        }
+        let v = crate::arrays::policy_major(&self.q, (b, c, a));
         let dims = if self.single { vec![c, a] } else { vec![c, b, a] };
         array(py, v, &dims)
     }

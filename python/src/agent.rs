@@ -84,15 +84,11 @@ impl Agent {
         let starts: Option<Vec<bool>> = match episode_start {
             None => None,
             Some(e) if e.is_none() => None,
-            Some(e) => Some(
-                e.call_method0("__iter__")
-                    .and_then(|it| {
-                        it.try_iter()?
-                            .map(|x| x?.is_truthy())
-                            .collect::<PyResult<Vec<bool>>>()
-                    })
-                    .or_else(|_| e.is_truthy().map(|t| vec![t]))?,
-            ),
+            // An array of flags (a VecEnv's), or one flag.
+            Some(e) => Some(match e.try_iter() {
+                Ok(flags) => flags.map(|x| x?.is_truthy()).collect::<PyResult<Vec<bool>>>()?,
+                Err(_) => vec![e.is_truthy()?],
+            }),
         };
         if let Some(st) = &starts {
             if st.len() != b {

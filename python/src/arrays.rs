@@ -130,6 +130,18 @@ pub fn array<'py, T: Element>(py: Python<'py>, v: Vec<T>, dims: &[usize]) -> PyR
     Ok(v.into_pyarray(py).reshape(dims.to_vec())?.into_any())
 }
 
+/// Q-values `[B, C, A]` (the engine's order) as `[C, B, A]` (the Python
+/// API's: `q[c]` is policy c's).
+pub fn policy_major(q: &[f32], (b, c, a): (usize, usize, usize)) -> Vec<f32> {
+    let mut out = Vec::with_capacity(q.len());
+    for pi in 0..c {
+        for row in 0..b {
+            out.extend_from_slice(&q[(row * c + pi) * a..][..a]);
+        }
+    }
+    out
+}
+
 /// A tensor's values on the host, converted to f32.
 pub fn tensor_f32(t: &Tensor) -> legible_core::Result<Vec<f32>> {
     legible_core::engine::host::to_f32_vec(t).map_err(|e| legible_core::Error::tensor("output", e))

@@ -342,15 +342,7 @@ impl PyPolicySet {
         let (view, dims) = (s.data.view()?, &s.dims);
         let q = engine(py, "PolicySet.q_values", || {
             let q = self.q_tensor(view, dims)?;
-            let host = arrays::tensor_f32(&q)?;
-            // [B, C, A] -> [C, B, A]
-            let mut out = Vec::with_capacity(host.len());
-            for pi in 0..c {
-                for row in 0..b {
-                    out.extend_from_slice(&host[(row * c + pi) * a..][..a]);
-                }
-            }
-            Ok(out)
+            Ok(arrays::policy_major(&arrays::tensor_f32(&q)?, (b, c, a)))
         })?;
         let dims = if s.single { vec![c, a] } else { vec![c, b, a] };
         arrays::array(py, q, &dims)

@@ -246,10 +246,9 @@ impl PolicySet {
         self.q_values(&t)
     }
 
-    /// The checks of [`Self::check`] for host states of `dtype`.
+    /// [`Self::check_shape`] for host states of `dtype`, whose `len`
+    /// values must fill `dims`.
     fn check_host(&self, dtype: DType, len: usize, dims: &[usize]) -> Result<()> {
-        let want = &self.state;
-        let tabular = matches!(self.form, SetForm::Tabular(_));
         let count = dims.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
         if count != Some(len) {
             return Err(Error::input(
@@ -257,17 +256,7 @@ impl PolicySet {
                 format!("{len} values do not fill the shape {dims:?}"),
             ));
         }
-        let dims_ok = dims.len() == want.dims.len() + 1 && dims[1..] == want.dims[..];
-        if !tabular && (!dims_ok || dtype != want.dtype) {
-            return Err(Error::input(
-                "states",
-                format!("set '{}' takes states {want}, got {dtype:?} {dims:?}", self.name),
-            ));
-        }
-        if dims.first().copied().unwrap_or(0) == 0 {
-            return Err(Error::input("states", "the batch is empty"));
-        }
-        Ok(())
+        self.check_shape(dtype, dims)
     }
 
     /// The same Q-values computed one policy at a time, as a user of a
@@ -322,26 +311,28 @@ impl PolicySet {
 
     /// Check dtype and shape of a batch of states and move it to the device.
     fn check(&self, states: &Tensor) -> Result<Tensor> {
-        let want = &self.state;
-        let dims_ok = states.rank() == want.dims.len() + 1 && states.dims()[1..] == want.dims[..];
-        let tabular = matches!(self.form, SetForm::Tabular(_));
-        if !tabular && (!dims_ok || states.dtype() != want.dtype) {
-            return Err(Error::input(
-                "states",
-                format!(
-                    "set '{}' takes states {want}, got {:?} {:?}",
-                    self.name,
-                    states.dtype(),
-                    states.dims()
-                ),
-            ));
-        }
-        if states.dims().first().copied().unwrap_or(0) == 0 {
-            return Err(Error::input("states", "the batch is empty"));
-        }
+        self.check_shape(states.dtype(), states.dims())?;
         states
             .to_device(&self.device)
             .map_err(|e| Error::tensor("moving states to the device", e))
+    }
+
+    /// States of `dtype` and shape `dims` are what the set takes: `[B,
+    /// ..state]` of its dtype (a tabular set checks its own), `B > 0`.
+    fn check_shape(&self, dtype: DType, dims: &[usize]) -> Result<()> {
+        let want = &self.state;
+        let dims_ok = dims.len() == want.dims.len() + 1 && dims[1..] == want.dims[..];
+        let tabular = matches!(self.form, SetForm::Tabular(_));
+        if !tabular && (!dims_ok || dtype != want.dtype) {
+            return Err(Error::input(
+                "states",
+                format!("set '{}' takes states {want}, got {dtype:?} {dims:?}", self.name),
+            ));
+        }
+        if dims.first().copied().unwrap_or(0) == 0 {
+            return Err(Error::input("states", "the batch is empty"));
+        }
+        Ok(())
     }
 }
 

@@ -18,6 +18,8 @@ use serde::Deserialize;
 
 use super::layers::DenseStack;
 use super::mlp::{linear_layers, sequential_keys, MlpActivation};
+use super::{Architecture, BuiltNetwork};
+use crate::network::StateSpec;
 
 /// The spec of a dueling network (`arch = { kind = "dueling", input = 6,
 /// actions = 3 }`); the output is `[N, actions]`.
@@ -139,22 +141,19 @@ impl Module for Dueling {
     }
 }
 
-impl super::Architecture for DuelingConfig {
-    fn input(&self) -> crate::network::StateSpec {
-        let (dtype, dims) = (candle_core::DType::F32, vec![self.input]);
-        crate::network::StateSpec { dtype, dims }
+impl Architecture for DuelingConfig {
+    fn input(&self) -> StateSpec {
+        StateSpec {
+            dtype: candle_core::DType::F32,
+            dims: vec![self.input],
+        }
     }
 
     fn actions(&self) -> usize {
         self.actions
     }
 
-    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
-        use super::BuiltNetwork;
-        let net = Dueling::new(self, vb)?;
-        if host_kernels {
-            net.freeze()?;
-        }
-        Ok(BuiltNetwork::opaque(net))
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<BuiltNetwork> {
+        BuiltNetwork::frozen(Dueling::new(self, vb)?, host_kernels, Dueling::freeze)
     }
 }

@@ -8,6 +8,8 @@ use candle_nn::{Linear, VarBuilder};
 use serde::Deserialize;
 
 use super::layers::DenseStack;
+use super::{Architecture, BuiltNetwork};
+use crate::network::StateSpec;
 use legible_core::engine::dense::DenseLayer;
 use legible_onnx::ops::activation::Activation;
 
@@ -146,18 +148,19 @@ pub(crate) fn linear_layers(
         .collect()
 }
 
-impl super::Architecture for MlpConfig {
-    fn input(&self) -> crate::network::StateSpec {
-        let (dtype, dims) = (candle_core::DType::F32, vec![self.input]);
-        crate::network::StateSpec { dtype, dims }
+impl Architecture for MlpConfig {
+    fn input(&self) -> StateSpec {
+        StateSpec {
+            dtype: candle_core::DType::F32,
+            dims: vec![self.input],
+        }
     }
 
     fn actions(&self) -> usize {
         self.actions
     }
 
-    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
-        use super::BuiltNetwork;
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<BuiltNetwork> {
         let net = Mlp::new(self, vb)?;
         let dense = Some(net.dense_layers()?);
         if host_kernels {

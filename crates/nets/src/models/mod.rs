@@ -88,12 +88,20 @@ pub struct BuiltNetwork {
 }
 
 impl BuiltNetwork {
-    /// A network a set cannot stack.
-    pub fn opaque(module: impl Module + Send + Sync + 'static) -> BuiltNetwork {
-        BuiltNetwork {
-            module: Box::new(module),
-            dense: None,
+    /// `net`, a network a set cannot stack, first frozen onto the engine's
+    /// host kernels by `freeze` when `host_kernels`.
+    pub fn frozen<N: Module + Send + Sync + 'static>(
+        net: N,
+        host_kernels: bool,
+        freeze: impl FnOnce(&N) -> candle_core::Result<()>,
+    ) -> candle_core::Result<BuiltNetwork> {
+        if host_kernels {
+            freeze(&net)?;
         }
+        Ok(BuiltNetwork {
+            module: Box::new(net),
+            dense: None,
+        })
     }
 }
 

@@ -23,6 +23,8 @@ use candle_core::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::layers::{ConvLayer, DenseStack};
+use super::{Architecture, BuiltNetwork};
+use crate::network::StateSpec;
 use legible_onnx::ops::activation::Activation;
 use serde::Deserialize;
 
@@ -183,13 +185,12 @@ impl Module for NatureCnn {
     }
 }
 
-impl super::Architecture for NatureCnnConfig {
-    fn input(&self) -> crate::network::StateSpec {
-        let (dtype, dims) = (
-            candle_core::DType::F32,
-            vec![self.channels, self.height, self.width],
-        );
-        crate::network::StateSpec { dtype, dims }
+impl Architecture for NatureCnnConfig {
+    fn input(&self) -> StateSpec {
+        StateSpec {
+            dtype: candle_core::DType::F32,
+            dims: vec![self.channels, self.height, self.width],
+        }
     }
 
     fn actions(&self) -> usize {
@@ -200,12 +201,7 @@ impl super::Architecture for NatureCnnConfig {
         true
     }
 
-    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
-        use super::BuiltNetwork;
-        let net = NatureCnn::new(self, vb)?;
-        if host_kernels {
-            net.freeze()?;
-        }
-        Ok(BuiltNetwork::opaque(net))
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<BuiltNetwork> {
+        BuiltNetwork::frozen(NatureCnn::new(self, vb)?, host_kernels, NatureCnn::freeze)
     }
 }

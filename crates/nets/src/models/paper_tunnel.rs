@@ -33,6 +33,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{ConvLayer, DenseStack};
 use super::patch_conv::PatchConv;
+use super::{Architecture, BuiltNetwork};
+use crate::network::StateSpec;
 use legible_core::engine::conv::HostConv2d;
 use legible_onnx::ops::activation::Activation;
 
@@ -427,13 +429,12 @@ impl FoldedEmbedding {
     }
 }
 
-impl super::Architecture for PaperTunnelConfig {
-    fn input(&self) -> crate::network::StateSpec {
-        let (dtype, dims) = (
-            candle_core::DType::I64,
-            vec![self.matrices, self.width, self.sight],
-        );
-        crate::network::StateSpec { dtype, dims }
+impl Architecture for PaperTunnelConfig {
+    fn input(&self) -> StateSpec {
+        StateSpec {
+            dtype: candle_core::DType::I64,
+            dims: vec![self.matrices, self.width, self.sight],
+        }
     }
 
     fn actions(&self) -> usize {
@@ -444,13 +445,8 @@ impl super::Architecture for PaperTunnelConfig {
         true
     }
 
-    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
-        use super::BuiltNetwork;
-        let net = PaperTunnel::new(self, vb)?;
-        if host_kernels {
-            net.freeze()?;
-        }
-        Ok(BuiltNetwork::opaque(net))
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<BuiltNetwork> {
+        BuiltNetwork::frozen(PaperTunnel::new(self, vb)?, host_kernels, PaperTunnel::freeze)
     }
 }
 

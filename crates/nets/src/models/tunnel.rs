@@ -28,6 +28,8 @@ use serde::Deserialize;
 
 use super::layers::{ConvLayer, DenseStack};
 use super::mlp::{linear_layers, sequential_keys};
+use super::{Architecture, BuiltNetwork};
+use crate::network::StateSpec;
 use legible_onnx::ops::activation::Activation;
 
 /// The spec of the embedding + shared-conv tunnel network
@@ -268,10 +270,12 @@ impl Module for Tunnel {
     }
 }
 
-impl super::Architecture for TunnelConfig {
-    fn input(&self) -> crate::network::StateSpec {
-        let (dtype, dims) = (candle_core::DType::I64, vec![self.matrices, self.rows, self.cols]);
-        crate::network::StateSpec { dtype, dims }
+impl Architecture for TunnelConfig {
+    fn input(&self) -> StateSpec {
+        StateSpec {
+            dtype: candle_core::DType::I64,
+            dims: vec![self.matrices, self.rows, self.cols],
+        }
     }
 
     fn actions(&self) -> usize {
@@ -282,12 +286,7 @@ impl super::Architecture for TunnelConfig {
         true
     }
 
-    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<super::BuiltNetwork> {
-        use super::BuiltNetwork;
-        let net = Tunnel::new(self, vb)?;
-        if host_kernels {
-            net.freeze()?;
-        }
-        Ok(BuiltNetwork::opaque(net))
+    fn build(&self, vb: VarBuilder, host_kernels: bool) -> candle_core::Result<BuiltNetwork> {
+        BuiltNetwork::frozen(Tunnel::new(self, vb)?, host_kernels, Tunnel::freeze)
     }
 }
