@@ -19,6 +19,7 @@
 //! | [`server`] | `legible-serve` | HTTP serving |
 //! | [`experiments`] | `legible-experiments` | the paper's experiments |
 //! | [`bench`](mod@bench) | this crate | timing statistics for `legible bench` |
+//! | [`build_info`] | this crate | the git commit the build came from |
 //!
 //! # Example
 //!
@@ -46,6 +47,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod build_info;
 
 pub use legible_core::{activation, arrays, engine, error, Error, Result};
 pub use legible_experiments as experiments;

@@ -367,7 +367,7 @@ fn train_then_eval_commands_write_the_set_and_a_png() {
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(out.contains("from (6,0) legible  12 steps ^>^>^>^>^>^>"), "{out}");
     let (w, h) = figure::size(3);
-    assert_eq!(png_size(&png), (w as u32, h as u32));
+    assert_eq!(png_size(&png), (w, h));
 }
 
 #[test]
@@ -381,25 +381,37 @@ fn eval_command_on_the_shipped_set_and_bad_arguments() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (w, h) = figure::size(3);
-    assert_eq!(png_size(&png), (w as u32, h as u32));
+    assert_eq!(png_size(&png), (w, h));
     // The figure's pixels: red goal dots in the pursued goals' cells.
     let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).unwrap()));
     let mut reader = decoder.read_info().unwrap();
     let mut buf = vec![0; reader.output_buffer_size().unwrap()];
     reader.next_frame(&mut buf).unwrap();
-    let px = |x: f64, y: f64| {
-        let i = (y as usize * w + x as usize) * 3;
+    let px = |(x, y): (u32, u32)| {
+        let i = (y as usize * w as usize + x as usize) * 3;
         [buf[i], buf[i + 1], buf[i + 2]]
     };
-    let panel = 7.0 * figure::CELL;
     for (row, &goal) in GOALS.iter().enumerate() {
-        let (r, c) = cell(goal);
         for col in 0..2 {
-            let x = figure::MARGIN + col as f64 * (panel + figure::MARGIN) + (c as f64 + 0.5) * figure::CELL;
-            let y = figure::MARGIN + row as f64 * (panel + figure::MARGIN) + (r as f64 + 0.5) * figure::CELL;
-            assert_eq!(px(x, y), [220, 30, 30], "goal {row}, panel {col}");
+            let (x, y) = figure::cell_centre(row, col, goal);
+            assert_eq!(px((x, y)), [220, 30, 30], "goal {row}, panel {col}");
+            // The dot is a disc about a quarter of a cell across.
+            let r = figure::CELL / 5;
+            for p in [(x - r, y), (x + r, y), (x, y - r), (x, y + r)] {
+                assert_eq!(px(p), [220, 30, 30], "goal {row}, panel {col}, {p:?}");
+            }
         }
     }
+    // The title and the legend are text: dark pixels in the title row and
+    // in the legend's row, where no panel is.
+    let dark = |y0: u32, y1: u32| {
+        (y0..y1)
+            .flat_map(|y| (0..w).map(move |x| (x, y)))
+            .filter(|&p| px(p).iter().all(|&v| v < 100))
+            .count()
+    };
+    assert!(dark(0, figure::TITLE) > 200, "no title");
+    assert!(dark(h - figure::LEGEND - figure::MARGIN, h) > 200, "no legend");
     let o = Command::new(env!("CARGO_BIN_EXE_legible"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["eval", "gridworld", "--start", "49", "--out"])

@@ -4,6 +4,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use legible::bench::{measure, measure_pair, BenchConfig};
+use legible::experiments::progress::Progress;
 use legible::onnx::plan::StepTime;
 use legible::onnx::OnnxModel;
 use legible::policy::PolicySet;
@@ -55,7 +56,7 @@ pub fn random_input(dtype: DType, dims: &[usize], device: &Device) -> Result<Ten
     }
 }
 
-pub fn run(args: Args, device: &Device) -> Result<()> {
+pub fn run(args: Args, device: &Device, quiet: bool) -> Result<()> {
     let cfg = BenchConfig {
         warmup: Duration::from_millis(args.warmup_ms),
         min_iters: args.iters.max(1),
@@ -63,7 +64,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         ..BenchConfig::default()
     };
     if let Some(set) = &args.policies {
-        return run_set(&args, set, &cfg, device);
+        return run_set(&args, set, &cfg, device, quiet);
     }
     let path = args
         .model
@@ -76,10 +77,13 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             "batch", "median_us", "p99_us", "rows_per_s", "iters"
         );
     }
-    for &batch in &args.batch {
+    let bar = Progress::new("bench", args.batch.len() as u64, "batch sizes", quiet);
+    for (done, &batch) in args.batch.iter().enumerate() {
         if batch == 0 {
             return Err(Error::argument("--batch", "batch sizes must be at least 1").into());
         }
+        bar.set(done as u64);
+        bar.message(format!("timing batch {batch}"));
         let inputs: Vec<Tensor> = model
             .plan
             .inputs
@@ -99,31 +103,37 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             .collect::<Result<_, _>>()?;
         let stats = measure(&cfg, || model.run_batched(&inputs).map(|_| ()))?;
         let rows_per_s = batch as f64 / (stats.median_us * 1e-6);
-        if args.json {
-            println!(
-                "{}",
-                serde_json::json!({
-                    "model": path.display().to_string(),
-                    "engine": "legible",
-                    "batch": batch,
-                    "median_us": round3(stats.median_us),
-                    "p99_us": round3(stats.p99_us),
-                    "mean_us": round3(stats.mean_us),
-                    "rows_per_s": rows_per_s.round(),
-                    "iters": stats.iters,
-                    "threads": legible::engine::threads::max_threads(),
-                })
-            );
-        } else {
-            println!(
-                "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>8}",
-                stats.median_us, stats.p99_us, rows_per_s, stats.iters
-            );
-        }
+        // Lines go to stdout with the bar (stderr) cleared, so neither overwrites the other.
+        bar.suspend(|| {
+            if args.json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "model": path.display().to_string(),
+                        "engine": "legible",
+                        "batch": batch,
+                        "median_us": round3(stats.median_us),
+                        "p99_us": round3(stats.p99_us),
+                        "mean_us": round3(stats.mean_us),
+                        "rows_per_s": rows_per_s.round(),
+                        "iters": stats.iters,
+                        "threads": legible::engine::threads::max_threads(),
+                    })
+                );
+            } else {
+                println!(
+                    "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>8}",
+                    stats.median_us, stats.p99_us, rows_per_s, stats.iters
+                );
+            }
+        });
         if args.profile {
-            profile(&model, &inputs, &cfg, &path, batch, args.json)?;
+            bar.message(format!("profiling batch {batch}"));
+            bar.suspend(|| profile(&model, &inputs, &cfg, &path, batch, args.json))?;
         }
     }
+    bar.set(args.batch.len() as u64);
+    bar.clear();
     Ok(())
 }
 
@@ -200,7 +210,13 @@ fn profile(
 
 /// `bench --policies`: for each batch size, the batched pass and the
 /// one-policy-after-another baseline, measured alternately in the same run.
-fn run_set(args: &Args, path: &std::path::Path, cfg: &BenchConfig, device: &Device) -> Result<()> {
+fn run_set(
+    args: &Args,
+    path: &std::path::Path,
+    cfg: &BenchConfig,
+    device: &Device,
+    quiet: bool,
+) -> Result<()> {
     let set = PolicySet::load(path, device)?;
     if !args.json {
         println!(
@@ -215,10 +231,13 @@ fn run_set(args: &Args, path: &std::path::Path, cfg: &BenchConfig, device: &Devi
             "batch", "median_us", "p99_us", "rows_per_s", "sequential_us", "speedup", "head_us", "head_%"
         );
     }
-    for &batch in &args.batch {
+    let bar = Progress::new("bench", args.batch.len() as u64, "batch sizes", quiet);
+    for (done, &batch) in args.batch.iter().enumerate() {
         if batch == 0 {
             return Err(Error::argument("--batch", "batch sizes must be at least 1").into());
         }
+        bar.set(done as u64);
+        bar.message(format!("timing batch {batch}"));
         let states = example_states(&set, batch, device)?;
         let (batched, sequential) = measure_pair(
             cfg,
@@ -234,42 +253,46 @@ fn run_set(args: &Args, path: &std::path::Path, cfg: &BenchConfig, device: &Devi
         let rows_per_s = batch as f64 / (batched.median_us * 1e-6);
         let speedup = sequential.median_us / batched.median_us;
         let head_pct = 100.0 * head_stats.median_us / batched.median_us;
-        if args.json {
-            println!(
-                "{}",
-                serde_json::json!({
-                    "policies": path.display().to_string(),
-                    "set": set.name(),
-                    "form": set.form().describe(),
-                    "n_policies": set.n_policies(),
-                    "engine": "legible",
-                    "batch": batch,
-                    "median_us": round3(batched.median_us),
-                    "p99_us": round3(batched.p99_us),
-                    "mean_us": round3(batched.mean_us),
-                    "rows_per_s": rows_per_s.round(),
-                    "iters": batched.iters,
-                    "sequential_median_us": round3(sequential.median_us),
-                    "sequential_p99_us": round3(sequential.p99_us),
-                    "speedup_vs_sequential": round3(speedup),
-                    "head_median_us": round3(head_stats.median_us),
-                    "head_pct_of_q": round3(head_pct),
-                    "threads": legible::engine::threads::max_threads(),
-                })
-            );
-        } else {
-            println!(
-                "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>15.2} {:>7.2}x {:>9.2} {:>6.1}%",
-                batched.median_us,
-                batched.p99_us,
-                rows_per_s,
-                sequential.median_us,
-                speedup,
-                head_stats.median_us,
-                head_pct
-            );
-        }
+        bar.suspend(|| {
+            if args.json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "policies": path.display().to_string(),
+                        "set": set.name(),
+                        "form": set.form().describe(),
+                        "n_policies": set.n_policies(),
+                        "engine": "legible",
+                        "batch": batch,
+                        "median_us": round3(batched.median_us),
+                        "p99_us": round3(batched.p99_us),
+                        "mean_us": round3(batched.mean_us),
+                        "rows_per_s": rows_per_s.round(),
+                        "iters": batched.iters,
+                        "sequential_median_us": round3(sequential.median_us),
+                        "sequential_p99_us": round3(sequential.p99_us),
+                        "speedup_vs_sequential": round3(speedup),
+                        "head_median_us": round3(head_stats.median_us),
+                        "head_pct_of_q": round3(head_pct),
+                        "threads": legible::engine::threads::max_threads(),
+                    })
+                );
+            } else {
+                println!(
+                    "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>15.2} {:>7.2}x {:>9.2} {:>6.1}%",
+                    batched.median_us,
+                    batched.p99_us,
+                    rows_per_s,
+                    sequential.median_us,
+                    speedup,
+                    head_stats.median_us,
+                    head_pct
+                );
+            }
+        });
     }
+    bar.set(args.batch.len() as u64);
+    bar.clear();
     Ok(())
 }
 

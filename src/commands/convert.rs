@@ -2,6 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use legible::convert::{self, Options};
+use legible::experiments::progress::Progress;
 use legible::Error;
 
 #[derive(clap::Args, Debug)]
@@ -27,7 +28,7 @@ pub struct Args {
     strip_prefix: bool,
 }
 
-pub fn run(args: Args) -> Result<()> {
+pub fn run(args: Args, quiet: bool) -> Result<()> {
     let dtype = match &args.dtype {
         Some(s) => Some(
             convert::parse_float_dtype(s)
@@ -55,7 +56,21 @@ pub fn run(args: Args) -> Result<()> {
         prefix: args.prefix,
         strip_prefix: args.strip_prefix,
     };
-    let s = convert::convert(&args.model, &out, &opts)?;
+    // The converter reports no progress of its own: a spinner with the
+    // elapsed time says a large file is still being read and written.
+    let size = std::fs::metadata(&args.model).map(|m| m.len()).unwrap_or(0);
+    let spinner = Progress::spinner(
+        "convert",
+        format!(
+            "{} ({:.1} MiB)",
+            args.model.display(),
+            size as f64 / (1 << 20) as f64
+        ),
+        quiet,
+    );
+    let converted = convert::convert(&args.model, &out, &opts);
+    spinner.clear();
+    let s = converted?;
     for note in &s.notes {
         eprintln!("note: {note}");
     }

@@ -39,9 +39,9 @@ pub struct GridworldArgs {
     out: PathBuf,
 }
 
-pub fn run(e: Experiment, device: &Device) -> Result<()> {
+pub fn run(e: Experiment, device: &Device, quiet: bool) -> Result<()> {
     match e {
-        Experiment::Tunnel(a) => super::tunnel::eval(*a, device),
+        Experiment::Tunnel(a) => super::tunnel::eval(*a, device, quiet),
         Experiment::Gridworld(a) => {
             let set = PolicySet::load(&a.policies, device)?;
             let head = match a.tau {

@@ -19,7 +19,7 @@ use clap::{Parser, Subcommand};
 #[derive(Parser, Debug)]
 #[command(
     name = "legible",
-    version,
+    version = legible::build_info::VERSION,
     about = "Serve pretrained RL policies legibly: ONNX import, batched Q-values, legibility head"
 )]
 pub struct Cli {
@@ -30,6 +30,10 @@ pub struct Cli {
     /// Most threads one call may use: row blocks of a batch run in parallel (default: LEGIBLE_THREADS, else 1; see the README).
     #[arg(long, global = true, env = "LEGIBLE_THREADS")]
     threads: Option<usize>,
+
+    /// No progress bars (train, eval, bench, convert). They are drawn on stderr, and only when it is a terminal.
+    #[arg(long, short, global = true)]
+    quiet: bool,
 
     #[command(subcommand)]
     command: Command,
@@ -72,12 +76,12 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Inspect(a) => inspect::run(a, &device),
         Command::Qvalues(a) => qvalues::run(a, &device),
-        Command::Bench(a) => bench::run(a, &device),
+        Command::Bench(a) => bench::run(a, &device, cli.quiet),
         Command::Act(a) => act::run(a, &device),
-        Command::Convert(a) => convert::run(a),
+        Command::Convert(a) => convert::run(a, cli.quiet),
         Command::Serve(a) => serve::run(a, &device),
-        Command::Train(e) => train::run(e, &device),
-        Command::Eval(e) => eval::run(e, &device),
+        Command::Train(e) => train::run(e, &device, cli.quiet),
+        Command::Eval(e) => eval::run(e, &device, cli.quiet),
         Command::Ops => {
             let ops = legible::onnx::ops::Registry::standard().op_types();
             println!("{} ONNX op types (default domain, opsets 7-23):", ops.len());

@@ -31,9 +31,9 @@ pub struct GridworldArgs {
     out: PathBuf,
 }
 
-pub fn run(e: Experiment, device: &Device) -> Result<()> {
+pub fn run(e: Experiment, device: &Device, quiet: bool) -> Result<()> {
     match e {
-        Experiment::Tunnel(a) => super::tunnel::train(*a, device),
+        Experiment::Tunnel(a) => super::tunnel::train(*a, device, quiet),
         Experiment::Gridworld(a) => {
             let cfg = TrainConfig {
                 seed: a.seed,

@@ -120,12 +120,9 @@ pub struct TrainArgs {
     observer_tau: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// No progress bar.
-    #[arg(long)]
-    quiet: bool,
 }
 
-pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
+pub fn train(a: TrainArgs, device: &Device, quiet: bool) -> Result<()> {
     let net = PaperTunnelConfig {
         width: a.tunnel.width,
         sight: a.tunnel.sight,
@@ -157,7 +154,7 @@ pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
         out: a.out.clone(),
         init: a.init.clone(),
         start_step: a.start_step,
-        quiet: a.quiet,
+        quiet,
     };
     std::fs::create_dir_all(&a.out)?;
     std::fs::write(
@@ -166,8 +163,14 @@ pub fn train(a: TrainArgs, device: &Device) -> Result<()> {
     )?;
     let r = exp::train::train(&cfg, device)?;
     println!(
-        "trained on {} tunnels ({} transitions, {} gradient steps) in {:.0} s; last 100 tunnels: return {:.2}, success {:.2}",
-        r.tunnels, r.transitions, r.updates, r.seconds, r.recent_return, r.recent_success
+        "trained on {} tunnels ({} transitions, {} gradient steps) in {:.0} s ({}); last 100 tunnels: return {:.2}, success {:.2}",
+        r.tunnels,
+        r.transitions,
+        r.updates,
+        r.seconds,
+        r.ending(&cfg),
+        r.recent_return,
+        r.recent_success
     );
     println!("weights: {}", a.out.join("tunnel.safetensors").display());
     Ok(())
@@ -233,9 +236,6 @@ pub struct EvalArgs {
     /// object in each JSON line).
     #[arg(long)]
     crashes: bool,
-    /// No progress bar.
-    #[arg(long)]
-    quiet: bool,
     /// Instead of evaluating: write this many example states `[N, 2 + C, W, S]` (i64) to --write-states.
     #[arg(long, default_value_t = 64)]
     states: usize,
@@ -244,7 +244,7 @@ pub struct EvalArgs {
     write_states: Option<PathBuf>,
 }
 
-pub fn eval(a: EvalArgs, device: &Device) -> Result<()> {
+pub fn eval(a: EvalArgs, device: &Device, quiet: bool) -> Result<()> {
     if let Some(path) = &a.write_states {
         let p = a.tunnel.params(a.colors);
         let v = exp::eval::example_states(&p, a.states, a.seed);
@@ -262,28 +262,46 @@ pub fn eval(a: EvalArgs, device: &Device) -> Result<()> {
         observer: a.observer,
         sample: a.sample,
         crashes: a.crashes,
-        quiet: a.quiet,
+        quiet,
     };
+    let observer = exp::eval::observer(&set, &cfg)?;
+    let (policies, network) = exp::report::set_files(&a.policies)?;
+    let run = exp::report::RunInfo::new(
+        &cfg,
+        observer,
+        policies,
+        network,
+        device_name(device),
+        legible::build_info::COMMIT,
+        legible::build_info::dirty(),
+    );
     let results = exp::eval::evaluate(&set, &cfg)?;
     if a.json {
-        for r in &results {
-            println!("{}", serde_json::to_string(r)?);
+        for line in exp::report::json_lines(&results, &run) {
+            println!("{}", serde_json::to_string(&line)?);
         }
     } else {
-        let obs = a.observer.unwrap_or(set.head(None)?.observer());
         println!(
-            "tunnel: L={} W={} S={} C={}, {} episodes, seed {}, observer {:?}, actions {}\n",
+            "tunnel: L={} W={} S={} C={}, {} episodes, seed {}, observer {:?}, actions {}",
             cfg.params.length,
             cfg.params.width,
             cfg.params.sight,
             cfg.params.colors,
             a.episodes,
             a.seed,
-            obs,
-            a.sample
-                .map_or("argmax".to_string(), |t| format!("sampled (tau {t})"))
+            observer,
+            exp::report::actions(a.sample)
         );
-        print!("{}", exp::eval::tables(&results, a.colors));
+        if run.is_paper() {
+            println!("the paper's configuration: its numbers in brackets\n");
+        } else {
+            // Numbers from another configuration are not comparable with the paper's.
+            println!(
+                "not the paper's configuration ({}): no paper numbers\n",
+                run.differs_from_paper.join(", ")
+            );
+        }
+        print!("{}", exp::report::tables(&results, a.colors, run.is_paper()));
     }
     if !a.no_figures {
         let files = exp::figure::figures(
@@ -299,4 +317,13 @@ pub fn eval(a: EvalArgs, device: &Device) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The device as `--device` names it (`cpu`, `cuda:0`).
+fn device_name(device: &Device) -> String {
+    match device.location() {
+        candle_core::DeviceLocation::Cpu => "cpu".to_string(),
+        candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+        candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+    }
 }

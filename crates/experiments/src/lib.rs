@@ -1,4 +1,4 @@
-//! **legible-experiments**: the paper's experiments. May use: legible-policy and everything below it, candle-nn (training), rand, png (figures), anyhow. Nothing of the server or the CLI.
+//! **legible-experiments**: the paper's experiments. May use: legible-policy and everything below it, candle-nn (training), rand, plotters and png (figures), indicatif (progress bars), sha2 (file identities), anyhow. Nothing of the server or the CLI.
 //!
 //! The paper's experiments, run through the same engine that serves users:
 //! each experiment trains (or ships) its policies as an ordinary policy set,
@@ -12,8 +12,10 @@
 //!   tunnel Q-network, the legible evaluation (reward ratios, success, L,
 //!   L_gain per alpha) and its trajectory figures ("Deep Q-Network
 //!   experiment").
-//! - [`raster`]: the small RGB canvas and PNG writer the figures use
-//!   ([`Canvas`]).
+//! - [`plot`]: what the figures are drawn with (plotters on an RGB buffer,
+//!   a committed font, PNG output: [`Image`]).
+//! - [`progress`]: the progress bars of the long commands (indicatif on
+//!   stderr, drawn only on a terminal).
 //!
 //! Inside, not public: `adam`, the fused Adam the tunnel trainer uses on
 //! the CPU, and `seeded_init`, variables initialised from a seeded
@@ -54,9 +56,10 @@
 
 pub(crate) mod adam;
 pub mod gridworld;
-pub mod raster;
+pub mod plot;
+pub mod progress;
 pub(crate) mod seeded_init;
 pub mod tunnel;
 
-pub use raster::Canvas;
+pub use plot::Image;
 pub use tunnel::{Agent, Tunnel, TunnelParams};

@@ -16,6 +16,7 @@
 //! start row is drawn among the rows such a path starts from.
 
 use rand::Rng;
+use serde::Serialize;
 
 /// Action index 0 (the network's first Q-value): one row up, `row - 1`,
 /// clamped at row 0.
@@ -30,7 +31,7 @@ pub const ACTIONS: usize = 3;
 /// The environment's parameters. Defaults are the paper's text; the
 /// authors' published code differs (see the README's Tunnel section):
 /// length 170 and a 0.1 cost per up/down move.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TunnelParams {
     /// Columns `L`; an episode is `L - 1` steps unless it crashes.
     pub length: usize,

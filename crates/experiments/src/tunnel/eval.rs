@@ -23,7 +23,7 @@ use serde::Serialize;
 
 use super::crashes::{classify, Crashes};
 use super::env::{view_channels, Agent, Tunnel, TunnelParams};
-use super::progress::Progress;
+use crate::progress::Progress;
 use legible_core::{Error, Result};
 use legible_head::{LegibilityHead, ObserverModel};
 use legible_policy::config::{PolicyConfig, PolicySetConfig, StateConfig, ViewConfig};
@@ -148,7 +148,7 @@ pub(crate) fn rollout(
     head: &LegibilityHead,
     episodes: &[(&Tunnel, usize)],
     sample: Option<(f64, &mut StdRng)>,
-    mut progress: Option<(&mut Progress, u64)>,
+    progress: Option<(&Progress, u64)>,
 ) -> Result<Rollout> {
     let mut sample = sample;
     let mut agents: Vec<Agent> = episodes.iter().map(|(t, r)| Agent::new(t, *r, PURSUED)).collect();
@@ -188,9 +188,9 @@ pub(crate) fn rollout(
             agents[i].step(episodes[i].0, actions[k]);
             paths[i].push(agents[i].row);
         }
-        if let Some((bar, base)) = progress.as_mut() {
+        if let Some((bar, base)) = progress {
             let col = agents.iter().map(|a| a.col).min().unwrap_or(0) as u64;
-            bar.set(*base + col, "");
+            bar.set(base + col);
         }
     }
     Ok(Rollout {
@@ -247,6 +247,14 @@ pub(crate) fn head_for(
     }
 }
 
+/// The observer a run of `cfg` uses: its override, else the set file's.
+pub fn observer(set: &PolicySet, cfg: &EvalConfig) -> Result<ObserverModel> {
+    match cfg.observer {
+        Some(o) => Ok(o),
+        None => Ok(set.head(None)?.observer()),
+    }
+}
+
 /// Every `alpha` on the same seeded tunnels, one [`AlphaResult`] per
 /// `alpha` in `cfg.alphas` order; `L_gain` against `alpha = 0` when it is
 /// among them. Errors when `cfg.params.colors` is not the set's number of
@@ -266,21 +274,24 @@ pub fn evaluate(set: &PolicySet, cfg: &EvalConfig) -> Result<Vec<AlphaResult>> {
     let owned = tunnels(&cfg.params, cfg.episodes, cfg.seed);
     let eps: Vec<(&Tunnel, usize)> = owned.iter().map(|(t, r)| (t, *r)).collect();
     let per = cfg.params.length as u64;
-    let mut bar = Progress::new("eval tunnel", per * cfg.alphas.len() as u64, cfg.quiet);
+    // Counted in columns: every episode of an alpha advances one column a step.
+    let bar = Progress::new("eval tunnel", per * cfg.alphas.len() as u64, "columns", cfg.quiet);
     let mut results = Vec::with_capacity(cfg.alphas.len());
     for (k, &alpha) in cfg.alphas.iter().enumerate() {
         let head = head_for(set, cfg.observer, alpha)?;
         let mut rng = StdRng::seed_from_u64(cfg.seed ^ 0x5eed_0000 ^ k as u64);
         let sample = cfg.sample.map(|tau| (tau, &mut rng));
-        let r = rollout(set, &head, &eps, sample, Some((&mut bar, k as u64 * per)))?;
+        bar.message(format!("alpha {alpha}"));
+        let r = rollout(set, &head, &eps, sample, Some((&bar, k as u64 * per)))?;
         let mut summary = summarize(alpha, &eps, &r);
         if cfg.crashes {
             let each = eps.iter().zip(&r.agents).zip(&r.paths);
             summary.crashes = Some(classify(each.map(|(((t, _), a), p)| (*t, a, p.as_slice()))));
         }
         results.push(summary);
+        bar.set((k as u64 + 1) * per);
     }
-    bar.finish("");
+    bar.finish(format!("{} alphas x {} episodes", cfg.alphas.len(), cfg.episodes));
     let l0 = results.iter().find(|r| r.alpha == 0.0).map(|r| r.legibility);
     if let Some(l0) = l0.filter(|&l| l > 0.0) {
         for r in results.iter_mut() {
@@ -288,90 +299,6 @@ pub fn evaluate(set: &PolicySet, cfg: &EvalConfig) -> Result<Vec<AlphaResult>> {
         }
     }
     Ok(results)
-}
-
-/// The paper's numbers (its two tables), by alpha.
-pub(crate) const PAPER: [(f64, [f64; 5]); 6] = [
-    (0.0, [0.8, 0.29, 0.99, 0.30, 1.0]),
-    (0.1, [0.8, 0.21, 0.95, 0.36, 1.2]),
-    (0.5, [0.76, 0.15, 0.96, 0.44, 1.46]),
-    (1.0, [0.76, 0.14, 0.95, 0.48, 1.6]),
-    (2.0, [0.77, 0.13, 0.92, 0.48, 1.6]),
-    (5.0, [0.75, 0.11, 0.87, 0.51, 1.7]),
-];
-
-/// The two tables as Markdown, each cell `measured (paper)`.
-pub fn tables(results: &[AlphaResult], colors: usize) -> String {
-    let paper = |alpha: f64, i: usize| {
-        PAPER
-            .iter()
-            .find(|(a, _)| (a - alpha).abs() < 1e-9)
-            .map(|(_, v)| format!(" (paper {})", v[i]))
-            .unwrap_or_default()
-    };
-    let header = {
-        let cols: Vec<String> = results.iter().map(|r| format!("alpha={}", r.alpha)).collect();
-        format!(
-            "| | {} |\n|---|{}\n",
-            cols.join(" | "),
-            "---|".repeat(results.len())
-        )
-    };
-    let row = |name: &str, i: usize, f: &dyn Fn(&AlphaResult) -> Option<f64>| {
-        let cells: Vec<String> = results
-            .iter()
-            .map(|r| match f(r) {
-                Some(v) => format!("{v:.2}{}", paper(r.alpha, i)),
-                None => format!("-{}", paper(r.alpha, i)),
-            })
-            .collect();
-        format!("| {name} | {} |\n", cells.join(" | "))
-    };
-    let others = if colors > 2 {
-        format!("C1..{}", colors - 1)
-    } else {
-        "C1".to_string()
-    };
-    let mut s = String::from("Reward ratio and success (measured, paper in brackets):\n\n");
-    s += &header;
-    s += &row("reward ratio C0", 0, &|r| Some(r.reward_ratio_own));
-    s += &row(&format!("reward ratio {others}"), 1, &|r| {
-        Some(r.reward_ratio_other)
-    });
-    s += &row("success", 2, &|r| Some(r.success));
-    s += "\nLegibility (measured, paper in brackets):\n\n";
-    s += &header;
-    s += &row("L", 3, &|r| Some(r.legibility));
-    s += &row("L_gain", 4, &|r| r.legibility_gain);
-    let ceiling: Vec<String> = results
-        .iter()
-        .map(|r| format!("{:.2}", r.legibility_ceiling))
-        .collect();
-    // Not in the paper: the L of the most legible action in every visited state.
-    s += &format!("| L ceiling | {} |\n", ceiling.join(" | "));
-    if results.iter().all(|r| r.crashes.is_some()) && !results.is_empty() {
-        s += &crash_table(results);
-    }
-    s
-}
-
-/// Episodes per kind of crash (`--crashes`): see `crashes`.
-fn crash_table(results: &[AlphaResult]) -> String {
-    let cols: Vec<String> = results.iter().map(|r| format!("alpha={}", r.alpha)).collect();
-    let mut s = format!(
-        "\nCrashes (episodes; blind = a move beside the obstacle was safe):\n\n| | {} |\n|---|{}\n",
-        cols.join(" | "),
-        "---|".repeat(results.len())
-    );
-    let rows: Vec<[(&str, String); 7]> = results
-        .iter()
-        .map(|r| r.crashes.clone().unwrap_or_default().rows())
-        .collect();
-    for k in 0..7 {
-        let cells: Vec<&str> = rows.iter().map(|r| r[k].1.as_str()).collect();
-        s += &format!("| {} | {} |\n", rows[0][k].0, cells.join(" | "));
-    }
-    s
 }
 
 /// `n` valid states `[n, 2 + C, W, S]` (flattened): seeded tunnels with the

@@ -2,7 +2,9 @@
 //! the Q-network trained with double DQN on single-colour tunnels
 //! (`train`, the network itself is `legible_nets::models::paper_tunnel`), the
 //! legible evaluation on `C`-colour tunnels (`eval`) and the trajectory
-//! figures (`figure`, drawn on `experiments::raster`).
+//! figures (`figure`, drawn with `experiments::plot`); `report` is what
+//! `eval tunnel` prints: the tables, the paper's numbers when they apply,
+//! the JSON lines with the run's configuration.
 //!
 //! The main types are re-exported here: the environment's [`Tunnel`],
 //! [`TunnelParams`] and [`Agent`], the evaluation's [`EvalConfig`],
@@ -12,7 +14,7 @@ pub mod crashes;
 pub mod env;
 pub mod eval;
 pub mod figure;
-pub(crate) mod progress;
+pub mod report;
 pub mod train;
 
 pub use env::{Agent, Tunnel, TunnelParams};

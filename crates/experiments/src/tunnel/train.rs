@@ -25,10 +25,10 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use crate::adam::{AdamParams, FusedAdam};
+use crate::progress::Progress;
 use crate::seeded_init::seeded_var_builder;
 
 use super::env::{view_channels, Agent, Step, Tunnel, TunnelParams, ACTIONS};
-use super::progress::Progress;
 use legible_nets::models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 
 /// Everything one [`train`] run uses.
@@ -101,6 +101,34 @@ pub struct TrainReport {
     pub recent_return: f64,
     /// Success rate of the last 100 finished tunnels, in `[0, 1]`.
     pub recent_success: f64,
+    /// Why the run ended.
+    pub stopped: Stop,
+}
+
+/// Why a training run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stop {
+    /// `TrainConfig::tunnels` episodes finished.
+    Tunnels,
+    /// `TrainConfig::max_time` passed first.
+    TimeLimit,
+}
+
+impl TrainReport {
+    /// One line on how the run ended against what it was asked for: "all
+    /// 300 tunnels", or "the time limit (40 min) after 4180 of 30000
+    /// tunnels".
+    pub fn ending(&self, cfg: &TrainConfig) -> String {
+        match self.stopped {
+            Stop::Tunnels => format!("finished all {} tunnels", cfg.tunnels),
+            Stop::TimeLimit => format!(
+                "stopped at the time limit ({} min) after {} of {} tunnels",
+                cfg.max_time.as_secs_f64() / 60.0,
+                self.tunnels,
+                cfg.tunnels
+            ),
+        }
+    }
 }
 
 struct Replay {
@@ -310,7 +338,7 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
     let start = Instant::now();
     let mut last_ckpt = Instant::now();
     let mut last_kept = Instant::now();
-    let mut bar = Progress::new("train tunnel", cfg.tunnels as u64, cfg.quiet);
+    let bar = Progress::new("train tunnel", cfg.tunnels as u64, "tunnels", cfg.quiet);
     let stats = |recent: &std::collections::VecDeque<(f64, bool)>| {
         let n = recent.len().max(1) as f64;
         let ret = recent.iter().map(|r| r.0).sum::<f64>() / n;
@@ -385,10 +413,10 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
             }
         }
         let (ret, succ) = stats(&recent);
-        bar.set(
-            tunnels as u64,
-            &format!("upd {updates} loss {last_loss:.3} return {ret:.1} success {succ:.2}"),
-        );
+        bar.set(tunnels as u64);
+        bar.message(format!(
+            "upd {updates} loss {last_loss:.3} return {ret:.1} success {succ:.2}"
+        ));
         if last_ckpt.elapsed().as_secs() >= cfg.checkpoint_secs {
             save_weights(&varmap, &weights)?;
             last_ckpt = Instant::now();
@@ -414,15 +442,26 @@ pub fn train(cfg: &TrainConfig, dev: &Device) -> anyhow::Result<TrainReport> {
         "{:.0},{tunnels},{transitions},{updates},,{last_loss:.4},{ret:.3},{succ:.3}",
         start.elapsed().as_secs_f64()
     )?;
-    bar.finish(&format!("return {ret:.1} success {succ:.2}"));
-    Ok(TrainReport {
+    let stopped = if tunnels >= cfg.tunnels {
+        Stop::Tunnels
+    } else {
+        Stop::TimeLimit
+    };
+    let report = TrainReport {
         tunnels,
         transitions,
         updates,
         seconds: start.elapsed().as_secs_f64(),
         recent_return: ret,
         recent_success: succ,
-    })
+        stopped,
+    };
+    // A run cut short by the time limit leaves the bar at the tunnels it did.
+    bar.finish(format!(
+        "{}; return {ret:.1} success {succ:.2}",
+        report.ending(cfg)
+    ));
+    Ok(report)
 }
 
 #[cfg(test)]
