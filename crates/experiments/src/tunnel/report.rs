@@ -2,6 +2,7 @@
 //! beside them only when the run is the paper's configuration, and the
 //! JSON lines that carry the run's whole configuration, seed and commit.
 
+use std::fmt::Write;
 use std::path::Path;
 
 use serde::Serialize;
@@ -156,10 +157,10 @@ impl FileId {
             path: path.to_path_buf(),
             source,
         })?;
-        let hex = Sha256::digest(&bytes)
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
+        let mut hex = String::with_capacity(64);
+        for b in Sha256::digest(&bytes) {
+            let _ = write!(hex, "{b:02x}");
+        }
         Ok(FileId {
             path: path.display().to_string(),
             sha256: hex,
@@ -287,7 +288,7 @@ pub fn json_lines<'a>(results: &'a [AlphaResult], run: &'a RunInfo) -> Vec<JsonL
         .iter()
         .map(|result| JsonLine {
             result,
-            paper: run.is_paper().then(|| paper_values(result.alpha)).flatten(),
+            paper: paper_values(result.alpha).filter(|_| run.is_paper()),
             run,
         })
         .collect()
