@@ -7,6 +7,10 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 
 use crate::error::{Error, Result};
+use crate::files;
+
+mod npy;
+mod npz;
 
 fn is_npz(path: &Path) -> bool {
     path.extension()
@@ -14,26 +18,19 @@ fn is_npz(path: &Path) -> bool {
         .unwrap_or(false)
 }
 
-/// Read every array in a `.npy` (one array, named "") or `.npz` file.
+/// Read every array in a `.npy` (one array, named "") or `.npz` file
+/// (sorted by name). The file must be a regular file, and every array's
+/// declared shape is checked against the memory limit (`limits`) before
+/// its data is read: a header may declare any size.
 pub fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
-    if !path.exists() {
-        return Err(Error::Io {
-            path: path.to_path_buf(),
-            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
-        });
-    }
-    let bad = |e: candle_core::Error| {
-        Error::argument(
-            &path.display().to_string(),
-            format!("not a readable numpy array file: {e}"),
-        )
-    };
+    let file = path.display().to_string();
     if is_npz(path) {
-        let mut v = Tensor::read_npz(path).map_err(bad)?;
+        let mut v = npz::read(path, &file)?;
         v.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(v)
     } else {
-        Ok(vec![(String::new(), Tensor::read_npy(path).map_err(bad)?)])
+        let bytes = files::read_regular(path)?;
+        Ok(vec![(String::new(), npy::parse(&bytes, &file)?)])
     }
 }
 

@@ -161,6 +161,46 @@ pub enum Error {
         reason: String,
     },
 
+    /// A size read from a file or a request (a shape, a count, a length)
+    /// whose element count overflows or whose bytes pass the memory limit
+    /// (`limits`), refused before anything of that size is allocated.
+    #[error("{what}: {size}{} is over the memory limit of {limit} bytes (raise it with --max-memory or LEGIBLE_MAX_MEMORY)", bytes_text(.bytes))]
+    TooLarge {
+        /// The file, tensor, node or argument the size belongs to.
+        what: String,
+        /// The size as declared (`shape [1099511627776, 4] of 4-byte elements`).
+        size: String,
+        /// Its bytes; `None` when the count overflows.
+        bytes: Option<u64>,
+        /// The limit in force, in bytes.
+        limit: u64,
+    },
+
+    /// A path that must be a regular file but is a FIFO, a device, a
+    /// directory or a socket: reading it could block forever or never end.
+    #[error("{path} is {kind}, not a regular file")]
+    NotRegularFile {
+        /// The path as given.
+        path: PathBuf,
+        /// What it is (`a FIFO`, `a character device`).
+        kind: &'static str,
+    },
+
+    /// A state element a policy refuses to act on unless the caller opts in
+    /// (`policy::StateCheck`): NaN or infinite, or an integer that an f32
+    /// input cannot hold exactly.
+    #[error("input '{input}': element {index} is {value}, {reason}")]
+    StateValue {
+        /// The input (`states`).
+        input: String,
+        /// The element's index in the flattened array.
+        index: usize,
+        /// The value as given.
+        value: String,
+        /// Why it is refused and how to allow it.
+        reason: &'static str,
+    },
+
     /// A candle tensor operation that failed outside a kernel
     /// ([`Error::tensor`]).
     #[error("{context}: {source}")]
@@ -171,6 +211,13 @@ pub enum Error {
         #[source]
         source: Box<candle_core::Error>,
     },
+}
+
+fn bytes_text(bytes: &Option<u64>) -> String {
+    match bytes {
+        Some(b) => format!(" ({b} bytes)"),
+        None => " (its element count overflows)".to_string(),
+    }
 }
 
 fn list_ops(ops: &[UnsupportedOp]) -> String {

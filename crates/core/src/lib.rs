@@ -4,7 +4,9 @@
 //! format runs (the packed dense tile, GEMV helpers, vector maths, batched
 //! transposes, convolutions: [`engine`]), the [`activation`] kernels absorb
 //! in their epilogue, the thread policy and pool, and `.npy` / `.npz`
-//! arrays ([`arrays`]).
+//! arrays ([`arrays`]), and the allocation policy every loader follows
+//! ([`limits`]: checked sizes under one memory limit; [`files`]: regular
+//! files only).
 //!
 //! What it may use: candle (tensors), gemm, rayon (held to one thread), half,
 //! thiserror, libc. Nothing above it: no model formats, no server, no CLI,
@@ -45,6 +47,8 @@ pub mod activation;
 pub mod arrays;
 pub mod engine;
 pub mod error;
+pub mod files;
+pub mod limits;
 
 pub use activation::Activation;
 pub use engine::dense::{DenseLayer, PackedDense};
