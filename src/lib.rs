@@ -47,7 +47,7 @@
 
 pub mod bench;
 
-pub use legible_core::{activation, arrays, engine, error, Error, Result};
+pub use legible_core::{activation, arrays, engine, error, files, limits, Error, Result};
 pub use legible_experiments as experiments;
 pub use legible_head as legibility;
 pub use legible_nets::models;

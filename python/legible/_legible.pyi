@@ -71,8 +71,8 @@ class PolicySet:
     def alpha(self) -> float: ...
     @property
     def observer(self) -> Dict[str, Union[str, float]]: ...
-    def q_values(self, states: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
-        """Every policy's Q-values, ``[C, B, A]`` (``[C, A]`` for one state)."""
+    def q_values(self, states: npt.NDArray[Any], allow_non_finite: bool = False) -> npt.NDArray[np.float32]:
+        """Every policy's Q-values, ``[C, B, A]`` (``[C, A]`` for one state); NaN or infinite states raise unless allowed."""
     def act(
         self,
         states: npt.NDArray[Any],
@@ -81,8 +81,9 @@ class PolicySet:
         observer: Optional[_Observer] = None,
         sample: Optional[float] = None,
         seed: Optional[int] = None,
+        allow_non_finite: bool = False,
     ) -> ActResult:
-        """The legible actions when the agent pursues ``policy``."""
+        """The legible actions when the agent pursues ``policy``; NaN or infinite states raise unless allowed."""
     def episode(
         self,
         policy: _Policy,

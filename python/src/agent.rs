@@ -101,7 +101,7 @@ impl Agent {
         let (view, dims) = (s.data.view()?, &s.dims);
         let (pursued, head, tau) = (self.pursued, self.head, self.sample_tau);
         let actions = engine(py, "Agent.predict", || {
-            let q = self.set.q_tensor(view, dims)?;
+            let q = self.set.q_tensor(view, dims, false)?;
             let pi = vec![pursued; b];
             let (out, seq) = match &self.sequential {
                 None => (self.set.set.legibility(&q, &pi, &head)?, None),

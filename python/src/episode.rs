@@ -77,7 +77,7 @@ impl Episode {
         let (single, view, dims) = (s.single, s.data.view()?, &s.dims);
         engine(py, "Episode.step", || {
             let mut beliefs = self.lock();
-            let q = self.set.q_tensor(view, dims)?;
+            let q = self.set.q_tensor(view, dims, false)?;
             let pursued = vec![self.pursued; n];
             let out = self.observer.legibility(&q, None, &pursued, &beliefs)?;
             let actions = out.legible_action.clone();

@@ -66,9 +66,20 @@ impl PyPolicySet {
 
     /// Q-values `[B, C, A]` of borrowed states `[B, ...]` (read in place
     /// where the set can), as a tensor.
-    pub(crate) fn q_tensor(&self, states: HostView<'_>, dims: &[usize]) -> legible_core::Result<Tensor> {
+    /// NaN and infinite states are refused unless `allow_non_finite` (or
+    /// the set file's `[checks]`) lets them through.
+    pub(crate) fn q_tensor(
+        &self,
+        states: HostView<'_>,
+        dims: &[usize],
+        allow_non_finite: bool,
+    ) -> legible_core::Result<Tensor> {
+        let check = self.set.state_check().or(legible_policy::StateCheck {
+            allow_non_finite,
+            allow_inexact: false,
+        });
         match states {
-            HostView::F32(x) => self.set.q_values_f32(x, dims),
+            HostView::F32(x) => self.set.q_values_f32_with(x, dims, check),
             HostView::I64(x) => self.set.q_values_i64(x, dims),
         }
     }
@@ -336,12 +347,20 @@ impl PyPolicySet {
     /// Every policy's Q-values for ``states`` (``[B, *state_shape]``, or one
     /// state ``state_shape``), float32 ``[C, B, A]`` (``[C, A]`` for one
     /// state). A C-contiguous array of the set's dtype is read in place.
-    fn q_values<'py>(&self, py: Python<'py>, states: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    /// NaN or infinite states raise ``ValueError`` unless
+    /// ``allow_non_finite=True``.
+    #[pyo3(signature = (states, allow_non_finite=false))]
+    fn q_values<'py>(
+        &self,
+        py: Python<'py>,
+        states: &Bound<'py, PyAny>,
+        allow_non_finite: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
         let s = self.states(states)?;
         let (b, c, a) = (s.dims[0], self.set.n_policies(), self.set.n_actions());
         let (view, dims) = (s.data.view()?, &s.dims);
         let q = engine(py, "PolicySet.q_values", || {
-            let q = self.q_tensor(view, dims)?;
+            let q = self.q_tensor(view, dims, allow_non_finite)?;
             Ok(arrays::policy_major(&arrays::tensor_f32(&q)?, (b, c, a)))
         })?;
         let dims = if s.single { vec![c, a] } else { vec![c, b, a] };
@@ -356,8 +375,9 @@ impl PyPolicySet {
     /// ``"greedy"``, ``"boltzmann"``, ``"epsilon_greedy"`` or a dict such as
     /// ``{"kind": "boltzmann", "tau": 0.5}``). ``sample=tau`` draws each
     /// action from ``softmax(Q_leg / tau)`` instead (seeded by ``seed``).
-    /// The observer's prior is the set file's (uniform by default).
-    #[pyo3(signature = (states, policy, alpha=None, observer=None, sample=None, seed=None))]
+    /// The observer's prior is the set file's (uniform by default). NaN or
+    /// infinite states raise ``ValueError`` unless ``allow_non_finite=True``.
+    #[pyo3(signature = (states, policy, alpha=None, observer=None, sample=None, seed=None, allow_non_finite=false))]
     // The keyword arguments are the Python API.
     #[allow(clippy::too_many_arguments)]
     fn act(
@@ -369,13 +389,14 @@ impl PyPolicySet {
         observer: Option<&Bound<'_, PyAny>>,
         sample: Option<f64>,
         seed: Option<u64>,
+        allow_non_finite: bool,
     ) -> PyResult<ActResult> {
         let s = self.states(states)?;
         let pi = self.policy_index(policy)?;
         let head = self.head(alpha, observer)?;
         let (single, view, dims) = (s.single, s.data.view()?, &s.dims);
         engine(py, "PolicySet.act", || {
-            let q = self.q_tensor(view, dims)?;
+            let q = self.q_tensor(view, dims, allow_non_finite)?;
             let pursued = vec![pi; dims[0]];
             let out = self.set.legibility(&q, &pursued, &head)?;
             let actions = match sample {

@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use legible::legibility::LegibilityOutput;
-use legible::policy::{PolicySet, SetForm};
+use legible::policy::{PolicySet, StateCheck};
 use legible::{arrays, Error};
 
 #[derive(clap::Args, Debug)]
@@ -39,13 +39,25 @@ pub struct Args {
     /// Seed for --sample.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Act on NaN and infinite states too (refused by default).
+    #[arg(long)]
+    allow_non_finite: bool,
+    /// Convert integer states beyond 2^24 in magnitude to float32, rounding
+    /// (refused by default).
+    #[arg(long)]
+    allow_inexact: bool,
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
     if let Some(path) = &args.output {
         super::output::Format::of(path)?;
     }
-    let set = PolicySet::load(&args.policies, device)?;
+    let mut set = PolicySet::load(&args.policies, device)?;
+    let check = set.state_check().or(StateCheck {
+        allow_non_finite: args.allow_non_finite,
+        allow_inexact: args.allow_inexact,
+    });
+    set.set_state_check(check);
     let pursued_index = set.policy_index(&args.policy)?;
     let states = read_states(&set, &args.input)?;
     let q = set.q_values(&states)?;
@@ -145,7 +157,7 @@ fn fmt_probs(p: &[f32]) -> String {
     format!("[{}]", parts.join(" "))
 }
 
-/// The states file, coerced to the set's dtype.
+/// The states file, converted to the set's dtype under its checks.
 fn read_states(set: &PolicySet, path: &std::path::Path) -> Result<Tensor, Error> {
     let mut arrays = arrays::read(path)?;
     if arrays.len() != 1 {
@@ -159,11 +171,7 @@ fn read_states(set: &PolicySet, path: &std::path::Path) -> Result<Tensor, Error>
         ));
     }
     let (_, t) = arrays.remove(0);
-    let want = match set.form() {
-        SetForm::Tabular(_) => candle_core::DType::I64,
-        _ => set.state().dtype,
-    };
-    arrays::coerce("states", t, want)
+    set.states_from(t, set.state_check())
 }
 
 /// `P^H(pi | s, a)` over policies, for the greedy and the chosen action.

@@ -44,6 +44,13 @@ pub struct Args {
 /// uniform [0, 1) floats, or 0/1 integers (occupancy grids, indices).
 pub fn random_input(dtype: DType, dims: &[usize], device: &Device) -> Result<Tensor, Error> {
     let ctx = |e| Error::tensor("making a random input", e);
+    // Drawn in f32, then converted: both live at once. The shape comes
+    // from the model file or --batch, so it is checked first.
+    legible::limits::check_elements(
+        &format!("a random input of shape {dims:?}"),
+        dims,
+        4 + dtype.size_in_bytes(),
+    )?;
     match dtype {
         DType::F32 | DType::F64 | DType::F16 | DType::BF16 => Tensor::rand(0f32, 1f32, dims, device)
             .and_then(|t| t.to_dtype(dtype))
@@ -90,8 +97,8 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
                     .iter()
                     .map(|d| {
                         d.eval(batch)
-                            .map(|v| v as usize)
-                            .ok_or_else(|| Error::input(&spec.name, "has a dimension of unknown size"))
+                            .and_then(|v| usize::try_from(v).ok())
+                            .ok_or_else(|| Error::input(&spec.name, format!("has no size at batch {batch}")))
                     })
                     .collect::<Result<_, _>>()?;
                 random_input(spec.dtype, &dims, device)

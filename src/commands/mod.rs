@@ -31,6 +31,10 @@ pub struct Cli {
     #[arg(long, global = true, env = "LEGIBLE_THREADS")]
     threads: Option<usize>,
 
+    /// Most bytes one model load or one call may allocate at once (e.g. 4G, 512M); sizes read from files are checked against it before allocating (default: LEGIBLE_MAX_MEMORY, else a quarter of the machine's memory).
+    #[arg(long, global = true, value_name = "BYTES", env = "LEGIBLE_MAX_MEMORY")]
+    max_memory: Option<String>,
+
     #[command(subcommand)]
     command: Command,
 }
@@ -67,6 +71,9 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.threads {
         Some(n) => legible::engine::threads::set_max_threads(n),
         None => legible::engine::threads::init(),
+    }
+    if let Some(size) = &cli.max_memory {
+        legible::limits::set_max_memory(legible::limits::parse_size(size)?);
     }
     let device = parse_device(&cli.device)?;
     match cli.command {

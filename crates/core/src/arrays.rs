@@ -34,6 +34,12 @@ pub fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
     }
 }
 
+/// The array of a whole `.npy` file held in `bytes` (`what` names it in
+/// errors), under the same checks as [`read`].
+pub fn parse_npy(bytes: &[u8], what: &str) -> Result<Tensor> {
+    npy::parse(bytes, what)
+}
+
 /// Write arrays: one to `.npy`, any number (by name) to `.npz`.
 pub fn write(path: &Path, arrays: &[(String, Tensor)]) -> Result<()> {
     let ctx = |e: candle_core::Error| Error::tensor(format!("writing {}", path.display()), e);

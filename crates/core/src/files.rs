@@ -105,14 +105,16 @@ pub fn read_range(path: &Path, offset: u64, length: Option<u64>, what: &str) -> 
     };
     let len = match end {
         Some(end) if end <= size && offset <= end => end - offset,
-        _ => return Err(Error::argument(
-            what,
-            format!(
-                "the range at offset {offset} of length {} lies outside {} ({size} bytes): truncated file?",
-                length.map_or("(to the end)".to_string(), |l| l.to_string()),
-                path.display()
-            ),
-        )),
+        _ => {
+            return Err(Error::argument(
+                what,
+                format!(
+                    "range offset {offset} length {} lies outside {} ({size} bytes): truncated file?",
+                    length.map_or("(to the end)".to_string(), |l| l.to_string()),
+                    path.display()
+                ),
+            ))
+        }
     };
     let len = limits::check_bytes(what, len)?;
     file.seek(SeekFrom::Start(offset)).map_err(|e| io(path, e))?;

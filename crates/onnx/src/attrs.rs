@@ -25,6 +25,54 @@ impl Attrs {
         self.list.iter().map(|a| a.name.as_str())
     }
 
+    /// Refuse integer attributes out of every schema's range, whichever op
+    /// reads them: a flag (`transA`, `keepdims`, ...) that is not 0 or 1,
+    /// or a size, axis or count past 2^31 - 1 in magnitude (no real model
+    /// needs one; a hostile one would be allocated or overflow). Slice's
+    /// `starts` / `ends` (INT64_MAX means "to the end") and Constant's
+    /// values are data, not sizes, and pass.
+    pub fn check_ranges(&self) -> Result<(), String> {
+        const FLAGS: &[&str] = &[
+            "transA",
+            "transB",
+            "keepdims",
+            "select_last_index",
+            "ceil_mode",
+            "count_include_pad",
+            "noop_with_empty_axes",
+            "layout",
+            "linear_before_reset",
+            "input_forget",
+            "allowzero",
+            "is_test",
+            "training_mode",
+            "spatial",
+            "storage_order",
+        ];
+        const DATA: &[&str] = &["starts", "ends", "start", "end", "value_int", "value_ints"];
+        let limit = i32::MAX as i64;
+        for a in &self.list {
+            let values: &[i64] = match AttributeType::try_from(a.r#type) {
+                Ok(AttributeType::Int) => std::slice::from_ref(&a.i),
+                Ok(AttributeType::Ints) => &a.ints,
+                _ => continue,
+            };
+            let name = a.name.as_str();
+            if FLAGS.contains(&name) {
+                if let Some(v) = values.iter().find(|&&v| v != 0 && v != 1) {
+                    return Err(format!("attribute '{name}' is {v}: it must be 0 or 1"));
+                }
+            } else if !DATA.contains(&name) {
+                if let Some(v) = values.iter().find(|&&v| v.unsigned_abs() > limit as u64) {
+                    return Err(format!(
+                        "attribute '{name}' holds {v}, out of range (at most {limit} in magnitude)"
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     fn get(&self, name: &str) -> Option<&AttributeProto> {
         self.list.iter().find(|a| a.name == name)
     }

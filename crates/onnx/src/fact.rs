@@ -40,6 +40,15 @@ impl Dim {
         Dim::Affine { coeff: 1, offset: 0 }
     }
 
+    /// `coeff * N + offset` from checked arithmetic: [`Dim::Unknown`] when
+    /// either overflowed, so a hostile shape never wraps to a small size.
+    fn affine(coeff: Option<i64>, offset: Option<i64>) -> Dim {
+        match (coeff, offset) {
+            (Some(coeff), Some(offset)) => Dim::Affine { coeff, offset },
+            _ => Dim::Unknown,
+        }
+    }
+
     /// The size, when it does not depend on N.
     pub fn as_known(self) -> Option<i64> {
         match self {
@@ -56,7 +65,9 @@ impl Dim {
     /// The value at batch size `n`.
     pub fn eval(self, n: usize) -> Option<i64> {
         match self {
-            Dim::Affine { coeff, offset } => Some(coeff * n as i64 + offset),
+            Dim::Affine { coeff, offset } => coeff
+                .checked_mul(i64::try_from(n).ok()?)
+                .and_then(|c| c.checked_add(offset)),
             Dim::Unknown => None,
         }
     }
@@ -64,10 +75,9 @@ impl Dim {
     /// `self + o`; [`Dim::Unknown`] if either is.
     pub fn add(self, o: Dim) -> Dim {
         match (self, o) {
-            (Dim::Affine { coeff: a, offset: b }, Dim::Affine { coeff: c, offset: d }) => Dim::Affine {
-                coeff: a + c,
-                offset: b + d,
-            },
+            (Dim::Affine { coeff: a, offset: b }, Dim::Affine { coeff: c, offset: d }) => {
+                Dim::affine(a.checked_add(c), b.checked_add(d))
+            }
             _ => Dim::Unknown,
         }
     }
@@ -75,10 +85,7 @@ impl Dim {
     /// `-self`.
     pub fn neg(self) -> Dim {
         match self {
-            Dim::Affine { coeff, offset } => Dim::Affine {
-                coeff: -coeff,
-                offset: -offset,
-            },
+            Dim::Affine { coeff, offset } => Dim::affine(coeff.checked_neg(), offset.checked_neg()),
             Dim::Unknown => Dim::Unknown,
         }
     }
@@ -92,7 +99,7 @@ impl Dim {
     /// [`Dim::Unknown`].
     pub fn mul(self, o: Dim) -> Dim {
         match (self.as_known(), o.as_known()) {
-            (Some(a), Some(b)) => Dim::known(a * b),
+            (Some(a), Some(b)) => Dim::affine(Some(0), a.checked_mul(b)),
             (Some(k), None) => o.scale(k),
             (None, Some(k)) => self.scale(k),
             (None, None) => Dim::Unknown,
@@ -101,10 +108,7 @@ impl Dim {
 
     fn scale(self, k: i64) -> Dim {
         match self {
-            Dim::Affine { coeff, offset } => Dim::Affine {
-                coeff: coeff * k,
-                offset: offset * k,
-            },
+            Dim::Affine { coeff, offset } => Dim::affine(coeff.checked_mul(k), offset.checked_mul(k)),
             Dim::Unknown => Dim::Unknown,
         }
     }
@@ -113,11 +117,12 @@ impl Dim {
     pub fn div(self, o: Dim) -> Dim {
         match (self, o.as_known()) {
             (_, Some(0)) | (Dim::Unknown, _) | (_, None) => Dim::Unknown,
-            (Dim::Affine { coeff: 0, offset }, Some(k)) => Dim::known(offset.div_euclid(k)),
-            (Dim::Affine { coeff, offset }, Some(k)) if coeff % k == 0 && offset % k == 0 => Dim::Affine {
-                coeff: coeff / k,
-                offset: offset / k,
-            },
+            (Dim::Affine { coeff: 0, offset }, Some(k)) => Dim::affine(Some(0), offset.checked_div_euclid(k)),
+            (Dim::Affine { coeff, offset }, Some(k))
+                if coeff.checked_rem(k) == Some(0) && offset.checked_rem(k) == Some(0) =>
+            {
+                Dim::affine(coeff.checked_div(k), offset.checked_div(k))
+            }
             _ => Dim::Unknown,
         }
     }
@@ -265,7 +270,7 @@ impl Fact {
         self.shape
             .as_ref()?
             .iter()
-            .map(|d| d.as_known().map(|v| v as usize))
+            .map(|d| d.as_known().and_then(|v| usize::try_from(v).ok()))
             .collect()
     }
 

@@ -106,10 +106,8 @@ impl Graph {
     /// its folder. Errors when the file cannot be read or decoded as an
     /// ONNX model, and as [`Graph::from_proto`] does.
     pub fn load(path: &Path, device: &Device) -> Result<Graph> {
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        // A regular file, no larger than the memory limit (`limits`).
+        let bytes = legible_core::files::read_regular(path)?;
         let model = ModelProto::decode(bytes.as_slice()).map_err(|e| Error::Decode {
             path: path.to_path_buf(),
             reason: e.to_string(),
@@ -146,6 +144,7 @@ impl Graph {
                 (d, o.version)
             })
             .collect();
+        check_opsets(&opsets, &graph.node).map_err(invalid)?;
 
         let mut names = Names::default();
 
@@ -223,6 +222,12 @@ impl Graph {
                     outs.push(names.id(o));
                 }
             }
+            let attrs = Attrs::new(attrs);
+            if n.domain.is_empty() || n.domain == "ai.onnx" {
+                attrs
+                    .check_ranges()
+                    .map_err(|e| Error::node(&name, &n.op_type, e))?;
+            }
             nodes.push(Node {
                 name,
                 op_type: n.op_type.clone(),
@@ -233,7 +238,7 @@ impl Graph {
                 },
                 inputs: node_inputs,
                 outputs: outs,
-                attrs: Attrs::new(attrs),
+                attrs,
             });
         }
         produced.resize(names.values.len(), false);
@@ -300,6 +305,37 @@ impl Graph {
         v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
         v
     }
+}
+
+/// The opset imports: the default domain imported once, in the range the
+/// importer implements, when any node uses it; every other import once,
+/// at a positive version.
+fn check_opsets(opsets: &[(String, i64)], nodes: &[onnx::NodeProto]) -> Result<(), String> {
+    for (i, (domain, version)) in opsets.iter().enumerate() {
+        let shown = if domain.is_empty() { "ai.onnx" } else { domain };
+        if opsets[..i].iter().any(|(d, _)| d == domain) {
+            return Err(format!("it imports the {shown} opset twice"));
+        }
+        if domain.is_empty() && !crate::ops::schema::OPSETS.contains(version) {
+            let r = crate::ops::schema::OPSETS;
+            return Err(format!(
+                "it imports ai.onnx opset {version}, outside the opsets {} to {} legible implements",
+                r.start(),
+                r.end()
+            ));
+        }
+        if *version < 1 {
+            return Err(format!("it imports {shown} opset {version}: versions start at 1"));
+        }
+    }
+    let default_used = nodes.iter().any(|n| n.domain.is_empty() || n.domain == "ai.onnx");
+    if default_used && !opsets.iter().any(|(d, _)| d.is_empty()) {
+        return Err(match opsets.len() {
+            0 => "it imports no opset (opset_import is empty): re-export it with an opset".to_string(),
+            _ => "its nodes use the default ai.onnx domain, which it does not import".to_string(),
+        });
+    }
+    Ok(())
 }
 
 /// Value names interned to indices.

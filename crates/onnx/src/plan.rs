@@ -410,11 +410,11 @@ fn batch_row_bytes(f: &Fact) -> Option<usize> {
     let mut batched = false;
     for (i, d) in shape.iter().enumerate() {
         match *d {
-            Dim::Affine { coeff: 0, offset } => per_row *= offset.max(0) as usize,
+            Dim::Affine { coeff: 0, offset } => per_row = per_row.checked_mul(offset.max(0) as usize)?,
             // A batch folded into the first axis (`[3N, ...]` after a
             // reshape) holds `coeff` rows' worth per batch row.
             Dim::Affine { coeff, offset: 0 } if i == 0 && coeff > 0 => {
-                per_row *= coeff as usize;
+                per_row = per_row.checked_mul(coeff as usize)?;
                 batched = true;
             }
             _ => return None,

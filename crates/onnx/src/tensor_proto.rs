@@ -3,7 +3,6 @@
 //! external data (PyTorch's dynamo exporter writes them to `NAME.onnx.data`)
 //! are resolved next to the model file.
 
-use std::collections::HashMap;
 use std::path::{Component, Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -11,79 +10,106 @@ use candle_onnx::onnx::{tensor_proto::DataType, TensorProto};
 
 use legible_core::error::{Error, Result};
 
-/// Cache of external data files, so that a model whose hundreds of
-/// initializers live in one `.data` file reads it once.
+/// Where external data is looked up: the model's folder, resolved once.
+/// Every location must resolve (symlinks followed) to a regular file inside
+/// it, and only the `offset..offset + length` a tensor names is read, after
+/// checking it against the file's size and the memory limit.
 #[derive(Default)]
 pub struct ExternalData {
     base_dir: PathBuf,
-    files: HashMap<PathBuf, Vec<u8>>,
+    /// `base_dir` with its symlinks resolved, on first use.
+    real_base: Option<PathBuf>,
 }
 
 impl ExternalData {
-    /// An empty cache resolving locations against `base_dir`, the model's
-    /// folder.
+    /// Locations resolve against `base_dir`, the model's folder.
     pub fn new(base_dir: &Path) -> Self {
         Self {
             base_dir: base_dir.to_path_buf(),
-            files: HashMap::new(),
+            real_base: None,
         }
     }
 
-    fn bytes(&mut self, tensor: &TensorProto) -> Result<&[u8]> {
+    fn bytes(&mut self, tensor: &TensorProto) -> Result<Vec<u8>> {
         let name = &tensor.name;
         let mut location = None;
-        let mut offset = 0usize;
+        let mut offset = 0u64;
         let mut length = None;
         for entry in &tensor.external_data {
             match entry.key.as_str() {
                 "location" => location = Some(entry.value.clone()),
-                "offset" => offset = parse_usize(name, "offset", &entry.value)?,
-                "length" => length = Some(parse_usize(name, "length", &entry.value)?),
+                "offset" => offset = parse_u64(name, "offset", &entry.value)?,
+                "length" => length = Some(parse_u64(name, "length", &entry.value)?),
                 _ => {}
             }
         }
         let location = location.ok_or_else(|| init_err(name, "external data without a location"))?;
-        let rel = Path::new(&location);
-        // The spec resolves locations relative to the model's folder; refuse
-        // anything that would read outside it.
-        if rel.is_absolute() || rel.components().any(|c| matches!(c, Component::ParentDir)) {
-            return Err(init_err(
+        let path = self.resolve(name, &location)?;
+        legible_core::files::read_range(&path, offset, length, &format!("initializer '{name}'")).map_err(
+            |e| match e {
+                Error::Argument { reason, .. } => init_err(name, format!("external data {reason}")),
+                Error::Io { source, .. } => init_err(
+                    name,
+                    format!("cannot read external data file {}: {source}", path.display()),
+                ),
+                other => other,
+            },
+        )
+    }
+
+    /// The real path of `location`, refused unless it lies inside the
+    /// model's real folder: the spec resolves locations relative to it, and
+    /// a symlink (or a symlinked folder on the way) must not lead out.
+    fn resolve(&mut self, name: &str, location: &str) -> Result<PathBuf> {
+        let outside = || {
+            init_err(
                 name,
                 format!(
                     "external data location '{location}' must be a relative path inside the model's folder"
                 ),
-            ));
-        }
-        let path = self.base_dir.join(rel);
-        if !self.files.contains_key(&path) {
-            let data = std::fs::read(&path).map_err(|e| {
-                init_err(
-                    name,
-                    format!("cannot read external data file {}: {e}", path.display()),
-                )
-            })?;
-            self.files.insert(path.clone(), data);
-        }
-        let data = &self.files[&path];
-        let end = match length {
-            Some(len) => offset.checked_add(len),
-            None => Some(data.len()),
+            )
         };
-        match end {
-            Some(end) if end <= data.len() && offset <= end => Ok(&data[offset..end]),
-            _ => Err(init_err(
+        let rel = Path::new(location);
+        if location.is_empty()
+            || rel.is_absolute()
+            || rel
+                .components()
+                .any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+        {
+            return Err(outside());
+        }
+        let cannot = |what: &Path, e: std::io::Error| {
+            init_err(
+                name,
+                format!("cannot read external data file {}: {e}", what.display()),
+            )
+        };
+        if self.real_base.is_none() {
+            let base = if self.base_dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                &self.base_dir
+            };
+            self.real_base = Some(base.canonicalize().map_err(|e| cannot(base, e))?);
+        }
+        let base = self.real_base.as_ref().expect("set above");
+        let joined = self.base_dir.join(rel);
+        let real = joined.canonicalize().map_err(|e| cannot(&joined, e))?;
+        if !real.starts_with(base) {
+            return Err(init_err(
                 name,
                 format!(
-                    "external data range offset {offset} length {length:?} lies outside {} ({} bytes): truncated file?",
-                    path.display(),
-                    data.len()
+                    "external data location '{location}' resolves to {}, outside the model's folder {}",
+                    real.display(),
+                    base.display()
                 ),
-            )),
+            ));
         }
+        Ok(real)
     }
 }
 
-fn parse_usize(name: &str, key: &str, value: &str) -> Result<usize> {
+fn parse_u64(name: &str, key: &str, value: &str) -> Result<u64> {
     value
         .parse()
         .map_err(|_| init_err(name, format!("external data {key} '{value}' is not a number")))
@@ -128,23 +154,23 @@ pub fn elem_type_name(elem_type: i32) -> String {
 /// Convert one tensor proto into a candle tensor on `device`.
 pub fn to_tensor(tensor: &TensorProto, external: &mut ExternalData, device: &Device) -> Result<Tensor> {
     let name = tensor.name.as_str();
-    let mut dims = Vec::with_capacity(tensor.dims.len());
-    for &d in &tensor.dims {
-        if d < 0 {
-            return Err(init_err(
-                name,
-                format!("negative dimension {d} in {:?}", tensor.dims),
-            ));
-        }
-        dims.push(d as usize);
+    if let Some(d) = tensor.dims.iter().find(|&&d| d < 0) {
+        return Err(init_err(
+            name,
+            format!("negative dimension {d} in {:?}", tensor.dims),
+        ));
     }
-    let count: usize = dims.iter().product();
     let dtype = DataType::try_from(tensor.data_type)
         .map_err(|_| init_err(name, format!("unknown element type {}", tensor.data_type)))?;
+    // Checked before anything is allocated: the count must not wrap, and
+    // the tensor (in the dtype it is held in) must fit the memory limit.
+    let held = candle_dtype(tensor.data_type).map_or(8, |d| d.size_in_bytes());
+    let (dims, count) =
+        legible_core::limits::check_dims(&format!("initializer '{name}'"), &tensor.dims, held)?;
     let external_bytes;
     let raw: &[u8] = if tensor.data_location == 1 || !tensor.external_data.is_empty() {
         external_bytes = external.bytes(tensor)?;
-        external_bytes
+        &external_bytes
     } else {
         &tensor.raw_data
     };
@@ -295,13 +321,13 @@ fn decode<T, const N: usize>(
     raw: &[u8],
     f: impl Fn([u8; N]) -> T,
 ) -> Result<Vec<T>> {
-    if raw.len() != count * N {
+    if count.checked_mul(N) != Some(raw.len()) {
         return Err(init_err(
             name,
             format!(
                 "holds {} bytes but its shape needs {} ({count} values of {N} bytes)",
                 raw.len(),
-                count * N
+                count.saturating_mul(N)
             ),
         ));
     }

@@ -40,6 +40,10 @@ pub struct PolicySetConfig {
     /// `[legibility]`: `alpha`, the prior and the forgetting factor.
     #[serde(default)]
     pub legibility: LegibilityConfig,
+    /// `[checks]`: `allow_non_finite`, `allow_inexact` (both false by
+    /// default: such states are refused).
+    #[serde(default)]
+    pub checks: crate::StateCheck,
 }
 
 /// `[state]`: the state every policy receives, without the batch axis.
@@ -93,7 +97,7 @@ pub struct PolicyConfig {
 }
 
 /// A per-policy view of the state, applied before the shared network.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ViewConfig {
     /// Keep these indices of `axis` (counted with the batch axis as 0, so
@@ -108,12 +112,30 @@ pub struct ViewConfig {
 }
 
 /// The observer's action model `g`; Boltzmann with `tau = 1` by default.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(transparent)]
+/// A parameter the model does not take (a greedy observer with a `tau`)
+/// is refused: serde lets extra keys of a tag-only variant through.
+#[derive(Debug, Clone)]
 pub struct ObserverConfig(
     /// The model, as the head takes it.
     pub ObserverModel,
 );
+
+impl<'de> Deserialize<'de> for ObserverConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let table = toml::Table::deserialize(d)?;
+        if table.get("kind").and_then(|k| k.as_str()) == Some("greedy") {
+            if let Some(extra) = table.keys().find(|k| *k != "kind") {
+                return Err(D::Error::custom(format!(
+                    "the greedy observer takes no parameters: remove `{extra}`"
+                )));
+            }
+        }
+        ObserverModel::deserialize(toml::Value::Table(table))
+            .map(ObserverConfig)
+            .map_err(D::Error::custom)
+    }
+}
 
 impl Default for ObserverConfig {
     fn default() -> Self {
@@ -156,11 +178,18 @@ fn default_forgetting() -> f64 {
 
 impl PolicySetConfig {
     /// Reads and parses the file at `path` ([`Self::parse`]); an unreadable
-    /// file is [`Error::Io`].
+    /// file is [`Error::Io`], one that is not a regular file (a FIFO, a
+    /// device) [`Error::NotRegularFile`].
     pub fn from_file(path: &Path) -> Result<PolicySetConfig> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
+        let bytes = legible_core::files::read_regular(path)?;
+        let text = String::from_utf8(bytes).map_err(|e| {
+            Error::config(
+                path,
+                format!(
+                    "not UTF-8 text (byte {} is invalid)",
+                    e.utf8_error().valid_up_to()
+                ),
+            )
         })?;
         Self::parse(&text, path)
     }

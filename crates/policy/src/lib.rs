@@ -40,6 +40,7 @@
 
 #![warn(missing_docs)]
 
+mod checks;
 pub mod config;
 mod load;
 mod set;
@@ -47,6 +48,7 @@ mod stacked;
 mod tabular;
 mod view;
 
+pub use checks::{StateCheck, F32_EXACT_INT};
 pub use config::{
     LegibilityConfig, NetworkConfig, ObserverConfig, PolicyConfig, PolicySetConfig, StateConfig, ViewConfig,
 };

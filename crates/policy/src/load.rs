@@ -83,6 +83,7 @@ fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
         head,
         prior: cfg.legibility.prior.clone(),
         forgetting,
+        checks: cfg.checks,
     })
 }
 
@@ -97,6 +98,10 @@ fn state_spec(s: &super::config::StateConfig, path: &Path) -> Result<StateSpec> 
             ))
         }
     };
+    // One state row must fit the memory limit (a shape of 2^40 would be
+    // allocated by the first batch, or by `bench`'s random states).
+    legible_core::limits::check_elements("[state] shape", &s.shape, dtype.size_in_bytes())
+        .map_err(|e| Error::config(path, e.to_string()))?;
     Ok(StateSpec {
         dtype,
         dims: s.shape.clone(),
@@ -192,6 +197,15 @@ fn own_form(
                 )
             })
             .collect();
+        if let Some(d) = declared
+            .as_ref()
+            .filter(|d| d.dtype != DType::I64 || d.dims.len() > 1 || d.dims.iter().any(|&n| n != 1))
+        {
+            return Err(Error::config(
+                path,
+                format!("[state] declares {d} but Q-tables take one integer state index (i64 [] or [1])"),
+            ));
+        }
         let t = Tables::load(&files, device)?;
         let state = declared.unwrap_or(StateSpec {
             dtype: DType::I64,
@@ -299,13 +313,33 @@ fn shared_form(
     let views = cfg.policies.iter().filter(|p| p.view.is_some()).count();
     let heads = cfg.policies.iter().filter(|p| p.head.is_some()).count();
     let c = cfg.policies.len();
+    if net_cfg.heads.is_some() && heads != c {
+        return Err(Error::config(
+            path,
+            "[network] `heads` is for a multi-head network, whose every policy names its `head`",
+        ));
+    }
+    for (i, p) in cfg.policies.iter().enumerate() {
+        let same = cfg.policies[..i]
+            .iter()
+            .find(|q| q.view.is_some() && q.view == p.view || q.head.is_some() && q.head == p.head);
+        if let Some(q) = same {
+            return Err(Error::config(
+                path,
+                format!(
+                    "policies '{}' and '{}' have the same view or head: they would be one policy",
+                    q.name, p.name
+                ),
+            ));
+        }
+    }
     let network = load_network("(shared network)", &file, net_cfg.arch.as_ref(), device)?;
     let out = network.output_dims();
     if heads == c && views == 0 {
         let (n_heads, actions) = match (out.as_deref(), net_cfg.heads) {
             (Some([h, a]), None) => (*h, *a),
             (Some([h, a]), Some(n)) if n == *h => (*h, *a),
-            (Some([flat]), Some(n)) if n > 0 && flat % n == 0 => (n, flat / n),
+            (Some([flat]), Some(n)) if n > 0 && flat % n == 0 && flat / n >= 2 => (n, flat / n),
             (Some([flat]), None) => {
                 return Err(Error::config(
                     path,

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
+use super::checks::StateCheck;
 use super::network::{QNetwork, StateSpec};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
@@ -71,6 +72,8 @@ pub struct SetSettings {
     pub prior: Option<Vec<f64>>,
     /// The sequential observer's forgetting factor `lambda`, in `(0, 1]`.
     pub forgetting: f64,
+    /// What states [`PolicySet::q_values`] lets through (`[checks]`).
+    pub checks: StateCheck,
 }
 
 /// `C` policies loaded from a set file ([`Self::load`]), answering "the
@@ -154,9 +157,16 @@ impl PolicySet {
     /// Q-values of every policy, `[B, C, A]` f32, on the set's device, for
     /// states `[B, ..state().dims]` of `state().dtype` (a tabular set takes
     /// integer states `[B]` or `[B, 1]`). Errors on another shape or dtype,
-    /// or an empty batch.
+    /// an empty batch, or a non-finite state the set's [`StateCheck`] does
+    /// not allow.
     pub fn q_values(&self, states: &Tensor) -> Result<Tensor> {
-        let states = self.check(states)?;
+        self.q_values_with(states, self.settings.checks)
+    }
+
+    /// [`Self::q_values`] under `check` instead of the set's own (a
+    /// caller's per-call opt-in).
+    pub fn q_values_with(&self, states: &Tensor, check: StateCheck) -> Result<Tensor> {
+        let states = self.check(states, check)?;
         let b = states.dims()[0];
         let q = match &self.form {
             SetForm::Stacked { stacked, .. } => stacked.forward(&states)?,
@@ -228,14 +238,27 @@ impl PolicySet {
     /// package's zero-copy promise rests on); every other form copies them
     /// into a tensor first.
     pub fn q_values_f32(&self, states: &[f32], dims: &[usize]) -> Result<Tensor> {
+        self.q_values_f32_with(states, dims, self.settings.checks)
+    }
+
+    /// [`Self::q_values_f32`] under `check` instead of the set's own.
+    pub fn q_values_f32_with(&self, states: &[f32], dims: &[usize], check: StateCheck) -> Result<Tensor> {
         self.check_host(DType::F32, states.len(), dims)?;
+        check.check_f32(states)?;
         if let SetForm::Stacked { stacked, .. } = &self.form {
             if let Some(q) = stacked.forward_host(states, dims[0], &self.device)? {
                 return Ok(q);
             }
         }
         let t = Tensor::from_slice(states, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
-        self.q_values(&t)
+        // Checked above.
+        self.q_values_with(
+            &t,
+            StateCheck {
+                allow_non_finite: true,
+                ..check
+            },
+        )
     }
 
     /// [`Self::q_values`] for i64 states held by the caller (copied into a
@@ -263,7 +286,7 @@ impl PolicySet {
     /// per-model engine would: the baseline `bench --policies` compares
     /// the batched pass against.
     pub fn q_values_sequential(&self, states: &Tensor) -> Result<Tensor> {
-        let states = self.check(states)?;
+        let states = self.check(states, self.settings.checks)?;
         match &self.form {
             SetForm::Stacked { networks, .. } | SetForm::Separate(networks) => run_each(networks, &states),
             SetForm::Shared { network, views } => {
@@ -310,8 +333,9 @@ impl PolicySet {
     }
 
     /// Check dtype and shape of a batch of states and move it to the device.
-    fn check(&self, states: &Tensor) -> Result<Tensor> {
+    fn check(&self, states: &Tensor, check: StateCheck) -> Result<Tensor> {
         self.check_shape(states.dtype(), states.dims())?;
+        check.check_tensor(states)?;
         states
             .to_device(&self.device)
             .map_err(|e| Error::tensor("moving states to the device", e))

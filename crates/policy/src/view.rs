@@ -41,6 +41,12 @@ impl View {
                 }
             }
         }
+        if let Some(i) = (1..remap.len()).find(|&i| remap[..i].iter().any(|p| p[0] == remap[i][0])) {
+            return Err(format!(
+                "remap maps {} twice: each value may be remapped once",
+                remap[i][0]
+            ));
+        }
         let select = match (cfg.axis, &cfg.select) {
             (None, None) => None,
             (Some(_), None) => return Err("`axis` without `select`".to_string()),

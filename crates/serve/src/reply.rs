@@ -50,7 +50,10 @@ impl From<Error> for ApiError {
     /// failure (500).
     fn from(e: Error) -> Self {
         let status = match e {
-            Error::Argument { .. } | Error::Input { .. } => StatusCode::BAD_REQUEST,
+            Error::Argument { .. }
+            | Error::Input { .. }
+            | Error::StateValue { .. }
+            | Error::TooLarge { .. } => StatusCode::BAD_REQUEST,
             _ => StatusCode::INTERNAL_SERVER_ERROR,
         };
         ApiError::new(status, format!("{e:#}"))

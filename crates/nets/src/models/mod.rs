@@ -19,6 +19,7 @@
 //! ignored.
 
 pub mod dueling;
+mod header;
 pub(crate) mod layers;
 pub mod mlp;
 pub mod nature_cnn;
@@ -231,10 +232,8 @@ impl SafetensorsNetwork {
             path: path.to_path_buf(),
             reason,
         };
-        std::fs::metadata(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        // A regular file whose header names each tensor once (`header`).
+        header::check(path)?;
         // SAFETY: the file is mapped read-only; like every mmap it must not
         // be truncated while the network is alive, which the README says.
         let file = unsafe { MmapedSafetensors::new(path) }

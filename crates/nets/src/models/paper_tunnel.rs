@@ -135,10 +135,19 @@ impl PaperTunnelConfig {
                 self.phi.len()
             );
         }
+        // A pad as wide as the kernel only ever sees padding; refusing it
+        // also keeps the sizes below from overflowing.
+        if self.padding >= self.kernel {
+            candle_core::bail!(
+                "paper_tunnel: padding {} must be smaller than the kernel {}",
+                self.padding,
+                self.kernel
+            );
+        }
         let (mut h, mut w) = (self.width, self.sight);
         for &s in &self.stride {
             let out = |n: usize| {
-                (n + 2 * self.padding)
+                n.checked_add(self.padding.checked_mul(2)?)?
                     .checked_sub(self.kernel)
                     .map(|v| v / s.max(1) + 1)
             };
@@ -154,7 +163,10 @@ impl PaperTunnelConfig {
     pub fn psi_input(&self) -> candle_core::Result<usize> {
         let (h, w) = self.phi_output()?;
         let c = self.phi.last().copied().unwrap_or(self.embedding);
-        Ok(self.matrices * c * h * w)
+        [c, h, w]
+            .iter()
+            .try_fold(self.matrices, |n, &d| n.checked_mul(d))
+            .ok_or_else(|| candle_core::Error::Msg("paper_tunnel: psi's input size overflows".into()))
     }
 }
 

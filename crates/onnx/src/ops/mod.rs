@@ -23,6 +23,7 @@ pub(crate) mod elementwise;
 pub(crate) mod linear;
 pub(crate) mod recurrent;
 pub(crate) mod reduce;
+pub mod schema;
 pub(crate) mod shape;
 
 /// Per-call context handed to kernels.
@@ -337,6 +338,15 @@ impl Registry {
         shape::register(&mut r);
         r
     }
+}
+
+/// Refuse, before a kernel allocates it, an `op` output of `dims` in
+/// `dtype` whose element count overflows or whose bytes pass the memory
+/// limit (`legible_core::limits`): the sizes come from the model file.
+pub(crate) fn check_alloc(op: &str, dims: &[usize], dtype: DType) -> candle_core::Result<()> {
+    legible_core::limits::check_elements(&format!("{op} output"), dims, dtype.size_in_bytes())
+        .map(|_| ())
+        .map_err(|e| candle_core::Error::Msg(e.to_string()))
 }
 
 /// Build `Built::Folded` with the outputs of running `kernel` on constants,

@@ -91,7 +91,11 @@ fn build_nodes(
     }
 
     let mut drafts: Vec<Draft> = Vec::new();
+    // Bytes of the constants folded so far: together they must fit the
+    // memory limit too, not only one by one.
+    let mut folded_bytes = 0usize;
     for node in &graph.nodes {
+        check_arity(node)?;
         let opset = graph.opset(&node.domain).unwrap_or(1);
         let build = registry
             .get(&node.domain, &node.op_type)
@@ -122,6 +126,10 @@ fn build_nodes(
                 inputs: used,
                 outputs,
             } => {
+                // Before anything runs, at plan time (folding) or per call.
+                for (i, f) in outputs.iter().enumerate() {
+                    check_fact_size(&ctx, i, f)?;
+                }
                 let used_ids: Vec<ValueId> = used
                     .iter()
                     .map(|&i| match node.inputs.get(i).copied().flatten() {
@@ -157,6 +165,16 @@ fn build_nodes(
             )));
         }
         for (&id, f) in node.outputs.iter().zip(outs) {
+            if let Some(t) = f.as_const() {
+                folded_bytes = folded_bytes.saturating_add(t.elem_count() * t.dtype().size_in_bytes());
+                legible_core::limits::check_bytes(
+                    &format!(
+                        "the constants folded up to node '{}' ({})",
+                        node.name, node.op_type
+                    ),
+                    folded_bytes as u64,
+                )?;
+            }
             facts[id] = Some(f);
         }
     }
@@ -170,7 +188,7 @@ fn fuse_steps(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Optio
     fuse(drafts, graph_outputs, facts);
     if legible_core::engine::host::is_host(device) {
         fuse_embedding_convs(drafts, graph_outputs, facts);
-        prefer_channels_last(drafts, graph_outputs);
+        prefer_channels_last(drafts, graph_outputs, facts);
     }
 }
 
@@ -320,6 +338,46 @@ fn plan_io(graph: &Graph, facts: &[Option<Fact>], placed: &Placed) -> (Vec<PlanI
         })
         .collect();
     (inputs, outputs)
+}
+
+/// Refuse a default-domain node listing more or fewer inputs or outputs
+/// than its operator's schema allows (`ops::schema`).
+fn check_arity(node: &crate::model::Node) -> Result<()> {
+    if !node.domain.is_empty() {
+        return Ok(());
+    }
+    let Some((ins, outs)) = crate::ops::schema::arity(&node.op_type) else {
+        return Ok(());
+    };
+    let (i, o) = (node.inputs.len(), node.outputs.len());
+    if !ins.contains(&i) || !outs.contains(&o) {
+        return Err(Error::node(
+            &node.name,
+            &node.op_type,
+            format!(
+                "lists {i} input(s) and {o} output(s); {} takes {} input(s) and {} output(s)",
+                node.op_type,
+                crate::ops::schema::describe(&ins),
+                crate::ops::schema::describe(&outs)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Refuse an output whose declared shape (at batch size 1) passes the
+/// memory limit or overflows, before a kernel allocates it: the sizes come
+/// from the file (a Conv's pads, an Expand's target, a Tile's repeats).
+fn check_fact_size(ctx: &BuildCtx, output: usize, fact: &Fact) -> Result<()> {
+    let Some(shape) = &fact.shape else {
+        return Ok(());
+    };
+    let dims: Vec<usize> = shape
+        .iter()
+        .map(|d| d.eval(1).map_or(1, |v| usize::try_from(v).unwrap_or(0)))
+        .collect();
+    let what = format!("node '{}' ({}) output {output}", ctx.node, ctx.op);
+    legible_core::limits::check_elements(&what, &dims, fact.dtype.size_in_bytes()).map(|_| ())
 }
 
 /// Run a kernel at plan time when all it reads is constant and its output

@@ -8,66 +8,122 @@ use crate::model::ValueId;
 use crate::ops::conv::EmbeddingLookup;
 use crate::ops::{Absorb, Rewrite};
 
+/// Who reads and writes each value, built once per pass so that a pass is
+/// linear in the number of drafts (a 200,000-node chain once took minutes
+/// when every draft searched all the others for its readers). Drafts a pass
+/// removes are only marked (`gone`) and dropped at its end, so indices stay
+/// valid.
+struct Uses {
+    /// Per value: the drafts reading it, once per read.
+    readers: Vec<Vec<usize>>,
+    /// Per value: the draft writing it.
+    producer: Vec<Option<usize>>,
+    /// Per value: a graph output.
+    is_output: Vec<bool>,
+    gone: Vec<bool>,
+}
+
+impl Uses {
+    fn new(drafts: &[Draft], graph_outputs: &[ValueId], n_values: usize) -> Uses {
+        let mut readers = vec![Vec::new(); n_values];
+        let mut producer = vec![None; n_values];
+        for (i, d) in drafts.iter().enumerate() {
+            for &v in &d.inputs {
+                readers[v].push(i);
+            }
+            for &v in &d.outputs {
+                producer[v] = Some(i);
+            }
+        }
+        let mut is_output = vec![false; n_values];
+        for &o in graph_outputs {
+            is_output[o] = true;
+        }
+        Uses {
+            readers,
+            producer,
+            is_output,
+            gone: vec![false; drafts.len()],
+        }
+    }
+
+    /// The draft reading `v`, when exactly one live draft does, once, and
+    /// `v` is not a graph output.
+    fn only_reader(&self, v: ValueId) -> Option<usize> {
+        if self.is_output[v] {
+            return None;
+        }
+        let mut live = self.readers[v].iter().filter(|&&r| !self.gone[r]);
+        let r = *live.next()?;
+        live.next().is_none().then_some(r)
+    }
+
+    /// Remove `i` from the readers of `v`; add `j`.
+    fn move_read(&mut self, v: ValueId, i: usize, j: usize) {
+        if let Some(k) = self.readers[v].iter().position(|&r| r == i) {
+            self.readers[v][k] = j;
+        }
+    }
+
+    /// Drop the drafts marked gone.
+    fn sweep(self, drafts: &mut Vec<Draft>) {
+        let mut k = 0;
+        drafts.retain(|_| {
+            k += 1;
+            !self.gone[k - 1]
+        });
+    }
+}
+
+fn n_values(drafts: &[Draft], facts: &[Option<Fact>]) -> usize {
+    let most = drafts
+        .iter()
+        .flat_map(|d| d.inputs.iter().chain(&d.outputs))
+        .max()
+        .map_or(0, |&v| v + 1);
+    most.max(facts.len())
+}
+
 /// Let a kernel absorb a constant scale of its input (`x / 255` into the
 /// first Conv's weights) when it is the scaled value's only reader.
 pub(super) fn fuse_input_scales(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
-    let mut i = 0;
-    while i < drafts.len() {
+    let mut uses = Uses::new(drafts, graph_outputs, n_values(drafts, facts));
+    for i in 0..drafts.len() {
         let Some((x, scale)) = drafts[i].input_scale else {
-            i += 1;
             continue;
         };
         let v = drafts[i].outputs[0];
         let same_shape = facts[v].as_ref().and_then(|f| f.shape.clone()).is_some()
             && facts[v].as_ref().and_then(|f| f.shape.clone())
                 == facts[x].as_ref().and_then(|f| f.shape.clone());
-        let readers: Vec<usize> = (0..drafts.len())
-            .filter(|&j| drafts[j].inputs.contains(&v))
-            .collect();
-        let fusable = same_shape
-            && !graph_outputs.contains(&v)
-            && readers.len() == 1
-            && drafts[readers[0]].inputs.first() == Some(&v)
-            && drafts[readers[0]].inputs.iter().filter(|&&u| u == v).count() == 1;
-        if fusable && drafts[readers[0]].kernel.absorb(Absorb::InputScale(scale)) {
-            let j = readers[0];
+        let Some(j) = uses.only_reader(v).filter(|_| same_shape) else {
+            continue;
+        };
+        if drafts[j].inputs.first() == Some(&v) && drafts[j].kernel.absorb(Absorb::InputScale(scale)) {
             drafts[j].inputs[0] = x;
             drafts[j].op = format!("{}*{}", drafts[i].op, drafts[j].op);
-            drafts.remove(i);
-            continue;
+            uses.move_read(x, i, j);
+            uses.gone[i] = true;
         }
-        i += 1;
     }
+    uses.sweep(drafts);
 }
 
 /// Let producers absorb a following `Add(constant)` and activation when
 /// they are its only reader.
 pub(super) fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
-    let readers = |drafts: &[Draft], v: ValueId| -> Vec<usize> {
-        drafts
-            .iter()
-            .enumerate()
-            .filter(|(_, d)| d.inputs.contains(&v))
-            .map(|(i, _)| i)
-            .collect()
-    };
+    let mut uses = Uses::new(drafts, graph_outputs, n_values(drafts, facts));
     let mut i = 0;
     while i < drafts.len() {
-        if drafts[i].outputs.len() != 1 {
+        if uses.gone[i] || drafts[i].outputs.len() != 1 {
             i += 1;
             continue;
         }
         let v = drafts[i].outputs[0];
-        if graph_outputs.contains(&v) {
+        let Some(j) = uses.only_reader(v) else {
             i += 1;
             continue;
-        }
-        let r = readers(drafts, v);
-        if r.len() != 1 || drafts[r[0]].inputs.iter().filter(|&&x| x == v).count() != 1 {
-            i += 1;
-            continue;
-        }
-        let j = r[0];
+        };
         // Only absorb what keeps the output's shape: `[N, M] + [1, 1, M]`
         // broadcasts to rank 3 and must stay a separate Add.
         let shape = |id: ValueId| facts[id].as_ref().and_then(|f| f.shape.clone());
@@ -83,52 +139,40 @@ pub(super) fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[
             false
         };
         if fused {
-            let absorbed = drafts.remove(j);
-            drafts[i].outputs = absorbed.outputs;
-            drafts[i].op = format!("{}+{}", drafts[i].op, absorbed.op);
+            uses.gone[j] = true;
+            let outputs = std::mem::take(&mut drafts[j].outputs);
+            for &o in &outputs {
+                uses.producer[o] = Some(i);
+            }
+            drafts[i].outputs = outputs;
+            drafts[i].op = format!("{}+{}", drafts[i].op, drafts[j].op);
             // Try to absorb the next one too (Gemm + Add + Relu).
             continue;
         }
         i += 1;
     }
+    uses.sweep(drafts);
 }
 
 /// Let a producer hand its output on as a channels-last view when every
 /// reader is a kernel that reads such a view without a copy (a conv
 /// feeding convs, a Transpose from NHWC feeding a conv): the layout change
 /// and its copy then disappear between them. Graph outputs stay as they are.
-pub(super) fn prefer_channels_last(drafts: &mut [Draft], graph_outputs: &[ValueId]) {
+pub(super) fn prefer_channels_last(drafts: &mut [Draft], graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
+    let uses = Uses::new(drafts, graph_outputs, n_values(drafts, facts));
     for i in 0..drafts.len() {
         let [v] = drafts[i].outputs[..] else { continue };
-        if graph_outputs.contains(&v) {
+        if uses.is_output[v] || uses.readers[v].is_empty() {
             continue;
         }
-        let mut readers = drafts.iter().filter(|d| d.inputs.contains(&v)).peekable();
-        if readers.peek().is_none() {
-            continue;
-        }
-        let all_prefer = readers.all(|d| {
+        let all_prefer = uses.readers[v].iter().all(|&r| {
+            let d = &drafts[r];
             d.inputs.first() == Some(&v) && !d.inputs[1..].contains(&v) && d.kernel.info().reads_channels_last
         });
         if all_prefer && drafts[i].kernel.absorb(Absorb::ChannelsLastOutput) {
             drafts[i].op += "[nhwc]";
         }
     }
-}
-
-/// The step that writes `v`, if a draft does.
-fn producer(drafts: &[Draft], v: ValueId) -> Option<usize> {
-    drafts.iter().position(|d| d.outputs.contains(&v))
-}
-
-/// Whether `v` is read by exactly one draft, once, and is not a graph output.
-fn read_once(drafts: &[Draft], graph_outputs: &[ValueId], v: ValueId) -> bool {
-    !graph_outputs.contains(&v)
-        && drafts
-            .iter()
-            .map(|d| d.inputs.iter().filter(|&&u| u == v).count())
-            .sum::<usize>()
-            == 1
 }
 
 /// `Conv(Transpose[0, 3, 1, 2](Gather(table, cells) [+ offset]))` as one
@@ -140,63 +184,59 @@ pub(super) fn fuse_embedding_convs(
     graph_outputs: &[ValueId],
     facts: &[Option<Fact>],
 ) {
-    let mut c = 0;
-    while c < drafts.len() {
-        match embedding_chain(drafts, graph_outputs, facts, c) {
-            Some((chain, fused)) => {
-                let cells = drafts[chain[0]].inputs[0];
-                let conv = &mut drafts[c];
-                conv.kernel = fused;
-                conv.inputs[0] = cells;
-                conv.op = format!("Embedding*{}", conv.op);
-                // Remove the gather, add and transpose (highest index first).
-                let mut gone = chain;
-                gone.sort_unstable_by(|a, b| b.cmp(a));
-                let shift = gone.iter().filter(|&&g| g < c).count();
-                for g in gone {
-                    drafts.remove(g);
-                }
-                c = c - shift + 1;
+    let mut uses = Uses::new(drafts, graph_outputs, n_values(drafts, facts));
+    for c in 0..drafts.len() {
+        if uses.gone[c] {
+            continue;
+        }
+        if let Some((chain, fused)) = embedding_chain(drafts, &uses, facts, c) {
+            let cells = drafts[chain[0]].inputs[0];
+            let conv = &mut drafts[c];
+            conv.kernel = fused;
+            conv.inputs[0] = cells;
+            conv.op = format!("Embedding*{}", conv.op);
+            // The gather, add and transpose go; the conv reads the cells.
+            uses.move_read(cells, chain[0], c);
+            for g in chain {
+                uses.gone[g] = true;
             }
-            None => c += 1,
         }
     }
+    uses.sweep(drafts);
 }
 
 /// For draft `c`, the drafts `[gather, (add), transpose]` of an embedding
 /// chain feeding its input 0, and the fused kernel.
 fn embedding_chain(
     drafts: &[Draft],
-    graph_outputs: &[ValueId],
+    uses: &Uses,
     facts: &[Option<Fact>],
     c: usize,
 ) -> Option<(Vec<usize>, Box<dyn crate::ops::Kernel>)> {
+    let read_once = |v: ValueId| uses.only_reader(v).is_some();
+    let producer = |v: ValueId| uses.producer[v].filter(|&p| !uses.gone[p]);
     let x = *drafts[c].inputs.first()?;
-    if drafts[c].inputs[1..].contains(&x) || !read_once(drafts, graph_outputs, x) {
+    if drafts[c].inputs[1..].contains(&x) || !read_once(x) {
         return None;
     }
-    let t = producer(drafts, x)?;
+    let t = producer(x)?;
     if drafts[t].outputs.len() != 1 || drafts[t].kernel.info().permutation? != [0, 3, 1, 2] {
         return None;
     }
     let y = *drafts[t].inputs.first()?;
-    if !read_once(drafts, graph_outputs, y) {
+    if !read_once(y) {
         return None;
     }
     let mut chain = vec![t];
     let shape = |v: ValueId| facts[v].as_ref().and_then(|f| f.shape.clone());
-    let (g, offset) = match producer(drafts, y)? {
+    let (g, offset) = match producer(y)? {
         a if drafts[a].op == "Add" => {
             let (e, offset) = drafts[a].bias_add.clone()?;
-            if drafts[a].outputs.len() != 1
-                || !read_once(drafts, graph_outputs, e)
-                || shape(e) != shape(y)
-                || shape(e).is_none()
-            {
+            if drafts[a].outputs.len() != 1 || !read_once(e) || shape(e) != shape(y) || shape(e).is_none() {
                 return None;
             }
             chain.push(a);
-            (producer(drafts, e)?, Some(offset))
+            (producer(e)?, Some(offset))
         }
         g => (g, None),
     };

@@ -95,16 +95,34 @@ pub(super) fn find_cuts(
             *last = n;
         }
     }
+    // Per cut c, how many slots live across it (`from <= c <= last`) and
+    // the sum of their ids (the slot itself when there is one): one sweep
+    // over difference arrays, linear in steps and slots.
+    let mut count = vec![0i64; n + 2];
+    let mut ids = vec![0i128; n + 2];
+    for (slot, l) in life.iter().enumerate() {
+        let Some((from, last)) = *l else { continue };
+        let (lo, hi) = (from.max(1), last.min(n.saturating_sub(1)));
+        if lo > hi {
+            continue;
+        }
+        count[lo] += 1;
+        count[hi + 1] -= 1;
+        ids[lo] += slot as i128;
+        ids[hi + 1] -= slot as i128;
+    }
+    let (mut live, mut id_sum) = (0i64, 0i128);
+    let mut single = vec![None; n];
+    for (c, one) in single.iter_mut().enumerate().skip(1) {
+        live += count[c];
+        id_sum += ids[c];
+        if live == 1 {
+            *one = Some(id_sum as usize);
+        }
+    }
     (1..n)
         .filter_map(|c| {
-            let mut crossing = life
-                .iter()
-                .enumerate()
-                .filter(|(_, l)| l.is_some_and(|(from, last)| from <= c && last >= c));
-            let (slot, _) = crossing.next()?;
-            if crossing.next().is_some() {
-                return None;
-            }
+            let slot = single[c]?;
             let fact = facts[slot].as_ref()?;
             let batch_major = fact.shape.as_ref()?.first() == Some(&Dim::batch());
             let row_bytes = batch_row_bytes(fact).filter(|&b| b > 0)?;
@@ -151,7 +169,7 @@ impl Plan {
         // input row bytes).
         let mut bounds = vec![(0, input.slot, None)];
         bounds.extend(self.cuts.iter().map(|c| (c.step, c.slot, Some(c.row_bytes))));
-        let mut stages: Vec<Costed> = bounds
+        let stages: Vec<Costed> = bounds
             .iter()
             .enumerate()
             .map(|(i, &(start, slot, in_bytes))| {
@@ -194,29 +212,38 @@ impl Plan {
                 0
             }
         };
-        loop {
-            let merge = (1..stages.len()).find_map(|i| {
-                let (a, b) = (&stages[i - 1], &stages[i]);
-                let (small, large) = (a.stage.chunk.min(b.stage.chunk), a.stage.chunk.max(b.stage.chunk));
-                let cut = rows * b.in_bytes;
-                let at_small = again(a, small) + again(b, small);
-                let at_large = spill(a, large) + spill(b, large);
-                match (at_small <= cut, at_large <= cut) {
-                    (false, false) => None,
-                    _ if at_small <= at_large => Some((i, small)),
-                    _ => Some((i, large)),
-                }
-            });
-            let Some((i, chunk)) = merge else { break };
-            let b = stages.remove(i);
-            let a = &mut stages[i - 1];
-            a.stage.steps.end = b.stage.steps.end;
-            a.stage.output = b.stage.output;
-            a.stage.chunk = chunk;
-            a.streamed += b.streamed;
-            a.row_bytes = a.row_bytes.max(b.row_bytes);
+        let merge = |a: &Costed, b: &Costed| {
+            let (small, large) = (a.stage.chunk.min(b.stage.chunk), a.stage.chunk.max(b.stage.chunk));
+            let cut = rows * b.in_bytes;
+            let at_small = again(a, small) + again(b, small);
+            let at_large = spill(a, large) + spill(b, large);
+            match (at_small <= cut, at_large <= cut) {
+                (false, false) => None,
+                _ if at_small <= at_large => Some(small),
+                _ => Some(large),
+            }
+        };
+        // Merge the first mergeable pair, again and again: a stack does it
+        // in one pass, since the pairs left of the top were not mergeable
+        // and only the merged stage changed (a plan with 200,000 cuts).
+        let mut merged: Vec<Costed> = Vec::with_capacity(stages.len());
+        for next in stages {
+            merged.push(next);
+            while merged.len() >= 2 {
+                let k = merged.len();
+                let Some(chunk) = merge(&merged[k - 2], &merged[k - 1]) else {
+                    break;
+                };
+                let b = merged.pop().expect("two stages");
+                let a = merged.last_mut().expect("two stages");
+                a.stage.steps.end = b.stage.steps.end;
+                a.stage.output = b.stage.output;
+                a.stage.chunk = chunk;
+                a.streamed += b.streamed;
+                a.row_bytes = a.row_bytes.max(b.row_bytes);
+            }
         }
-        Some(stages.into_iter().map(|s| s.stage).collect())
+        Some(merged.into_iter().map(|s| s.stage).collect())
     }
 }
 

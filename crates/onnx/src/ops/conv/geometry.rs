@@ -9,6 +9,10 @@ use crate::fact::Dim;
 use legible_core::engine::conv::{AutoPad, Window};
 use legible_core::error::Result;
 
+/// The largest stride, dilation or pad accepted: far past any real model,
+/// small enough that window arithmetic on any accepted size cannot overflow.
+const MAX_WINDOW: i64 = 1 << 24;
+
 fn positive(ctx: &BuildCtx, name: &str, v: &[i64], rank: usize) -> Result<Vec<usize>> {
     if v.len() != rank {
         return Err(ctx.err(format!(
@@ -18,10 +22,12 @@ fn positive(ctx: &BuildCtx, name: &str, v: &[i64], rank: usize) -> Result<Vec<us
     }
     v.iter()
         .map(|&x| {
-            if x >= 1 {
+            if (1..=MAX_WINDOW).contains(&x) {
                 Ok(x as usize)
             } else {
-                Err(ctx.err(format!("attribute '{name}' must be positive, got {v:?}")))
+                Err(ctx.err(format!(
+                    "attribute '{name}' must be in 1..={MAX_WINDOW}, got {v:?}"
+                )))
             }
         })
         .collect()
@@ -45,7 +51,7 @@ pub(super) fn parse_window(ctx: &BuildCtx, rank: usize, kernel: &[usize], pool: 
             "{rank}-D windows are not supported (only 1-D and 2-D, i.e. inputs of rank 3 or 4)"
         )));
     }
-    if kernel.len() != rank || kernel.contains(&0) {
+    if kernel.len() != rank || kernel.contains(&0) || kernel.iter().any(|&k| k > MAX_WINDOW as usize) {
         return Err(ctx.err(format!(
             "kernel shape {kernel:?} is invalid for {rank} spatial axes"
         )));
@@ -86,6 +92,9 @@ pub(super) fn parse_window(ctx: &BuildCtx, rank: usize, kernel: &[usize], pool: 
             }
             if p.iter().any(|&x| x < 0) {
                 return Err(ctx.err(format!("negative pads {p:?} are not supported")));
+            }
+            if p.iter().any(|&x| x > MAX_WINDOW) {
+                return Err(ctx.err(format!("pads {p:?} are out of range (at most {MAX_WINDOW})")));
             }
             let off = 2 - rank;
             for i in 0..rank {

@@ -49,6 +49,7 @@ fn build_constant(ctx: &BuildCtx) -> Result<Built> {
 
 /// Fill a tensor of `shape` with the one value in `value`.
 fn fill(value: &Tensor, shape: &[usize]) -> candle_core::Result<Tensor> {
+    crate::ops::check_alloc("ConstantOfShape", shape, value.dtype())?;
     let ones = vec![1usize; shape.len()];
     value.reshape(ones)?.broadcast_as(shape)?.contiguous()
 }
@@ -130,7 +131,8 @@ fn range_len_i(start: i64, limit: i64, delta: i64) -> usize {
     } else {
         0
     };
-    n as usize
+    // Past usize it is refused by size anyway (`check_alloc`).
+    usize::try_from(n).unwrap_or(usize::MAX)
 }
 
 fn range_tensor(dtype: DType, s: &[Tensor; 3], device: &Device) -> candle_core::Result<Tensor> {
@@ -154,6 +156,7 @@ fn range_tensor(dtype: DType, s: &[Tensor; 3], device: &Device) -> candle_core::
             return Err(msg("Range delta is 0"));
         }
         let n = range_len_i(a, b, c);
+        crate::ops::check_alloc("Range", &[n], DType::I64)?;
         let v: Vec<i64> = (0..n as i64).map(|i| a + i * c).collect();
         Tensor::from_vec(v, n, device)?.to_dtype(dtype)
     } else {
@@ -165,7 +168,13 @@ fn range_tensor(dtype: DType, s: &[Tensor; 3], device: &Device) -> candle_core::
         if c == 0.0 {
             return Err(msg("Range delta is 0"));
         }
+        if !(a.is_finite() && b.is_finite() && c.is_finite()) {
+            return Err(msg(format!(
+                "Range start {a}, limit {b} and delta {c} must be finite"
+            )));
+        }
         let n = range_len_f(a, b, c);
+        crate::ops::check_alloc("Range", &[n], DType::F64)?;
         let v: Vec<f64> = (0..n).map(|i| a + i as f64 * c).collect();
         Tensor::from_vec(v, n, device)?.to_dtype(dtype)
     }

@@ -218,6 +218,7 @@ impl Kernel for ExpandKernel {
             })
             .collect::<candle_core::Result<_>>()?;
         let out = broadcast_sizes(x.dims(), &spec)?;
+        crate::ops::check_alloc("Expand", &out, x.dtype())?;
         if out == x.dims() {
             return Ok(vec![x]);
         }
@@ -279,6 +280,15 @@ impl Kernel for TileKernel {
         if self.repeats.iter().all(|&r| r == 1) {
             return Ok(vec![x]);
         }
+        let out: Option<Vec<usize>> = x
+            .dims()
+            .iter()
+            .zip(&self.repeats)
+            .map(|(&d, &r)| d.checked_mul(r))
+            .collect();
+        let out =
+            out.ok_or_else(|| msg(format!("Tile of {:?} by {:?} overflows", x.dims(), self.repeats)))?;
+        crate::ops::check_alloc("Tile", &out, x.dtype())?;
         Ok(vec![x.repeat(self.repeats.as_slice())?])
     }
 

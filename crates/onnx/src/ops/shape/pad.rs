@@ -101,6 +101,9 @@ impl Kernel for PadKernel {
                 continue;
             }
             let n = x.dims()[axis];
+            let mut padded = x.dims().to_vec();
+            padded[axis] = n + lo + hi; // each at most MAX_PAD (build_pad)
+            crate::ops::check_alloc("Pad", &padded, x.dtype())?;
             x = match self.mode {
                 Mode::Constant => {
                     let side = |len: usize| -> candle_core::Result<Tensor> {
@@ -148,6 +151,10 @@ impl Kernel for PadKernel {
         format!("Pad({:?})", self.mode)
     }
 }
+
+/// The largest pad (or crop) per side accepted: far past any real model,
+/// and small enough that sums of pads and sizes cannot overflow.
+const MAX_PAD: u64 = 1 << 32;
 
 fn build_pad(ctx: &BuildCtx) -> Result<Built> {
     let x = ctx.input(0)?;
@@ -213,6 +220,11 @@ fn build_pad(ctx: &BuildCtx) -> Result<Built> {
             "pads {pads:?} must hold {} values (begin and end for each of {} axes)",
             2 * axes.len(),
             axes.len()
+        )));
+    }
+    if let Some(p) = pads.iter().find(|p| p.unsigned_abs() > MAX_PAD) {
+        return Err(ctx.err(format!(
+            "pad {p} is out of range (at most {MAX_PAD} in magnitude)"
         )));
     }
     let k = axes.len();

@@ -1,0 +1,149 @@
+//! What a policy set refuses to act on: non-finite states (NaN, +Inf,
+//! -Inf), and integers an f32 input cannot hold exactly (beyond 2^24 in
+//! magnitude), unless the caller opts in. Every front end shares these
+//! checks: [`PolicySet::q_values`] and [`PolicySet::q_values_f32`] apply the
+//! set's own [`StateCheck`] (the file's `[checks]`, or what
+//! [`PolicySet::set_state_check`] made it), and [`PolicySet::states_from`]
+//! converts a caller's array to the set's dtype under the same rules.
+
+use candle_core::{DType, Tensor};
+
+use super::set::{PolicySet, SetForm};
+use legible_core::arrays;
+use legible_core::engine::host;
+use legible_core::error::{Error, Result};
+
+/// The largest integer magnitude every f32 holds exactly: past it,
+/// neighbouring integers become one value.
+pub const F32_EXACT_INT: i64 = 1 << 24;
+
+/// Which state values a set lets through; the default refuses both kinds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateCheck {
+    /// Let NaN and infinite states through to the networks.
+    #[serde(default)]
+    pub allow_non_finite: bool,
+    /// Let integers beyond 2^24 in magnitude be converted to f32 (rounded).
+    #[serde(default)]
+    pub allow_inexact: bool,
+}
+
+impl StateCheck {
+    /// What either check lets through.
+    pub fn or(self, o: StateCheck) -> StateCheck {
+        StateCheck {
+            allow_non_finite: self.allow_non_finite || o.allow_non_finite,
+            allow_inexact: self.allow_inexact || o.allow_inexact,
+        }
+    }
+
+    /// Refuse the first non-finite value of `values`.
+    pub fn check_f32(self, values: &[f32]) -> Result<()> {
+        if self.allow_non_finite {
+            return Ok(());
+        }
+        match values.iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(non_finite(i, values[i] as f64)),
+            None => Ok(()),
+        }
+    }
+
+    /// Refuse the first value of `values` that is not finite or that f32
+    /// would make infinite.
+    pub fn check_f64_for_f32(self, values: &[f64]) -> Result<()> {
+        if self.allow_non_finite {
+            return Ok(());
+        }
+        match values.iter().position(|&v| !(v as f32).is_finite()) {
+            Some(i) => Err(non_finite(i, values[i])),
+            None => Ok(()),
+        }
+    }
+
+    /// Refuse the first integer of `values` that f32 cannot hold exactly.
+    pub fn check_ints_for_f32(self, values: &[i64]) -> Result<()> {
+        if self.allow_inexact {
+            return Ok(());
+        }
+        match values
+            .iter()
+            .position(|v| v.unsigned_abs() > F32_EXACT_INT as u64)
+        {
+            Some(i) => Err(Error::StateValue {
+                input: "states".into(),
+                index: i,
+                value: values[i].to_string(),
+                reason: "an integer beyond 2^24 in magnitude, which float32 cannot hold exactly \
+                         (allow it with --allow-inexact, `allow_inexact = true` in the set's [checks], \
+                         or allow_inexact=True in Python)",
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+fn non_finite(index: usize, value: f64) -> Error {
+    Error::StateValue {
+        input: "states".into(),
+        index,
+        value: value.to_string(),
+        reason: "not a finite number, and a policy does not act on it \
+                 (allow it with --allow-non-finite, `allow_non_finite = true` in the set's [checks], \
+                 or allow_non_finite=True in Python)",
+    }
+}
+
+impl PolicySet {
+    /// The checks [`Self::q_values`] applies to states.
+    pub fn state_check(&self) -> StateCheck {
+        self.settings.checks
+    }
+
+    /// Replace the checks [`Self::q_values`] applies (a front end's
+    /// opt-in flags, or'ed with the file's with [`StateCheck::or`]).
+    pub fn set_state_check(&mut self, check: StateCheck) {
+        self.settings.checks = check;
+    }
+
+    /// `states`, any numeric dtype, converted to the dtype the set takes
+    /// (i64 for a tabular set) under `check`: integers past 2^24 for an f32
+    /// set, and values that are or become non-finite, refused unless it
+    /// allows them; floats for an integer set must be integral.
+    pub fn states_from(&self, states: Tensor, check: StateCheck) -> Result<Tensor> {
+        let want = match self.form {
+            SetForm::Tabular(_) => DType::I64,
+            _ => self.state.dtype,
+        };
+        let have = states.dtype();
+        if want == DType::F32 && have != DType::F32 {
+            let flat = states.flatten_all().map_err(|e| Error::tensor("states", e))?;
+            if have.is_float() {
+                let v = flat
+                    .to_dtype(DType::F64)
+                    .and_then(|t| t.to_vec1::<f64>())
+                    .map_err(|e| Error::tensor("states", e))?;
+                check.check_f64_for_f32(&v)?;
+            } else {
+                let v = flat
+                    .to_dtype(DType::I64)
+                    .and_then(|t| t.to_vec1::<i64>())
+                    .map_err(|e| Error::tensor("states", e))?;
+                check.check_ints_for_f32(&v)?;
+            }
+        }
+        arrays::coerce("states", states, want)
+    }
+}
+
+impl StateCheck {
+    /// [`Self::check_f32`] on a batch of f32 states about to run (other
+    /// dtypes pass: integer states are what the set takes).
+    pub(crate) fn check_tensor(self, states: &Tensor) -> Result<()> {
+        if states.dtype() != DType::F32 || self.allow_non_finite {
+            return Ok(());
+        }
+        let v = host::to_f32_vec(states).map_err(|e| Error::tensor("states", e))?;
+        self.check_f32(&v)
+    }
+}
