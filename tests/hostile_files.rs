@@ -24,12 +24,8 @@ fn scratch(name: &str) -> PathBuf {
 fn mkfifo(path: &Path) {
     let c = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
     // SAFETY: mkfifo reads the NUL-terminated path `c` owns.
-    assert_eq!(
-        unsafe { libc::mkfifo(c.as_ptr(), 0o600) },
-        0,
-        "mkfifo {}",
-        path.display()
-    );
+    let made = unsafe { libc::mkfifo(c.as_ptr(), 0o600) };
+    assert_eq!(made, 0, "mkfifo {}", path.display());
 }
 
 /// The CartPole export whose weights live in `dynamo.onnx.data`, copied to
@@ -133,10 +129,15 @@ fn only_the_declared_range_of_external_data_is_read() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A `.npy` whose header declares `shape` over `data`.
+/// A float32 `.npy` whose header declares `shape` over `data`.
 fn npy(shape: &str, data: &[u8]) -> Vec<u8> {
-    let mut h = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
-    while (10 + h.len() + 1) % 64 != 0 {
+    npy_typed("<f4", shape, data)
+}
+
+/// A `.npy` of dtype `descr` whose header declares `shape` over `data`.
+fn npy_typed(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
+    let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    while !(10 + h.len() + 1).is_multiple_of(64) {
         h.push(' ');
     }
     h.push('\n');
@@ -222,4 +223,62 @@ fn contradictory_set_files_are_refused() {
         assert!(e.contains(want), "{text}: {e}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `legible act` on the CartPole set with `states` (`[2, 4]`, as `.npy`
+/// bytes) and `flags`: (exit code, stderr).
+fn act(name: &str, states: &[u8], flags: &[&str]) -> (Option<i32>, String) {
+    let dir = scratch(name);
+    let p = dir.join("s.npy");
+    std::fs::write(&p, states).unwrap();
+    let set = common::fixtures().join("sets/cartpole.toml");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+        .args([
+            "act",
+            "--policies",
+            set.to_str().unwrap(),
+            "--policy",
+            "trained",
+            "--input",
+        ])
+        .arg(&p)
+        .args(flags)
+        .output()
+        .unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn npy_of(descr: &str, data: &[u8]) -> Vec<u8> {
+    npy_typed(descr, "(2, 4)", data)
+}
+
+#[test]
+fn act_refuses_non_finite_and_inexact_states_unless_allowed() {
+    let mut x = [0f32; 8];
+    x[6] = f32::NAN;
+    let nan: Vec<u8> = x.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let (code, err) = act("nan", &npy_of("<f4", &nan), &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("element 6 is NaN") && err.contains("--allow-non-finite"),
+        "{err}"
+    );
+    let (_, err) = act("nan-ok", &npy_of("<f4", &nan), &["--allow-non-finite"]);
+    assert!(!err.contains("not a finite number"), "{err}");
+
+    let mut big = [0i64; 8];
+    big[1] = 1 << 40;
+    let big: Vec<u8> = big.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let (code, err) = act("big", &npy_of("<i8", &big), &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("element 1 is 1099511627776") && err.contains("2^24"),
+        "{err}"
+    );
+    let (code, err) = act("big-ok", &npy_of("<i8", &big), &["--allow-inexact"]);
+    assert_eq!(code, Some(0), "{err}");
 }

@@ -163,7 +163,7 @@ fn mutated_fixtures_never_panic() {
             if over() {
                 break;
             }
-            let bytes = if i % 2 == 0 {
+            let bytes = if i.is_multiple_of(2) {
                 let mut m = proto.clone();
                 mutate_model(&mut rng, &mut m);
                 m.encode_to_vec()

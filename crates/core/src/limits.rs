@@ -75,6 +75,8 @@ fn physical_memory() -> Option<u64> {
 }
 
 #[cfg(unix)]
+// rlim_t is u64 on Linux, not on every unix.
+#[allow(clippy::unnecessary_cast)]
 fn address_space_limit() -> Option<u64> {
     let mut limit = libc::rlimit {
         rlim_cur: 0,
