@@ -18,7 +18,9 @@ def test_nan_states_raise_unless_allowed():
         s.act(x, 0)
     with pytest.raises(ValueError, match="not a finite number"):
         s.q_values(x)
-    s.act(x, 0, allow_non_finite=True)
+    # Opted in, the state reaches the network (what its Q-values are is
+    # the kernels' business).
+    assert s.q_values(x, allow_non_finite=True).shape == (2, 2, 2)
     x[1, 2] = np.inf
     with pytest.raises(ValueError, match="inf"):
         s.act(x, 0)
