@@ -196,3 +196,31 @@ pub fn post(url: &str, body: &str) -> Reply {
             .send(body),
     )
 }
+
+/// A raw answer: status, the binary-extension header and the body's bytes.
+pub struct RawReply {
+    pub status: u16,
+    pub header_length: Option<usize>,
+    pub body: Vec<u8>,
+}
+
+/// POSTs `body` with `Inference-Header-Content-Length: json_len` (Triton's
+/// binary tensor data extension).
+pub fn post_binary(url: &str, json_len: usize, body: &[u8]) -> RawReply {
+    let mut r = agent()
+        .post(url)
+        .header("content-type", "application/octet-stream")
+        .header("inference-header-content-length", json_len.to_string())
+        .send(body)
+        .expect("HTTP request failed");
+    let header_length = r
+        .headers()
+        .get("inference-header-content-length")
+        .map(|v| v.to_str().unwrap().parse().unwrap());
+    let body = r.body_mut().read_to_vec().expect("reading the body");
+    RawReply {
+        status: r.status().as_u16(),
+        header_length,
+        body,
+    }
+}

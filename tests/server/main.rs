@@ -9,3 +9,4 @@ mod binary;
 mod episodes;
 mod errors;
 mod protocol;
+mod triton;

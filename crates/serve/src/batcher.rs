@@ -186,9 +186,9 @@ impl Batcher {
         let now = Instant::now();
         self.metrics.queue_depth.fetch_sub(jobs.len(), Ordering::AcqRel);
         for j in &jobs {
-            self.metrics
-                .queue_wait
-                .observe_duration(now.duration_since(j.enqueued));
+            let waited = now.duration_since(j.enqueued);
+            self.metrics.queue_wait.observe_duration(waited);
+            self.metrics.stats.queue.add(waited);
         }
         Some(Batch { jobs, rows })
     }

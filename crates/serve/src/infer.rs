@@ -182,8 +182,20 @@ impl Drop for Checkouts {
 }
 
 /// Runs a parsed request: episodes' priors, the queue, the engine, the
-/// episodes' new states.
+/// episodes' new states. Counted in the model's statistics as a success
+/// or a failure, with its time.
 pub async fn run(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, ApiError> {
+    let start = Instant::now();
+    let result = run_counted(app, inf).await;
+    let stats = &app.metrics.stats;
+    match &result {
+        Ok(_) => stats.success.add(start.elapsed()),
+        Err(_) => stats.fail.add(start.elapsed()),
+    }
+    result
+}
+
+async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, ApiError> {
     let m = &app.model;
     let (c, a) = (m.n_policies(), m.n_actions);
     let max = app.config.max_batch;

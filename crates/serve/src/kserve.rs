@@ -1,5 +1,6 @@
 //! The Open Inference Protocol (KServe v2 REST): model metadata and
-//! `POST /v2/models/{name}/infer`.
+//! `POST /v2/models/{name}[/versions/{v}]/infer`, JSON or with Triton's
+//! binary tensor data extension (`binary`), mixed freely per tensor.
 //!
 //! Inputs: `state` (`[B, ...state dims]`, FP32 / FP64 / INT32 / INT64,
 //! converted to the set's dtype; data flat or nested), `policy` (`[B]` or
@@ -8,12 +9,17 @@
 //! Outputs: `q_values` FP32 `[B, C, A]`, `action` and `greedy_action` INT64
 //! `[B]`, `posterior` FP32 `[B, C]` (for the returned action), `legibility`
 //! FP32 `[B]`; all of them unless the request names some in `outputs`.
+//! An output is binary when it asks for `parameters.binary_data`, or when
+//! the request's `parameters.binary_data_output` is true.
 
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::{json, Map, Value};
 
+use super::binary::{self, Chunks, OutputData};
 use super::infer::{self, AppState, Episode, Inference};
-use super::reply::ApiError;
+use super::reply::{json, ApiError};
 use super::state::{kind, leaves, shape_text, StateBuilder};
 
 const INPUTS: &[&str] = &["state", "policy", "alpha", "episode"];
@@ -25,8 +31,9 @@ struct InferRequest {
     id: Option<String>,
     inputs: Vec<InferInput>,
     outputs: Option<Vec<RequestedOutput>>,
-    #[allow(dead_code)]
-    parameters: Option<Value>,
+    /// `binary_data_output` is read; others (Triton's `sequence_id`,
+    /// `priority`, `timeout`) are accepted and ignored.
+    parameters: Option<Map<String, Value>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -35,23 +42,29 @@ struct InferInput {
     name: String,
     shape: Vec<i64>,
     datatype: String,
-    data: Value,
-    #[allow(dead_code)]
-    parameters: Option<Value>,
+    /// Absent when the tensor is binary (`parameters.binary_data_size`).
+    data: Option<Value>,
+    parameters: Option<Map<String, Value>>,
+}
+
+impl InferInput {
+    /// The tensor's values (binary ones already decoded by [`resolve`]).
+    fn data(&self) -> &Value {
+        self.data.as_ref().unwrap_or(&Value::Null)
+    }
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RequestedOutput {
     name: String,
-    #[allow(dead_code)]
-    parameters: Option<Value>,
+    parameters: Option<Map<String, Value>>,
 }
 
 #[derive(Debug, Serialize)]
-pub struct InferResponse {
-    model_name: String,
-    model_version: &'static str,
+struct ResponseHeader<'a> {
+    model_name: &'a str,
+    model_version: &'a str,
     #[serde(skip_serializing_if = "Option::is_none")]
     id: Option<String>,
     outputs: Vec<Value>,
@@ -100,72 +113,171 @@ pub fn metadata(app: &AppState) -> Value {
     })
 }
 
-pub async fn infer(app: &AppState, body: &[u8]) -> Result<InferResponse, ApiError> {
-    let req: InferRequest = serde_json::from_slice(body)
+/// `POST /v2/models/{name}[/versions/{v}]/infer`: `header` is the
+/// request's `Inference-Header-Content-Length` (binary tensors follow the
+/// JSON when it is there), `version` the one the answer names.
+pub async fn infer(
+    app: &AppState,
+    version: &str,
+    header: Option<&str>,
+    body: &[u8],
+) -> Result<Response, ApiError> {
+    let (json_part, binary_part) = binary::split(header, body)?;
+    let mut req: InferRequest = serde_json::from_slice(json_part)
         .map_err(|e| ApiError::bad_request(format!("malformed request body: {e}")))?;
+    resolve(&mut req.inputs, binary_part)?;
     let wanted = requested_outputs(&req)?;
     let inf = parse(app, &req)?;
     let b = inf.rows;
     let rows = infer::run(app, inf).await?;
     let (c, a) = (app.model.n_policies(), app.model.n_actions);
     let mut outputs = Vec::new();
-    for name in wanted {
-        let (datatype, shape, data): (&str, Vec<usize>, Value) = match name {
+    let mut tail = Vec::new();
+    for (name, as_binary) in wanted {
+        let (shape, data) = match name {
             "q_values" => (
-                "FP32",
                 vec![b, c, a],
-                json!(rows
-                    .iter()
-                    .flat_map(|r| r.q.iter().copied())
-                    .collect::<Vec<f32>>()),
+                OutputData::F32(rows.iter().flat_map(|r| r.q.iter().copied()).collect()),
             ),
             "action" => (
-                "INT64",
                 vec![b],
-                json!(rows.iter().map(|r| r.action as i64).collect::<Vec<_>>()),
+                OutputData::I64(rows.iter().map(|r| r.action as i64).collect()),
             ),
             "greedy_action" => (
-                "INT64",
                 vec![b],
-                json!(rows.iter().map(|r| r.greedy as i64).collect::<Vec<_>>()),
+                OutputData::I64(rows.iter().map(|r| r.greedy as i64).collect()),
             ),
             "posterior" => (
-                "FP32",
                 vec![b, c],
-                json!(rows
-                    .iter()
-                    .flat_map(|r| r.posterior.iter().copied())
-                    .collect::<Vec<f32>>()),
+                OutputData::F32(rows.iter().flat_map(|r| r.posterior.iter().copied()).collect()),
             ),
             _ => (
-                "FP32",
                 vec![b],
-                json!(rows.iter().map(|r| r.legibility).collect::<Vec<_>>()),
+                OutputData::F32(rows.iter().map(|r| r.legibility).collect()),
             ),
         };
-        outputs.push(json!({"name": name, "datatype": datatype, "shape": shape, "data": data}));
+        let datatype = match data {
+            OutputData::F32(_) => "FP32",
+            OutputData::I64(_) => "INT64",
+        };
+        outputs.push(if as_binary {
+            let size = data.write_le(&mut tail);
+            json!({"name": name, "datatype": datatype, "shape": shape, "parameters": {"binary_data_size": size}})
+        } else {
+            json!({"name": name, "datatype": datatype, "shape": shape, "data": data.to_json()})
+        });
     }
-    Ok(InferResponse {
-        model_name: app.model.name.clone(),
-        model_version: VERSION,
+    let head = ResponseHeader {
+        model_name: &app.model.name,
+        model_version: version,
         id: req.id,
         outputs,
-    })
+    };
+    if tail.is_empty() {
+        return Ok(json(StatusCode::OK, &head));
+    }
+    let mut body = serde_json::to_vec(&head)
+        .map_err(|e| ApiError::internal(format!("cannot serialize the response: {e}")))?;
+    let json_len = body.len();
+    body.extend_from_slice(&tail);
+    let mut r = (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/octet-stream")],
+        body,
+    )
+        .into_response();
+    r.headers_mut()
+        .insert(binary::HEADER_LENGTH, HeaderValue::from(json_len));
+    Ok(r)
 }
 
-fn requested_outputs(req: &InferRequest) -> Result<Vec<&'static str>, ApiError> {
+/// Decodes every binary input (`parameters.binary_data_size`) from the
+/// body's binary part, in order, into its `data`.
+fn resolve(inputs: &mut [InferInput], binary_part: &[u8]) -> Result<(), ApiError> {
+    let mut chunks = Chunks::new(binary_part);
+    for inp in inputs.iter_mut() {
+        let size = inp.parameters.as_ref().and_then(|p| p.get("binary_data_size"));
+        match (size, &inp.data) {
+            (None, Some(_)) => {}
+            (None, None) => {
+                return Err(ApiError::bad_request(format!(
+                    "input '{}': neither data nor parameters.binary_data_size",
+                    inp.name
+                )))
+            }
+            (Some(_), Some(_)) => {
+                return Err(ApiError::bad_request(format!(
+                    "input '{}': both data and parameters.binary_data_size; give one",
+                    inp.name
+                )))
+            }
+            (Some(size), None) => {
+                let size = size.as_u64().ok_or_else(|| {
+                    ApiError::bad_request(format!(
+                        "input '{}': binary_data_size {size} is not a byte count",
+                        inp.name
+                    ))
+                })? as usize;
+                let count = inp.shape.iter().try_fold(1usize, |n, &d| {
+                    usize::try_from(d).ok().and_then(|d| n.checked_mul(d))
+                });
+                let count = count.ok_or_else(|| {
+                    ApiError::bad_request(format!(
+                        "input '{}': shape {:?} is not a tensor's",
+                        inp.name, inp.shape
+                    ))
+                })?;
+                let bytes = chunks.take(size, &inp.name)?;
+                let values = binary::decode(bytes, &inp.datatype, count, &inp.name)?;
+                inp.data = Some(Value::Array(values));
+            }
+        }
+    }
+    chunks.finish()
+}
+
+/// A boolean parameter, or a 400 naming it when it is not a boolean.
+fn flag(params: Option<&Map<String, Value>>, key: &str, what: &str) -> Result<bool, ApiError> {
+    match params.and_then(|p| p.get(key)) {
+        None => Ok(false),
+        Some(Value::Bool(b)) => Ok(*b),
+        Some(v) => Err(ApiError::bad_request(format!(
+            "{what}: parameters.{key} must be true or false, got {}",
+            kind(v)
+        ))),
+    }
+}
+
+/// The outputs to return, each with whether it goes in binary form.
+fn requested_outputs(req: &InferRequest) -> Result<Vec<(&'static str, bool)>, ApiError> {
+    let all_binary = flag(req.parameters.as_ref(), "binary_data_output", "the request")?;
     let Some(outs) = &req.outputs else {
-        return Ok(OUTPUTS.to_vec());
+        return Ok(OUTPUTS.iter().map(|&n| (n, all_binary)).collect());
     };
     outs.iter()
         .map(|o| {
-            OUTPUTS.iter().copied().find(|n| *n == o.name).ok_or_else(|| {
+            let name = OUTPUTS.iter().copied().find(|n| *n == o.name).ok_or_else(|| {
                 ApiError::bad_request(format!(
                     "unknown output '{}' (outputs: {})",
                     o.name,
                     OUTPUTS.join(", ")
                 ))
-            })
+            })?;
+            let what = format!("output '{name}'");
+            if o.parameters
+                .as_ref()
+                .is_some_and(|p| p.contains_key("classification"))
+            {
+                return Err(ApiError::bad_request(format!(
+                    "{what}: the classification extension is not implemented"
+                )));
+            }
+            let own = flag(o.parameters.as_ref(), "binary_data", &what)?;
+            let explicit = o
+                .parameters
+                .as_ref()
+                .is_some_and(|p| p.contains_key("binary_data"));
+            Ok((name, if explicit { own } else { all_binary }))
         })
         .collect()
 }
@@ -199,7 +311,7 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
         )));
     }
     let rows = shape[0] as usize;
-    let values = leaves(&state.data);
+    let values = leaves(state.data());
     let want = rows.saturating_mul(m.dims.iter().product::<usize>());
     if values.len() != want {
         return Err(ApiError::bad_request(format!(
@@ -248,14 +360,14 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
     let alpha = match find("alpha") {
         None => None,
         Some(x) => {
-            let v = leaves(&x.data);
+            let v = leaves(x.data());
             match (x.datatype.as_str(), v.as_slice()) {
                 ("FP32" | "FP64", [Value::Number(n)]) => n.as_f64(),
                 _ => {
                     return Err(ApiError::bad_request(format!(
                         "input 'alpha': expected one FP32 or FP64 value, got {} {}",
                         x.datatype,
-                        kind(&x.data)
+                        kind(x.data())
                     )))
                 }
             }
@@ -290,7 +402,7 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
 
 /// An input of shape `[B]` (or `[1]`, for every row) as one value per row.
 fn per_row(inp: &InferInput, rows: usize) -> Result<Vec<Value>, ApiError> {
-    let v: Vec<Value> = leaves(&inp.data).into_iter().cloned().collect();
+    let v: Vec<Value> = leaves(inp.data()).into_iter().cloned().collect();
     let shape_ok = inp.shape.len() == 1 && (inp.shape[0] == rows as i64 || inp.shape[0] == 1);
     if !shape_ok || v.len() as i64 != inp.shape[0] {
         return Err(ApiError::bad_request(format!(

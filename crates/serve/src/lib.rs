@@ -70,6 +70,7 @@
 
 mod act;
 mod batcher;
+mod binary;
 mod config;
 mod episodes;
 mod infer;
@@ -78,6 +79,8 @@ mod metrics;
 mod reply;
 mod routes;
 mod state;
+mod stats;
+mod triton;
 mod worker;
 
 use std::future::Future;

@@ -125,6 +125,8 @@ pub struct Metrics {
     pub(crate) episodes_expired: AtomicU64,
     /// Episodes evicted to make room (least recently used first).
     pub(crate) episodes_evicted: AtomicU64,
+    /// Triton's per-model statistics (`/v2/models/{name}/stats`).
+    pub(crate) stats: crate::stats::ModelStats,
 }
 
 impl Default for Metrics {
@@ -142,6 +144,7 @@ impl Default for Metrics {
             episodes: AtomicUsize::new(0),
             episodes_expired: AtomicU64::new(0),
             episodes_evicted: AtomicU64::new(0),
+            stats: crate::stats::ModelStats::default(),
         }
     }
 }

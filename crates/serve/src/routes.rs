@@ -1,5 +1,7 @@
 //! The HTTP surface: routes, the body limit, JSON 404 / 405 answers, and
-//! the middleware that counts every answer in the metrics.
+//! the middleware that counts every answer in the metrics. Every model
+//! route also answers under `/v2/models/{name}/versions/{version}`, as
+//! Triton's do.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -7,16 +9,17 @@ use std::time::Instant;
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Path, Request, State};
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
+use serde::Deserialize;
 use serde_json::json;
 
 use super::infer::{is_ready, AppState};
 use super::reply::{json, reply, ApiError};
-use super::{act, kserve};
+use super::{act, binary, kserve, triton};
 
 type App = State<Arc<AppState>>;
 
@@ -30,6 +33,15 @@ pub fn router(app: Arc<AppState>) -> Router {
         .route("/v2/models/{name}", get(model_metadata))
         .route("/v2/models/{name}/ready", get(model_ready))
         .route("/v2/models/{name}/infer", post(infer))
+        .route("/v2/models/{name}/config", get(model_config))
+        .route("/v2/models/{name}/stats", get(model_stats))
+        .route("/v2/models/{name}/versions/{version}", get(model_metadata))
+        .route("/v2/models/{name}/versions/{version}/ready", get(model_ready))
+        .route("/v2/models/{name}/versions/{version}/infer", post(infer))
+        .route("/v2/models/{name}/versions/{version}/config", get(model_config))
+        .route("/v2/models/{name}/versions/{version}/stats", get(model_stats))
+        .route("/v2/models/stats", get(all_stats))
+        .route("/v2/repository/index", post(repository_index))
         .route("/v1/act", post(act_route))
         .route("/metrics", get(metrics))
         .fallback(not_found)
@@ -74,21 +86,38 @@ fn body(app: &AppState, b: Result<Bytes, BytesRejection>) -> Result<Bytes, ApiEr
     })
 }
 
-fn check_model(app: &AppState, name: &str) -> Result<(), ApiError> {
-    if name == app.model.name {
-        Ok(())
-    } else {
-        Err(ApiError::not_found(format!(
-            "unknown model '{name}': this server serves '{}'",
-            app.model.name
-        )))
+/// A model route's path: the model's name and, under `/versions/{v}`, its
+/// version.
+#[derive(Debug, Deserialize)]
+struct ModelPath {
+    name: String,
+    version: Option<String>,
+}
+
+/// The version a route serves, or 404 naming the model or version that
+/// this server does not have.
+fn check_model<'a>(app: &AppState, path: &'a ModelPath) -> Result<&'a str, ApiError> {
+    if path.name != app.model.name {
+        return Err(ApiError::not_found(format!(
+            "unknown model '{}': this server serves '{}'",
+            path.name, app.model.name
+        )));
+    }
+    match path.version.as_deref() {
+        None => Ok(kserve::VERSION),
+        Some(v) if v == kserve::VERSION => Ok(kserve::VERSION),
+        Some(v) => Err(ApiError::not_found(format!(
+            "unknown version '{v}' of model '{}' (versions: {})",
+            path.name,
+            kserve::VERSION
+        ))),
     }
 }
 
 async fn server_metadata(State(app): App) -> Response {
     json(
         StatusCode::OK,
-        &json!({"name": "legible", "version": env!("CARGO_PKG_VERSION"), "extensions": [], "models": [app.model.name]}),
+        &json!({"name": "legible", "version": env!("CARGO_PKG_VERSION"), "extensions": triton::EXTENSIONS, "models": [app.model.name]}),
     )
 }
 
@@ -106,24 +135,55 @@ async fn ready(State(app): App) -> Response {
     json(status, &json!({"ready": ok}))
 }
 
-async fn model_metadata(State(app): App, Path(name): Path<String>) -> Response {
-    reply(check_model(&app, &name).map(|_| kserve::metadata(&app)))
+async fn model_metadata(State(app): App, Path(path): Path<ModelPath>) -> Response {
+    reply(check_model(&app, &path).map(|_| kserve::metadata(&app)))
 }
 
-async fn model_ready(State(app): App, Path(name): Path<String>) -> Response {
-    match check_model(&app, &name) {
+async fn model_ready(State(app): App, Path(path): Path<ModelPath>) -> Response {
+    match check_model(&app, &path) {
         Err(e) => e.into_response(),
-        Ok(()) => ready(State(app)).await,
+        Ok(_) => ready(State(app)).await,
     }
 }
 
-async fn infer(State(app): App, Path(name): Path<String>, b: Result<Bytes, BytesRejection>) -> Response {
+async fn model_config(State(app): App, Path(path): Path<ModelPath>) -> Response {
+    reply(check_model(&app, &path).map(|_| triton::config(&app)))
+}
+
+async fn model_stats(State(app): App, Path(path): Path<ModelPath>) -> Response {
+    reply(check_model(&app, &path).map(|_| triton::stats(&app)))
+}
+
+async fn all_stats(State(app): App) -> Response {
+    reply(Ok(triton::stats(&app)))
+}
+
+async fn repository_index(State(app): App, b: Result<Bytes, BytesRejection>) -> Response {
+    reply(body(&app, b).and_then(|b| triton::repository_index(&app, &b)))
+}
+
+async fn infer(
+    State(app): App,
+    Path(path): Path<ModelPath>,
+    headers: HeaderMap,
+    b: Result<Bytes, BytesRejection>,
+) -> Response {
     let run = async {
-        check_model(&app, &name)?;
+        let version = check_model(&app, &path)?;
         let b = body(&app, b)?;
-        kserve::infer(&app, &b).await
+        let length =
+            match headers.get(binary::HEADER_LENGTH) {
+                None => None,
+                Some(v) => Some(v.to_str().map_err(|_| {
+                    ApiError::bad_request("header Inference-Header-Content-Length is not text")
+                })?),
+            };
+        kserve::infer(&app, version, length, &b).await
     };
-    reply(run.await)
+    match run.await {
+        Ok(r) => r,
+        Err(e) => e.into_response(),
+    }
 }
 
 async fn act_route(State(app): App, b: Result<Bytes, BytesRejection>) -> Response {

@@ -73,7 +73,9 @@ pub fn spawn(
                         .map(|_| Err(internal("the engine panicked on this batch")))
                         .collect(),
                 };
-                metrics.compute.observe_duration(start.elapsed());
+                let took = start.elapsed();
+                metrics.compute.observe_duration(took);
+                metrics.stats.record_batch(batch.rows, batch.jobs.len(), took);
                 metrics.batch_size.observe(batch.rows as f64);
                 metrics.batch_requests.observe(batch.jobs.len() as f64);
                 for (job, result) in batch.jobs.into_iter().zip(results) {
