@@ -1,13 +1,17 @@
-//! The dynamic batcher: the bounded queue and the rule that coalesces
-//! requests into engine calls, with Triton's dynamic-batcher semantics.
+//! The batcher: the bounded queue and the rule that coalesces requests
+//! into engine calls. Latency first (continuous batching, as TEI and vLLM
+//! do), with Triton's `max_queue_delay` as an opt-in bound.
 //!
-//! The engine thread owns the queue's receiving end ([`Batcher`]). When it
-//! is free it takes the oldest queued request and adds the next ones until the
-//! batch has `max_batch` rows or the oldest request has waited
-//! `max_queue_delay`; whatever is queued by then goes at once. While the
-//! engine is busy, requests pile up in the queue, so under load batches
-//! fill without waiting at all. A request that would push a batch past
-//! `max_batch` rows starts the next one.
+//! The engine thread owns the queue's receiving end ([`Batcher`]). A
+//! request that arrives while the engine is idle wakes it and runs at once,
+//! with no timer. Requests that arrive while the engine is busy pile up in
+//! the queue; as soon as it is free it takes all of them (up to
+//! `max_batch` rows) as one batch, so batches grow with the load and
+//! nobody waits for a batch to fill. A request that would push a batch
+//! past `max_batch` rows starts the next one. With `max_queue_delay` > 0
+//! the engine, once free, also waits for more requests until the batch has
+//! `max_batch` rows or its oldest request has waited that long (Triton's
+//! dynamic batcher), for deployments that trade latency for fuller batches.
 //!
 //! The queue is bounded by a counter, not by the channel: [`Queue::submit`]
 //! refuses at once when `max_queue` requests are waiting (the route answers
@@ -281,7 +285,26 @@ mod tests {
     }
 
     #[test]
-    fn a_lone_request_waits_for_the_delay_then_goes() {
+    fn latency_first_a_lone_request_goes_at_once_and_a_backlog_goes_together() {
+        let (q, mut b, _) = setup(8, 10, 0);
+        let (j, _rx) = job(1);
+        q.submit(j).unwrap();
+        let t = Instant::now();
+        assert_eq!(b.next_batch().unwrap().jobs.len(), 1);
+        assert!(t.elapsed() < Duration::from_secs(1), "a lone request waited");
+        // What queued while the engine was busy runs as one batch.
+        let mut keep = Vec::new();
+        for _ in 0..5 {
+            let (j, rx) = job(1);
+            q.submit(j).unwrap();
+            keep.push(rx);
+        }
+        let batch = b.next_batch().unwrap();
+        assert_eq!((batch.jobs.len(), batch.rows), (5, 5));
+    }
+
+    #[test]
+    fn a_lone_request_waits_for_the_opt_in_delay_then_goes() {
         let (q, mut b, _) = setup(8, 10, 20_000);
         let (j, _rx) = job(1);
         let t = Instant::now();

@@ -28,10 +28,11 @@ pub struct ServerConfig {
     #[arg(long, env = "LEGIBLE_MAX_BATCH", default_value_t = 64)]
     pub max_batch: usize,
 
-    /// How long the batcher waits for more requests once the engine is free
-    /// and the oldest queued request is younger than this (Triton's
-    /// max_queue_delay_microseconds). 0: run whatever is queued at once.
-    #[arg(long, env = "LEGIBLE_MAX_QUEUE_DELAY_US", default_value_t = 500)]
+    /// Opt-in upper bound on waiting for a fuller batch (Triton's
+    /// max_queue_delay_microseconds): once the engine is free, it waits
+    /// for more requests while the oldest queued one is younger than this.
+    /// 0 (the default): latency first, whatever is queued runs at once.
+    #[arg(long, env = "LEGIBLE_MAX_QUEUE_DELAY_US", default_value_t = 0)]
     pub max_queue_delay_us: u64,
 
     /// Most requests waiting for the engine; beyond it, 503 with Retry-After.
@@ -59,6 +60,12 @@ pub struct ServerConfig {
     /// On SIGTERM / Ctrl-C, how long in-flight requests get to finish.
     #[arg(long, env = "LEGIBLE_SHUTDOWN_TIMEOUT_S", default_value_t = 30)]
     pub shutdown_timeout_s: u64,
+
+    /// Benchmarks only: `/infer` computes its first answer, then answers
+    /// every request with those bytes without reading it (a do-nothing
+    /// server on the same stack, `scripts/bench_serve.py`).
+    #[arg(long, hide = true, env = "LEGIBLE_BENCH_ECHO")]
+    pub bench_echo: bool,
 }
 
 impl Default for ServerConfig {
@@ -67,13 +74,14 @@ impl Default for ServerConfig {
             policies: PathBuf::new(),
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
             max_batch: 64,
-            max_queue_delay_us: 500,
+            max_queue_delay_us: 0,
             max_queue: 1024,
             request_timeout_ms: 10_000,
             max_body_bytes: 4 << 20,
             max_episodes: 100_000,
             episode_ttl_s: 900,
             shutdown_timeout_s: 30,
+            bench_echo: false,
         }
     }
 }

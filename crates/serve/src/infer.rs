@@ -94,6 +94,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// False once shutdown has begun.
     pub ready: AtomicBool,
+    /// `--bench-echo`'s canned answer.
+    pub echo: std::sync::OnceLock<super::kserve::EncodedReply>,
 }
 
 /// The largest `alpha` a request may set (the set file's own is not bound):

@@ -19,32 +19,35 @@ use serde_json::{json, Map, Value};
 
 use super::binary::{self, Chunks, OutputData};
 use super::infer::{self, AppState, Episode, Inference};
-use super::reply::{json, ApiError};
+use super::reply::ApiError;
 use super::state::{kind, leaves, shape_text, StateBuilder};
 
 const INPUTS: &[&str] = &["state", "policy", "alpha", "episode"];
 const OUTPUTS: &[&str] = &["q_values", "action", "greedy_action", "posterior", "legibility"];
 
+/// A KServe inference request (the HTTP JSON; the gRPC transport builds
+/// the same).
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct InferRequest {
-    id: Option<String>,
-    inputs: Vec<InferInput>,
-    outputs: Option<Vec<RequestedOutput>>,
+pub struct InferRequest {
+    pub id: Option<String>,
+    pub inputs: Vec<InferInput>,
+    pub outputs: Option<Vec<RequestedOutput>>,
     /// `binary_data_output` is read; others (Triton's `sequence_id`,
     /// `priority`, `timeout`) are accepted and ignored.
-    parameters: Option<Map<String, Value>>,
+    pub parameters: Option<Map<String, Value>>,
 }
 
+/// One input tensor.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct InferInput {
-    name: String,
-    shape: Vec<i64>,
-    datatype: String,
+pub struct InferInput {
+    pub name: String,
+    pub shape: Vec<i64>,
+    pub datatype: String,
     /// Absent when the tensor is binary (`parameters.binary_data_size`).
-    data: Option<Value>,
-    parameters: Option<Map<String, Value>>,
+    pub data: Option<Value>,
+    pub parameters: Option<Map<String, Value>>,
 }
 
 impl InferInput {
@@ -54,11 +57,12 @@ impl InferInput {
     }
 }
 
+/// An output the request asks for.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RequestedOutput {
-    name: String,
-    parameters: Option<Map<String, Value>>,
+pub struct RequestedOutput {
+    pub name: String,
+    pub parameters: Option<Map<String, Value>>,
 }
 
 #[derive(Debug, Serialize)]
@@ -113,6 +117,48 @@ pub fn metadata(app: &AppState) -> Value {
     })
 }
 
+/// One output tensor of an answer, before either transport encodes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputTensor {
+    pub name: &'static str,
+    pub shape: Vec<usize>,
+    pub data: OutputData,
+    /// Whether the HTTP answer carries it as binary data.
+    pub binary: bool,
+}
+
+impl OutputTensor {
+    pub fn datatype(&self) -> &'static str {
+        match self.data {
+            OutputData::F32(_) => "FP32",
+            OutputData::I64(_) => "INT64",
+        }
+    }
+}
+
+/// An encoded HTTP answer: JSON, or a JSON header of `json_len` bytes and
+/// binary tensors after it.
+#[derive(Debug, Clone)]
+pub struct EncodedReply {
+    pub json_len: Option<usize>,
+    pub body: Vec<u8>,
+}
+
+impl IntoResponse for EncodedReply {
+    fn into_response(self) -> Response {
+        let content_type = match self.json_len {
+            None => "application/json",
+            Some(_) => "application/octet-stream",
+        };
+        let mut r = (StatusCode::OK, [(header::CONTENT_TYPE, content_type)], self.body).into_response();
+        if let Some(n) = self.json_len {
+            r.headers_mut()
+                .insert(binary::HEADER_LENGTH, HeaderValue::from(n));
+        }
+        r
+    }
+}
+
 /// `POST /v2/models/{name}[/versions/{v}]/infer`: `header` is the
 /// request's `Inference-Header-Content-Length` (binary tensors follow the
 /// JSON when it is there), `version` the one the answer names.
@@ -121,50 +167,21 @@ pub async fn infer(
     version: &str,
     header: Option<&str>,
     body: &[u8],
-) -> Result<Response, ApiError> {
+) -> Result<EncodedReply, ApiError> {
     let (json_part, binary_part) = binary::split(header, body)?;
     let mut req: InferRequest = serde_json::from_slice(json_part)
         .map_err(|e| ApiError::bad_request(format!("malformed request body: {e}")))?;
     resolve(&mut req.inputs, binary_part)?;
-    let wanted = requested_outputs(&req)?;
-    let inf = parse(app, &req)?;
-    let b = inf.rows;
-    let rows = infer::run(app, inf).await?;
-    let (c, a) = (app.model.n_policies(), app.model.n_actions);
-    let mut outputs = Vec::new();
+    let tensors = run(app, &req).await?;
+    let mut outputs = Vec::with_capacity(tensors.len());
     let mut tail = Vec::new();
-    for (name, as_binary) in wanted {
-        let (shape, data) = match name {
-            "q_values" => (
-                vec![b, c, a],
-                OutputData::F32(rows.iter().flat_map(|r| r.q.iter().copied()).collect()),
-            ),
-            "action" => (
-                vec![b],
-                OutputData::I64(rows.iter().map(|r| r.action as i64).collect()),
-            ),
-            "greedy_action" => (
-                vec![b],
-                OutputData::I64(rows.iter().map(|r| r.greedy as i64).collect()),
-            ),
-            "posterior" => (
-                vec![b, c],
-                OutputData::F32(rows.iter().flat_map(|r| r.posterior.iter().copied()).collect()),
-            ),
-            _ => (
-                vec![b],
-                OutputData::F32(rows.iter().map(|r| r.legibility).collect()),
-            ),
-        };
-        let datatype = match data {
-            OutputData::F32(_) => "FP32",
-            OutputData::I64(_) => "INT64",
-        };
-        outputs.push(if as_binary {
-            let size = data.write_le(&mut tail);
+    for t in &tensors {
+        let (name, datatype, shape) = (t.name, t.datatype(), &t.shape);
+        outputs.push(if t.binary {
+            let size = t.data.write_le(&mut tail);
             json!({"name": name, "datatype": datatype, "shape": shape, "parameters": {"binary_data_size": size}})
         } else {
-            json!({"name": name, "datatype": datatype, "shape": shape, "data": data.to_json()})
+            json!({"name": name, "datatype": datatype, "shape": shape, "data": t.data.to_json()})
         });
     }
     let head = ResponseHeader {
@@ -173,22 +190,60 @@ pub async fn infer(
         id: req.id,
         outputs,
     };
-    if tail.is_empty() {
-        return Ok(json(StatusCode::OK, &head));
-    }
     let mut body = serde_json::to_vec(&head)
         .map_err(|e| ApiError::internal(format!("cannot serialize the response: {e}")))?;
+    if tail.is_empty() {
+        return Ok(EncodedReply { json_len: None, body });
+    }
     let json_len = body.len();
     body.extend_from_slice(&tail);
-    let mut r = (
-        StatusCode::OK,
-        [(header::CONTENT_TYPE, "application/octet-stream")],
+    Ok(EncodedReply {
+        json_len: Some(json_len),
         body,
-    )
-        .into_response();
-    r.headers_mut()
-        .insert(binary::HEADER_LENGTH, HeaderValue::from(json_len));
-    Ok(r)
+    })
+}
+
+/// Runs a request whose inputs all hold their values (binary ones
+/// decoded): the tensors to answer with, in the order asked for.
+pub async fn run(app: &AppState, req: &InferRequest) -> Result<Vec<OutputTensor>, ApiError> {
+    let wanted = requested_outputs(req)?;
+    let inf = parse(app, req)?;
+    let b = inf.rows;
+    let rows = infer::run(app, inf).await?;
+    let (c, a) = (app.model.n_policies(), app.model.n_actions);
+    Ok(wanted
+        .into_iter()
+        .map(|(name, binary)| {
+            let (shape, data) = match name {
+                "q_values" => (
+                    vec![b, c, a],
+                    OutputData::F32(rows.iter().flat_map(|r| r.q.iter().copied()).collect()),
+                ),
+                "action" => (
+                    vec![b],
+                    OutputData::I64(rows.iter().map(|r| r.action as i64).collect()),
+                ),
+                "greedy_action" => (
+                    vec![b],
+                    OutputData::I64(rows.iter().map(|r| r.greedy as i64).collect()),
+                ),
+                "posterior" => (
+                    vec![b, c],
+                    OutputData::F32(rows.iter().flat_map(|r| r.posterior.iter().copied()).collect()),
+                ),
+                _ => (
+                    vec![b],
+                    OutputData::F32(rows.iter().map(|r| r.legibility).collect()),
+                ),
+            };
+            OutputTensor {
+                name,
+                shape,
+                data,
+                binary,
+            }
+        })
+        .collect())
 }
 
 /// Decodes every binary input (`parameters.binary_data_size`) from the

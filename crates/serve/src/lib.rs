@@ -145,6 +145,7 @@ impl Server {
             episodes,
             metrics,
             ready: AtomicBool::new(true),
+            echo: std::sync::OnceLock::new(),
         });
         Ok(Server {
             listener,

@@ -178,12 +178,30 @@ async fn infer(
                     ApiError::bad_request("header Inference-Header-Content-Length is not text")
                 })?),
             };
+        if app.config.bench_echo {
+            return echo(&app, version, length, &b).await;
+        }
         kserve::infer(&app, version, length, &b).await
     };
     match run.await {
-        Ok(r) => r,
+        Ok(r) => r.into_response(),
         Err(e) => e.into_response(),
     }
+}
+
+/// `--bench-echo`: the first answer, computed, then its bytes again for
+/// every request, unread: the do-nothing server benchmarks compare with.
+async fn echo(
+    app: &AppState,
+    version: &str,
+    length: Option<&str>,
+    body: &[u8],
+) -> Result<kserve::EncodedReply, ApiError> {
+    if let Some(r) = app.echo.get() {
+        return Ok(r.clone());
+    }
+    let r = kserve::infer(app, version, length, body).await?;
+    Ok(app.echo.get_or_init(|| r).clone())
 }
 
 async fn act_route(State(app): App, b: Result<Bytes, BytesRejection>) -> Response {
