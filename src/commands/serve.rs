@@ -23,8 +23,14 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     runtime.block_on(async move {
         let (name, c, a) = (set.name().to_string(), set.n_policies(), set.n_actions());
         let server = Server::bind(config.clone(), set).await?;
+        // The gRPC address comes before "listening on", which ends the line
+        // (scripts and tests read the HTTP address from there).
+        let grpc = server
+            .grpc_addr()
+            .map(|a| format!("grpc on {a}, "))
+            .unwrap_or_default();
         eprintln!(
-            "legible serve: model '{name}' ({c} policies, {a} actions), max_batch {}, max_queue_delay {} us, listening on http://{}",
+            "legible serve: model '{name}' ({c} policies, {a} actions), max_batch {}, max_queue_delay {} us, {grpc}listening on http://{}",
             config.max_batch,
             config.max_queue_delay_us,
             server.local_addr()

@@ -34,6 +34,7 @@ class Served:
             self.proc.kill()
             raise RuntimeError(f"legible serve did not start: {banner}{self.proc.stderr.read()}")
         self.http = banner.split("listening on http://")[1].split()[0].rstrip(",")
+        self.grpc = banner.split("grpc on ")[1].split()[0].rstrip(",") if "grpc on " in banner else None
 
     def stop(self):
         self.proc.send_signal(signal.SIGTERM)
@@ -46,7 +47,7 @@ class Served:
 
 @pytest.fixture(scope="module")
 def cartpole():
-    s = Served(["--policies", str(CARTPOLE)])
+    s = Served(["--policies", str(CARTPOLE), "--grpc-addr", "127.0.0.1:0"])
     yield s
     s.stop()
 

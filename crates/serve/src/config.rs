@@ -23,6 +23,11 @@ pub struct ServerConfig {
     #[arg(long, env = "LEGIBLE_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
 
+    /// Address for the KServe v2 gRPC service (`inference.GRPCInferenceService`),
+    /// beside HTTP and sharing its batcher; none: no gRPC.
+    #[arg(long, env = "LEGIBLE_GRPC_ADDR")]
+    pub grpc_addr: Option<SocketAddr>,
+
     /// Most state rows in one engine call (Triton's max_batch_size); 1 turns
     /// dynamic batching off. A request with more rows is refused.
     #[arg(long, env = "LEGIBLE_MAX_BATCH", default_value_t = 64)]
@@ -73,6 +78,7 @@ impl Default for ServerConfig {
         ServerConfig {
             policies: PathBuf::new(),
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            grpc_addr: None,
             max_batch: 64,
             max_queue_delay_us: 0,
             max_queue: 1024,

@@ -73,6 +73,7 @@ mod batcher;
 mod binary;
 mod config;
 mod episodes;
+mod grpc;
 mod infer;
 mod kserve;
 mod metrics;
@@ -103,6 +104,8 @@ use legible_policy::PolicySet;
 /// thread is up, but no request is answered until [`Server::run`].
 pub struct Server {
     listener: TcpListener,
+    /// The gRPC service's listener (`--grpc-addr`).
+    grpc_listener: Option<TcpListener>,
     app: Arc<AppState>,
     gate: Arc<EngineGate>,
     worker: std::thread::JoinHandle<()>,
@@ -133,6 +136,14 @@ impl Server {
         let listener = TcpListener::bind(config.addr)
             .await
             .map_err(|e| Error::argument("--addr", format!("cannot listen on {}: {e}", config.addr)))?;
+        let grpc_listener = match config.grpc_addr {
+            None => None,
+            Some(addr) => Some(
+                TcpListener::bind(addr)
+                    .await
+                    .map_err(|e| Error::argument("--grpc-addr", format!("cannot listen on {addr}: {e}")))?,
+            ),
+        };
         let episodes = Arc::new(EpisodeStore::new(
             config.max_episodes,
             config.episode_ttl(),
@@ -149,6 +160,7 @@ impl Server {
         });
         Ok(Server {
             listener,
+            grpc_listener,
             app,
             gate,
             worker,
@@ -158,6 +170,12 @@ impl Server {
     /// The address it listens on (the real port when bound to port 0).
     pub fn local_addr(&self) -> SocketAddr {
         self.listener.local_addr().unwrap_or(self.app.config.addr)
+    }
+
+    /// The gRPC service's address (the real port when bound to port 0), if
+    /// `grpc_addr` was set.
+    pub fn grpc_addr(&self) -> Option<SocketAddr> {
+        self.grpc_listener.as_ref().and_then(|l| l.local_addr().ok())
     }
 
     /// The live metrics (shared with the running server, so a handle taken
@@ -188,21 +206,41 @@ impl Server {
     pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
         let Server {
             listener,
+            grpc_listener,
             app,
             worker,
             ..
         } = self;
-        let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let flag = app.clone();
         let signal = async move {
             shutdown.await;
             flag.ready.store(false, Ordering::Relaxed);
             let _ = stop_tx.send(true);
         };
+        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
         let grace = app.config.shutdown_timeout();
-        let serve = axum::serve(listener, routes::router(app.clone())).with_graceful_shutdown(signal);
+        let http = axum::serve(listener, routes::router(app.clone()))
+            .with_graceful_shutdown(stopped(stop_rx.clone()));
+        // gRPC: the same runtime and batcher, its own port, the same
+        // graceful shutdown.
+        let grpc_router = grpc_listener.map(|l| (l, grpc::router(app.clone())));
+        let grpc_stop = stopped(stop_rx.clone());
+        let grpc = async move {
+            match grpc_router {
+                Some((l, router)) => axum::serve(l, router).with_graceful_shutdown(grpc_stop).await,
+                None => Ok(()),
+            }
+        };
+        let serve = async {
+            let ((), h, g) = tokio::join!(signal, http, grpc);
+            h.and(g)
+        };
+        let mut drain_rx = stop_rx;
         let drain_timeout = async move {
-            let _ = stop_rx.wait_for(|s| *s).await;
+            let _ = drain_rx.wait_for(|s| *s).await;
             tokio::time::sleep(grace).await;
         };
         let finished = tokio::select! {
