@@ -23,15 +23,21 @@ pub struct ServerConfig {
     #[arg(long, env = "LEGIBLE_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
 
+    /// Address for the KServe v2 gRPC service (`inference.GRPCInferenceService`),
+    /// beside HTTP and sharing its batcher; none: no gRPC.
+    #[arg(long, env = "LEGIBLE_GRPC_ADDR")]
+    pub grpc_addr: Option<SocketAddr>,
+
     /// Most state rows in one engine call (Triton's max_batch_size); 1 turns
     /// dynamic batching off. A request with more rows is refused.
     #[arg(long, env = "LEGIBLE_MAX_BATCH", default_value_t = 64)]
     pub max_batch: usize,
 
-    /// How long the batcher waits for more requests once the engine is free
-    /// and the oldest queued request is younger than this (Triton's
-    /// max_queue_delay_microseconds). 0: run whatever is queued at once.
-    #[arg(long, env = "LEGIBLE_MAX_QUEUE_DELAY_US", default_value_t = 500)]
+    /// Opt-in upper bound on waiting for a fuller batch (Triton's
+    /// max_queue_delay_microseconds): once the engine is free, it waits
+    /// for more requests while the oldest queued one is younger than this.
+    /// 0 (the default): latency first, whatever is queued runs at once.
+    #[arg(long, env = "LEGIBLE_MAX_QUEUE_DELAY_US", default_value_t = 0)]
     pub max_queue_delay_us: u64,
 
     /// Most requests waiting for the engine; beyond it, 503 with Retry-After.
@@ -59,6 +65,12 @@ pub struct ServerConfig {
     /// On SIGTERM / Ctrl-C, how long in-flight requests get to finish.
     #[arg(long, env = "LEGIBLE_SHUTDOWN_TIMEOUT_S", default_value_t = 30)]
     pub shutdown_timeout_s: u64,
+
+    /// Benchmarks only: `/infer` computes its first answer, then answers
+    /// every request with those bytes without reading it (a do-nothing
+    /// server on the same stack, `scripts/bench_serve.py`).
+    #[arg(long, hide = true, env = "LEGIBLE_BENCH_ECHO")]
+    pub bench_echo: bool,
 }
 
 impl Default for ServerConfig {
@@ -66,14 +78,16 @@ impl Default for ServerConfig {
         ServerConfig {
             policies: PathBuf::new(),
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            grpc_addr: None,
             max_batch: 64,
-            max_queue_delay_us: 500,
+            max_queue_delay_us: 0,
             max_queue: 1024,
             request_timeout_ms: 10_000,
             max_body_bytes: 4 << 20,
             max_episodes: 100_000,
             episode_ttl_s: 900,
             shutdown_timeout_s: 30,
+            bench_echo: false,
         }
     }
 }
