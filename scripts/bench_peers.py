@@ -123,7 +123,12 @@ def parse_args(argv):
                    help="the policies TOML that legible gets for the --set of the same position")
     p.add_argument("--engines", default=",".join(ENGINES),
                    help="comma-separated subset of onnxruntime,tract,legible (default: all)")
-    p.add_argument("--threads", type=int, default=1, help="threads for every engine (default 1)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="threads for every engine (default 1); 0: each engine's own default "
+                        "(legible: physical cores; onnxruntime: intra_op_num_threads=0, its default)")
+    p.add_argument("--simd", default=None, metavar="LEVEL",
+                   help="LEGIBLE_SIMD for legible (avx512, avx2, neon, portable): run a lower "
+                        "kernel level than the CPU's best, e.g. the AVX2 path on an AVX-512 machine")
     p.add_argument("--batch", default="1,8,64,256", help="batch sizes (default 1,8,64,256)")
     p.add_argument("--rounds", type=int, default=3, help="fresh-process rounds per engine (default 3)")
     p.add_argument("--warmup-ms", type=int, default=200, help="warm-up per batch size (default 200)")
@@ -153,8 +158,8 @@ def parse_args(argv):
         p.error("--batch takes comma-separated integers")
     if not a.batch or min(a.batch) < 1:
         p.error("--batch needs positive sizes")
-    if a.threads < 1 or a.rounds < 1:
-        p.error("--threads and --rounds must be >= 1")
+    if a.threads < 0 or a.rounds < 1:
+        p.error("--threads must be >= 0 and --rounds >= 1")
     if not a.models and not a.set:
         p.error("give at least one MODEL or --set")
     if len(a.legible_policies) > len(a.set):
@@ -501,9 +506,14 @@ def runner_cmd(engine, case, args, bins):
 def run_all(args, cases, bins, bin_errors):
     env = dict(os.environ)
     t = str(args.threads)
-    # Keep every engine's helper pools at T threads, and panics short.
-    env.update(OMP_NUM_THREADS=t, MKL_NUM_THREADS=t, OPENBLAS_NUM_THREADS=t, RAYON_NUM_THREADS=t,
-               RUST_BACKTRACE="0")
+    env.update(RUST_BACKTRACE="0")
+    if args.threads > 0:
+        # Keep every engine's helper pools at T threads (0: their defaults).
+        env.update(OMP_NUM_THREADS=t, MKL_NUM_THREADS=t, OPENBLAS_NUM_THREADS=t, RAYON_NUM_THREADS=t)
+    if args.simd:
+        env["LEGIBLE_SIMD"] = args.simd
+    else:
+        env.pop("LEGIBLE_SIMD", None)
     env.pop(REEXEC_ENV, None)
     runs = []
     for case in cases:
@@ -602,10 +612,32 @@ def md_escape(s, limit=120):
     return s if len(s) <= limit else s[:limit - 1] + "…"
 
 
+def legible_engine(runs):
+    """The SIMD level, CPU model and thread count legible reported (its
+    `bench --json` records carry them), or Nones."""
+    for run in runs:
+        for r in run["records"]:
+            if run["engine"] == "legible" and r.get("simd"):
+                return r.get("simd"), r.get("cpu"), r.get("threads")
+    return None, None, None
+
+
+def threads_label(args, runs):
+    if args.threads > 0:
+        return str(args.threads)
+    _, _, lt = legible_engine(runs)
+    return f"each engine's default (legible: {lt if lt else '?'}, onnxruntime: its default)"
+
+
 def render_md(args, info, cases, summary, runs, engines_skipped, cmdline):
     get = {(s["case"], s["engine"], s["batch"]): s for s in summary}
+    simd, cpu_model, _ = legible_engine(runs)
     L = []
     L.append("# legible vs onnxruntime vs tract: CPU latency")
+    L.append("")
+    L.append(f"**CPU: {cpu_model or info.get('cpu_model')}; legible SIMD level: {simd or '?'}"
+             + (f" (forced with LEGIBLE_SIMD={args.simd})" if args.simd else " (detected)")
+             + f"; threads: {threads_label(args, runs)}**")
     L.append("")
     L.append(f"Generated {datetime.datetime.now().isoformat(timespec='seconds')} by "
              f"`scripts/bench_peers.py`.")
@@ -622,7 +654,7 @@ def render_md(args, info, cases, summary, runs, engines_skipped, cmdline):
                  + (f"; at end: {' '.join(la1)}" if la1 else "")
                  + ("  **(machine was busy: numbers are noisy)**"
                     if float(la0[0]) > 0.5 * (info.get("affinity_cpus") or 1) else ""))
-    L.append(f"- Threads per engine: **{args.threads}**; batches {','.join(map(str, args.batch))}; "
+    L.append(f"- Threads per engine: **{threads_label(args, runs)}**; batches {','.join(map(str, args.batch))}; "
              f"{args.rounds} rounds (fresh process each, engine order rotated); warm-up "
              f"{args.warmup_ms} ms; iterations "
              + (str(args.iters) if args.iters else "auto (~1 s per batch size, 20..100000)"))
@@ -721,7 +753,7 @@ def render_md(args, info, cases, summary, runs, engines_skipped, cmdline):
     return "\n".join(L)
 
 
-def render_png(args, cases, summary, path):
+def render_png(args, cases, summary, path, runs):
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -768,7 +800,9 @@ def render_png(args, cases, summary, path):
         ax.legend(fontsize=8)
     for j in range(n, nrows * ncols):
         axes[j // ncols][j % ncols].axis("off")
-    fig.suptitle(f"CPU latency vs batch size, {args.threads} thread(s) per engine", fontsize=11)
+    simd, cpu_model, _ = legible_engine(runs)
+    fig.suptitle(f"CPU latency vs batch size, threads: {threads_label(args, runs)}; "
+                 f"{cpu_model or '?'}, legible SIMD {simd or '?'}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -813,6 +847,9 @@ def main(argv):
     ort_v = {r.get("ort_version") for run in runs for r in run["records"] if r.get("ort_version")}
     if ort_v:
         info["onnxruntime_version"] = ",".join(sorted(ort_v))
+    simd, _, legible_threads = legible_engine(runs)
+    info["legible_simd"], info["legible_threads"] = simd, legible_threads
+    info["legible_simd_forced"] = args.simd
     summary = summarize(args, cases, runs)
     cmdline = "python3 scripts/bench_peers.py " + " ".join(shlex.quote(a) for a in argv)
     md = render_md(args, info, cases, summary, runs, engines_skipped, cmdline)
@@ -824,7 +861,7 @@ def main(argv):
                    "cases": cases, "summary": summary, "runs": runs,
                    "elapsed_s": round(time.time() - t0, 1)}, f, indent=1)
     try:
-        plotted = render_png(args, cases, summary, args.out_png)
+        plotted = render_png(args, cases, summary, args.out_png, runs)
     except Exception as e:  # a plot problem must not lose the table
         log(f"no plot: {type(e).__name__}: {e}")
         plotted = False

@@ -83,6 +83,15 @@ fn flat(t: &Tensor) -> Tensor {
 
 #[test]
 fn every_fixture_matches_pytorch_and_onnx() {
+    // Every kernel build this CPU runs (avx512, avx2, portable on an
+    // AVX-512 machine).
+    legible::engine::simd::for_each_level(|level| {
+        eprintln!("SIMD level {level}");
+        fixtures_match_pytorch_and_onnx()
+    });
+}
+
+fn fixtures_match_pytorch_and_onnx() {
     let mut covered = Vec::new();
     for entry in std::fs::read_dir(fixtures().join("onnx")).unwrap() {
         let dir = entry.unwrap().path();
@@ -121,12 +130,16 @@ fn every_fixture_matches_pytorch_and_onnx() {
 
 #[test]
 fn batch_one_matches_pytorch() {
+    legible::engine::simd::for_each_level(batch_one_at)
+}
+
+fn batch_one_at(level: legible::engine::simd::SimdLevel) {
     for (net, arch) in SPECS {
         let dir = net_dir(net);
         let st = load(&dir.join("state_dict.safetensors"), arch).unwrap();
         let got = run(&st, &read1(&dir.join("input_b1.npy")));
         let d = max_abs_diff(&got, &flat(&read1(&dir.join("expected_b1.npy"))));
-        assert!(d <= TOL, "{net} batch 1: max |diff| {d:e}");
+        assert!(d <= TOL, "{net} batch 1 at {level}: max |diff| {d:e}");
     }
 }
 

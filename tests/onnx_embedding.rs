@@ -259,24 +259,26 @@ fn check(c: &Case, negative: bool) {
         "{:?}",
         b.plan.step_labels()
     );
-    for n in [1, 3] {
-        let ids = cells(c, n, negative);
-        let x = Tensor::from_vec(ids.clone(), (n, c.h, c.w), &Device::Cpu).unwrap();
-        let y = b.plan.run(&[x]).unwrap().remove(0);
-        let (want, [oh, ow]) = reference(c, &b, &ids, n);
-        assert_eq!(y.dims(), &[n, c.m, oh, ow]);
-        let got: Vec<f32> = y.contiguous().unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let d = got
-            .iter()
-            .zip(&want)
-            .map(|(g, w)| (*g as f64 - w).abs())
-            .fold(0.0, f64::max);
-        assert!(
-            d < 1e-5,
-            "batch {n}: max |diff| {d:e} ({:?})",
-            b.plan.step_labels()
-        );
-    }
+    legible::engine::simd::for_each_level(|level| {
+        for n in [1, 3] {
+            let ids = cells(c, n, negative);
+            let x = Tensor::from_vec(ids.clone(), (n, c.h, c.w), &Device::Cpu).unwrap();
+            let y = b.plan.run(&[x]).unwrap().remove(0);
+            let (want, [oh, ow]) = reference(c, &b, &ids, n);
+            assert_eq!(y.dims(), &[n, c.m, oh, ow]);
+            let got: Vec<f32> = y.contiguous().unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let d = got
+                .iter()
+                .zip(&want)
+                .map(|(g, w)| (*g as f64 - w).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                d < 1e-5,
+                "batch {n} at {level}: max |diff| {d:e} ({:?})",
+                b.plan.step_labels()
+            );
+        }
+    });
 }
 
 fn base() -> Case {

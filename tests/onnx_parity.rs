@@ -10,6 +10,7 @@ mod common;
 
 use candle_core::Device;
 use common::*;
+use legible::engine::simd::for_each_level;
 use legible::onnx::OnnxModel;
 
 const TOL: f64 = 1e-5;
@@ -18,15 +19,62 @@ fn check(net: &str, export: &str) {
     let dir = fixtures().join("onnx").join(net);
     let model = OnnxModel::load(&dir.join(format!("{export}.onnx")), &Device::Cpu)
         .unwrap_or_else(|e| panic!("{net}/{export}: {e}"));
-    for b in [1, 5] {
-        let x = npy(&dir.join(format!("input_b{b}.npy")));
-        let want = npy(&dir.join(format!("expected_b{b}.npy")));
-        let got = model
-            .run(&[x])
-            .unwrap_or_else(|e| panic!("{net}/{export} b{b}: {e}"));
-        assert_eq!(got.len(), 1);
-        let d = max_abs_diff(&got[0], &want);
-        assert!(d <= TOL, "{net}/{export} batch {b}: max |diff| {d:e} > {TOL:e}");
+    // Every kernel build this CPU runs (avx512, avx2, portable on an
+    // AVX-512 machine), one plan.
+    for_each_level(|level| {
+        for b in [1, 5] {
+            let x = npy(&dir.join(format!("input_b{b}.npy")));
+            let want = npy(&dir.join(format!("expected_b{b}.npy")));
+            let got = model
+                .run(&[x])
+                .unwrap_or_else(|e| panic!("{net}/{export} b{b} {level}: {e}"));
+            assert_eq!(got.len(), 1);
+            let d = max_abs_diff(&got[0], &want);
+            assert!(
+                d <= TOL,
+                "{net}/{export} batch {b} at {level}: max |diff| {d:e} > {TOL:e}"
+            );
+        }
+    });
+}
+
+/// A NaN, +inf or -inf in one state makes that state's Q-values all NaN,
+/// as onnxruntime's are for these fixtures (checked with onnxruntime 1.32:
+/// every fused ReLU keeps NaN), and leaves the other states alone, at every
+/// SIMD level.
+#[test]
+fn non_finite_states_give_nan_q_values_like_onnxruntime() {
+    for net in ["cartpole_mlp", "sb3_dqn", "dueling", "multihead", "nature_cnn"] {
+        let dir = fixtures().join("onnx").join(net);
+        let model = OnnxModel::load(&dir.join("legacy.onnx"), &Device::Cpu).unwrap();
+        let x = npy(&dir.join("input_b5.npy"));
+        let dims = x.dims().to_vec();
+        let clean = model.run(std::slice::from_ref(&x)).unwrap().remove(0);
+        let clean: Vec<f32> = clean.flatten_all().unwrap().to_vec1().unwrap();
+        let per_row = clean.len() / dims[0];
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut v: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+            let row1 = v.len() / dims[0];
+            v[row1] = bad; // row 1's first value
+            let xb = candle_core::Tensor::from_vec(v, dims.as_slice(), &Device::Cpu).unwrap();
+            for_each_level(|level| {
+                let q = model.run(std::slice::from_ref(&xb)).unwrap().remove(0);
+                let q: Vec<f32> = q.flatten_all().unwrap().to_vec1().unwrap();
+                for (i, (&got, &want)) in q.iter().zip(&clean).enumerate() {
+                    if i / per_row == 1 {
+                        assert!(
+                            got.is_nan(),
+                            "{net} {level} state {bad}: Q[{i}] = {got}, want NaN"
+                        );
+                    } else {
+                        assert!(
+                            (got - want).abs() <= 1e-6,
+                            "{net} {level}: Q[{i}] {got} vs {want}"
+                        );
+                    }
+                }
+            });
+        }
     }
 }
 

@@ -75,48 +75,53 @@ fn two_threads_give_the_same_q_values_as_one() {
             })
         })
         .collect();
-    legible::engine::threads::set_max_threads(1);
-    let one: Vec<_> = cases.iter().map(|(s, x)| run(s, x)).collect();
-    let whole: Vec<Tensor> = single
-        .iter()
-        .map(|(m, x)| m.run(std::slice::from_ref(x)).unwrap().remove(0))
-        .collect();
-    let small_one: Vec<Tensor> = small.iter().map(|(m, x)| m.forward_rows(x).unwrap()).collect();
-    legible::engine::threads::set_max_threads(2);
-    for ((model, x), want) in single.iter().zip(&whole) {
-        let got = model.forward_rows(x).unwrap();
-        assert!(max_abs_diff(&got, want) <= 1e-6, "forward_rows over threads");
-    }
-    for ((model, x), want) in small.iter().zip(&small_one) {
-        for _ in 0..20 {
+    // At every SIMD level this CPU runs (each level's kernels split the
+    // same way).
+    legible::engine::simd::for_each_level(|level| {
+        eprintln!("SIMD level {level}");
+        legible::engine::threads::set_max_threads(1);
+        let one: Vec<_> = cases.iter().map(|(s, x)| run(s, x)).collect();
+        let whole: Vec<Tensor> = single
+            .iter()
+            .map(|(m, x)| m.run(std::slice::from_ref(x)).unwrap().remove(0))
+            .collect();
+        let small_one: Vec<Tensor> = small.iter().map(|(m, x)| m.forward_rows(x).unwrap()).collect();
+        legible::engine::threads::set_max_threads(2);
+        for ((model, x), want) in single.iter().zip(&whole) {
             let got = model.forward_rows(x).unwrap();
-            let d = max_abs_diff(&got, want);
+            assert!(max_abs_diff(&got, want) <= 1e-6, "forward_rows over threads");
+        }
+        for ((model, x), want) in small.iter().zip(&small_one) {
+            for _ in 0..20 {
+                let got = model.forward_rows(x).unwrap();
+                let d = max_abs_diff(&got, want);
+                assert!(
+                    d <= 1e-6,
+                    "{}, batch {}: one image over threads, diff {d}",
+                    model.info.path.display(),
+                    x.dims()[0]
+                );
+            }
+        }
+        for ((set, states), (batched1, seq1)) in cases.iter().zip(&one) {
+            let (batched2, seq2) = run(set, states);
             assert!(
-                d <= 1e-6,
-                "{}, batch {}: one image over threads, diff {d}",
-                model.info.path.display(),
-                x.dims()[0]
+                max_abs_diff(batched1, &batched2) <= 1e-6,
+                "{}: batched",
+                set.name()
             );
+            assert!(max_abs_diff(seq1, &seq2) <= 1e-6, "{}: one at a time", set.name());
+            assert!(
+                max_abs_diff(&batched2, &seq2) <= 1e-4,
+                "{}: batched vs one at a time",
+                set.name()
+            );
+            // Many calls in a row: the helper hand-over never loses a part.
+            for _ in 0..50 {
+                let again = set.q_values(states).unwrap();
+                assert!(max_abs_diff(&again, &batched2) == 0.0, "{}: repeat", set.name());
+            }
         }
-    }
-    for ((set, states), (batched1, seq1)) in cases.iter().zip(&one) {
-        let (batched2, seq2) = run(set, states);
-        assert!(
-            max_abs_diff(batched1, &batched2) <= 1e-6,
-            "{}: batched",
-            set.name()
-        );
-        assert!(max_abs_diff(seq1, &seq2) <= 1e-6, "{}: one at a time", set.name());
-        assert!(
-            max_abs_diff(&batched2, &seq2) <= 1e-4,
-            "{}: batched vs one at a time",
-            set.name()
-        );
-        // Many calls in a row: the helper hand-over never loses a part.
-        for _ in 0..50 {
-            let again = set.q_values(states).unwrap();
-            assert!(max_abs_diff(&again, &batched2) == 0.0, "{}: repeat", set.name());
-        }
-    }
-    legible::engine::threads::set_max_threads(1);
+        legible::engine::threads::set_max_threads(1);
+    });
 }

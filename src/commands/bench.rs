@@ -71,6 +71,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         .expect("clap requires a model without --policies");
     let model = OnnxModel::load(&path, device)?;
     if !args.json {
+        println!("engine: {}", legible::engine::machine::summary());
         println!(
             "{:>6} {:>12} {:>12} {:>14} {:>8}",
             "batch", "median_us", "p99_us", "rows_per_s", "iters"
@@ -112,6 +113,8 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
                     "rows_per_s": rows_per_s.round(),
                     "iters": stats.iters,
                     "threads": legible::engine::threads::max_threads(),
+                    "simd": legible::engine::simd::level().name(),
+                    "cpu": legible::engine::machine::cpu_model(),
                 })
             );
         } else {
@@ -203,6 +206,7 @@ fn profile(
 fn run_set(args: &Args, path: &std::path::Path, cfg: &BenchConfig, device: &Device) -> Result<()> {
     let set = PolicySet::load(path, device)?;
     if !args.json {
+        println!("engine: {}", legible::engine::machine::summary());
         println!(
             "{} ({} policies, {} actions): {}",
             set.name(),
@@ -255,6 +259,8 @@ fn run_set(args: &Args, path: &std::path::Path, cfg: &BenchConfig, device: &Devi
                     "head_median_us": round3(head_stats.median_us),
                     "head_pct_of_q": round3(head_pct),
                     "threads": legible::engine::threads::max_threads(),
+                    "simd": legible::engine::simd::level().name(),
+                    "cpu": legible::engine::machine::cpu_model(),
                 })
             );
         } else {

@@ -60,6 +60,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             let labels = p.step_labels();
             println!("plan:       {} kernel steps", labels.len());
             if args.plan {
+                println!("engine:     {}", legible::engine::machine::summary());
                 for (i, l) in labels.iter().enumerate() {
                     println!("  {i:>3} {l}");
                 }

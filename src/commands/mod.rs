@@ -27,7 +27,7 @@ pub struct Cli {
     #[arg(long, global = true, default_value = "cpu", env = "LEGIBLE_DEVICE")]
     device: String,
 
-    /// Most threads one call may use: row blocks of a batch run in parallel (default: LEGIBLE_THREADS, else 1; see the README).
+    /// Most threads one call may use (default: LEGIBLE_THREADS, else the number of physical cores, as onnxruntime). Work too small to split (under 32 rows per thread, or 2^18 multiply-adds per thread: an MLP at batch 1) stays on the calling thread; see the README.
     #[arg(long, global = true, env = "LEGIBLE_THREADS")]
     threads: Option<usize>,
 
@@ -64,6 +64,8 @@ pub fn run(cli: Cli) -> Result<()> {
         default_sigpipe();
     }
     legible::engine::alloc::keep_freed_memory();
+    // LEGIBLE_SIMD checked before anything loads: a bad value is exit 2.
+    legible::engine::simd::init()?;
     match cli.threads {
         Some(n) => legible::engine::threads::set_max_threads(n),
         None => legible::engine::threads::init(),

@@ -51,7 +51,13 @@ fn health_metadata_and_routing() {
     let s = TestServer::start("grid", |_| {});
     assert_eq!(s.get("/v2/health/live").expect(200, "").json()["live"], true);
     assert_eq!(s.get("/v2/health/ready").expect(200, "").json()["ready"], true);
-    assert_eq!(s.get("/v2").expect(200, "").json()["models"], json!(["grid"]));
+    let meta = s.get("/v2").expect(200, "").json();
+    assert_eq!(meta["models"], json!(["grid"]));
+    assert_eq!(
+        meta["engine"]["simd"],
+        json!(legible::engine::simd::level().name()),
+        "the SIMD level in {meta}"
+    );
     let m = s.get("/v2/models/grid").expect(200, "").json();
     assert_eq!(m["name"], "grid");
     assert_eq!(m["parameters"]["policies"], json!(["left", "right"]));

@@ -42,7 +42,9 @@ impl Activation {
     /// The same, in place on host memory: used by fused CPU kernels.
     pub fn apply_slice(&self, xs: &mut [f32]) {
         match *self {
-            Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
+            // `x < 0`, not `f32::max`: NaN stays NaN (IEEE, onnxruntime).
+            // A select, not a branch, so that it vectorises.
+            Activation::Relu => xs.iter_mut().for_each(|x| *x = if *x < 0.0 { 0.0 } else { *x }),
             Activation::LeakyRelu(a) => xs.iter_mut().for_each(|x| {
                 if *x < 0.0 {
                     *x *= a

@@ -91,11 +91,10 @@ pub(crate) fn run(inp: &HostInputs<'_>) -> HostOutputs {
 /// Whether every value is finite, with the widest vectors the CPU has.
 pub(crate) fn all_finite(q: &[f32]) -> bool {
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { all_finite_avx2(q) };
-        }
+    if legible_core::engine::simd::level() >= legible_core::engine::simd::SimdLevel::Avx2 {
+        // SAFETY: the AVX2 and AVX-512 levels are returned only where the
+        // CPU has AVX2.
+        return unsafe { all_finite_avx2(q) };
     }
     all_finite_generic(q)
 }
@@ -120,21 +119,21 @@ unsafe fn all_finite_avx2(q: &[f32]) -> bool {
     all_finite_generic(q)
 }
 
-/// The same kernel compiled three ways: AVX-512 or AVX2 with FMA where the
-/// CPU has them (flat loops of `exp`/`ln` vectorize 8 or 4 wide), the
-/// baseline otherwise.
+/// The same kernel compiled three ways, at the engine's SIMD level
+/// (`legible_core::engine::simd::level`, so `LEGIBLE_SIMD` lowers it too):
+/// AVX-512 or AVX2 with FMA (flat loops of `exp`/`ln` vectorize 8 or 4
+/// wide), the baseline otherwise.
 fn dispatch(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("fma") {
-            if std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
-                return unsafe { run_avx512(inp, s) };
-            }
-            if std::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 and FMA, checked just above.
-                return unsafe { run_avx2(inp, s) };
-            }
+        use legible_core::engine::simd::{level, SimdLevel};
+        match level() {
+            // SAFETY: `level()` returns only levels the CPU supports: this
+            // one has AVX-512F, AVX2 and FMA.
+            SimdLevel::Avx512 => return unsafe { run_avx512(inp, s) },
+            // SAFETY: as above: AVX2 and FMA.
+            SimdLevel::Avx2 => return unsafe { run_avx2(inp, s) },
+            _ => {}
         }
     }
     by_actions::<false>(inp, s)

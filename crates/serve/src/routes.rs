@@ -85,10 +85,25 @@ fn check_model(app: &AppState, name: &str) -> Result<(), ApiError> {
     }
 }
 
+/// KServe v2 server metadata, plus what the engine runs with (`engine`:
+/// SIMD level, detected level, thread cap, CPU model), so a client can see
+/// which kernels serve it.
 async fn server_metadata(State(app): App) -> Response {
+    use legible_core::engine::{machine, simd, threads};
     json(
         StatusCode::OK,
-        &json!({"name": "legible", "version": env!("CARGO_PKG_VERSION"), "extensions": [], "models": [app.model.name]}),
+        &json!({
+            "name": "legible",
+            "version": env!("CARGO_PKG_VERSION"),
+            "extensions": [],
+            "models": [app.model.name],
+            "engine": {
+                "simd": simd::level().name(),
+                "simd_detected": simd::SimdLevel::detect().name(),
+                "threads": threads::max_threads(),
+                "cpu": machine::cpu_model(),
+            },
+        }),
     )
 }
 

@@ -3,6 +3,7 @@
 //! more than it saves), with FMA and AVX-512 builds picked at run time and
 //! large layers split by weight rows across threads.
 
+use super::simd::{Simd, WithSimd};
 use super::threads;
 
 /// `out += x · W[:, col0..col0 + out.len()]` for one row, W row-major
@@ -10,68 +11,120 @@ use super::threads;
 /// loaded and stored a quarter as often. The loop is bound by memory
 /// traffic (a 3136 x 512 layer streams 6.4 MB of weights per call, ~25 GB/s
 /// on one core here), which is why large layers split their rows across
-/// threads (`gemv_row`): each core brings its own bandwidth.
+/// threads (`gemv_row`): each core brings its own bandwidth. Runs at the
+/// process's SIMD level (`engine::simd`).
 pub(crate) fn gemv_accumulate(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
-    debug_assert!(col0 + out.len() <= stride && w.len() >= x.len() * stride);
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the features the function is built for.
-            unsafe { gemv_accumulate_avx512(x, w, stride, col0, out) };
-            return;
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: as above.
-            unsafe { gemv_accumulate_avx2(x, w, stride, col0, out) };
-            return;
-        }
+    let (k, m) = (x.len(), out.len());
+    if k == 0 || m == 0 {
+        return;
     }
-    gemv_accumulate_portable(x, w, stride, col0, out);
+    assert!(
+        col0 + m <= stride && w.len() >= (k - 1) * stride + col0 + m,
+        "gemv: W is too short for {k} rows of stride {stride}"
+    );
+    super::simd::dispatch(Gemv {
+        x,
+        w,
+        stride,
+        col0,
+        out,
+    })
 }
 
+/// [`gemv_accumulate`]'s arguments, checked: every row `r < x.len()` of W
+/// holds `col0 + out.len()` floats at `r * stride`.
+struct Gemv<'a> {
+    x: &'a [f32],
+    w: &'a [f32],
+    stride: usize,
+    col0: usize,
+    out: &'a mut [f32],
+}
+
+impl WithSimd for Gemv<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, s: S) {
+        let Gemv {
+            x,
+            w,
+            stride,
+            col0,
+            out,
+        } = self;
+        let (k, m, lanes) = (x.len(), out.len(), S::LANES);
+        let o = out.as_mut_ptr();
+        // SAFETY (every `step` below): `j + n <= m` and rows `r..r + a.len()
+        // <= k`; each row of W holds `col0 + m` floats at `row * stride`
+        // (checked by `gemv_accumulate`), so every access is inside `out` or
+        // `w`.
+        let w = w.as_ptr().wrapping_add(col0);
+        let k4 = k - k % 4;
+        let mut r = 0;
+        while r < k4 {
+            let a = &x[r..r + 4];
+            let mut j = 0;
+            while j + lanes <= m {
+                // SAFETY: see `step`'s comment above.
+                unsafe { step(s, o, w, stride, r, a, j, lanes) };
+                j += lanes;
+            }
+            if j < m {
+                // SAFETY: as above.
+                unsafe { step(s, o, w, stride, r, a, j, m - j) };
+            }
+            r += 4;
+        }
+        for r in k4..k {
+            let mut j = 0;
+            while j < m {
+                let n = lanes.min(m - j);
+                // SAFETY: as above.
+                unsafe { step(s, o, w, stride, r, &x[r..r + 1], j, n) };
+                j += n;
+            }
+        }
+    }
+}
+
+/// `n` outputs from `j` (`n <= LANES`) of `o += sum_i a[i] * W[r + i]`,
+/// W's rows `stride` apart from `w`. A function, not a closure, so that it
+/// inlines into the SIMD level's build (a closure is compiled on its own).
+///
+/// # Safety
+/// `o + j .. o + j + n` is writable and each row `r + i` of W readable
+/// over `j..j + n`.
 #[inline(always)]
-fn gemv_accumulate_portable(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
-    let m = out.len();
-    let k = x.len();
-    let k4 = k - k % 4;
-    let row = |r: usize| &w[r * stride + col0..r * stride + col0 + m];
-    let mut r = 0;
-    while r < k4 {
-        let (a0, a1, a2, a3) = (x[r], x[r + 1], x[r + 2], x[r + 3]);
-        let (w0, w1, w2, w3) = (row(r), row(r + 1), row(r + 2), row(r + 3));
-        for j in 0..m {
-            let acc = a0.mul_add(w0[j], out[j]);
-            let acc = a1.mul_add(w1[j], acc);
-            let acc = a2.mul_add(w2[j], acc);
-            out[j] = a3.mul_add(w3[j], acc);
+#[allow(clippy::too_many_arguments)]
+unsafe fn step<S: Simd>(
+    s: S,
+    o: *mut f32,
+    w: *const f32,
+    stride: usize,
+    r: usize,
+    a: &[f32],
+    j: usize,
+    n: usize,
+) {
+    // SAFETY: the caller's contract (above).
+    unsafe {
+        let full = n == S::LANES;
+        let mut acc = if full {
+            s.load(o.add(j))
+        } else {
+            s.load_partial(o.add(j), n)
+        };
+        for (i, &ai) in a.iter().enumerate() {
+            let row = w.add((r + i) * stride + j);
+            let wv = if full { s.load(row) } else { s.load_partial(row, n) };
+            acc = s.fma(s.splat(ai), wv, acc);
         }
-        r += 4;
-    }
-    for (r, &a) in x.iter().enumerate().skip(k4) {
-        for (o, &wv) in out.iter_mut().zip(row(r)) {
-            *o = a.mul_add(wv, *o);
+        if full {
+            s.store(o.add(j), acc)
+        } else {
+            s.store_partial(o.add(j), acc, n)
         }
     }
-}
-
-/// [`gemv_accumulate_portable`] compiled for AVX2 and FMA.
-///
-/// # Safety
-/// The CPU supports AVX2 and FMA (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn gemv_accumulate_avx2(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
-    gemv_accumulate_portable(x, w, stride, col0, out)
-}
-
-/// [`gemv_accumulate_portable`] compiled for AVX-512.
-///
-/// # Safety
-/// The CPU supports AVX-512F, AVX2 and FMA (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn gemv_accumulate_avx512(x: &[f32], w: &[f32], stride: usize, col0: usize, out: &mut [f32]) {
-    gemv_accumulate_portable(x, w, stride, col0, out)
 }
 
 /// One row of output, with the rows of W split across threads when the

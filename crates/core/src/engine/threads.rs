@@ -19,13 +19,18 @@
 //! Knobs, in order of precedence:
 //! - `threads::set_max_threads(n)` (the CLI's `--threads`),
 //! - the `LEGIBLE_THREADS` environment variable,
-//! - otherwise 1.
+//! - otherwise the number of physical cores this process may use
+//!   (`engine::machine::physical_cores`: SMT siblings count once), as
+//!   onnxruntime's default.
 //!
-//! The default is one thread: predictable latency, no helper spinning on a
-//! core a server's HTTP tasks need, and no oversubscription when several
-//! processes share a machine. On the 2-core CI machine `--threads 2` made
-//! the C = 4 CartPole set 1.65x faster at B=64 (52.2 -> 31.7 us) and the
-//! tunnel set 2.0x faster at B=64 (6.3 -> 3.1 ms); see the README.
+//! A cap is a ceiling, not a demand: work too small to pay for a hand-over
+//! stays on the calling thread (a batch splits from 32 rows per thread, a
+//! kernel from 2^18 multiply-adds per thread), so batch-1 latency of an MLP
+//! is the same at any cap. On the 2-core CI machine `--threads 2` made the
+//! C = 4 CartPole set 1.65x faster at B=64 (52.2 -> 31.7 us) and the tunnel
+//! set 2.0x faster at B=64 (6.3 -> 3.1 ms); see the README. A server whose
+//! HTTP tasks need a core, or several processes sharing a machine, may
+//! want `--threads 1`.
 //!
 //! `LEGIBLE_MIN_WORK_PER_THREAD` (multiply-adds, default 2^18) sets how much
 //! work each extra thread must get; `LEGIBLE_SPIN_US` (default 300) how
@@ -55,7 +60,7 @@ pub fn set_max_threads(n: usize) {
 pub fn max_threads() -> usize {
     match MAX_THREADS.load(Ordering::Relaxed) {
         0 => {
-            let n = env_usize("LEGIBLE_THREADS").unwrap_or(1);
+            let n = env_usize("LEGIBLE_THREADS").unwrap_or_else(super::machine::physical_cores);
             MAX_THREADS.store(n, Ordering::Relaxed);
             n
         }
@@ -133,9 +138,12 @@ pub fn map_parts<T: Send>(parts: usize, work: usize, f: impl Fn(usize) -> T + Sy
     }
     let slots: Vec<std::sync::Mutex<Option<T>>> = (0..parts).map(|_| std::sync::Mutex::new(None)).collect();
     let pool = super::pool::Pool::global(max_threads() - 1);
+    // Helpers run their parts at the caller's SIMD level (a test's
+    // `simd::with_level` reaches them too).
+    let level = super::simd::level();
     pool.run(parts, threads, &|i| {
         let _part = PartGuard::enter();
-        let r = f(i);
+        let r = super::simd::run_at(level, || f(i));
         *slots[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
     });
     slots
@@ -155,8 +163,9 @@ pub(crate) fn for_each_part(parts: usize, work: usize, f: impl Fn(usize) + Sync)
         return (0..parts).for_each(f);
     }
     let pool = super::pool::Pool::global(max_threads() - 1);
+    let level = super::simd::level();
     pool.run(parts, threads, &|i| {
         let _part = PartGuard::enter();
-        f(i);
+        super::simd::run_at(level, || f(i));
     });
 }

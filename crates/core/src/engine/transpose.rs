@@ -14,8 +14,9 @@ pub fn transpose_batched(src: &[f32], outer: usize, rows: usize, cols: usize, ds
         let s = &src[o * size..][..size];
         let d = &mut dst[o * size..][..size];
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx") {
-            // SAFETY: the CPU has AVX; `s` and `d` hold `rows x cols` values.
+        if crate::engine::simd::level() >= crate::engine::simd::SimdLevel::Avx2 {
+            // SAFETY: the AVX2 and AVX-512 levels imply AVX (`level()` is
+            // supported); `s` and `d` hold `rows x cols` values.
             unsafe { transpose_avx(s, rows, cols, d) };
             continue;
         }

@@ -5,7 +5,9 @@
 //! layer at batch 64 evaluates thousands of gates per step. This is
 //! Cephes' `expf` (range reduction by `ln 2`, a degree-5 polynomial,
 //! scaling by `2^n` through the exponent bits): within 2 ulp of the exact
-//! value on `[-87, 88]`, and `0` / `+inf`-free clamping outside.
+//! value on `[-87, 88]`, and `0` / `+inf`-free clamping outside. The slice
+//! loops are compiled per SIMD level (`engine::simd::level`): the same
+//! scalar source, vectorised by the compiler for each.
 
 /// `e^x` for one value (inlined into the slice loops).
 #[inline(always)]
@@ -70,13 +72,13 @@ macro_rules! slice_fn {
                 unsafe fn avx2(v: &mut [f32]) {
                     v.iter_mut().for_each(|x| *x = $f(*x));
                 }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the features `wide` is compiled for.
-                    return unsafe { wide(v) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                use crate::engine::simd::{level, SimdLevel};
+                match level() {
+                    // SAFETY: `level()` returns only levels the CPU supports.
+                    SimdLevel::Avx512 => return unsafe { wide(v) },
                     // SAFETY: as above.
-                    return unsafe { avx2(v) };
+                    SimdLevel::Avx2 => return unsafe { avx2(v) },
+                    _ => {}
                 }
             }
             v.iter_mut().for_each(|x| *x = $f(*x));

@@ -114,7 +114,14 @@ impl Act {
         match self {
             Act::Sigmoid => vmath::sigmoid(x),
             Act::Tanh => vmath::tanh(x),
-            Act::Relu => x.max(0.0),
+            // NaN kept (`f32::max` would make it 0).
+            Act::Relu => {
+                if x < 0.0 {
+                    0.0
+                } else {
+                    x
+                }
+            }
             Act::LeakyRelu(a) => {
                 if x >= 0.0 {
                     x

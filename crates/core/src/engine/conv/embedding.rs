@@ -24,6 +24,7 @@ use candle_core::{Device, Tensor};
 
 use super::geometry::Axis;
 use crate::activation::Activation;
+use crate::engine::simd::{Simd, WithSimd};
 
 /// Largest lookup table `[kh * kw * V, M]` the fold builds, in floats
 /// (16 MiB): past that a vocabulary is a language model's, not a grid's.
@@ -145,51 +146,6 @@ impl HostEmbeddingConv {
         self.channels_last_out = true;
     }
 
-    /// Every tap's contribution to every output row it reaches, as runs
-    /// of positions (`valid_outputs` per tap: no divisions per position),
-    /// for the two image loops below.
-    #[inline(always)]
-    fn tap_runs(&self, mut f: impl FnMut(TapRun)) {
-        let (ah, aw) = (&self.ah, &self.aw);
-        let tap_rows = self.vocab * self.m;
-        for i in 0..ah.kernel {
-            let (ylo, yhi) = ah.valid_outputs(i);
-            for j in 0..aw.kernel {
-                let (xlo, xhi) = aw.valid_outputs(j);
-                if xlo >= xhi {
-                    continue;
-                }
-                for oy in ylo..yhi {
-                    let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
-                    // The input column of output `xlo` (inside: `valid_outputs`).
-                    let ix = xlo * aw.stride + j * aw.dilation - aw.pad_begin;
-                    f(TapRun {
-                        table: (i * aw.kernel + j) * tap_rows,
-                        out: oy * aw.out + xlo,
-                        count: xhi - xlo,
-                        cell: iy * aw.input + ix,
-                    });
-                }
-            }
-        }
-    }
-
-    /// One image: `cells` `[H, W]` already turned into row offsets
-    /// (`v * M`), `out` `[OH, OW, M]`.
-    fn image(&self, cells: &[u32], out: &mut [f32]) {
-        let (m, stride) = (self.m, self.aw.stride);
-        out.copy_from_slice(&self.base);
-        self.tap_runs(|r| {
-            for o in 0..r.count {
-                let at = r.table + cells[r.cell + o * stride] as usize;
-                add_row(&mut out[(r.out + o) * m..][..m], &self.taps[at..at + m]);
-            }
-        });
-        if let Some(a) = self.act {
-            a.apply_slice(out);
-        }
-    }
-
     /// The cells of `n` images, each checked against `V` (negative ones
     /// wrap, as Gather's do) and turned into its row offset (`v * M`).
     fn cell_offsets(&self, n: usize, blocks: &[&[i64]]) -> candle_core::Result<Vec<u32>> {
@@ -248,86 +204,88 @@ impl HostEmbeddingConv {
     }
 }
 
-/// [`HostEmbeddingConv::image`], or its AVX-512 form where the CPU has it
-/// and `M` is a multiple of 16.
+/// One image at the process's SIMD level (`engine::simd`): `cells`
+/// `[H, W]` already turned into row offsets (`v * M`, checked below
+/// `V * M`), `out` `[OH, OW, M]`.
 fn run_image(k: &HostEmbeddingConv, cells: &[u32], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if k.m.is_multiple_of(16) && std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has the feature `image_avx512` is compiled for.
-        return unsafe { image_avx512(k, cells, out) };
-    }
-    k.image(cells, out)
+    assert!(out.len() == k.base.len() && cells.len() >= k.ah.input * k.aw.input);
+    crate::engine::simd::dispatch(Image { k, cells, out })
 }
 
-/// One image, tap by tap: each tap's table rows are added to the outputs
-/// whose window it falls inside, a row of outputs at a time, so the inner
-/// loop is load, load, add, store with no dependency between positions
-/// (per position, one chain of `kh * kw` adds was latency bound).
-///
-/// # Safety
-/// The CPU supports AVX-512F (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn image_avx512(k: &HostEmbeddingConv, cells: &[u32], out: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let (m, stride) = (k.m, k.aw.stride);
-    assert!(out.len() == k.base.len() && cells.len() >= k.ah.input * k.aw.input);
-    out.copy_from_slice(&k.base);
-    let (dst, taps) = (out.as_mut_ptr(), k.taps.as_ptr());
-    k.tap_runs(|r| {
-        let cells = cells[r.cell..].iter().step_by(stride).take(r.count);
-        // SAFETY: output position `r.out + o` is inside the
-        // image (`valid_outputs`), so its `M` values lie inside `out`;
-        // `cell` is a checked offset below `V * M` (`cell_offsets`), so its
-        // row lies inside this tap's `V * M` block.
-        unsafe {
-            let (outs, table) = (dst.add(r.out * m), taps.add(r.table));
-            if m == 16 {
-                for (o, &cell) in cells.enumerate() {
-                    let o = outs.add(o * 16);
-                    let row = _mm512_loadu_ps(table.add(cell as usize));
-                    _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), row));
+/// [`run_image`]'s arguments, checked.
+struct Image<'a> {
+    k: &'a HostEmbeddingConv,
+    cells: &'a [u32],
+    out: &'a mut [f32],
+}
+
+impl WithSimd for Image<'_> {
+    type Output = ();
+
+    /// One image, tap by tap: each tap's table rows are added to the
+    /// outputs whose window it falls inside, a row of outputs at a time, so
+    /// the inner loop is load, load, add, store with no dependency between
+    /// positions (per position, one chain of `kh * kw` adds was latency
+    /// bound).
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, s: S) {
+        let Image { k, cells, out } = self;
+        let (m, stride, lanes) = (k.m, k.aw.stride, S::LANES);
+        out.copy_from_slice(&k.base);
+        let (dst, taps) = (out.as_mut_ptr(), k.taps.as_ptr());
+        // Every tap's contribution to every output row it reaches, as runs
+        // of positions (`valid_outputs` per tap: no divisions per
+        // position). Loops, not a closure: a closure would be compiled
+        // without the level's features.
+        let (ah, aw) = (&k.ah, &k.aw);
+        let tap_rows = k.vocab * m;
+        for i in 0..ah.kernel {
+            let (ylo, yhi) = ah.valid_outputs(i);
+            for j in 0..aw.kernel {
+                let (xlo, xhi) = aw.valid_outputs(j);
+                if xlo >= xhi {
+                    continue;
                 }
-            } else {
-                for (o, &cell) in cells.enumerate() {
-                    for lane in (0..m).step_by(16) {
-                        let o = outs.add(o * m + lane);
-                        let row = _mm512_loadu_ps(table.add(cell as usize + lane));
-                        _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), row));
+                for oy in ylo..yhi {
+                    let iy = oy * ah.stride + i * ah.dilation - ah.pad_begin;
+                    // The input column of output `xlo` (inside: `valid_outputs`).
+                    let ix = xlo * aw.stride + j * aw.dilation - aw.pad_begin;
+                    let (table, first, cell) = (
+                        (i * aw.kernel + j) * tap_rows,
+                        oy * aw.out + xlo,
+                        iy * aw.input + ix,
+                    );
+                    let cells = cells[cell..].iter().step_by(stride).take(xhi - xlo);
+                    // SAFETY: output position `first + o` is inside the image
+                    // (`valid_outputs`), so its `M` values lie inside `out`;
+                    // each cell is a checked offset below `V * M`
+                    // (`cell_offsets`), so its row lies inside this tap's
+                    // `V * M` block; every vector covers `lane..lane + n`
+                    // with `lane + n <= M`.
+                    unsafe {
+                        let (outs, table) = (dst.add(first * m), taps.add(table));
+                        for (o, &cell) in cells.enumerate() {
+                            let (o, row) = (outs.add(o * m), table.add(cell as usize));
+                            let mut lane = 0;
+                            while lane + lanes <= m {
+                                let sum = s.add(s.load(o.add(lane)), s.load(row.add(lane)));
+                                s.store(o.add(lane), sum);
+                                lane += lanes;
+                            }
+                            if lane < m {
+                                let n = m - lane;
+                                let sum =
+                                    s.add(s.load_partial(o.add(lane), n), s.load_partial(row.add(lane), n));
+                                s.store_partial(o.add(lane), sum, n);
+                            }
+                        }
                     }
                 }
             }
         }
-    });
-    if let Some(a) = k.act {
-        a.apply_slice(out);
-    }
-}
-
-/// One tap over one output row: outputs `out..out + count` (positions in
-/// the image) add the tap's table rows (from `table`) picked by the cells at
-/// `cell`, `cell + stride`, ...
-struct TapRun {
-    table: usize,
-    out: usize,
-    count: usize,
-    cell: usize,
-}
-
-/// `dst += src`, 16 lanes at a time.
-#[inline(always)]
-fn add_row(dst: &mut [f32], src: &[f32]) {
-    let mut d = dst.chunks_exact_mut(16);
-    let mut s = src.chunks_exact(16);
-    for (d, s) in (&mut d).zip(&mut s) {
-        let d: &mut [f32; 16] = d.try_into().expect("16 lanes");
-        let s: &[f32; 16] = s.try_into().expect("16 lanes");
-        for k in 0..16 {
-            d[k] += s[k];
+        if let Some(a) = k.act {
+            a.apply_slice(out);
         }
-    }
-    for (d, s) in d.into_remainder().iter_mut().zip(s.remainder()) {
-        *d += s;
     }
 }
 

@@ -111,12 +111,16 @@ pub(super) fn im2col(
     phases: &mut Vec<f32>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports the features `im2col_avx512` is compiled for.
-        return unsafe { im2col_avx512(x, cg, ah, aw, col, ld, phases) };
-    } else if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: as above.
-        return unsafe { im2col_avx2(x, cg, ah, aw, col, ld, phases) };
+    match crate::engine::simd::level() {
+        crate::engine::simd::SimdLevel::Avx512 => {
+            // SAFETY: `level()` returns only levels the CPU supports.
+            return unsafe { im2col_avx512(x, cg, ah, aw, col, ld, phases) };
+        }
+        crate::engine::simd::SimdLevel::Avx2 => {
+            // SAFETY: as above.
+            return unsafe { im2col_avx2(x, cg, ah, aw, col, ld, phases) };
+        }
+        _ => {}
     }
     im2col_impl(x, cg, ah, aw, col, ld, phases)
 }

@@ -8,17 +8,17 @@
 //! policy's layer on its block of columns of a shared buffer (see
 //! `policy::stacked`) without copies.
 //!
-//! AVX-512 only; elsewhere (or without the CPU feature) the same call goes
-//! through the `gemm` crate.
+//! The tile is written once over `engine::simd::Simd` (`kernel.rs`) and
+//! runs at the process's SIMD level: AVX-512, AVX2 + FMA, NEON, or
+//! portable Rust, each with a tile sized for its register file.
 
 use candle_core::Tensor;
 
 use crate::activation::Activation;
 
-#[cfg(target_arch = "x86_64")]
 mod kernel;
-#[cfg(target_arch = "x86_64")]
-use kernel::{k_block, tile_dispatch, tile_rows, Tile, TileRows, TILE_PANELS};
+use crate::engine::simd::{self, Simd, WithSimd};
+use kernel::{k_block, tile_dispatch, tile_panels, tile_rows, Tile, TileRows};
 
 /// One dense layer as the importer or a safetensors architecture found it.
 #[derive(Debug, Clone)]
@@ -43,17 +43,11 @@ impl DenseLayer {
     }
 }
 
-/// Whether [`PackedDense::run`] has its vectorised kernel on this CPU
-/// (otherwise it is the `gemm` crate with an extra copy of the weights).
+/// Whether [`PackedDense::run`] has its register-tile kernel here: always,
+/// since every SIMD level (portable Rust included) has one; kept so that
+/// callers say which path they rely on.
 pub fn has_packed_kernel() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    true
 }
 
 const LANES: usize = 16;
@@ -100,18 +94,6 @@ impl Rows<'_> {
 }
 
 impl Gather<'_> {
-    /// The rows, copied out one after another (`[rows, K]`): the portable
-    /// path's left operand.
-    fn copy_rows(&self) -> Vec<f32> {
-        let mut rows = Vec::with_capacity(self.starts.len() * self.segments.len() * self.run);
-        for &start in self.starts {
-            for &segment in self.segments {
-                rows.extend_from_slice(&self.x[start + segment..][..self.run]);
-            }
-        }
-        rows
-    }
-
     /// The pieces of K block `k0..k0 + kn` as `(offset from a row's start,
     /// length)`: the contiguous runs of every row, in K order.
     fn pieces(&self, k0: usize, kn: usize, pieces: &mut Vec<(usize, usize)>) {
@@ -135,13 +117,10 @@ pub const SPLIT_K_FLOATS: usize = 1 << 18;
 pub struct PackedDense {
     k: usize,
     m: usize,
-    /// Row-major `[K, M]`, for the portable path.
-    weight: Vec<f32>,
     /// `ceil(M / 16)` panels, each `[K, 16]` (zero-padded).
     panels: Vec<f32>,
     /// `[ceil(M / 16) * 16]`, zero-padded (zeros when there is no bias).
     bias: Vec<f32>,
-    has_bias: bool,
     act: Option<Activation>,
 }
 
@@ -165,10 +144,8 @@ impl PackedDense {
         PackedDense {
             k,
             m,
-            weight,
             panels,
             bias: padded,
-            has_bias: bias.is_some(),
             act,
         }
     }
@@ -189,69 +166,21 @@ impl PackedDense {
         self.run_panels(x, x_stride, rows, out, out_stride, false, 0..self.n_panels())
     }
 
-    fn run_portable(
-        &self,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        out: &mut [f32],
-        out_stride: usize,
-        accumulate: bool,
-    ) {
-        if !accumulate {
-            for r in 0..rows {
-                out[r * out_stride..r * out_stride + self.m].copy_from_slice(&self.bias[..self.m]);
-            }
-        }
-        let read_dst = accumulate || self.has_bias;
-        // SAFETY: dst is rows x m with row stride out_stride, lhs rows x k
-        // with row stride x_stride, rhs k x m: all in bounds (asserted by
-        // `run`) and non-overlapping.
-        unsafe {
-            gemm::gemm(
-                rows,
-                self.m,
-                self.k,
-                out.as_mut_ptr(),
-                1,
-                out_stride as isize,
-                read_dst,
-                x.as_ptr(),
-                1,
-                x_stride as isize,
-                self.weight.as_ptr(),
-                1,
-                self.m as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
-        if let Some(act) = &self.act {
-            for r in 0..rows {
-                act.apply_slice(&mut out[r * out_stride..r * out_stride + self.m]);
-            }
-        }
-    }
-
     /// The rows of W in `ks` and the column panels in `ps` only (output
     /// column `j` of panel `ps.start` and up written at `j - 16 *
     /// ps.start`); the activation only with `finish` (a partial sum of
-    /// [`PackedDense::run_split_k`] leaves it to the caller).
+    /// [`PackedDense::run_split_k`] leaves it to the caller). Generic over
+    /// the SIMD level; [`RangeCall`] runs it under [`simd::dispatch`].
     ///
     /// # Safety
-    /// The CPU supports AVX-512F, and `lhs`, `rows`, `out` and `out_stride` have
-    /// been checked against the layer's `k` and `m` (as `run_panels` does):
-    /// every row of `lhs` holds `k` values and `out` holds `rows` rows of
-    /// `out_stride >= m` floats.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
+    /// `lhs`, `rows`, `out` and `out_stride` have been checked against the
+    /// layer's `k` and `m` (as `run_panels` does): every row of `lhs` holds
+    /// `k` values and `out` holds `rows` rows of `out_stride >= m` floats.
+    #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn run_avx512_range(
+    unsafe fn run_range<S: Simd>(
         &self,
+        s: S,
         lhs: &Rows,
         rows: usize,
         out: &mut [f32],
@@ -260,7 +189,7 @@ impl PackedDense {
         (ks, ps): (std::ops::Range<usize>, std::ops::Range<usize>),
         finish: bool,
     ) {
-        // SAFETY: the caller checked AVX-512F; the pointer arithmetic below stays inside `lhs`, the packed panels and `out`, whose sizes `run_panels` checked against `rows`, `k` and `out_stride`.
+        // SAFETY: the pointer arithmetic below stays inside `lhs`, the packed panels and `out`, whose sizes `run_panels` checked against `rows`, `k` and `out_stride`.
         unsafe {
             let n_panels = ps.end;
             let width = self.m.min(ps.end * LANES) - ps.start * LANES;
@@ -287,7 +216,7 @@ impl PackedDense {
                 };
                 let mut p0 = ps.start;
                 while p0 < n_panels {
-                    let p = (n_panels - p0).min(TILE_PANELS);
+                    let p = (n_panels - p0).min(tile_panels::<S>());
                     let cols = (self.m - p0 * LANES).min(p * LANES);
                     let t = Tile {
                         pieces,
@@ -300,7 +229,7 @@ impl PackedDense {
                     };
                     let mut r0 = 0;
                     while r0 < rows {
-                        let r = (rows - r0).min(tile_rows(p));
+                        let r = (rows - r0).min(tile_rows::<S>(p));
                         let tile_rows = match lhs {
                             Rows::Strided { stride, .. } => TileRows::Strided(x.add(r0 * stride), *stride),
                             Rows::Gathered(g) => {
@@ -311,7 +240,7 @@ impl PackedDense {
                             }
                         };
                         let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
-                        tile_dispatch(r, p, &t, tile_rows, op, out_stride);
+                        tile_dispatch(s, r, p, &t, tile_rows, op, out_stride);
                         r0 += r;
                     }
                     p0 += p;
@@ -401,35 +330,16 @@ impl PackedDense {
             return;
         }
         assert!(out.len() >= (rows - 1) * out_stride + width, "out is too short");
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F; the callers bound every row
-            // read, the assert above every row written.
-            unsafe { self.run_avx512_range(lhs, rows, out, out_stride, accumulate, (0..self.k, ps), true) };
-            return;
-        }
-        let copied;
-        let (x, x_stride) = match lhs {
-            Rows::Strided { x, stride } => (*x, *stride),
-            Rows::Gathered(g) => {
-                copied = g.copy_rows();
-                (&copied[..], self.k)
-            }
-        };
-        if ps == (0..self.n_panels()) {
-            return self.run_portable(x, x_stride, rows, out, out_stride, accumulate);
-        }
-        let mut full = vec![0f32; rows * self.m];
-        if accumulate {
-            for r in 0..rows {
-                full[r * self.m + ps.start * LANES..][..width]
-                    .copy_from_slice(&out[r * out_stride..][..width]);
-            }
-        }
-        self.run_portable(x, x_stride, rows, &mut full, self.m, accumulate);
-        for r in 0..rows {
-            out[r * out_stride..][..width].copy_from_slice(&full[r * self.m + ps.start * LANES..][..width]);
-        }
+        simd::dispatch(RangeCall {
+            layer: self,
+            lhs,
+            rows,
+            out,
+            out_stride,
+            accumulate,
+            ranges: (0..self.k, ps),
+            finish: true,
+        })
     }
 
     /// [`PackedDense::run`] for a few rows of a layer too large for the
@@ -446,10 +356,9 @@ impl PackedDense {
             true => crate::engine::threads::threads_for(rows * k * m),
             false => 1,
         };
-        // Blocks of at least 256 rows of W; AVX-512 path only.
+        // Blocks of at least 256 rows of W.
         let block = k.div_ceil(threads.max(1)).div_ceil(16) * 16;
-        #[cfg(target_arch = "x86_64")]
-        if threads > 1 && block >= 256 && block < k && std::is_x86_feature_detected!("avx512f") {
+        if threads > 1 && block >= 256 && block < k {
             assert!(
                 x.len() >= rows * k && out.len() >= rows * m,
                 "x or out is too short"
@@ -462,18 +371,19 @@ impl PackedDense {
             crate::engine::threads::for_each_part(parts, rows * k * m, |i| {
                 let ks = i * block..((i + 1) * block).min(k);
                 let lhs = Rows::Strided { x, stride: k };
-                // SAFETY: the CPU has AVX-512F; x holds rows x k and each
-                // output rows x m (asserted above / allocated so).
-                let run = |dst: &mut [f32], accumulate| unsafe {
-                    self.run_avx512_range(
-                        &lhs,
+                // x holds rows x k and each output rows x m (asserted
+                // above / allocated so), as `RangeCall` requires.
+                let run = |out: &mut [f32], accumulate| {
+                    simd::dispatch(RangeCall {
+                        layer: self,
+                        lhs: &lhs,
                         rows,
-                        dst,
-                        m,
+                        out,
+                        out_stride: m,
                         accumulate,
-                        (ks.clone(), 0..self.n_panels()),
-                        false,
-                    )
+                        ranges: (ks.clone(), 0..self.n_panels()),
+                        finish: false,
+                    })
                 };
                 // The first part starts from the bias in `out`; the others
                 // accumulate into their zeroed partial sums.
@@ -498,6 +408,42 @@ impl PackedDense {
             return;
         }
         self.run(x, k, rows, out, m);
+    }
+}
+
+/// One [`PackedDense::run_range`] call, as a [`WithSimd`] body: the
+/// checks of `run_rows` / `run_split_k` done (every row of `lhs` holds `k`
+/// values, `out` holds `rows` rows of `out_stride` floats, wide enough for
+/// the panels), which is what makes running it safe.
+struct RangeCall<'a, 'b> {
+    layer: &'a PackedDense,
+    lhs: &'a Rows<'a>,
+    rows: usize,
+    out: &'b mut [f32],
+    out_stride: usize,
+    accumulate: bool,
+    ranges: (std::ops::Range<usize>, std::ops::Range<usize>),
+    finish: bool,
+}
+
+impl WithSimd for RangeCall<'_, '_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, s: S) {
+        // SAFETY: only `run_rows` and `run_split_k` build a `RangeCall`,
+        // after checking the bounds `run_range` needs (see the struct).
+        unsafe {
+            self.layer.run_range(
+                s,
+                self.lhs,
+                self.rows,
+                self.out,
+                self.out_stride,
+                self.accumulate,
+                self.ranges,
+                self.finish,
+            )
+        }
     }
 }
 

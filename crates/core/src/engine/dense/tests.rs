@@ -2,6 +2,7 @@
 
 mod tiles {
     use super::super::*;
+    use crate::engine::simd;
 
     fn reference(x: &[f32], k: usize, w: &[f32], m: usize, b: &[f32], rows: usize) -> Vec<f32> {
         let mut out = vec![0f32; rows * m];
@@ -15,6 +16,36 @@ mod tiles {
             }
         }
         out
+    }
+
+    /// A NaN or infinite input gives NaN through the fused ReLU (as
+    /// onnxruntime's), at every level, in every tile shape.
+    #[test]
+    fn relu_epilogue_keeps_nan() {
+        for &(k, m, rows) in &[(4, 120, 7), (64, 64, 13), (3, 2, 1), (300, 40, 25)] {
+            let w: Vec<f32> = (0..k * m).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect();
+            for relu in [Some(Activation::Relu), Some(Activation::Clip(0.0, 6.0)), None] {
+                let layer = PackedDense::new(w.clone(), k, m, None, relu);
+                for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                    let mut x = vec![0.5f32; rows * k];
+                    x[(rows - 1) * k] = bad;
+                    simd::for_each_level(|level| {
+                        let mut out = vec![0f32; rows * m];
+                        layer.run(&x, k, rows, &mut out, m);
+                        for j in 0..m {
+                            let (got, wj) = (out[(rows - 1) * m + j], w[j]);
+                            let raw = bad * wj + (0.5 * w[m..].iter().skip(j).step_by(m).sum::<f32>());
+                            let want_nan = raw.is_nan() || (relu.is_none() && (bad * wj).is_nan());
+                            if wj != 0.0 && bad.is_nan() || want_nan {
+                                assert!(got.is_nan(), "{level} {relu:?} {bad}: column {j} gave {got}");
+                            }
+                        }
+                        // The other rows stay finite.
+                        assert!(out[..(rows - 1) * m].iter().all(|v| v.is_finite()), "{level}");
+                    });
+                }
+            }
+        }
     }
 
     #[test]
@@ -41,27 +72,23 @@ mod tiles {
                 let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
                 let b: Vec<f32> = (0..m).map(|_| next()).collect();
                 let layer = PackedDense::new(w.clone(), k, m, Some(&b), Some(Activation::Relu));
-                // Strided output with a sentinel column that must survive.
-                let os = m + 1;
-                let mut out = vec![7f32; rows * os];
-                layer.run(&x, k, rows, &mut out, os);
                 let want = reference(&x, k, &w, m, &b, rows);
-                for r in 0..rows {
-                    for j in 0..m {
-                        let (g, e) = (out[r * os + j], want[r * m + j]);
-                        assert!(
-                            (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
-                            "k={k} m={m} rows={rows}: {g} vs {e}"
-                        );
+                simd::for_each_level(|level| {
+                    // Strided output with a sentinel column that must survive.
+                    let os = m + 1;
+                    let mut out = vec![7f32; rows * os];
+                    layer.run(&x, k, rows, &mut out, os);
+                    for r in 0..rows {
+                        for j in 0..m {
+                            let (g, e) = (out[r * os + j], want[r * m + j]);
+                            assert!(
+                                (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                                "{level} k={k} m={m} rows={rows}: {g} vs {e}"
+                            );
+                        }
+                        assert_eq!(out[r * os + m], 7.0, "{level}: wrote past the row");
                     }
-                    assert_eq!(out[r * os + m], 7.0, "wrote past the row");
-                }
-                // The portable path agrees.
-                let mut port = vec![7f32; rows * os];
-                layer.run_portable(&x, k, rows, &mut port, os, false);
-                for (g, e) in port.iter().zip(&out) {
-                    assert!((g - e).abs() <= 1e-5 * (1.0 + e.abs()));
-                }
+                });
             }
         }
     }
@@ -69,6 +96,7 @@ mod tiles {
 
 mod gathered_tests {
     use super::super::*;
+    use crate::engine::simd;
 
     /// Rows read in place give what the same rows copied out give, over K
     /// blocks that cross segments (run 5 and 48 against blocks of 128),
@@ -95,20 +123,34 @@ mod gathered_tests {
                 segments: &segments,
                 run,
             };
-            let copied = g.copy_rows();
+            let copied: Vec<f32> = starts
+                .iter()
+                .flat_map(|&st| {
+                    segments
+                        .iter()
+                        .flat_map(move |&sg| (0..run).map(move |i| st + sg + i))
+                })
+                .map(|i| x[i])
+                .collect();
             let ps = 1..layer.n_panels();
             let width = m - 16;
             for accumulate in [false, true] {
                 let start: Vec<f32> = (0..rows * width).map(|i| (i % 3) as f32).collect();
-                let (mut got, mut want) = (start.clone(), start);
-                layer.run_gathered(&g, &mut got, width, accumulate, ps.clone());
-                layer.run_panels(&copied, k, rows, &mut want, width, accumulate, ps.clone());
-                for (i, (g, e)) in got.iter().zip(&want).enumerate() {
-                    assert!(
-                        (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
-                        "run {run} rows {rows} accumulate {accumulate} at {i}: {g} vs {e}"
-                    );
-                }
+                let mut want = start.clone();
+                simd::with_level(simd::SimdLevel::Portable, || {
+                    layer.run_panels(&copied, k, rows, &mut want, width, accumulate, ps.clone())
+                })
+                .unwrap();
+                simd::for_each_level(|level| {
+                    let mut got = start.clone();
+                    layer.run_gathered(&g, &mut got, width, accumulate, ps.clone());
+                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                            "{level} run {run} rows {rows} accumulate {accumulate} at {i}: {g} vs {e}"
+                        );
+                    }
+                });
             }
         }
         let layer = PackedDense::new(vec![1.0; 8], 4, 2, None, None);
@@ -126,6 +168,7 @@ mod gathered_tests {
 
 mod accumulate_tests {
     use super::super::*;
+    use crate::engine::simd;
 
     /// `run_panels(.., accumulate, ..)` adds to `out` and skips the bias, across
     /// K blocks and tile edges, on both paths.
@@ -141,30 +184,24 @@ mod accumulate_tests {
         let b: Vec<f32> = (0..m).map(|i| i as f32).collect();
         let layer = PackedDense::new(w.clone(), k, m, Some(&b), None);
         let start: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
-        for portable in [false, true] {
+        simd::for_each_level(|level| {
             let mut out = start.clone();
-            if portable {
-                layer.run_portable(&x, k, rows, &mut out, m, true);
-            } else {
-                layer.run_panels(&x, k, rows, &mut out, m, true, 0..layer.n_panels());
-            }
+            layer.run_panels(&x, k, rows, &mut out, m, true, 0..layer.n_panels());
             for r in 0..rows {
                 for j in 0..m {
                     let dot: f64 = (0..k).map(|i| x[r * k + i] as f64 * w[i * m + j] as f64).sum();
                     let want = start[r * m + j] as f64 + dot;
                     let got = out[r * m + j] as f64;
-                    assert!(
-                        (got - want).abs() < 1e-3,
-                        "portable {portable} ({r}, {j}): {got} vs {want}"
-                    );
+                    assert!((got - want).abs() < 1e-3, "{level} ({r}, {j}): {got} vs {want}");
                 }
             }
-        }
+        });
     }
 }
 
 mod timing {
     use super::super::*;
+    use crate::engine::simd;
 
     /// GMAC/s of the packed kernel on conv-like shapes:
     /// `cargo test --release --lib engine::dense::timing -- --ignored --nocapture`
@@ -181,27 +218,24 @@ mod timing {
             let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
             let w: Vec<f32> = (0..k * m).map(|i| (i % 5) as f32 * 0.1).collect();
             let layer = PackedDense::new(w.clone(), k, m, None, Some(Activation::Relu));
-            let mut out = vec![0f32; rows * m];
-            let best = (0..7)
-                .map(|_| {
-                    let t = std::time::Instant::now();
-                    for _ in 0..5 {
-                        layer.run(&x, k, rows, &mut out, m);
-                    }
-                    t.elapsed().as_secs_f64() / 5.0
-                })
-                .fold(f64::MAX, f64::min);
-            let mut port = vec![0f32; rows * m];
-            let t = std::time::Instant::now();
-            layer.run_portable(&x, k, rows, &mut port, m, false);
-            let g = t.elapsed().as_secs_f64();
-            let macs = (rows * k * m) as f64;
-            println!(
-                "rows {rows:5} k {k:4} m {m:4}: packed {:6.1} GMAC/s ({:8.1} us), gemm crate {:6.1} GMAC/s",
-                macs / best / 1e9,
-                best * 1e6,
-                macs / g / 1e9
-            );
+            simd::for_each_level(|level| {
+                let mut out = vec![0f32; rows * m];
+                let best = (0..7)
+                    .map(|_| {
+                        let t = std::time::Instant::now();
+                        for _ in 0..5 {
+                            layer.run(&x, k, rows, &mut out, m);
+                        }
+                        t.elapsed().as_secs_f64() / 5.0
+                    })
+                    .fold(f64::MAX, f64::min);
+                let macs = (rows * k * m) as f64;
+                println!(
+                    "{level:8} rows {rows:5} k {k:4} m {m:4}: {:6.1} GMAC/s ({:8.1} us)",
+                    macs / best / 1e9,
+                    best * 1e6,
+                );
+            });
         }
     }
 }

@@ -119,8 +119,13 @@ fn reduce_line(kind: Red, n: usize, at: impl Fn(usize) -> f32) -> f32 {
     match kind {
         Red::Sum => sum(&|v| v),
         Red::Mean => sum(&|v| v) / n as f32,
-        Red::Max => (0..n).map(&at).fold(f32::NEG_INFINITY, f32::max),
-        Red::Min => (0..n).map(&at).fold(f32::INFINITY, f32::min),
+        // NaN wins, as in onnxruntime (`f32::max` would drop it).
+        Red::Max => (0..n)
+            .map(&at)
+            .fold(f32::NEG_INFINITY, |a, v| if v > a || v.is_nan() { v } else { a }),
+        Red::Min => (0..n)
+            .map(&at)
+            .fold(f32::INFINITY, |a, v| if v < a || v.is_nan() { v } else { a }),
         Red::Prod => (0..n).map(&at).product(),
         Red::L1 => sum(&|v| v.abs()),
         Red::L2 => sum(&|v| v * v).sqrt(),

@@ -242,3 +242,15 @@ fn argmax_argmin() {
     let ints = In::Rt(Tensor::new(&[4i64, 9, 2], &Device::Cpu).unwrap());
     assert_eq!(i64s(&eval("ArgMax", 11, vec![], &[ints])), [1]);
 }
+
+/// A NaN in a line makes its max and min NaN, as in onnxruntime (issue 21:
+/// a NaN state must not come out finite).
+#[test]
+fn max_and_min_keep_nan() {
+    let x = || In::Rt(tn(&[f32::NAN, 1., 2., 3.], &[2, 2]));
+    let a1 = || vec![attr_is("axes", &[1]), attr_i("keepdims", 0)];
+    for op in ["ReduceMax", "ReduceMin"] {
+        let v = red(op, 13, a1(), &[x()]).0;
+        assert!(v[0].is_nan() && v[1].is_finite(), "{op}: {v:?}");
+    }
+}
