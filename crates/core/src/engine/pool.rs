@@ -10,7 +10,11 @@
 //! parks and costs one wake-up, as rayon would.
 //!
 //! One caller at a time: a call that finds the pool busy (another thread's
-//! batch) runs its parts itself.
+//! batch) runs its parts itself. A share its helper has not started by the
+//! time the caller finishes its own (the helper parked, or descheduled on
+//! a busy or 2-vCPU machine) is taken back and run by the caller, so a
+//! split call never waits for a thread that is not running: at worst it
+//! takes what one thread takes.
 
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -24,6 +28,8 @@ const SPIN: Duration = Duration::from_micros(300);
 const IDLE: usize = 0;
 const READY: usize = 1;
 const DONE: usize = 2;
+/// A helper claimed its READY job (compare-and-swap from READY).
+const RUNNING: usize = 3;
 
 /// The parts `[lo, hi)` of one call, with the call's closure.
 #[derive(Clone, Copy)]
@@ -121,7 +127,8 @@ impl Pool {
             return;
         }
         let share = parts.div_ceil(threads);
-        // SAFETY: see `Job::f`; we wait for DONE on every slot used below.
+        // SAFETY: see `Job::f`; below, every slot used is either taken back
+        // before its helper claimed it (never read) or waited for to DONE.
         let erased: &'static (dyn Fn(usize) + Sync) = unsafe { std::mem::transmute(f) };
         let mut used = 0;
         for (t, slot) in self.slots.iter().enumerate().take(threads - 1) {
@@ -155,6 +162,22 @@ impl Pool {
         }));
         let mut panicked = false;
         for slot in &self.slots[..used] {
+            // Not started yet: take it back (the helper only reads the job
+            // after winning READY -> RUNNING) and run it here.
+            if slot
+                .state
+                .compare_exchange(READY, IDLE, Ordering::Acquire, Ordering::Relaxed)
+                .is_ok()
+            {
+                // SAFETY: the slot left READY through our swap, so the
+                // helper will not read `job`; we wrote it above.
+                let job = unsafe { (*slot.job.get()).expect("a READY slot holds a job") };
+                let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    (job.lo..job.hi).for_each(job.f);
+                }));
+                panicked |= ok.is_err();
+                continue;
+            }
             let start = Instant::now();
             while slot.state.load(Ordering::Acquire) != DONE {
                 if start.elapsed() < self.spin {
@@ -195,7 +218,16 @@ fn helper(slot: &Slot, spin: Duration) {
                 std::hint::spin_loop();
             }
         }
-        // SAFETY: READY was stored (Release) after the job was written.
+        // Claim it; the caller may have taken it back meanwhile.
+        if slot
+            .state
+            .compare_exchange(READY, RUNNING, Ordering::Acquire, Ordering::Relaxed)
+            .is_err()
+        {
+            continue;
+        }
+        // SAFETY: READY was stored (Release) after the job was written, and
+        // our swap to RUNNING keeps the caller from taking it back.
         let job = unsafe { (*slot.job.get()).expect("a READY slot holds a job") };
         let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             (job.lo..job.hi).for_each(job.f);

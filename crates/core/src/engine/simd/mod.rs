@@ -156,7 +156,10 @@ thread_local! {
 
 fn process_choice() -> &'static Result<SimdLevel, String> {
     PROCESS.get_or_init(|| match std::env::var("LEGIBLE_SIMD") {
-        Ok(v) if !v.trim().is_empty() => SimdLevel::parse_supported(&v).map_err(|e| e.to_string()),
+        Ok(v) if !v.trim().is_empty() => SimdLevel::parse_supported(&v).map_err(|e| match e {
+            Error::Argument { reason, .. } => reason,
+            other => other.to_string(),
+        }),
         _ => Ok(SimdLevel::detect()),
     })
 }

@@ -6,7 +6,7 @@ use std::arch::aarch64::*;
 
 use super::{Simd, SimdLevel, WithSimd};
 
-/// ARM NEON. Made only by [`on_neon`].
+/// ARM NEON. Made only by `simd::dispatch` (at the NEON level).
 #[derive(Clone, Copy, Debug)]
 pub struct Neon(());
 

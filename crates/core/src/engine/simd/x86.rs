@@ -5,12 +5,13 @@ use std::arch::x86_64::*;
 use super::{Simd, SimdLevel, WithSimd};
 
 /// AVX-512F with AVX2 and FMA: 16 lanes, 32 zmm registers. Made only by
-/// [`on_avx512`], so holding one means the CPU has the features.
+/// `simd::dispatch` (at the AVX-512 level), so holding one means the CPU
+/// has the features.
 #[derive(Clone, Copy, Debug)]
 pub struct Avx512(());
 
 /// AVX2 and FMA (x86-64-v3): 8 lanes, 16 ymm registers. Made only by
-/// [`on_avx2`].
+/// `simd::dispatch` (at the AVX2 level).
 #[derive(Clone, Copy, Debug)]
 pub struct Avx2(());
 
