@@ -27,7 +27,7 @@ pub struct Cli {
     #[arg(long, global = true, default_value = "cpu", env = "LEGIBLE_DEVICE")]
     device: String,
 
-    /// Most threads one call may use (default: LEGIBLE_THREADS, else the number of physical cores, as onnxruntime). Work too small to split (under 32 rows per thread, or 2^18 multiply-adds per thread: an MLP at batch 1) stays on the calling thread; see the README.
+    /// Most threads one call may use (default: LEGIBLE_THREADS, else the number of physical cores, as onnxruntime; `serve`: 1). Work too small to split (under 32 rows per thread, or 2^18 multiply-adds per thread: an MLP at batch 1) stays on the calling thread; see the README.
     #[arg(long, global = true, env = "LEGIBLE_THREADS")]
     threads: Option<usize>,
 
@@ -68,6 +68,10 @@ pub fn run(cli: Cli) -> Result<()> {
     legible::engine::simd::init()?;
     match cli.threads {
         Some(n) => legible::engine::threads::set_max_threads(n),
+        // A server keeps one engine thread unless told otherwise: its HTTP
+        // tasks need the other cores (two engine threads measured no
+        // better; see the README's Serving section).
+        None if matches!(cli.command, Command::Serve(_)) => legible::engine::threads::set_max_threads(1),
         None => legible::engine::threads::init(),
     }
     let device = parse_device(&cli.device)?;
