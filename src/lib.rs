@@ -51,6 +51,7 @@ pub use legible_core::{activation, arrays, engine, error, Error, Result};
 pub use legible_experiments as experiments;
 pub use legible_head as legibility;
 pub use legible_nets::models;
+pub use legible_nets::{checkpoint, infer};
 pub use legible_onnx as onnx;
 pub use legible_policy as policy;
 pub use legible_serve as server;

@@ -174,11 +174,10 @@ fn an_sb3_policy_gives_its_online_network_under_a_prefix() {
         ..Options::default()
     };
     converts_to(&pt("sb3_policy.pt"), &o, &pt("sb3_q_net.safetensors"));
+    // A zip with SB3's entries whose `data` is not what SB3 writes (real
+    // archives: tests/checkpoints.rs).
     let e = error(&pt("sb3_model.zip"), &opts(None));
-    assert!(
-        e.contains("a stable-baselines3 model archive") && e.contains("policy.pth"),
-        "{e}"
-    );
+    assert!(e.contains("policy_class.__module__"), "{e}");
 }
 
 #[test]
@@ -321,7 +320,7 @@ fn unreadable_files_say_what_they_are() {
         ),
         (
             "short_storage.pt",
-            "storage '0' holds 252 bytes, its tensors need 256",
+            "storage '0' (zip entry qnet/data/0) holds 252 bytes but the pickle declares 64 F32 elements (256 bytes)",
         ),
         (
             "not_pickle.pt",

@@ -51,7 +51,7 @@ class PolicySet:
 
     @staticmethod
     def load(path: Union[_Path, Sequence[_Path]]) -> "PolicySet":
-        """A set file (``.toml``) or one or more ONNX model files."""
+        """A set file (``.toml``) or one or more model files (ONNX, safetensors, torch.save, SB3 .zip)."""
     @property
     def name(self) -> str: ...
     @property

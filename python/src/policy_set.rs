@@ -1,12 +1,12 @@
 //! `legible.PolicySet`: a policy set loaded in-process, its Q-values and
 //! legible actions for numpy states.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use legible_head::{Belief, LegibilityHead, ObserverModel, SequentialObserver};
-use legible_policy::{PolicySet, PolicySetConfig, SetForm};
+use legible_policy::{PolicySet, SetForm};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
@@ -182,68 +182,12 @@ fn paths(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PathBuf>> {
         .map_err(|_| LegibleTypeError::new_err("path must be a str, an os.PathLike or a list of them"))
 }
 
-/// A set file written for model files given directly: one policy per file,
-/// named by its stem, the observer and legibility settings at their defaults.
-fn set_of_models(files: &[PathBuf]) -> legible_core::Result<(PolicySetConfig, PathBuf)> {
-    let mut toml = String::new();
-    let mut names: Vec<String> = Vec::new();
-    for f in files {
-        if !f.exists() {
-            return Err(legible_core::Error::Io {
-                path: f.clone(),
-                source: std::io::Error::from(std::io::ErrorKind::NotFound),
-            });
-        }
-        let abs = std::fs::canonicalize(f).map_err(|source| legible_core::Error::Io {
-            path: f.clone(),
-            source,
-        })?;
-        let stem = f
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let mut name = if stem.is_empty() {
-            "policy".to_string()
-        } else {
-            stem
-        };
-        let mut k = 2;
-        while names.contains(&name) {
-            name = format!("{}-{k}", names.last().cloned().unwrap_or_default());
-            k += 1;
-        }
-        names.push(name.clone());
-        toml += &format!(
-            "[[policy]]\nname = {}\nmodel = {}\n",
-            toml_str(&name),
-            toml_str(&abs.to_string_lossy())
-        );
-    }
-    let origin = files[0].with_extension("set.toml");
-    let cfg = PolicySetConfig::parse(&toml, &origin)?;
-    Ok((cfg, origin))
-}
-
-fn toml_str(s: &str) -> String {
-    let escaped: String = s
-        .chars()
-        .flat_map(|c| match c {
-            '"' => vec!['\\', '"'],
-            '\\' => vec!['\\', '\\'],
-            c => vec![c],
-        })
-        .collect();
-    format!("\"{escaped}\"")
-}
-
-fn is_set_file(p: &Path) -> bool {
-    p.extension().is_some_and(|e| e == "toml")
-}
-
 #[pymethods]
 impl PyPolicySet {
     /// Load a policy set: a set file (``.toml``, see the README's "Policy
-    /// sets"), or one or more ONNX model files (one policy per file, named
+    /// sets"), or one or more model files: ONNX, safetensors, a torch.save
+    /// state dict (CleanRL's .cleanrl_model) or an SB3 .zip, architectures
+    /// inferred (one policy per file, named
     /// by the file's stem, with the default Boltzmann observer, tau 1, and
     /// alpha 1).
     ///
@@ -257,18 +201,7 @@ impl PyPolicySet {
         }
         let set = engine(py, "PolicySet.load", || {
             crate::init_threads();
-            if files.len() == 1 && is_set_file(&files[0]) {
-                PolicySet::load(&files[0], &Device::Cpu)
-            } else {
-                if let Some(t) = files.iter().find(|f| is_set_file(f)) {
-                    return Err(legible_core::Error::argument(
-                        "path",
-                        format!("{} is a set file: load it on its own", t.display()),
-                    ));
-                }
-                let (cfg, origin) = set_of_models(&files)?;
-                PolicySet::from_config(cfg, &origin, &Device::Cpu)
-            }
+            PolicySet::load_models(&files, &Device::Cpu)
         })?;
         Ok(PyPolicySet { set: Arc::new(set) })
     }

@@ -8,9 +8,12 @@ use legible::{arrays, Error};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The policy set file.
-    #[arg(long)]
-    policies: PathBuf,
+    /// The policy set file, or the policies' model files themselves (ONNX,
+    /// safetensors, torch.save, CleanRL, SB3 .zip; several as
+    /// `--policies a.zip,b.zip` or repeated), one policy per file named by
+    /// its stem, architectures inferred.
+    #[arg(long, required = true, num_args = 1.., value_delimiter = ',')]
+    policies: Vec<PathBuf>,
     /// The policy the agent pursues (a name from the set).
     #[arg(long)]
     policy: String,
@@ -45,7 +48,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     if let Some(path) = &args.output {
         super::output::Format::of(path)?;
     }
-    let set = PolicySet::load(&args.policies, device)?;
+    let set = PolicySet::load_models(&args.policies, device)?;
     let pursued_index = set.policy_index(&args.policy)?;
     let states = read_states(&set, &args.input)?;
     let q = set.q_values(&states)?;
@@ -146,7 +149,7 @@ fn fmt_probs(p: &[f32]) -> String {
 }
 
 /// The states file, coerced to the set's dtype.
-fn read_states(set: &PolicySet, path: &std::path::Path) -> Result<Tensor, Error> {
+pub fn read_states(set: &PolicySet, path: &std::path::Path) -> Result<Tensor, Error> {
     let mut arrays = arrays::read(path)?;
     if arrays.len() != 1 {
         return Err(Error::input(

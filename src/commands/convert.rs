@@ -1,12 +1,15 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use legible::checkpoint::{ModelFile, Weights};
 use legible::convert::{self, Options};
+use legible::infer::inline_toml;
 use legible::Error;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// A torch.save file (.pt / .pth): a state dict, or a checkpoint holding one.
+    /// A torch.save file (.pt / .pth / CleanRL's .cleanrl_model): a state dict, or a
+    /// checkpoint holding one; or a stable-baselines3 DQN / QR-DQN .zip (its online network).
     model: PathBuf,
     /// The safetensors file to write, overwritten if it exists (default: MODEL with a
     /// .safetensors extension, if no such file exists).
@@ -64,7 +67,14 @@ pub fn run(args: Args) -> Result<()> {
         Some(k) => format!("key '{k}' of "),
         None => String::new(),
     };
-    println!("read {from}{} ({})", args.model.display(), s.format);
+    match &s.sb3 {
+        Some(i) => println!(
+            "read {} (an SB3 {} archive)",
+            args.model.display(),
+            i.algorithm.name()
+        ),
+        None => println!("read {from}{} ({})", args.model.display(), s.format),
+    }
     println!(
         "wrote {}: {} tensors, {} parameters, dtypes {}",
         s.out.display(),
@@ -72,5 +82,15 @@ pub fn run(args: Args) -> Result<()> {
         s.parameters,
         dtypes.join(", ")
     );
+    // What a set file needs beside the weights, when legible can tell.
+    let written = Weights::read(&s.out, ModelFile::Safetensors)?;
+    match written.infer(&s.out) {
+        Ok(i) => println!(
+            "architecture: {} (inferred when the set file gives none): arch = {}",
+            i.recognised,
+            inline_toml(&i.spec)
+        ),
+        Err(e) => eprintln!("note: {e}"),
+    }
     Ok(())
 }

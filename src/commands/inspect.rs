@@ -2,11 +2,16 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use candle_core::Device;
+use legible::checkpoint::{ModelFile, Weights};
+use legible::infer::inline_toml;
 use legible::onnx::OnnxModel;
+use legible::policy::QNetwork;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// ONNX model file.
+    /// The model: ONNX (its graph), or weights (safetensors, a torch.save
+    /// state dict, CleanRL's .cleanrl_model, a stable-baselines3 .zip: the
+    /// inferred architecture, spaces and the set file entry).
     model: PathBuf,
     /// Also list the compiled plan's kernels (after folding and fusion).
     #[arg(long)]
@@ -14,6 +19,72 @@ pub struct Args {
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
+    match ModelFile::of(&args.model)? {
+        ModelFile::Onnx => onnx(args, device),
+        kind => weights(args, kind, device),
+    }
+}
+
+/// A weights file: what it is, the architecture inferred, the set entry.
+fn weights(args: Args, kind: ModelFile, device: &Device) -> Result<()> {
+    let path = &args.model;
+    let w = Weights::read(path, kind)?;
+    println!("model:        {}", path.display());
+    println!("file:         {}", w.source);
+    if let Some(i) = &w.sb3 {
+        println!("algorithm:    {}", i.algorithm.name());
+        println!(
+            "observations: Box {:?} {}{}",
+            i.observation_shape,
+            i.observation_dtype,
+            if i.scale_images {
+                " (images, divided by 255 before the network)"
+            } else {
+                ""
+            }
+        );
+        println!("actions:      Discrete({})", i.actions);
+        if let Some(a) = &i.net_arch {
+            println!("net_arch:     {a:?}");
+        }
+    }
+    let shapes = w.shapes();
+    let parameters: usize = shapes.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+    println!("tensors:      {} ({parameters} parameters)", shapes.len());
+    for (name, shape) in &shapes {
+        println!("  {name:<40} {shape:?}");
+    }
+    for note in &w.notes {
+        println!("note:         {note}");
+    }
+    let inferred = match w.infer(path) {
+        Ok(i) => i,
+        Err(e) => {
+            println!("architecture: not inferred");
+            return Err(e.into());
+        }
+    };
+    println!("recognised:   {}", inferred.recognised);
+    for note in &inferred.notes {
+        println!("assumed:      {note}");
+    }
+    let net = w.build(path, Some(&inferred.spec), device)?;
+    println!("input:        {}", net.input());
+    println!("output:       [N, {}]", inferred.spec.actions());
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "policy".into());
+    let name = name.strip_suffix(".cleanrl").unwrap_or(&name);
+    println!("set file entry (the arch is what legible infers; write it to override):");
+    println!("  [[policy]]");
+    println!("  name = {:?}", name);
+    println!("  model = {:?}", path.display().to_string());
+    println!("  arch = {}", inline_toml(&inferred.spec));
+    Ok(())
+}
+
+fn onnx(args: Args, device: &Device) -> Result<()> {
     let (info, plan) = OnnxModel::inspect(&args.model, device)?;
     println!("model:      {}", info.path.display());
     if !info.producer.is_empty() {

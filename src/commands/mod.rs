@@ -15,6 +15,7 @@ mod tunnel;
 use anyhow::Result;
 use candle_core::Device;
 use clap::{Parser, Subcommand};
+use legible::models::ArchSpec;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -37,7 +38,7 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Inputs, outputs, opset, op histogram, parameter count and unsupported ops of an ONNX model.
+    /// An ONNX model's inputs, outputs, opset, ops and plan; a weights file's (safetensors, torch.save, CleanRL, SB3 .zip) tensors, inferred architecture and set file entry.
     Inspect(inspect::Args),
     /// One forward pass: read states from .npy/.npz, write Q-values.
     Qvalues(qvalues::Args),
@@ -47,7 +48,7 @@ enum Command {
     Ops,
     /// Legible actions for states under a policy set: greedy vs legible and the observer's posterior.
     Act(act::Args),
-    /// Convert a PyTorch torch.save state dict or checkpoint to safetensors (no Python needed).
+    /// Convert a PyTorch torch.save state dict, a checkpoint or an SB3 .zip to safetensors (no Python needed).
     Convert(convert::Args),
     /// Serve a policy set over HTTP (KServe v2 and /v1/act) with dynamic batching.
     Serve(serve::Args),
@@ -121,4 +122,9 @@ fn default_sigpipe() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+}
+
+/// `--arch`: an architecture as a set file's inline `arch` table.
+fn parse_arch(text: &str) -> Result<ArchSpec, legible::Error> {
+    ArchSpec::parse_inline(text).map_err(|e| legible::Error::argument("--arch", e))
 }

@@ -2,13 +2,23 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
+use legible::checkpoint::{load_network, ModelFile};
 use legible::onnx::OnnxModel;
+use legible::policy::PolicySet;
+use legible::policy::QNetwork;
 use legible::{arrays, Error};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// ONNX model file.
+    /// The model: ONNX, safetensors, a torch.save state dict (.pt, .pth,
+    /// CleanRL's .cleanrl_model), a stable-baselines3 .zip, or a policy set
+    /// file (.toml: Q-values [N, C, A] of all its policies).
     model: PathBuf,
+    /// The architecture of a weights file, as a set file's `arch` table
+    /// (`{ kind = "mlp", input = 4, hidden = [64], actions = 2 }`); inferred
+    /// from the tensors when absent.
+    #[arg(long)]
+    arch: Option<String>,
     /// States: a .npy array (single-input models) or a .npz with one array per model input.
     #[arg(long, short)]
     input: PathBuf,
@@ -20,17 +30,35 @@ pub struct Args {
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
     super::output::Format::of(&args.output)?;
-    let model = OnnxModel::load(&args.model, device)?;
-    let arrays_in = arrays::read(&args.input)?;
-    let inputs = match_inputs(&model, arrays_in, &args.input)?;
-    let outputs = model.run_batched(&inputs)?;
-    let named: Vec<(String, Tensor)> = model
-        .info
-        .outputs
-        .iter()
-        .map(|o| o.name.clone())
-        .zip(outputs)
-        .collect();
+    let arch = args.arch.as_deref().map(super::parse_arch).transpose()?;
+    let named = if args
+        .model
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("toml"))
+    {
+        if arch.is_some() {
+            return Err(Error::argument("--arch", "a set file names its own architectures").into());
+        }
+        let set = PolicySet::load(&args.model, device)?;
+        let states = super::act::read_states(&set, &args.input)?;
+        vec![("q_values".to_string(), set.q_values(&states)?)]
+    } else if ModelFile::of(&args.model)? == ModelFile::Onnx && arch.is_none() {
+        let model = OnnxModel::load(&args.model, device)?;
+        let arrays_in = arrays::read(&args.input)?;
+        let inputs = match_inputs(&model, arrays_in, &args.input)?;
+        let outputs = model.run_batched(&inputs)?;
+        model
+            .info
+            .outputs
+            .iter()
+            .map(|o| o.name.clone())
+            .zip(outputs)
+            .collect()
+    } else {
+        let net = load_network(&args.model, arch.as_ref(), device)?;
+        let states = network_states(net.as_ref(), &args.input)?;
+        vec![("q_values".to_string(), net.forward(&states)?)]
+    };
     super::output::write(&args.output, &named, false)?;
     for (name, t) in &named {
         eprintln!(
@@ -41,6 +69,22 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The one array of states in `path`, in the network's dtype.
+fn network_states(net: &dyn QNetwork, path: &std::path::Path) -> Result<Tensor, Error> {
+    let mut given = arrays::read(path)?;
+    if given.len() != 1 {
+        return Err(Error::input(
+            "states",
+            format!(
+                "{} holds {} arrays: give one array of states",
+                path.display(),
+                given.len()
+            ),
+        ));
+    }
+    arrays::coerce("states", given.remove(0).1, net.input().dtype)
 }
 
 /// Pair the arrays of an .npy/.npz file with the model's inputs: by name,

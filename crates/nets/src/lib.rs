@@ -7,9 +7,15 @@
 //! tunnel networks) built from an [`ArchSpec`]. [`PaperTunnel`] is also a
 //! trainable candle-nn module (`legible train tunnel` uses it).
 //!
-//! What it may use: legible-core, legible-onnx, candle and candle-nn,
-//! safetensors, serde. Nothing above it: no policy sets, no legibility
-//! head, no server, no CLI.
+//! What it may use: legible-core, legible-onnx, legible-torch (checkpoints
+//! read as tensors), candle and candle-nn, safetensors, serde, serde_json
+//! (a safetensors header's metadata). Nothing above it: no policy sets, no
+//! legibility head, no server, no CLI.
+//!
+//! Any model file becomes a [`QNetwork`] through [`load_network`]: ONNX,
+//! safetensors, a `torch.save` state dict (CleanRL's `.cleanrl_model`) or
+//! an SB3 `.zip`, the architecture of weights given by an [`ArchSpec`] or
+//! inferred from the tensors' names and shapes ([`infer`]).
 //!
 //! The CartPole Q-network from its safetensors weights and from its ONNX
 //! export gives the same Q-values, and those PyTorch computed:
@@ -39,9 +45,13 @@
 
 #![warn(missing_docs)]
 
+pub mod checkpoint;
+pub mod infer;
 pub mod models;
 pub mod network;
 
+pub use checkpoint::{load_network, ModelFile, Weights};
+pub use infer::{infer, inline_toml, Inferred};
 pub use models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 pub use models::{ArchSpec, SafetensorsNetwork};
 pub use network::{OnnxNetwork, QNetwork, StateSpec};

@@ -189,3 +189,57 @@ impl PolicySetConfig {
         Ok(cfg)
     }
 }
+
+/// A set file written for model files given directly: one policy per file,
+/// named by its stem, the observer and legibility settings at their defaults.
+pub(crate) fn set_of_models(files: &[PathBuf]) -> Result<(PolicySetConfig, PathBuf)> {
+    let mut toml = String::new();
+    let mut names: Vec<String> = Vec::new();
+    for f in files {
+        if !f.exists() {
+            return Err(Error::Io {
+                path: f.clone(),
+                source: std::io::Error::from(std::io::ErrorKind::NotFound),
+            });
+        }
+        let abs = std::fs::canonicalize(f).map_err(|source| Error::Io {
+            path: f.clone(),
+            source,
+        })?;
+        let stem = f
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut name = if stem.is_empty() {
+            "policy".to_string()
+        } else {
+            stem
+        };
+        let mut k = 2;
+        while names.contains(&name) {
+            name = format!("{}-{k}", names.last().cloned().unwrap_or_default());
+            k += 1;
+        }
+        names.push(name.clone());
+        toml += &format!(
+            "[[policy]]\nname = {}\nmodel = {}\n",
+            toml_str(&name),
+            toml_str(&abs.to_string_lossy())
+        );
+    }
+    let origin = files[0].with_extension("set.toml");
+    let cfg = PolicySetConfig::parse(&toml, &origin)?;
+    Ok((cfg, origin))
+}
+
+fn toml_str(s: &str) -> String {
+    let escaped: String = s
+        .chars()
+        .flat_map(|c| match c {
+            '"' => vec!['\\', '"'],
+            '\\' => vec!['\\', '\\'],
+            c => vec![c],
+        })
+        .collect();
+    format!("\"{escaped}\"")
+}

@@ -7,20 +7,44 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device};
 
 use super::config::{NetworkConfig, PolicyConfig, PolicySetConfig};
-use super::network::{OnnxNetwork, QNetwork, StateSpec};
+use super::network::{QNetwork, StateSpec};
 use super::set::{PolicySet, SetForm, SetSettings};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
 use legible_core::error::{Error, Result};
 use legible_head::{LegibilityHead, PRIOR_TOLERANCE};
-use legible_nets::models::SafetensorsNetwork;
 
 impl PolicySet {
-    /// Read a policy set file and load every policy onto `device`.
+    /// Read a policy set file and load every policy onto `device`; a
+    /// model file instead of a set file (any kind [`legible_nets::load_network`] reads)
+    /// is a set of that one policy ([`Self::load_models`]).
     pub fn load(path: &Path, device: &Device) -> Result<PolicySet> {
+        if !is_set_file(path) {
+            return Self::load_models(&[path.to_path_buf()], device);
+        }
         let cfg = PolicySetConfig::from_file(path)?;
         Self::from_config(cfg, path, device)
+    }
+
+    /// A set of model files given directly: one policy per file, named by
+    /// its stem, architectures inferred, the observer and legibility
+    /// settings at their defaults; or, for one `.toml` path, that set file.
+    pub fn load_models(files: &[PathBuf], device: &Device) -> Result<PolicySet> {
+        match files {
+            [] => Err(Error::argument("--policies", "no files given")),
+            [one] if is_set_file(one) => Self::load(one, device),
+            _ => {
+                if let Some(t) = files.iter().find(|f| is_set_file(f)) {
+                    return Err(Error::argument(
+                        "--policies",
+                        format!("{} is a set file: load it on its own", t.display()),
+                    ));
+                }
+                let (cfg, origin) = super::config::set_of_models(files)?;
+                Self::from_config(cfg, &origin, device)
+            }
+        }
     }
 
     /// Build from a parsed file; relative paths are relative to `path`'s folder.
@@ -48,6 +72,11 @@ impl PolicySet {
             settings,
         })
     }
+}
+
+/// A policy set file: `.toml`.
+pub(crate) fn is_set_file(p: &Path) -> bool {
+    p.extension().is_some_and(|e| e.eq_ignore_ascii_case("toml"))
 }
 
 fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
@@ -103,48 +132,19 @@ fn state_spec(s: &super::config::StateConfig, path: &Path) -> Result<StateSpec> 
     })
 }
 
-/// Load one network file: ONNX, or safetensors with its `arch`.
-pub fn load_network(
+/// Load one network file (ONNX, safetensors, a `torch.save` state dict, an
+/// SB3 `.zip`: [`legible_nets::load_network`]) with its `arch`, or with the
+/// architecture inferred from its weights; errors name the policy.
+pub(crate) fn load_network(
     policy: &str,
     file: &Path,
     arch: Option<&legible_nets::models::ArchSpec>,
     device: &Device,
 ) -> Result<Box<dyn QNetwork>> {
-    let named = |e: Error| match e {
-        e @ Error::Policy { .. } => e,
+    legible_nets::load_network(file, arch, device).map_err(|e| match e {
+        e @ (Error::Policy { .. } | Error::Io { .. }) => e,
         e => Error::policy(policy, file, format!("{e:#}")),
-    };
-    let ext = file
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("")
-        .to_ascii_lowercase();
-    match (ext.as_str(), arch) {
-        ("onnx", None) => Ok(Box::new(OnnxNetwork::load(file, device).map_err(named)?)),
-        ("onnx", Some(_)) => Err(Error::policy(
-            policy,
-            file,
-            "an ONNX model carries its own architecture: remove `arch`",
-        )),
-        ("safetensors", Some(spec)) => Ok(Box::new(
-            SafetensorsNetwork::load(file, spec, device).map_err(named)?,
-        )),
-        ("safetensors", None) => Err(Error::policy(
-            policy,
-            file,
-            "safetensors holds weights only: add `arch = { kind = \"mlp\", ... }` (see the README)",
-        )),
-        ("pt" | "pth" | "bin" | "ckpt", _) => Err(Error::policy(
-            policy,
-            file,
-            "a PyTorch checkpoint: convert it first with `legible convert FILE --out FILE.safetensors`",
-        )),
-        _ => Err(Error::policy(
-            policy,
-            file,
-            "unknown model format: expected .onnx or .safetensors",
-        )),
-    }
+    })
 }
 
 type Loaded = (SetForm, StateSpec, usize);

@@ -40,9 +40,14 @@ impl std::fmt::Display for Format {
     }
 }
 
+/// What a zip archive is read from: the file, or the bytes of a
+/// `torch.save` file nested in another archive (an SB3 `policy.pth`).
+pub(crate) trait Source: Read + std::io::Seek + Send {}
+impl<T: Read + std::io::Seek + Send> Source for T {}
+
 enum Storages {
     Zip {
-        zip: Box<zip::ZipArchive<std::io::BufReader<std::fs::File>>>,
+        zip: Box<zip::ZipArchive<Box<dyn Source>>>,
         prefix: String,
         file_len: u64,
         cache: HashMap<String, Vec<u8>>,
@@ -97,6 +102,11 @@ fn first_bytes(path: &Path) -> Result<(Vec<u8>, u64)> {
     Ok((head, len))
 }
 
+/// Whether `head` starts a zip archive.
+pub(crate) fn is_zip(head: &[u8]) -> bool {
+    head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06")
+}
+
 impl Archive {
     /// Open a `torch.save` file: check and unpickle its object tree (a
     /// legacy file's storages are read too, a zip's wait for
@@ -106,10 +116,18 @@ impl Archive {
     /// cannot be read.
     pub fn open(path: &Path) -> Result<Archive> {
         let (head, len) = first_bytes(path)?;
-        if head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06") {
-            Self::open_zip(path, len)
+        if is_zip(&head) {
+            let file = std::fs::File::open(path).map_err(|source| Error::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            Self::open_zip(path, Box::new(std::io::BufReader::new(file)), len)
         } else if head.starts_with(&LEGACY_MAGIC[..4]) {
-            Self::open_legacy(path)
+            let data = std::fs::read(path).map_err(|source| Error::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            Self::open_legacy(path, data)
         } else if head.is_empty() {
             Err(bad(path, "the file is empty"))
         } else if head[0] == 0x80 {
@@ -136,12 +154,24 @@ impl Archive {
         }
     }
 
-    fn open_zip(path: &Path, file_len: u64) -> Result<Archive> {
-        let file = std::fs::File::open(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+    /// [`Archive::open`] on the bytes of a `torch.save` file held in
+    /// memory (an entry of another archive); `path` names it in messages.
+    pub fn from_bytes(path: &Path, data: Vec<u8>) -> Result<Archive> {
+        if is_zip(&data) {
+            let len = data.len() as u64;
+            Self::open_zip(path, Box::new(std::io::Cursor::new(data)), len)
+        } else if data.starts_with(&LEGACY_MAGIC[..4]) {
+            Self::open_legacy(path, data)
+        } else {
+            Err(bad(
+                path,
+                "neither a zip archive (torch.save since 1.6) nor a legacy torch.save pickle",
+            ))
+        }
+    }
+
+    fn open_zip(path: &Path, source: Box<dyn Source>, file_len: u64) -> Result<Archive> {
+        let mut zip = zip::ZipArchive::new(source)
             .map_err(|e| bad(path, format!("truncated or corrupt zip archive: {e}")))?;
         let names: Vec<String> = zip
             .file_names()
@@ -163,8 +193,8 @@ impl Archive {
             [] if names.iter().any(|n| n == "policy.pth") => {
                 return Err(bad(
                     path,
-                    "a stable-baselines3 model archive, not a torch.save file: unzip it and convert \
-                     its policy.pth (a DQN's online network is under --prefix q_net)",
+                    "a stable-baselines3 model archive, not a torch.save file: \
+                     legible_torch::read_state_dict reads it (its policy.pth)",
                 ))
             }
             [] => {
@@ -226,11 +256,7 @@ impl Archive {
         })
     }
 
-    fn open_legacy(path: &Path) -> Result<Archive> {
-        let data = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    fn open_legacy(path: &Path, data: Vec<u8>) -> Result<Archive> {
         let err = |e: String| bad(path, format!("legacy torch.save file: {e}"));
         if !data.starts_with(&LEGACY_MAGIC) {
             return Err(err("it starts like one but its magic number is wrong".into()));
@@ -320,23 +346,41 @@ impl Archive {
                     let mut e = zip
                         .by_name(&name)
                         .map_err(|e| format!("storage '{key}' (zip entry {name}): {e}"))?;
-                    if (need as u64) > e.size() || e.size() > *file_len {
+                    // torch.save writes each storage whole: an entry of
+                    // another size was cut or swapped, and its bytes are not
+                    // the weights.
+                    if e.size() != need as u64 {
                         return Err(format!(
-                            "storage '{key}' holds {} bytes, its tensors need {need} (truncated?)",
+                            "storage '{key}' (zip entry {name}) holds {} bytes but the pickle declares \
+                             {numel} {dtype:?} elements ({need} bytes): the file is truncated or corrupt",
                             e.size()
                         ));
                     }
-                    let mut buf = vec![0u8; need];
-                    e.read_exact(&mut buf)
+                    if e.size() > *file_len {
+                        return Err(format!(
+                            "storage '{key}' (zip entry {name}) claims {} bytes, more than the file",
+                            e.size()
+                        ));
+                    }
+                    // Read to the end, so the zip reader checks the entry's CRC.
+                    let mut buf = Vec::with_capacity(need);
+                    e.read_to_end(&mut buf)
                         .map_err(|err| format!("storage '{key}': {err} (truncated or corrupt?)"))?;
+                    if buf.len() != need {
+                        return Err(format!(
+                            "storage '{key}' (zip entry {name}) ends after {} of its {need} bytes: the file is truncated",
+                            buf.len()
+                        ));
+                    }
                     cache.insert(key.to_string(), buf);
                 }
                 &cache[key]
             }
         };
-        if bytes.len() < need {
+        if bytes.len() != need {
             return Err(format!(
-                "storage '{key}' holds {} bytes, its tensors need {need}",
+                "storage '{key}' holds {} bytes but the pickle declares {numel} {dtype:?} elements \
+                 ({need} bytes): the file is truncated or corrupt",
                 bytes.len()
             ));
         }

@@ -1,4 +1,4 @@
-//! **legible-torch**: the PyTorch checkpoint reader. May use: legible-core (error), candle (tensors, its pickle reader), safetensors, zip. Nothing above it.
+//! **legible-torch**: the PyTorch checkpoint reader. May use: legible-core (error), candle (tensors, its pickle reader), safetensors, zip, serde_json (SB3's `data`). Nothing above it.
 //!
 //! PyTorch `torch.save` files to safetensors, without Python.
 //!
@@ -19,8 +19,14 @@
 //!
 //! What it refuses, with the reason: TorchScript archives, opcodes beyond
 //! protocol 2 (`pickle_protocol=4`; protocol 3's BINBYTES), whole pickled
-//! modules (`torch.save(model)`), stable-baselines3 `model.zip` archives,
-//! quantized / sparse / meta tensors, big-endian files, and anything truncated.
+//! modules (`torch.save(model)`), quantized / sparse / meta tensors,
+//! big-endian files, and anything truncated or whose storages do not hold
+//! the bytes the pickle declares.
+//!
+//! A stable-baselines3 model archive (`model.zip`) is read too ([`sb3`]):
+//! its `policy.pth` state dict, restricted to the online network (`q_net.*`
+//! for DQN, `quantile_net.*` for QR-DQN), with what its `data` says about
+//! the spaces and `policy_kwargs` in [`StateDict::sb3`].
 //!
 //! The entry points are [`convert`] (what `legible convert` runs) and
 //! [`read_state_dict`], for the tensors without writing them.
@@ -49,15 +55,18 @@
 #![warn(missing_docs)]
 
 mod archive;
+pub mod sb3;
 mod scan;
 pub mod select;
 pub mod tensor;
 pub mod value;
 
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 pub use archive::{Archive, Format};
+pub use sb3::{Sb3Algorithm, Sb3Info};
 pub use tensor::{parse_float_dtype, RawTensor};
 pub use value::{Key, TensorRef, Value};
 
@@ -75,6 +84,9 @@ pub struct StateDict {
     pub tensors: Vec<RawTensor>,
     /// For the user: which key was picked, what was skipped or ignored.
     pub notes: Vec<String>,
+    /// What an SB3 archive's `data` says (spaces, `policy_kwargs`); None
+    /// for a plain `torch.save` file.
+    pub sb3: Option<Sb3Info>,
 }
 
 fn err(path: &Path, reason: impl Into<String>) -> Error {
@@ -85,13 +97,69 @@ fn err(path: &Path, reason: impl Into<String>) -> Error {
 }
 
 /// Read the state dict of `path`: under the dotted `key`, or found as
-/// [`select::select`] describes, tensors copied out contiguous. An
+/// [`select::select`] describes, tensors copied out contiguous; for an SB3
+/// archive, its online network's tensors (names kept: `q_net.q_net.0.weight`)
+/// and [`StateDict::sb3`]. An
 /// [`Error::Convert`] that says why for a file it refuses (see the crate
 /// docs), a key that is not there, an ambiguous choice, pickled code inside
 /// the state dict, or a view past its storage; [`Error::Io`] when the file
 /// cannot be read.
 pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
-    let mut archive = Archive::open(path)?;
+    if let Some((info, policy)) = open_sb3(path)? {
+        if key.is_some() {
+            return Err(Error::argument(
+                "--key",
+                "an SB3 archive's network is found by its algorithm: drop --key",
+            ));
+        }
+        let inner = path.join("policy.pth");
+        let archive = Archive::from_bytes(&inner, policy)?;
+        let mut sd = state_dict_of(archive, path, None)?;
+        let prefix = info.algorithm.online_prefix();
+        sd.tensors = filter_prefix(sd.tensors, prefix, false).map_err(|e| err(path, e))?;
+        sd.notes.push(format!(
+            "an SB3 {} archive: its online network ({prefix}.*), the target network left out",
+            info.algorithm.name()
+        ));
+        sd.sb3 = Some(info);
+        return Ok(sd);
+    }
+    state_dict_of(Archive::open(path)?, path, key)
+}
+
+/// An SB3 archive's `data` and `policy.pth` bytes; None for any other file.
+fn open_sb3(path: &Path) -> Result<Option<(Sb3Info, Vec<u8>)>> {
+    let io = |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    let mut head = Vec::with_capacity(4);
+    std::io::Read::by_ref(&mut file)
+        .take(4)
+        .read_to_end(&mut head)
+        .map_err(io)?;
+    if !archive::is_zip(&head) {
+        return Ok(None);
+    }
+    let Ok(mut zip) = zip::ZipArchive::new(std::io::BufReader::new(std::fs::File::open(path).map_err(io)?))
+    else {
+        // Archive::open says what is wrong with it.
+        return Ok(None);
+    };
+    let names: Vec<String> = zip
+        .file_names()
+        .filter_map(|n| n.ok().map(|n| n.into_owned()))
+        .collect();
+    if !sb3::is_sb3(&names) {
+        return Ok(None);
+    }
+    sb3::read(path, &mut zip, len).map(Some)
+}
+
+/// [`read_state_dict`] on an opened archive; `path` names the file.
+fn state_dict_of(mut archive: Archive, path: &Path, key: Option<&str>) -> Result<StateDict> {
     let (key, value, note) = select::select(&archive.root, key).map_err(|e| err(path, e))?;
     let mut refs = Vec::new();
     let mut skipped = Vec::new();
@@ -171,6 +239,7 @@ pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
         key,
         tensors,
         notes,
+        sb3: None,
     })
 }
 
@@ -204,6 +273,8 @@ pub struct Summary {
     pub out: PathBuf,
     /// [`StateDict::notes`]: which key was picked, what was skipped.
     pub notes: Vec<String>,
+    /// [`StateDict::sb3`]: what an SB3 archive's `data` says.
+    pub sb3: Option<Sb3Info>,
 }
 
 /// Keep the tensors under `prefix` (a dotted key prefix: `q_net` keeps
@@ -291,6 +362,11 @@ pub fn convert(input: &Path, out: &Path, opts: &Options) -> Result<Summary> {
     if let Some(k) = &sd.key {
         metadata.insert("source_key".into(), k.clone());
     }
+    // What the weights alone do not say (the observation space, SB3's
+    // image scaling), for the loader to infer the architecture from.
+    if let Some(info) = &sd.sb3 {
+        metadata.extend(info.to_metadata());
+    }
     write_safetensors(&tensors, out, metadata)?;
     Ok(Summary {
         format: sd.format,
@@ -300,5 +376,6 @@ pub fn convert(input: &Path, out: &Path, opts: &Options) -> Result<Summary> {
         dtypes,
         out: out.to_path_buf(),
         notes: sd.notes,
+        sb3: sd.sb3,
     })
 }

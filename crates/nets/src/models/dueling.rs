@@ -14,7 +14,7 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::layers::DenseStack;
 use super::mlp::{linear_layers, sequential_keys, MlpActivation};
@@ -23,7 +23,7 @@ use crate::network::StateSpec;
 
 /// The spec of a dueling network (`arch = { kind = "dueling", input = 6,
 /// actions = 3 }`); the output is `[N, actions]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DuelingConfig {
     /// Observation size.

@@ -5,7 +5,7 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::layers::DenseStack;
 use super::{Architecture, BuiltNetwork};
@@ -15,7 +15,7 @@ use legible_onnx::ops::activation::Activation;
 
 /// The spec of an MLP (`arch = { kind = "mlp", input = 4, actions = 2 }`):
 /// `input -> hidden[0] -> ... -> actions` Linear layers.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct MlpConfig {
     /// Observation size.
@@ -36,7 +36,21 @@ pub struct MlpConfig {
     pub prefix: String,
     /// Explicit key prefixes of the Linear layers, first to last, for
     /// models that do not follow the Sequential numbering.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub layers: Option<Vec<String>>,
+    /// Quantiles per action of a QR-DQN network (sb3-contrib): the last
+    /// layer gives `[N, quantiles, actions]` flat and the Q-values are the
+    /// mean over quantiles. 1 (the default) for a plain Q-network.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub quantiles: usize,
+}
+
+pub(crate) fn one() -> usize {
+    1
+}
+
+pub(crate) fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 fn default_hidden() -> Vec<usize> {
@@ -49,7 +63,7 @@ fn default_prefix() -> String {
 
 /// The hidden-layer activation of an MLP or dueling network, written in the
 /// spec as `"relu"`, `"tanh"` or `"sigmoid"`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MlpActivation {
     /// `max(x, 0)`; the default.
@@ -95,8 +109,15 @@ impl Mlp {
             None => sequential_keys(&cfg.prefix, n),
         };
         let activation = cfg.activation.as_activation();
+        let mut layers = linear_layers(&sizes[..n], &keys[..n - 1], &vb)?;
+        layers.push(output_layer(
+            sizes[n - 1],
+            cfg.actions,
+            cfg.quantiles,
+            vb.pp(&keys[n - 1]),
+        )?);
         Ok(Mlp {
-            layers: DenseStack::new(linear_layers(&sizes, &keys, &vb)?, activation, false),
+            layers: DenseStack::new(layers, activation, false),
             activation,
         })
     }
@@ -134,6 +155,27 @@ impl Module for Mlp {
 /// and activation modules: `prefix.0`, `prefix.2`, ...
 pub(crate) fn sequential_keys(prefix: &str, n: usize) -> Vec<String> {
     (0..n).map(|i| format!("{prefix}.{}", 2 * i)).collect()
+}
+
+/// The output Linear `input -> actions`; with `quantiles > 1` the file's
+/// layer gives `quantiles * actions` outputs (SB3-contrib's QR-DQN views
+/// them `[N, quantiles, actions]`), and the mean over quantiles, being
+/// linear, is folded into its weights: one `actions`-wide layer, which a
+/// set can still stack.
+pub(crate) fn output_layer(
+    input: usize,
+    actions: usize,
+    quantiles: usize,
+    vb: VarBuilder,
+) -> candle_core::Result<Linear> {
+    if quantiles <= 1 {
+        return candle_nn::linear(input, actions, vb);
+    }
+    let weight = vb.get((quantiles * actions, input), "weight")?;
+    let bias = vb.get(quantiles * actions, "bias")?;
+    let weight = weight.reshape((quantiles, actions, input))?.mean(0)?;
+    let bias = bias.reshape((quantiles, actions))?.mean(0)?;
+    Ok(Linear::new(weight, Some(bias)))
 }
 
 /// Linear layers `sizes[i] -> sizes[i + 1]` at `keys[i]`.

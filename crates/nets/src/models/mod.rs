@@ -32,7 +32,7 @@ use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Module, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::network::{conv_chunk_rows, forward_in_chunks, QNetwork, StateSpec};
 use legible_core::engine::dense::DenseLayer;
@@ -41,7 +41,7 @@ use legible_core::error::{Error, Result};
 /// Which architecture a safetensors file holds, with its sizes: the
 /// `arch = { kind = "...", ... }` table of a policy set file (unknown kinds
 /// and unknown fields are refused).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ArchSpec {
     /// `kind = "mlp"`: an MLP over f32 `[N, input]` ([`mlp`]).
@@ -126,12 +126,66 @@ impl ArchSpec {
     pub fn actions(&self) -> usize {
         self.architecture().actions()
     }
+
+    /// A spec written as a set file's inline table (`{ kind = "mlp", input
+    /// = 4, actions = 2 }`), or TOML's reason it is not one.
+    pub fn parse_inline(text: &str) -> std::result::Result<ArchSpec, String> {
+        #[derive(Deserialize)]
+        struct Entry {
+            arch: ArchSpec,
+        }
+        toml::from_str::<Entry>(&format!("arch = {text}"))
+            .map(|e| e.arch)
+            .map_err(|e| e.message().to_string())
+    }
+}
+
+/// Where a network's tensors are: a memory-mapped safetensors file, or
+/// tensors read out of a PyTorch checkpoint.
+pub enum Store {
+    /// A `.safetensors` file, mapped.
+    Mapped(MmapedSafetensors),
+    /// Tensors by name, already on the CPU in their file's dtype.
+    Memory(std::collections::HashMap<String, Tensor>),
+}
+
+impl Store {
+    fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        match self {
+            Store::Mapped(f) => f.get(name).ok().map(|v| v.shape().to_vec()),
+            Store::Memory(m) => m.get(name).map(|t| t.dims().to_vec()),
+        }
+    }
+
+    fn load(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
+        match self {
+            Store::Mapped(f) => f.load(name, dev),
+            Store::Memory(m) => m
+                .get(name)
+                .ok_or_else(|| candle_core::Error::Msg(format!("no tensor `{name}`")))?
+                .to_device(dev),
+        }
+    }
+
+    /// Every tensor's name and shape, sorted by name.
+    pub(crate) fn shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let mut v: Vec<(String, Vec<usize>)> = match self {
+            Store::Mapped(f) => f
+                .tensors()
+                .into_iter()
+                .map(|(k, v)| (k, v.shape().to_vec()))
+                .collect(),
+            Store::Memory(m) => m.iter().map(|(k, t)| (k.clone(), t.dims().to_vec())).collect(),
+        };
+        v.sort();
+        v
+    }
 }
 
 /// The file's tensors behind candle's `VarBuilder`, with errors that name
 /// the key and, for a shape mismatch, both shapes.
 struct Weights {
-    file: MmapedSafetensors,
+    file: Store,
     /// Sorted, for the missing-key message.
     keys: Vec<String>,
 }
@@ -166,11 +220,10 @@ impl SimpleBackend for Weights {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        let view = self.file.get(name).map_err(|_| self.missing(name))?;
-        if view.shape() != s.dims() {
+        let shape = self.file.shape(name).ok_or_else(|| self.missing(name))?;
+        if shape != s.dims() {
             return Err(candle_core::Error::Msg(format!(
-                "tensor `{name}` has shape {:?} in the file but the spec needs {:?}",
-                view.shape(),
+                "tensor `{name}` has shape {shape:?} in the file but the spec needs {:?}",
                 s.dims()
             )));
         }
@@ -185,13 +238,13 @@ impl SimpleBackend for Weights {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.file.get(name).is_ok()
+        self.file.shape(name).is_some()
     }
 }
 
 /// A candle error's message without the backtrace `RUST_BACKTRACE` adds
 /// or the path our own error names already.
-fn message(e: candle_core::Error) -> String {
+pub(crate) fn message(e: candle_core::Error) -> String {
     match e {
         candle_core::Error::WithBacktrace { inner, .. } | candle_core::Error::WithPath { inner, .. } => {
             message(*inner)
@@ -227,21 +280,41 @@ impl SafetensorsNetwork {
     /// Memory-map `path` and build `spec` from it on `device`. Errors name
     /// the file and, for a missing or misshapen tensor, its key.
     pub fn load(path: &Path, spec: &ArchSpec, device: &Device) -> Result<SafetensorsNetwork> {
-        let invalid = |reason: String| Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason,
-        };
+        Self::build(path, Self::map(path)?, spec, device)
+    }
+
+    /// The safetensors file at `path`, mapped: its tensors and metadata.
+    pub(crate) fn map(path: &Path) -> Result<Store> {
         std::fs::metadata(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,
         })?;
         // SAFETY: the file is mapped read-only; like every mmap it must not
         // be truncated while the network is alive, which the README says.
-        let file = unsafe { MmapedSafetensors::new(path) }
-            .map_err(|e| invalid(format!("not a readable safetensors file: {}", message(e))))?;
-        let mut keys: Vec<String> = file.tensors().into_iter().map(|(k, _)| k).collect();
-        keys.sort();
-        let vb = VarBuilder::from_backend(Box::new(Weights { file, keys }), DType::F32, device.clone());
+        let file = unsafe { MmapedSafetensors::new(path) }.map_err(|e| Error::InvalidModel {
+            path: path.to_path_buf(),
+            reason: format!("not a readable safetensors file: {}", message(e)),
+        })?;
+        Ok(Store::Mapped(file))
+    }
+
+    /// Build `spec` from `store`'s tensors; `path` names the file in errors.
+    pub(crate) fn build(
+        path: &Path,
+        store: Store,
+        spec: &ArchSpec,
+        device: &Device,
+    ) -> Result<SafetensorsNetwork> {
+        let invalid = |reason: String| Error::InvalidModel {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let keys: Vec<String> = store.shapes().into_iter().map(|(k, _)| k).collect();
+        let vb = VarBuilder::from_backend(
+            Box::new(Weights { file: store, keys }),
+            DType::F32,
+            device.clone(),
+        );
         let bad = |e| invalid(message(e));
         let host_kernels = legible_core::engine::host::is_host(device);
         let BuiltNetwork { module, dense } = spec.architecture().build(vb, host_kernels).map_err(bad)?;
@@ -253,6 +326,11 @@ impl SafetensorsNetwork {
             module,
             dense,
         })
+    }
+
+    /// The architecture it was built from.
+    pub fn spec(&self) -> &ArchSpec {
+        &self.spec
     }
 }
 

@@ -16,8 +16,10 @@
 //! Conv, ReLU, Conv, ReLU, Flatten, Linear, ReLU, Linear); SB3's DQN
 //! `CnnPolicy` writes its online network under `q_net` and the target
 //! network under `q_net_target` (`prefix = "q_net_target"` reads that one).
-//! SB3's CnnPolicy with a non-empty `net_arch` (hidden layers after the
-//! features) is not this architecture.
+//! SB3's CnnPolicy with a non-empty `net_arch` has those Linear layers
+//! after the features (`hidden`, keys `q_net.q_net.0`, `.2`, ...), and
+//! sb3-contrib's QR-DQN CnnPolicy (`prefix = "quantile_net"`) an output of
+//! `quantiles * actions`, averaged over quantiles (`quantiles`).
 
 use candle_core::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
@@ -26,11 +28,11 @@ use super::layers::{ConvLayer, DenseStack};
 use super::{Architecture, BuiltNetwork};
 use crate::network::StateSpec;
 use legible_onnx::ops::activation::Activation;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The spec of a Nature CNN (`arch = { kind = "nature_cnn", actions = 6 }`);
 /// only `actions` is required, the rest default to the Atari sizes.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct NatureCnnConfig {
     /// Stacked frames (input channels).
@@ -42,9 +44,18 @@ pub struct NatureCnnConfig {
     /// Frame width in pixels (84).
     #[serde(default = "default_side")]
     pub width: usize,
-    /// Width of the fully connected layer after the convolutions.
+    /// Width of the fully connected layer after the convolutions (SB3's
+    /// `features_dim`).
     #[serde(default = "default_features")]
     pub features: usize,
+    /// Widths of hidden Linear layers between the features and the output
+    /// (SB3's CnnPolicy `net_arch`; none by default and in CleanRL).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hidden: Vec<usize>,
+    /// Quantiles per action of a QR-DQN network: Q-values are the mean of
+    /// the output `[N, quantiles, actions]` over quantiles (1: plain DQN).
+    #[serde(default = "super::mlp::one", skip_serializing_if = "super::mlp::is_one")]
+    pub quantiles: usize,
     /// Number of actions `A`: the output is `[N, A]`.
     pub actions: usize,
     /// The input is multiplied by this before the first convolution.
@@ -54,6 +65,7 @@ pub struct NatureCnnConfig {
     #[serde(default)]
     pub layout: CnnLayout,
     /// First key component: "network" (cleanrl) or "q_net" (sb3) when absent.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub prefix: Option<String>,
 }
 
@@ -74,7 +86,7 @@ fn default_scale() -> f64 {
 }
 
 /// Which library's state-dict key names the file uses.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CnnLayout {
     /// CleanRL's `dqn_atari.py`: one `nn.Sequential` under `network`.
@@ -89,7 +101,30 @@ pub enum CnnLayout {
 const CONVS: [(usize, usize, usize); 3] = [(32, 8, 4), (64, 4, 2), (64, 3, 1)];
 
 impl NatureCnnConfig {
-    /// The key prefixes of conv 1-3, the feature Linear and the output Linear.
+    /// The key prefixes of conv 1-3, the feature Linear, then the head's
+    /// Linear layers (the `hidden` ones, then the output).
+    pub fn head_keys(&self) -> Vec<String> {
+        let n = self.hidden.len() + 1;
+        match self.layout {
+            CnnLayout::Cleanrl => {
+                let p = self.prefix.as_deref().unwrap_or("network");
+                (0..n).map(|i| format!("{p}.{}", 9 + 2 * i)).collect()
+            }
+            CnnLayout::Sb3 => {
+                let p = self.prefix.as_deref().unwrap_or("q_net");
+                // QR-DQN's QuantileNetwork names its head after itself.
+                let head = if p.starts_with("quantile_net") {
+                    "quantile_net"
+                } else {
+                    "q_net"
+                };
+                super::mlp::sequential_keys(&format!("{p}.{head}"), n)
+            }
+        }
+    }
+
+    /// The key prefixes of conv 1-3, the feature Linear and the first head
+    /// Linear (the output one without `hidden`).
     pub fn keys(&self) -> [String; 5] {
         match self.layout {
             CnnLayout::Cleanrl => {
@@ -103,7 +138,7 @@ impl NatureCnnConfig {
                     format!("{p}.features_extractor.cnn.2"),
                     format!("{p}.features_extractor.cnn.4"),
                     format!("{p}.features_extractor.linear.0"),
-                    format!("{p}.q_net.0"),
+                    self.head_keys()[0].clone(),
                 ]
             }
         }
@@ -157,14 +192,24 @@ impl NatureCnn {
         let first = &convs[0];
         let scaled = (first.weight() * cfg.scale)?;
         convs[0] = Conv2d::new(scaled, first.bias().cloned(), *first.config());
-        let fc = candle_nn::linear(flat, cfg.features, vb.pp(&keys[3]))?;
-        let out = candle_nn::linear(cfg.features, cfg.actions, vb.pp(&keys[4]))?;
+        let mut head = vec![candle_nn::linear(flat, cfg.features, vb.pp(&keys[3]))?];
+        let head_keys = cfg.head_keys();
+        let mut sizes = vec![cfg.features];
+        sizes.extend(&cfg.hidden);
+        let n = sizes.len();
+        head.extend(super::mlp::linear_layers(&sizes, &head_keys[..n - 1], &vb)?);
+        head.push(super::mlp::output_layer(
+            sizes[n - 1],
+            cfg.actions,
+            cfg.quantiles,
+            vb.pp(&head_keys[n - 1]),
+        )?);
         Ok(NatureCnn {
             convs: convs
                 .into_iter()
                 .map(|c| ConvLayer::new(c, Some(Activation::Relu)))
                 .collect(),
-            head: DenseStack::new(vec![fc, out], Activation::Relu, false),
+            head: DenseStack::new(head, Activation::Relu, false),
         })
     }
 

@@ -24,7 +24,7 @@
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Conv2dConfig, VarBuilder};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::layers::{ConvLayer, DenseStack};
 use super::mlp::{linear_layers, sequential_keys};
@@ -35,7 +35,7 @@ use legible_onnx::ops::activation::Activation;
 /// The spec of the embedding + shared-conv tunnel network
 /// (`arch = { kind = "tunnel" }`); every field defaults to the fixture's
 /// size.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TunnelConfig {
     /// Occupancy matrices per state (3), each run through the shared `phi`.
@@ -66,7 +66,7 @@ pub struct TunnelConfig {
 
 /// One `nn.Conv2d` of `phi` (square kernel; PyTorch's defaults for
 /// `stride` and `padding`).
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TunnelConv {
     /// Output channels.
