@@ -221,3 +221,38 @@ fn what_cannot_be_inferred_is_refused_naming_the_tensors() {
     );
     std::fs::remove_file(&tmp).ok();
 }
+
+#[test]
+fn a_static_batch_onnx_graph_runs_any_batch_in_chunks_of_it() {
+    // Exported with a fixed [8, 4] input: 20 rows are 8 + 8 + 4 padded to 8.
+    let path = dir().join("static_b8.onnx");
+    let net = load_network(&path, None, &Device::Cpu).unwrap();
+    let all = npy(&dir().join("static_b8.states.npy"));
+    let want = npy(&dir().join("static_b8.q.npy"));
+    for n in [20, 8, 3, 1] {
+        let q = net.forward(&all.narrow(0, 0, n).unwrap()).unwrap();
+        let d = max_diff(&q, &want.narrow(0, 0, n).unwrap());
+        assert!(d < TOL, "batch {n}: {d} off");
+    }
+}
+
+#[test]
+fn storages_that_do_not_hold_what_the_pickle_declares_are_refused() {
+    for (file, want) in [
+        (
+            "half.pt",
+            "holds 960 bytes but the pickle declares 480 F32 elements (1920 bytes)",
+        ),
+        (
+            "longer.pt",
+            "holds 1924 bytes but the pickle declares 480 F32 elements",
+        ),
+        ("removed.pt", "zip entry cleanrl_dqn_cartpole/data/0"),
+        // Refused before anything of that size is allocated.
+        ("huge.pt", "declares 1099511627776 F32 elements"),
+    ] {
+        let path = dir().join("storage").join(file);
+        let e = load_network(&path, None, &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains(want) && e.contains(file), "{file}: {e}");
+    }
+}

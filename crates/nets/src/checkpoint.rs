@@ -2,7 +2,7 @@
 //! `torch.save` state dict (`.pt`, `.pth`, CleanRL's `.cleanrl_model`) or
 //! a stable-baselines3 `.zip`. The stages: [`ModelFile::of`] (which kind,
 //! by content), [`Weights::read`] (tensors and what the file says besides,
-//! no network yet), [`Weights::spec`] (the given spec, or one inferred by
+//! no network yet), [`Weights::build`] (the given spec, or one inferred by
 //! [`crate::infer`]), then [`SafetensorsNetwork`]'s build.
 
 use std::collections::HashMap;

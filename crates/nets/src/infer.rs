@@ -151,7 +151,7 @@ fn frame(
     }
     let cells = flat / 64;
     let side = (cells as f64).sqrt().round() as usize;
-    if flat % 64 != 0 || side * side != cells || side == 0 {
+    if !flat.is_multiple_of(64) || side * side != cells || side == 0 {
         return Err(format!(
             "the Linear after the convolutions takes {flat} inputs, not 64 x a square: give the \
              frame size with arch = {{ kind = \"nature_cnn\", height = H, width = W, ... }}"

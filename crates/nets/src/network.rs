@@ -77,7 +77,7 @@ impl OnnxNetwork {
     /// Loads and plans an ONNX file for `device`. Errors
     /// ([`Error::InvalidModel`]) unless the graph has exactly one input and
     /// one output and the input's first axis is the batch (symbolic, or
-    /// fixed at 1) with every other axis fixed.
+    /// fixed at some k, run in chunks of k rows) with every other axis fixed.
     pub fn load(path: &Path, device: &Device) -> Result<OnnxNetwork> {
         let model = OnnxModel::load(path, device)?;
         let invalid = |reason: String| Error::InvalidModel {
@@ -94,14 +94,27 @@ impl OnnxNetwork {
         let spec = &model.info.inputs[0];
         let shape = spec.shape.clone().unwrap_or_default();
         let batched = matches!(shape.first(), Some(Dim::Affine { coeff: 1, offset: 0 }));
-        // A model exported with a fixed batch of 1 still serves one state.
-        let fixed_one = matches!(shape.first(), Some(Dim::Affine { coeff: 0, offset: 1 }));
-        if !(batched || fixed_one) {
-            return Err(invalid(format!(
-                "input '{}' has shape {}: expected the batch as its first axis",
-                spec.name,
-                spec.shape_string()
-            )));
+        // A graph exported with a fixed batch runs any batch in chunks of
+        // it (`OnnxModel::forward_rows`), when its output keeps that batch.
+        let fixed = model.fixed_batch().is_some();
+        if !(batched || fixed) {
+            let reason = match shape.first().and_then(|d| d.as_known()) {
+                Some(k) => format!(
+                    "input '{}' has shape {}: its batch (dimension 0) is fixed at {k} and its output {} \
+                     does not keep it, so it cannot run other batch sizes; re-export with a dynamic batch \
+                     (torch.onnx.export(..., dynamic_axes={{'{}': {{0: 'batch'}}}}), or dynamic=True)",
+                    spec.name,
+                    spec.shape_string(),
+                    model.info.outputs[0].shape_string(),
+                    spec.name
+                ),
+                None => format!(
+                    "input '{}' has shape {}: expected the batch as its first axis",
+                    spec.name,
+                    spec.shape_string()
+                ),
+            };
+            return Err(invalid(reason));
         }
         let dims = shape[1..]
             .iter()

@@ -228,6 +228,9 @@ impl OnnxModel {
     /// plan call whatever the batch. Errors for a model with more inputs or
     /// outputs, and where [`Self::run`] would.
     pub fn forward_rows(&self, rows: &Tensor) -> Result<Tensor> {
+        if let Some(k) = self.fixed_batch() {
+            return self.forward_fixed(rows, k);
+        }
         let chunk = self.chunk_rows(rows)?;
         let Some(stages) = self.stages(rows, chunk) else {
             return legible_core::engine::chunks::forward_in_chunks(rows, chunk, |part| {
@@ -274,6 +277,50 @@ impl OnnxModel {
             };
         }
         Ok(x)
+    }
+
+    /// The batch a graph exported with a static batch takes: `k` when its
+    /// one input's axis 0 is fixed at `k` and its one output's is too (a
+    /// `[1, 4] -> [1, 2]` export); None for a symbolic batch.
+    pub fn fixed_batch(&self) -> Option<usize> {
+        let first = |v: &ValueSpec| v.shape.as_ref()?.first().copied()?.as_known();
+        match (self.info.inputs.as_slice(), self.info.outputs.as_slice()) {
+            ([i], [o]) => match (first(i), first(o)) {
+                (Some(k), Some(ko)) if k == ko && k > 0 => Some(k as usize),
+                _ => None,
+            },
+            _ => None,
+        }
+    }
+
+    /// `rows` through a static-batch graph in chunks of its `k` rows, the
+    /// last chunk padded with copies of its last row and the padding's
+    /// outputs dropped: any batch size, as with a symbolic batch.
+    fn forward_fixed(&self, rows: &Tensor, k: usize) -> Result<Tensor> {
+        let n = rows.dims().first().copied().unwrap_or(0);
+        if n == k {
+            return Ok(self.plan.run(std::slice::from_ref(rows))?.swap_remove(0));
+        }
+        let err = |e| legible_core::Error::tensor("splitting the batch into the graph's fixed batch", e);
+        let mut parts = Vec::with_capacity(n.div_ceil(k));
+        for start in (0..n).step_by(k) {
+            let take = k.min(n - start);
+            let mut part = rows.narrow(0, start, take).map_err(err)?;
+            if take < k {
+                let last = part.narrow(0, take - 1, 1).map_err(err)?;
+                let pad: Vec<&Tensor> = std::iter::once(&part)
+                    .chain(std::iter::repeat_n(&last, k - take))
+                    .collect();
+                part = Tensor::cat(&pad, 0).map_err(err)?;
+            }
+            let out = self.plan.run(&[part])?.swap_remove(0);
+            parts.push(out.narrow(0, 0, take).map_err(err)?);
+        }
+        match parts.len() {
+            0 => Err(legible_core::Error::input("states", "an empty batch")),
+            1 => Ok(parts.swap_remove(0)),
+            _ => Tensor::cat(&parts, 0).map_err(err),
+        }
     }
 
     /// The stages `forward_rows` runs `rows` through, each with its chunk
