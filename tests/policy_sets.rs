@@ -318,9 +318,9 @@ fn load_errors_name_the_policy_and_the_file() {
             vec!["'a'", "missing.onnx"],
         ),
         (
-            "[[policy]]\nname = \"a\"\nmodel = \"left.safetensors\"\n",
-            "safetensors without arch",
-            vec!["'a'", "left.safetensors", "arch"],
+            "[[policy]]\nname = \"a\"\nmodel = \"set.toml\"\n",
+            "not a model file",
+            vec!["'a'", "set.toml", "not a model legible reads"],
         ),
         (
             "[[policy]]\nname = \"a\"\nmodel = \"left.safetensors\"\narch = { kind = \"mlp\", input = 4, hidden = [120, 84], actions = 2, prefix = \"q_net\" }\n",
@@ -333,9 +333,9 @@ fn load_errors_name_the_policy_and_the_file() {
             vec!["'a'", "network.0.weight", "64"],
         ),
         (
-            "[[policy]]\nname = \"a\"\nmodel = \"left.pt\"\n",
-            "a PyTorch checkpoint",
-            vec!["'a'", "legible convert"],
+            "[[policy]]\nname = \"a\"\nmodel = \"left.pt\"\narch = { kind = \"mlp\", input = 4, hidden = [64], actions = 2 }\n",
+            "a PyTorch checkpoint read directly, with a spec that does not fit",
+            vec!["'a'", "left.pt", "network.0.weight"],
         ),
         (
             "[[policy]]\nname = \"a\"\nmodel = \"left.onnx\"\n[[policy]]\nname = \"b\"\nmodel = \"../../tests/fixtures/onnx/sb3_dqn/legacy.onnx\"\n",
@@ -410,5 +410,27 @@ fn view_errors_name_the_policy() {
         if needle != "every policy has a `view`" {
             assert!(err.contains("'red'"), "{err}");
         }
+    }
+}
+
+#[test]
+fn torch_and_safetensors_files_load_without_an_arch() {
+    // The weights say what they are (nets::infer); the same Q-values as the ONNX export.
+    let t = targets();
+    let onnx = load_text(&t, "[[policy]]\nname = \"a\"\nmodel = \"left.onnx\"\n").unwrap();
+    let states = Tensor::randn(0f32, 1.0, (5, 4), &Device::Cpu).unwrap();
+    let want = onnx.q_values(&states).unwrap();
+    for file in ["left.pt", "left.safetensors"] {
+        let set = load_text(&t, &format!("[[policy]]\nname = \"a\"\nmodel = \"{file}\"\n")).unwrap();
+        let q = set.q_values(&states).unwrap();
+        let d = (q - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-4, "{file}: {d} off");
     }
 }

@@ -142,7 +142,7 @@ pub(crate) fn load_network(
     device: &Device,
 ) -> Result<Box<dyn QNetwork>> {
     legible_nets::load_network(file, arch, device).map_err(|e| match e {
-        e @ (Error::Policy { .. } | Error::Io { .. }) => e,
+        e @ Error::Policy { .. } => e,
         e => Error::policy(policy, file, format!("{e:#}")),
     })
 }
