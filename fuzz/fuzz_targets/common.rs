@@ -2,6 +2,8 @@
 //! size; the loaders must refuse it, not allocate it) and a scratch folder
 //! per process for the loaders that read paths.
 
+#![allow(dead_code)] // each target uses part of it
+
 use std::path::PathBuf;
 
 /// Every target runs under a 256 MiB limit.
