@@ -98,3 +98,14 @@ def test_same_message_as_the_cli(cli, tmp_path):
     with pytest.raises(FileNotFoundError) as e:
         legible.PolicySet.load(missing)
     assert str(e.value) == cli_message
+
+
+def test_sb3_and_cleanrl_checkpoints_load_as_they_are():
+    # Real SB3 / CleanRL files (scripts/make_checkpoint_fixtures.py),
+    # architectures inferred; Q-values as the libraries computed them.
+    d = MODELS.parent / "tests" / "fixtures" / "checkpoints"
+    s = legible.PolicySet.load([d / "sb3_dqn_cartpole.zip", d / "cleanrl_dqn_cartpole.cleanrl_model"])
+    assert s.names == ["sb3_dqn_cartpole", "cleanrl_dqn_cartpole"]
+    states = np.load(d / "sb3_dqn_cartpole.states.npy")
+    q = s.q_values(states)
+    assert np.abs(q[0] - np.load(d / "sb3_dqn_cartpole.q.npy")).max() < 1e-5

@@ -3,7 +3,7 @@
 //! a stable-baselines3 `.zip`. The stages: [`ModelFile::of`] (which kind,
 //! by content), [`Weights::read`] (tensors and what the file says besides,
 //! no network yet), [`Weights::build`] (the given spec, or one inferred by
-//! [`crate::infer`]), then [`SafetensorsNetwork`]'s build.
+//! [`mod@crate::infer`]), then [`SafetensorsNetwork`]'s build.
 
 use std::collections::HashMap;
 use std::io::Read;

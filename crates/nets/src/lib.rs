@@ -15,7 +15,7 @@
 //! Any model file becomes a [`QNetwork`] through [`load_network`]: ONNX,
 //! safetensors, a `torch.save` state dict (CleanRL's `.cleanrl_model`) or
 //! an SB3 `.zip`, the architecture of weights given by an [`ArchSpec`] or
-//! inferred from the tensors' names and shapes ([`infer`]).
+//! inferred from the tensors' names and shapes ([`mod@infer`]).
 //!
 //! The CartPole Q-network from its safetensors weights and from its ONNX
 //! export gives the same Q-values, and those PyTorch computed:
