@@ -46,7 +46,15 @@ impl Format {
 /// the first array only when `first_for_npy` (the CLI's documented
 /// shortcut: `act --output a.npy` writes the actions), else exactly one.
 pub fn write(path: &Path, named: &[(String, Tensor)], first_for_npy: bool) -> Result<(), Error> {
-    match Format::of(path)? {
+    let format = Format::of(path)?;
+    // `--output runs/q.csv` in a fresh clone: make the folder, as `train` does.
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    }
+    match format {
         Format::Npy if first_for_npy => arrays::write(path, &named[..1.min(named.len())]),
         Format::Npy | Format::Npz => arrays::write(path, named),
         Format::Csv => save(path, &csv(named)?),

@@ -152,8 +152,10 @@ pub enum Error {
         reason: String,
     },
 
-    /// A `torch.save` checkpoint that `legible-torch` refuses to convert.
-    #[error("cannot convert {path}: {reason}")]
+    /// A `torch.save` checkpoint (or SB3 / CleanRL file) that `legible-torch`
+    /// cannot read, whichever command reads it (`convert`, `qvalues`, `act`, a
+    /// set), or a converted file that cannot be written.
+    #[error("checkpoint {path}: {reason}")]
     Convert {
         /// The checkpoint (or the output file, for a write failure).
         path: PathBuf,
