@@ -6,9 +6,14 @@
 
 use std::ops::RangeInclusive;
 
-/// The default-domain opsets the importer implements (what `legible ops`
-/// says): PyTorch exports 9 to 20, SB3 / CleanRL exports commonly 11 to 17.
-pub const OPSETS: RangeInclusive<i64> = 7..=23;
+/// The default-domain opsets the importer accepts (what `legible ops`
+/// says): PyTorch exports 9 to 20 by default, SB3 / CleanRL exports commonly
+/// 11 to 17, and `opset_version` can ask for anything up to the newest the
+/// `onnx` package defines (28 in onnx 1.23). An export names the opset its
+/// exporter was asked for, not the newest one its ops need, so refusing past
+/// what the fixtures use would refuse working files; what an op's builder
+/// does not support (an attribute, a dtype) is still refused by name.
+pub const OPSETS: RangeInclusive<i64> = 7..=28;
 
 const ANY: usize = usize::MAX;
 
