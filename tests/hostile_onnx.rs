@@ -160,7 +160,7 @@ fn conv_pads_of_2_pow_40_are_refused() {
 #[test]
 fn opsets_out_of_range_or_missing_are_refused() {
     let relu = || vec![common::node("Relu", &["x"], "y", vec![])];
-    for v in [1, 6, 9999, -5] {
+    for v in [1, 6, 29, 9999, -5] {
         let mut m = model(relu(), vec![]);
         m.opset_import[0].version = v;
         let e = plan_err(m);
@@ -170,8 +170,8 @@ fn opsets_out_of_range_or_missing_are_refused() {
     m.opset_import.clear();
     let e = plan_err(m);
     assert!(e.contains("imports no opset"), "{e}");
-    // "ai.onnx" is the default domain's other name; 9..20 is what exporters write.
-    for v in [9, 11, 17, 20] {
+    // "ai.onnx" is the default domain's other name; 9..20 is what exporters write by default, 28 the newest onnx 1.23 defines.
+    for v in [9, 11, 17, 20, 23, 28] {
         let mut m = model(relu(), vec![]);
         m.opset_import[0].domain = "ai.onnx".into();
         m.opset_import[0].version = v;
