@@ -247,7 +247,7 @@ fn main() {
     for &mb in &a.max_batch {
         let compute = full_batch_compute(&set, &tensor, mb.min(256));
         let config = ServerConfig {
-            policies: a.set.clone(),
+            policies: Some(a.set.clone()),
             addr: "127.0.0.1:0".parse().unwrap(),
             max_batch: mb,
             max_queue_delay_us: a.delay_us,

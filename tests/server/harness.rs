@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use legible::policy::PolicySet;
-use legible::server::{EngineGate, Server, ServerConfig};
+use legible::server::{EngineGate, ModelSource, Server, ServerConfig};
 use serde_json::Value;
 
 pub fn set_path(name: &str) -> PathBuf {
@@ -22,6 +22,8 @@ pub fn load_set(name: &str) -> PolicySet {
 
 pub struct TestServer {
     pub base: String,
+    /// The gRPC address (host:port), when `grpc_addr` was set.
+    pub grpc: Option<String>,
     pub gate: Arc<EngineGate>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<legible::Result<()>>>,
@@ -30,12 +32,48 @@ pub struct TestServer {
 impl TestServer {
     /// Starts a server for fixture set `set` on 127.0.0.1:0.
     pub fn start(set: &str, tweak: impl FnOnce(&mut ServerConfig)) -> TestServer {
+        Self::start_models(set_path(set), tweak, |config| {
+            let path = config.policies.as_deref().unwrap();
+            let set = PolicySet::load(path, &Device::Cpu)?;
+            Ok(vec![ModelSource {
+                name: set.name().to_string(),
+                version: 1,
+                set: Ok(set),
+            }])
+        })
+    }
+
+    /// Starts a server for every model of the repository `dir`
+    /// (`--model-repository`) on 127.0.0.1:0.
+    pub fn start_repository(dir: PathBuf) -> TestServer {
         let mut config = ServerConfig {
-            policies: set_path(set),
+            addr: "127.0.0.1:0".parse().unwrap(),
+            ..ServerConfig::default()
+        };
+        config.model_repository = Some(dir);
+        Self::spawn(config, |config| {
+            legible::server::load_repository(config.model_repository.as_deref().unwrap(), &Device::Cpu)
+        })
+    }
+
+    fn start_models(
+        set: PathBuf,
+        tweak: impl FnOnce(&mut ServerConfig),
+        load: impl FnOnce(&ServerConfig) -> legible::Result<Vec<ModelSource>> + Send + 'static,
+    ) -> TestServer {
+        let mut config = ServerConfig {
+            policies: Some(set),
             addr: "127.0.0.1:0".parse().unwrap(),
             ..ServerConfig::default()
         };
         tweak(&mut config);
+        Self::spawn(config, load)
+    }
+
+    fn spawn(
+        config: ServerConfig,
+        load: impl FnOnce(&ServerConfig) -> legible::Result<Vec<ModelSource>> + Send + 'static,
+    ) -> TestServer {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let thread = std::thread::spawn(move || {
@@ -45,10 +83,10 @@ impl TestServer {
                 .build()
                 .expect("runtime");
             rt.block_on(async move {
-                let set = PolicySet::load(&config.policies, &Device::Cpu)?;
-                let server = Server::bind(config, set).await?;
+                let models = load(&config)?;
+                let server = Server::bind_models(config, models).await?;
                 ready_tx
-                    .send((server.local_addr(), server.engine_gate()))
+                    .send((server.local_addr(), server.grpc_addr(), server.engine_gate()))
                     .unwrap();
                 server
                     .run(async move {
@@ -57,11 +95,12 @@ impl TestServer {
                     .await
             })
         });
-        let (addr, gate) = ready_rx
+        let (addr, grpc, gate) = ready_rx
             .recv_timeout(Duration::from_secs(60))
             .expect("the server did not start");
         TestServer {
             base: format!("http://{addr}"),
+            grpc: grpc.map(|a| a.to_string()),
             gate,
             stop: Some(stop),
             thread: Some(thread),
@@ -98,11 +137,17 @@ impl TestServer {
     }
 
     /// The value of one metric line, e.g. `legible_queue_depth` or
-    /// `legible_batch_requests_bucket{le="1"}`; 0 if absent.
+    /// `legible_batch_requests_bucket{le="1"}`, its `model` and `version`
+    /// labels left out (these servers have one model); 0 if absent.
     pub fn metric(&self, series: &str) -> f64 {
         let text = self.get("/metrics").body;
         text.lines()
-            .find_map(|l| l.strip_prefix(series).and_then(|r| r.strip_prefix(' ')))
+            .map(without_model)
+            .find_map(|l| {
+                l.strip_prefix(series)
+                    .map(str::to_string)
+                    .and_then(|r| r.strip_prefix(' ').map(str::to_string))
+            })
             .map(|v| v.trim().parse().unwrap())
             .unwrap_or(0.0)
     }
@@ -223,4 +268,25 @@ pub fn post_binary(url: &str, json_len: usize, body: &[u8]) -> RawReply {
         header_length,
         body,
     }
+}
+
+/// A metric line without its leading `model="…",version="…"` labels.
+pub fn without_model(line: &str) -> String {
+    let Some(at) = line.find("{model=\"") else {
+        return line.to_string();
+    };
+    let rest = &line[at + 1..];
+    let Some(v) = rest.find("version=\"") else {
+        return line.to_string();
+    };
+    let after = &rest[v + 9..];
+    let Some(end) = after.find('"') else {
+        return line.to_string();
+    };
+    let tail = &after[end + 1..];
+    let tail = tail
+        .strip_prefix(',')
+        .map(|t| format!("{{{t}"))
+        .unwrap_or_else(|| tail.trim_start_matches('}').to_string());
+    format!("{}{tail}", &line[..at])
 }

@@ -8,5 +8,7 @@ mod batching;
 mod binary;
 mod episodes;
 mod errors;
+mod grpc;
 mod protocol;
+mod repository;
 mod triton;

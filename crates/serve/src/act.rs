@@ -20,11 +20,14 @@ use serde_json::Value;
 use super::episodes::EpisodeState;
 use super::infer::{self, AppState, Episode, EpisodeOut, Inference, RowResult};
 use super::reply::ApiError;
+use super::repository::Served;
 use super::state::{kind, StateBuilder};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ActRequest {
+    /// The model to ask (default: the server's first model, by name).
+    model: Option<String>,
     state: Option<Value>,
     states: Option<Vec<Value>>,
     policy: Option<Value>,
@@ -68,9 +71,13 @@ pub enum ActReply {
     Many(BatchResponse),
 }
 
-pub async fn handle(app: &AppState, body: &[u8]) -> Result<ActReply, ApiError> {
+pub async fn handle(served: &Served, body: &[u8]) -> Result<ActReply, ApiError> {
     let req: ActRequest = serde_json::from_slice(body)
         .map_err(|e| ApiError::bad_request(format!("malformed request body: {e}")))?;
+    let app: &AppState = match &req.model {
+        None => served.default_model()?,
+        Some(name) => served.find(name, None)?,
+    };
     let (single, inf) = parse(app, req)?;
     let names: Vec<String> = inf
         .pursued

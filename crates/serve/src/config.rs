@@ -15,9 +15,22 @@ use legible_core::error::{Error, Result};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServerConfig {
-    /// The policy set file (TOML) to serve.
-    #[arg(long, env = "LEGIBLE_POLICIES")]
-    pub policies: PathBuf,
+    /// The policy set file (TOML) or model file to serve, as the one model
+    /// (version 1); or give `--model-repository`.
+    #[arg(
+        long,
+        env = "LEGIBLE_POLICIES",
+        required_unless_present = "model_repository",
+        conflicts_with = "model_repository"
+    )]
+    pub policies: Option<PathBuf>,
+
+    /// A Triton-style model repository: every `DIR/<name>/<version>/`
+    /// holding `set.toml` or `model.onnx` is served as model `<name>`,
+    /// version `<version>` (the highest by default), each with its own
+    /// batcher and engine thread.
+    #[arg(long, env = "LEGIBLE_MODEL_REPOSITORY")]
+    pub model_repository: Option<PathBuf>,
 
     /// Address to listen on (port 0: any free port, printed at start-up).
     #[arg(long, env = "LEGIBLE_ADDR", default_value = "127.0.0.1:8080")]
@@ -76,7 +89,8 @@ pub struct ServerConfig {
 impl Default for ServerConfig {
     fn default() -> Self {
         ServerConfig {
-            policies: PathBuf::new(),
+            policies: None,
+            model_repository: None,
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
             grpc_addr: None,
             max_batch: 64,

@@ -17,8 +17,9 @@ use tonic::{Request, Response, Status};
 
 use super::binary;
 use super::infer::{is_ready, AppState};
-use super::kserve::{self, InferInput, InferRequest, RequestedOutput, VERSION};
+use super::kserve::{self, InferInput, InferRequest, RequestedOutput};
 use super::reply::ApiError;
+use super::repository::Served;
 use super::triton;
 
 /// The messages and the service trait generated from
@@ -31,14 +32,14 @@ pub mod pb {
 use pb::grpc_inference_service_server::{GrpcInferenceService, GrpcInferenceServiceServer};
 
 /// The gRPC service as an axum router (HTTP/2), for its own listener.
-pub fn router(app: Arc<AppState>) -> axum::Router {
+pub fn router(app: Arc<Served>) -> axum::Router {
     let limit = app.config.max_body_bytes;
     let service = GrpcInferenceServiceServer::new(Grpc { app }).max_decoding_message_size(limit);
     tonic::service::Routes::new(service).into_axum_router()
 }
 
 struct Grpc {
-    app: Arc<AppState>,
+    app: Arc<Served>,
 }
 
 /// An [`ApiError`] as the gRPC status of the same meaning.
@@ -64,21 +65,10 @@ impl Grpc {
         r.map(Response::new).map_err(status)
     }
 
-    /// The version the request names ("" for the default), or 404.
-    fn check(&self, name: &str, version: &str) -> Result<String, ApiError> {
-        let m = &self.app.model;
-        if name != m.name {
-            return Err(ApiError::not_found(format!(
-                "unknown model '{name}': this server serves '{}'",
-                m.name
-            )));
-        }
-        if !version.is_empty() && version != VERSION {
-            return Err(ApiError::not_found(format!(
-                "unknown version '{version}' of model '{name}' (versions: {VERSION})"
-            )));
-        }
-        Ok(VERSION.to_string())
+    /// The model and version the request names ("": the default
+    /// version), or NOT_FOUND / UNAVAILABLE saying why not.
+    fn check(&self, name: &str, version: &str) -> Result<&Arc<AppState>, ApiError> {
+        self.app.find(name, Some(version))
     }
 }
 
@@ -132,7 +122,11 @@ fn model_config(c: &Value) -> pb::ModelConfig {
         backend: text(&c["backend"]),
         version_policy: Some(pb::ModelVersionPolicy {
             policy_choice: Some(pb::model_version_policy::PolicyChoice::Latest(
-                pb::model_version_policy::Latest { num_versions: 1 },
+                pb::model_version_policy::Latest {
+                    num_versions: c["version_policy"]["latest"]["num_versions"]
+                        .as_u64()
+                        .unwrap_or(1) as u32,
+                },
             )),
         }),
         max_batch_size: c["max_batch_size"].as_i64().unwrap_or(0) as i32,
@@ -323,7 +317,7 @@ impl GrpcInferenceService for Grpc {
         &self,
         _: Request<pb::ServerReadyRequest>,
     ) -> Result<Response<pb::ServerReadyResponse>, Status> {
-        let ready = is_ready(&self.app);
+        let ready = self.app.is_ready();
         self.answer("ServerReady", Ok(pb::ServerReadyResponse { ready }))
     }
 
@@ -332,7 +326,7 @@ impl GrpcInferenceService for Grpc {
         r: Request<pb::ModelReadyRequest>,
     ) -> Result<Response<pb::ModelReadyResponse>, Status> {
         let r = r.into_inner();
-        let ready = self.check(&r.name, &r.version).is_ok() && is_ready(&self.app);
+        let ready = self.check(&r.name, &r.version).is_ok_and(|m| is_ready(m));
         self.answer("ModelReady", Ok(pb::ModelReadyResponse { ready }))
     }
 
@@ -353,11 +347,11 @@ impl GrpcInferenceService for Grpc {
         r: Request<pb::ModelMetadataRequest>,
     ) -> Result<Response<pb::ModelMetadataResponse>, Status> {
         let r = r.into_inner();
-        let m = self.check(&r.name, &r.version).map(|_| {
-            let j = kserve::metadata(&self.app);
+        let m = self.check(&r.name, &r.version).map(|app| {
+            let j = kserve::metadata(app);
             pb::ModelMetadataResponse {
                 name: text(&j["name"]),
-                versions: vec![VERSION.to_string()],
+                versions: app.versions.clone(),
                 platform: text(&j["platform"]),
                 inputs: tensor_metadata(&j["inputs"]),
                 outputs: tensor_metadata(&j["outputs"]),
@@ -373,10 +367,10 @@ impl GrpcInferenceService for Grpc {
         let start = Instant::now();
         let r = r.into_inner();
         let run = async {
-            let version = self.check(&r.model_name, &r.model_version)?;
-            let model_name = r.model_name.clone();
+            let app = self.check(&r.model_name, &r.model_version)?;
+            let (model_name, version) = (r.model_name.clone(), app.version.clone());
             let req = infer_request(r)?;
-            let tensors = kserve::run(&self.app, &req).await?;
+            let tensors = kserve::run(app, &req).await?;
             let mut outputs = Vec::with_capacity(tensors.len());
             let mut raw = Vec::with_capacity(tensors.len());
             for t in &tensors {
@@ -412,21 +406,17 @@ impl GrpcInferenceService for Grpc {
         r: Request<pb::ModelStatisticsRequest>,
     ) -> Result<Response<pb::ModelStatisticsResponse>, Status> {
         let r = r.into_inner();
+        // No name: every model that loaded.
         let checked = if r.name.is_empty() {
-            Ok(String::new())
+            Ok(self.app.loaded().collect::<Vec<_>>())
         } else {
-            self.check(&r.name, &r.version)
+            self.check(&r.name, &r.version).map(|m| vec![m])
         };
-        let s = checked.map(|_| {
-            let j = triton::stats(&self.app);
-            pb::ModelStatisticsResponse {
-                model_stats: j["model_stats"]
-                    .as_array()
-                    .into_iter()
-                    .flatten()
-                    .map(model_statistics)
-                    .collect(),
-            }
+        let s = checked.map(|models| pb::ModelStatisticsResponse {
+            model_stats: models
+                .into_iter()
+                .map(|m| model_statistics(&triton::stats(m)))
+                .collect(),
         });
         self.answer("ModelStatistics", s)
     }
@@ -447,7 +437,7 @@ impl GrpcInferenceService for Grpc {
                         name: text(&m["name"]),
                         version: text(&m["version"]),
                         state: text(&m["state"]),
-                        reason: String::new(),
+                        reason: text(&m["reason"]),
                     })
                     .collect(),
             });
@@ -459,8 +449,8 @@ impl GrpcInferenceService for Grpc {
         r: Request<pb::ModelConfigRequest>,
     ) -> Result<Response<pb::ModelConfigResponse>, Status> {
         let r = r.into_inner();
-        let c = self.check(&r.name, &r.version).map(|_| pb::ModelConfigResponse {
-            config: Some(model_config(&triton::config(&self.app))),
+        let c = self.check(&r.name, &r.version).map(|m| pb::ModelConfigResponse {
+            config: Some(model_config(&triton::config(m))),
         });
         self.answer("ModelConfig", c)
     }

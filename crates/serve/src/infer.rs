@@ -89,11 +89,15 @@ impl ModelInfo {
 pub struct AppState {
     pub config: ServerConfig,
     pub model: ModelInfo,
+    /// The version this state serves, and every version of its name (for
+    /// the metadata's `versions`).
+    pub version: String,
+    pub versions: Vec<String>,
     pub queue: Queue,
     pub episodes: Arc<EpisodeStore>,
     pub metrics: Arc<Metrics>,
-    /// False once shutdown has begun.
-    pub ready: AtomicBool,
+    /// False once shutdown has begun (one flag for every model).
+    pub ready: Arc<AtomicBool>,
     /// `--bench-echo`'s canned answer.
     pub echo: std::sync::OnceLock<super::kserve::EncodedReply>,
 }

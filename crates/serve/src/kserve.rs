@@ -74,8 +74,6 @@ struct ResponseHeader<'a> {
     outputs: Vec<Value>,
 }
 
-pub const VERSION: &str = "1";
-
 fn datatype(dtype: candle_core::DType) -> &'static str {
     match dtype {
         candle_core::DType::I64 => "INT64",
@@ -91,7 +89,7 @@ pub fn metadata(app: &AppState) -> Value {
     let (c, a) = (m.n_policies() as i64, m.n_actions as i64);
     json!({
         "name": m.name,
-        "versions": [VERSION],
+        "versions": app.versions,
         "platform": "legible",
         "inputs": [
             {"name": "state", "datatype": datatype(m.dtype), "shape": state_shape},
@@ -161,13 +159,8 @@ impl IntoResponse for EncodedReply {
 
 /// `POST /v2/models/{name}[/versions/{v}]/infer`: `header` is the
 /// request's `Inference-Header-Content-Length` (binary tensors follow the
-/// JSON when it is there), `version` the one the answer names.
-pub async fn infer(
-    app: &AppState,
-    version: &str,
-    header: Option<&str>,
-    body: &[u8],
-) -> Result<EncodedReply, ApiError> {
+/// JSON when it is there).
+pub async fn infer(app: &AppState, header: Option<&str>, body: &[u8]) -> Result<EncodedReply, ApiError> {
     let (json_part, binary_part) = binary::split(header, body)?;
     let mut req: InferRequest = serde_json::from_slice(json_part)
         .map_err(|e| ApiError::bad_request(format!("malformed request body: {e}")))?;
@@ -186,7 +179,7 @@ pub async fn infer(
     }
     let head = ResponseHeader {
         model_name: &app.model.name,
-        model_version: version,
+        model_version: &app.version,
         id: req.id,
         outputs,
     };

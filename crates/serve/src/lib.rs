@@ -22,7 +22,9 @@
 //!   into batches (Triton's dynamic batcher semantics);
 //! - `worker`: the engine (policy set and legibility head) on its own OS
 //!   thread, which owns the queue's receiving end;
-//! - `metrics`: Prometheus text at `/metrics`.
+//! - `metrics`: Prometheus text at `/metrics`;
+//! - `repository`: `--model-repository DIR`, and the models the routes
+//!   look up by name and version.
 //!
 //! # Example
 //!
@@ -38,11 +40,11 @@
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! let config = ServerConfig {
-//!     policies: concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cartpole-targets/set.toml").into(),
+//!     policies: Some(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cartpole-targets/set.toml").into()),
 //!     addr: "127.0.0.1:0".parse()?,
 //!     ..ServerConfig::default()
 //! };
-//! let set = PolicySet::load(&config.policies, &Device::Cpu)?;
+//! let set = PolicySet::load(config.policies.as_deref().unwrap(), &Device::Cpu)?;
 //! let rt = tokio::runtime::Runtime::new()?;
 //! let server = rt.block_on(Server::bind(config, set))?;
 //! let addr = server.local_addr(); // the real port, not 0
@@ -78,6 +80,7 @@ mod infer;
 mod kserve;
 mod metrics;
 mod reply;
+mod repository;
 mod routes;
 mod state;
 mod stats;
@@ -95,26 +98,36 @@ pub use config::ServerConfig;
 pub use metrics::{Histogram, Metrics};
 pub use worker::EngineGate;
 
+pub use repository::{load as load_repository, ModelSource};
+
+/// The KServe v2 gRPC messages (`inference.*`, generated from
+/// `proto/grpc_service.proto`), for clients and tests that speak to
+/// `--grpc-addr`.
+pub use grpc::pb as grpc_proto;
+
 use episodes::EpisodeStore;
 use infer::{AppState, ModelInfo};
 use legible_core::error::{Error, Result};
 use legible_policy::PolicySet;
+use repository::{Served, Slot};
 
 /// A bound, not yet running server: the socket is listening and the engine
-/// thread is up, but no request is answered until [`Server::run`].
+/// threads are up, but no request is answered until [`Server::run`].
 pub struct Server {
     listener: TcpListener,
     /// The gRPC service's listener (`--grpc-addr`).
     grpc_listener: Option<TcpListener>,
-    app: Arc<AppState>,
+    served: Arc<Served>,
+    /// In front of every model's engine thread.
     gate: Arc<EngineGate>,
-    worker: std::thread::JoinHandle<()>,
+    workers: Vec<std::thread::JoinHandle<()>>,
 }
 
 impl Server {
     /// Binds `config.addr` and starts the engine thread and the batcher
-    /// (call inside a tokio runtime). `config.policies` is not read here:
-    /// `set` is what gets served.
+    /// for one set, served as model `set.name()`, version 1 (call inside a
+    /// tokio runtime). `config.policies` and `config.model_repository` are
+    /// not read here: `set` is what gets served.
     ///
     /// Errors: an [`Error::Argument`] when `config` fails
     /// [`ServerConfig::validate`], the address cannot be bound (`--addr`)
@@ -122,17 +135,87 @@ impl Server {
     /// the set's prior or forgetting factor does not make a valid
     /// sequential observer.
     pub async fn bind(config: ServerConfig, set: PolicySet) -> Result<Server> {
+        ModelInfo::of(&set)?;
+        let name = set.name().to_string();
+        Self::bind_models(
+            config,
+            vec![ModelSource {
+                name,
+                version: 1,
+                set: Ok(set),
+            }],
+        )
+        .await
+    }
+
+    /// Binds `config.addr` and starts one engine thread and batcher per
+    /// model that loaded (a model repository, [`load_repository`]). A
+    /// source that did not load, or whose observer settings are invalid,
+    /// is served as UNAVAILABLE with its reason; the others serve.
+    ///
+    /// Errors: as [`Server::bind`], and an [`Error::Argument`] when
+    /// `models` is empty.
+    pub async fn bind_models(config: ServerConfig, models: Vec<ModelSource>) -> Result<Server> {
         config.validate()?;
-        let model = ModelInfo::of(&set)?;
-        let metrics = Arc::new(Metrics::default());
-        let gate = Arc::new(EngineGate::default());
+        if models.is_empty() {
+            return Err(Error::argument("--model-repository", "no model to serve"));
+        }
+        let routes_metrics = Arc::new(Metrics::default());
+        let ready = Arc::new(AtomicBool::new(true));
         let policy = batcher::BatchPolicy {
             max_batch: config.max_batch,
             max_queue_delay: config.max_queue_delay(),
             max_queue: config.max_queue,
         };
-        let (queue, batcher) = batcher::queue(policy, metrics.clone());
-        let worker = worker::spawn(set, batcher, metrics.clone(), gate.clone())?;
+        let versions_of = |name: &str| -> Vec<String> {
+            models
+                .iter()
+                .filter(|m| m.name == name)
+                .map(|m| m.version.to_string())
+                .collect()
+        };
+        let all_versions: Vec<Vec<String>> = models.iter().map(|m| versions_of(&m.name)).collect();
+        let gate = Arc::new(EngineGate::default());
+        let (mut slots, mut workers) = (Vec::new(), Vec::new());
+        for (m, versions) in models.into_iter().zip(all_versions) {
+            let version = m.version.to_string();
+            let loaded = m.set.and_then(|set| {
+                ModelInfo::of(&set)
+                    .map(|info| (set, info))
+                    .map_err(|e| e.to_string())
+            });
+            let state = match loaded {
+                Err(why) => Err(why),
+                Ok((set, mut model)) => {
+                    // The repository's folder names the model, not the set file.
+                    model.name = m.name.clone();
+                    let metrics = Arc::new(Metrics::default());
+                    let (queue, batcher) = batcher::queue(policy, metrics.clone());
+                    workers.push(worker::spawn(set, batcher, metrics.clone(), gate.clone())?);
+                    let episodes = Arc::new(EpisodeStore::new(
+                        config.max_episodes,
+                        config.episode_ttl(),
+                        metrics.clone(),
+                    ));
+                    Ok(Arc::new(AppState {
+                        config: config.clone(),
+                        model,
+                        version: version.clone(),
+                        versions,
+                        queue,
+                        episodes,
+                        metrics,
+                        ready: ready.clone(),
+                        echo: std::sync::OnceLock::new(),
+                    }))
+                }
+            };
+            slots.push(Slot {
+                name: m.name,
+                version,
+                state,
+            });
+        }
         let listener = TcpListener::bind(config.addr)
             .await
             .map_err(|e| Error::argument("--addr", format!("cannot listen on {}: {e}", config.addr)))?;
@@ -144,32 +227,24 @@ impl Server {
                     .map_err(|e| Error::argument("--grpc-addr", format!("cannot listen on {addr}: {e}")))?,
             ),
         };
-        let episodes = Arc::new(EpisodeStore::new(
-            config.max_episodes,
-            config.episode_ttl(),
-            metrics.clone(),
-        ));
-        let app = Arc::new(AppState {
+        let served = Arc::new(Served {
             config,
-            model,
-            queue,
-            episodes,
-            metrics,
-            ready: AtomicBool::new(true),
-            echo: std::sync::OnceLock::new(),
+            metrics: routes_metrics,
+            ready,
+            slots,
         });
         Ok(Server {
             listener,
             grpc_listener,
-            app,
+            served,
             gate,
-            worker,
+            workers,
         })
     }
 
     /// The address it listens on (the real port when bound to port 0).
     pub fn local_addr(&self) -> SocketAddr {
-        self.listener.local_addr().unwrap_or(self.app.config.addr)
+        self.listener.local_addr().unwrap_or(self.served.config.addr)
     }
 
     /// The gRPC service's address (the real port when bound to port 0), if
@@ -178,22 +253,39 @@ impl Server {
         self.grpc_listener.as_ref().and_then(|l| l.local_addr().ok())
     }
 
-    /// The live metrics (shared with the running server, so a handle taken
-    /// before [`Server::run`] keeps counting while it serves).
+    /// The live per-route metrics (shared with the running server, so a
+    /// handle taken before [`Server::run`] keeps counting while it serves).
     pub fn metrics(&self) -> Arc<Metrics> {
-        self.app.metrics.clone()
+        self.served.metrics.clone()
     }
 
-    /// The gate in front of the engine thread: close it to hold every batch
-    /// (for tests and benches that need a full queue or requests in flight).
+    /// The gate in front of every model's engine thread: close it to hold
+    /// every batch (for tests and benches that need a full queue or
+    /// requests in flight).
     pub fn engine_gate(&self) -> Arc<EngineGate> {
         self.gate.clone()
     }
 
-    /// The set's name: the one model this server serves, as it appears in
-    /// `/v2/models/{name}` (any other name gets 404).
+    /// The default model's name (the first in name order), as it appears
+    /// in `/v2/models/{name}`.
     pub fn model_name(&self) -> &str {
-        &self.app.model.name
+        self.served.slots.first().map_or("", |s| s.name.as_str())
+    }
+
+    /// Every model's name, version and whether it loaded (`Err`: why not),
+    /// by name then version.
+    pub fn models(&self) -> Vec<(String, String, std::result::Result<(), String>)> {
+        self.served
+            .slots
+            .iter()
+            .map(|s| {
+                (
+                    s.name.clone(),
+                    s.version.clone(),
+                    s.state.as_ref().map(|_| ()).map_err(|e| e.clone()),
+                )
+            })
+            .collect()
     }
 
     /// Serves until `shutdown` completes, then stops accepting (readiness
@@ -207,8 +299,8 @@ impl Server {
         let Server {
             listener,
             grpc_listener,
-            app,
-            worker,
+            served: app,
+            workers,
             ..
         } = self;
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -260,7 +352,12 @@ impl Server {
         // Every route is done: dropping the last queue handle lets the
         // engine thread drain the queue and stop.
         drop(app);
-        let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+        let _ = tokio::task::spawn_blocking(move || {
+            for w in workers {
+                let _ = w.join();
+            }
+        })
+        .await;
         Ok(())
     }
 }

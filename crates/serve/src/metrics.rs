@@ -167,119 +167,140 @@ impl Metrics {
         h.observe_duration(d);
     }
 
-    /// The Prometheus text exposition (format 0.0.4): exactly what
-    /// `GET /metrics` answers, every metric with its `# HELP` and `# TYPE`.
+    /// The Prometheus text exposition (format 0.0.4) of this one set of
+    /// metrics, every per-model series without a `model` label.
     pub fn render(&self) -> String {
-        let mut out = String::with_capacity(8192);
-        let load = |a: &AtomicUsize| a.load(Ordering::Relaxed);
-        header(
-            &mut out,
-            "legible_requests_total",
-            "counter",
-            "HTTP requests answered, by route and status code.",
+        render_all(self, &[("", "", self)])
+    }
+}
+
+/// The Prometheus text exposition (format 0.0.4): exactly what
+/// `GET /metrics` answers. `routes` holds the per-route counters and
+/// latencies; each of `models` is `(name, version, metrics)`, its series
+/// labelled `model` and `version` (unlabelled when the name is empty).
+/// Every family has one `# HELP` and `# TYPE`, as the format requires,
+/// however many models there are.
+pub(crate) fn render_all(routes: &Metrics, models: &[(&str, &str, &Metrics)]) -> String {
+    let mut out = String::with_capacity(8192);
+    header(
+        &mut out,
+        "legible_requests_total",
+        "counter",
+        "HTTP requests answered, by route and status code.",
+    );
+    for ((route, code), n) in routes.requests.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+        let _ = writeln!(
+            out,
+            "legible_requests_total{{route=\"{route}\",code=\"{code}\"}} {n}"
         );
-        for ((route, code), n) in self.requests.lock().unwrap_or_else(|p| p.into_inner()).iter() {
-            let _ = writeln!(
-                out,
-                "legible_requests_total{{route=\"{route}\",code=\"{code}\"}} {n}"
-            );
-        }
-        header(
+    }
+    header(
+        &mut out,
+        "legible_request_duration_seconds",
+        "histogram",
+        "End-to-end latency of inference requests (parse, queue, engine, reply), by route.",
+    );
+    let latency: Vec<_> = routes
+        .latency
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .iter()
+        .map(|(r, h)| (r.clone(), h.clone()))
+        .collect();
+    for (route, h) in latency {
+        h.render(
             &mut out,
             "legible_request_duration_seconds",
-            "histogram",
-            "End-to-end latency of inference requests (parse, queue, engine, reply), by route.",
+            &format!("route=\"{route}\""),
         );
-        let latency: Vec<_> = self
-            .latency
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .iter()
-            .map(|(r, h)| (r.clone(), h.clone()))
-            .collect();
-        for (route, h) in latency {
-            h.render(
-                &mut out,
-                "legible_request_duration_seconds",
-                &format!("route=\"{route}\""),
-            );
+    }
+    let label = |name: &str, version: &str| {
+        if name.is_empty() {
+            String::new()
+        } else {
+            format!("model=\"{name}\",version=\"{version}\"")
         }
-        let hists = [
-            (
-                "legible_queue_wait_seconds",
-                "Time a request waited in the queue before the engine took it.",
-                &self.queue_wait,
-            ),
-            (
-                "legible_batch_size",
-                "State rows per engine call.",
-                &self.batch_size,
-            ),
-            (
-                "legible_batch_requests",
-                "Requests coalesced into one engine call.",
-                &self.batch_requests,
-            ),
-            (
-                "legible_compute_seconds",
-                "Duration of one engine call (Q-values and legibility head).",
-                &self.compute,
-            ),
-        ];
-        for (name, help, h) in hists {
-            header(&mut out, name, "histogram", help);
-            h.render(&mut out, name, "");
+    };
+    // `{labels}` or nothing, for a series with no other label.
+    let braces = |l: String| if l.is_empty() { l } else { format!("{{{l}}}") };
+    type Hist = fn(&Metrics) -> &Histogram;
+    let hists: [(&str, &str, Hist); 4] = [
+        (
+            "legible_queue_wait_seconds",
+            "Time a request waited in the queue before the engine took it.",
+            |m| &m.queue_wait,
+        ),
+        ("legible_batch_size", "State rows per engine call.", |m| {
+            &m.batch_size
+        }),
+        (
+            "legible_batch_requests",
+            "Requests coalesced into one engine call.",
+            |m| &m.batch_requests,
+        ),
+        (
+            "legible_compute_seconds",
+            "Duration of one engine call (Q-values and legibility head).",
+            |m| &m.compute,
+        ),
+    ];
+    for (name, help, h) in hists {
+        header(&mut out, name, "histogram", help);
+        for (n, v, m) in models {
+            h(m).render(&mut out, name, &label(n, v));
         }
-        let gauges = [
-            (
-                "legible_queue_depth",
-                "Requests waiting for the engine.",
-                load(&self.queue_depth),
-            ),
-            (
-                "legible_requests_in_flight",
-                "Requests accepted and not yet answered.",
-                load(&self.in_flight),
-            ),
-            (
-                "legible_episodes",
-                "Episodes whose observer belief the server holds.",
-                load(&self.episodes),
-            ),
-        ];
-        for (name, help, v) in gauges {
-            header(&mut out, name, "gauge", help);
-            let _ = writeln!(out, "{name} {v}");
-        }
-        header(
-            &mut out,
+    }
+    type Load = fn(&Metrics) -> u64;
+    let scalars: [(&str, &str, &str, Load); 4] = [
+        (
+            "legible_queue_depth",
+            "gauge",
+            "Requests waiting for the engine.",
+            |m| m.queue_depth.load(Ordering::Relaxed) as u64,
+        ),
+        (
+            "legible_requests_in_flight",
+            "gauge",
+            "Requests accepted and not yet answered.",
+            |m| m.in_flight.load(Ordering::Relaxed) as u64,
+        ),
+        (
+            "legible_episodes",
+            "gauge",
+            "Episodes whose observer belief the server holds.",
+            |m| m.episodes.load(Ordering::Relaxed) as u64,
+        ),
+        (
             "legible_timed_out_in_queue_total",
             "counter",
             "Requests that timed out before the engine reached them (skipped, not computed).",
-        );
-        let _ = writeln!(
-            out,
-            "legible_timed_out_in_queue_total {}",
-            self.dropped_timed_out.load(Ordering::Relaxed)
-        );
-        header(
-            &mut out,
-            "legible_episodes_removed_total",
-            "counter",
-            "Episodes forgotten, by reason.",
-        );
-        let _ = writeln!(
-            out,
-            "legible_episodes_removed_total{{reason=\"ttl\"}} {}",
-            self.episodes_expired.load(Ordering::Relaxed)
-        );
-        let _ = writeln!(
-            out,
-            "legible_episodes_removed_total{{reason=\"capacity\"}} {}",
-            self.episodes_evicted.load(Ordering::Relaxed)
-        );
-        out
+            |m| m.dropped_timed_out.load(Ordering::Relaxed),
+        ),
+    ];
+    for (name, kind, help, v) in scalars {
+        header(&mut out, name, kind, help);
+        for (n, ver, m) in models {
+            let _ = writeln!(out, "{name}{} {}", braces(label(n, ver)), v(m));
+        }
     }
+    header(
+        &mut out,
+        "legible_episodes_removed_total",
+        "counter",
+        "Episodes forgotten, by reason.",
+    );
+    for (n, ver, m) in models {
+        let l = label(n, ver);
+        let sep = if l.is_empty() { "" } else { "," };
+        for (reason, c) in [("ttl", &m.episodes_expired), ("capacity", &m.episodes_evicted)] {
+            let _ = writeln!(
+                out,
+                "legible_episodes_removed_total{{{l}{sep}reason=\"{reason}\"}} {}",
+                c.load(Ordering::Relaxed)
+            );
+        }
+    }
+    out
 }
 
 fn header(out: &mut String, name: &str, kind: &str, help: &str) {

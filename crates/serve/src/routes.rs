@@ -17,14 +17,16 @@ use axum::Router;
 use serde::Deserialize;
 use serde_json::json;
 
-use super::infer::{is_ready, AppState};
+use super::infer::is_ready;
+use super::infer::AppState;
 use super::reply::{json, reply, ApiError};
-use super::{act, binary, kserve, triton};
+use super::repository::Served;
+use super::{act, binary, kserve, metrics, triton};
 
-type App = State<Arc<AppState>>;
+type App = State<Arc<Served>>;
 
 /// Every route, with the state and layers.
-pub fn router(app: Arc<AppState>) -> Router {
+pub fn router(app: Arc<Served>) -> Router {
     let limit = app.config.max_body_bytes;
     Router::new()
         .route("/v2", get(server_metadata))
@@ -69,7 +71,7 @@ async fn track(State(app): App, req: Request, next: Next) -> Response {
 
 /// A request body, or the error naming why it could not be read (413 when
 /// it is larger than `--max-body-bytes`).
-fn body(app: &AppState, b: Result<Bytes, BytesRejection>) -> Result<Bytes, ApiError> {
+fn body(app: &Served, b: Result<Bytes, BytesRejection>) -> Result<Bytes, ApiError> {
     b.map_err(|r| {
         let status = r.status();
         if status == StatusCode::PAYLOAD_TOO_LARGE {
@@ -94,24 +96,9 @@ struct ModelPath {
     version: Option<String>,
 }
 
-/// The version a route serves, or 404 naming the model or version that
-/// this server does not have.
-fn check_model<'a>(app: &AppState, path: &'a ModelPath) -> Result<&'a str, ApiError> {
-    if path.name != app.model.name {
-        return Err(ApiError::not_found(format!(
-            "unknown model '{}': this server serves '{}'",
-            path.name, app.model.name
-        )));
-    }
-    match path.version.as_deref() {
-        None => Ok(kserve::VERSION),
-        Some(v) if v == kserve::VERSION => Ok(kserve::VERSION),
-        Some(v) => Err(ApiError::not_found(format!(
-            "unknown version '{v}' of model '{}' (versions: {})",
-            path.name,
-            kserve::VERSION
-        ))),
-    }
+/// The model a route names, or the 404 / 503 saying why not.
+fn check_model<'a>(app: &'a Served, path: &ModelPath) -> Result<&'a Arc<AppState>, ApiError> {
+    app.find(&path.name, path.version.as_deref())
 }
 
 /// KServe v2 server metadata, plus what the engine runs with (`engine`:
@@ -125,7 +112,7 @@ async fn server_metadata(State(app): App) -> Response {
             "name": "legible",
             "version": env!("CARGO_PKG_VERSION"),
             "extensions": triton::EXTENSIONS,
-            "models": [app.model.name],
+            "models": app.names(),
             "engine": {
                 "simd": simd::level().name(),
                 "simd_detected": simd::SimdLevel::detect().name(),
@@ -141,7 +128,7 @@ async fn live() -> Response {
 }
 
 async fn ready(State(app): App) -> Response {
-    let ok = is_ready(&app);
+    let ok = app.is_ready();
     let status = if ok {
         StatusCode::OK
     } else {
@@ -151,26 +138,35 @@ async fn ready(State(app): App) -> Response {
 }
 
 async fn model_metadata(State(app): App, Path(path): Path<ModelPath>) -> Response {
-    reply(check_model(&app, &path).map(|_| kserve::metadata(&app)))
+    reply(check_model(&app, &path).map(|m| kserve::metadata(m)))
 }
 
 async fn model_ready(State(app): App, Path(path): Path<ModelPath>) -> Response {
     match check_model(&app, &path) {
         Err(e) => e.into_response(),
-        Ok(_) => ready(State(app)).await,
+        Ok(m) => {
+            let ok = is_ready(m);
+            let status = if ok {
+                StatusCode::OK
+            } else {
+                StatusCode::SERVICE_UNAVAILABLE
+            };
+            json(status, &json!({"ready": ok}))
+        }
     }
 }
 
 async fn model_config(State(app): App, Path(path): Path<ModelPath>) -> Response {
-    reply(check_model(&app, &path).map(|_| triton::config(&app)))
+    reply(check_model(&app, &path).map(|m| triton::config(m)))
 }
 
 async fn model_stats(State(app): App, Path(path): Path<ModelPath>) -> Response {
-    reply(check_model(&app, &path).map(|_| triton::stats(&app)))
+    reply(check_model(&app, &path).map(|m| json!({"model_stats": [triton::stats(m)]})))
 }
 
 async fn all_stats(State(app): App) -> Response {
-    reply(Ok(triton::stats(&app)))
+    let all: Vec<_> = app.loaded().map(|m| triton::stats(m)).collect();
+    reply(Ok(json!({"model_stats": all})))
 }
 
 async fn repository_index(State(app): App, b: Result<Bytes, BytesRejection>) -> Response {
@@ -184,7 +180,7 @@ async fn infer(
     b: Result<Bytes, BytesRejection>,
 ) -> Response {
     let run = async {
-        let version = check_model(&app, &path)?;
+        let m = check_model(&app, &path)?;
         let b = body(&app, b)?;
         let length =
             match headers.get(binary::HEADER_LENGTH) {
@@ -194,9 +190,9 @@ async fn infer(
                 })?),
             };
         if app.config.bench_echo {
-            return echo(&app, version, length, &b).await;
+            return echo(m, length, &b).await;
         }
-        kserve::infer(&app, version, length, &b).await
+        kserve::infer(m, length, &b).await
     };
     match run.await {
         Ok(r) => r.into_response(),
@@ -206,16 +202,11 @@ async fn infer(
 
 /// `--bench-echo`: the first answer, computed, then its bytes again for
 /// every request, unread: the do-nothing server benchmarks compare with.
-async fn echo(
-    app: &AppState,
-    version: &str,
-    length: Option<&str>,
-    body: &[u8],
-) -> Result<kserve::EncodedReply, ApiError> {
+async fn echo(app: &AppState, length: Option<&str>, body: &[u8]) -> Result<kserve::EncodedReply, ApiError> {
     if let Some(r) = app.echo.get() {
         return Ok(r.clone());
     }
-    let r = kserve::infer(app, version, length, body).await?;
+    let r = kserve::infer(app, length, body).await?;
     Ok(app.echo.get_or_init(|| r).clone())
 }
 
@@ -231,7 +222,12 @@ async fn metrics(State(app): App) -> Response {
     (
         StatusCode::OK,
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
-        Body::from(app.metrics.render()),
+        Body::from(metrics::render_all(
+            &app.metrics,
+            &app.loaded()
+                .map(|m| (m.model.name.as_str(), m.version.as_str(), &*m.metrics))
+                .collect::<Vec<_>>(),
+        )),
     )
         .into_response()
 }

@@ -8,9 +8,9 @@
 use serde::Deserialize;
 use serde_json::{json, Value};
 
-use super::infer::{is_ready, AppState};
-use super::kserve::VERSION;
+use super::infer::AppState;
 use super::reply::ApiError;
+use super::repository::Served;
 
 /// What `/v2` lists under `extensions`.
 pub const EXTENSIONS: &[&str] = &[
@@ -50,7 +50,8 @@ pub fn config(app: &AppState) -> Value {
         "name": m.name,
         "platform": "",
         "backend": "legible",
-        "version_policy": {"latest": {"num_versions": 1}},
+        // Every version is served: the latest N, N being how many there are.
+        "version_policy": {"latest": {"num_versions": app.versions.len()}},
         "max_batch_size": cfg.max_batch,
         "input": [
             state,
@@ -88,9 +89,10 @@ pub fn config(app: &AppState) -> Value {
     })
 }
 
-/// `GET /v2/models/{name}/stats` (and `/v2/models/stats`, every model).
+/// One model's entry in `GET /v2/models/{name}/stats`'s `model_stats`
+/// (and `/v2/models/stats`, one per model).
 pub fn stats(app: &AppState) -> Value {
-    json!({"model_stats": [app.metrics.stats.to_json(&app.model.name, VERSION)]})
+    app.metrics.stats.to_json(&app.model.name, &app.version)
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -102,19 +104,29 @@ struct IndexRequest {
 }
 
 /// `POST /v2/repository/index`: the body may be empty (tritonclient
-/// sends none) or `{"ready": true}`.
-pub fn repository_index(app: &AppState, body: &[u8]) -> Result<Value, ApiError> {
+/// sends none) or `{"ready": true}`. Every model version, READY or
+/// UNAVAILABLE with the reason it did not load.
+pub fn repository_index(app: &Served, body: &[u8]) -> Result<Value, ApiError> {
     let req: IndexRequest = if body.iter().all(u8::is_ascii_whitespace) {
         IndexRequest::default()
     } else {
         serde_json::from_slice(body)
             .map_err(|e| ApiError::bad_request(format!("malformed request body: {e}")))?
     };
-    let ready = is_ready(app);
-    let state = if ready { "READY" } else { "UNAVAILABLE" };
-    let mut models = vec![json!({"name": app.model.name, "version": VERSION, "state": state})];
-    if req.ready && !ready {
-        models.clear();
-    }
+    let serving = app.ready.load(std::sync::atomic::Ordering::Relaxed);
+    let models = app
+        .slots
+        .iter()
+        .filter_map(|s| {
+            let entry = match &s.state {
+                Ok(_) if serving => json!({"name": s.name, "version": s.version, "state": "READY"}),
+                Ok(_) => json!({"name": s.name, "version": s.version, "state": "UNAVAILABLE",
+                                "reason": "shutting down"}),
+                Err(why) => json!({"name": s.name, "version": s.version, "state": "UNAVAILABLE",
+                                   "reason": why}),
+            };
+            (!req.ready || entry["state"] == "READY").then_some(entry)
+        })
+        .collect();
     Ok(Value::Array(models))
 }
