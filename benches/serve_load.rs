@@ -262,7 +262,7 @@ fn main() {
                 .build()
                 .unwrap();
             rt.block_on(async move {
-                let set = PolicySet::load(&config.policies, &Device::Cpu).unwrap();
+                let set = PolicySet::load(config.policies.as_deref().unwrap(), &Device::Cpu).unwrap();
                 let s = Server::bind(config, set).await.unwrap();
                 tx.send((s.local_addr(), s.metrics())).unwrap();
                 s.run(async move {
@@ -275,13 +275,13 @@ fn main() {
         let (addr, metrics) = rx.recv().unwrap();
         let url = format!("http://{addr}/v1/act");
         drive(&url, bodies.clone(), a.clients, 1.0); // warm-up
-        let (b0, n0) = (metrics.batch_size.sum(), metrics.batch_size.count());
+        let (b0, n0) = metrics.batches();
         let o = drive(&url, bodies.clone(), a.clients, a.secs);
-        let (b1, n1) = (metrics.batch_size.sum(), metrics.batch_size.count());
+        let (b1, n1) = metrics.batches();
         let _ = stop_tx.send(());
         server.join().unwrap();
         let rps = o.requests as f64 / o.elapsed.as_secs_f64();
-        let mean_batch = (b1 - b0) / (n1 - n0).max(1) as f64;
+        let mean_batch = (b1 - b0) as f64 / (n1 - n0).max(1) as f64;
         let bound = Duration::from_micros(a.delay_us) + 2 * compute;
         let (p50, p99) = (pct(&o.latencies, 0.5), pct(&o.latencies, 0.99));
         println!(

@@ -47,10 +47,11 @@ fn concurrent_requests_coalesce_into_one_batch() {
     first.join().unwrap().expect(200, "");
     // The held batch had 1 request; the 24 queued behind it went as one.
     let total = s.metric("legible_batch_requests_count");
-    let le16 = s.metric("legible_batch_requests_bucket{le=\"16\"}");
+    let le16 = s.metric("legible_batch_requests_bucket{le=\"16.0\"}");
     assert_eq!(total - le16, 1.0, "exactly one batch of more than 16 requests");
     assert_eq!(
-        s.metric("legible_batch_size_bucket{le=\"32\"}") - s.metric("legible_batch_size_bucket{le=\"16\"}"),
+        s.metric("legible_batch_size_bucket{le=\"32.0\"}")
+            - s.metric("legible_batch_size_bucket{le=\"16.0\"}"),
         1.0
     );
     s.stop().unwrap();
@@ -116,7 +117,7 @@ fn a_full_queue_answers_503_at_once() {
     first.join().unwrap().expect(200, "");
     s.act(json!({"state": 1, "policy": "left"})).expect(200, "");
     assert_eq!(
-        s.metric("legible_requests_total{route=\"/v1/act\",code=\"503\"}"),
+        s.metric("legible_requests_total{route=\"/v1/act\",code=\"503\",protocol=\"http\"}"),
         1.0
     );
     s.stop().unwrap();

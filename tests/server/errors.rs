@@ -123,9 +123,9 @@ fn bad_requests_are_named_and_do_not_disturb_others() {
     )
     .expect(200, "");
     assert_eq!(fine.json()["outputs"][1]["name"], "action");
-    assert!(s.metric("legible_requests_total{route=\"/v1/act\",code=\"400\"}") >= 15.0);
+    assert!(s.metric("legible_requests_total{route=\"/v1/act\",code=\"400\",protocol=\"http\"}") >= 15.0);
     assert_eq!(
-        s.metric("legible_requests_total{route=\"/v1/act\",code=\"413\"}"),
+        s.metric("legible_requests_total{route=\"/v1/act\",code=\"413\",protocol=\"http\"}"),
         1.0
     );
     s.stop().unwrap();

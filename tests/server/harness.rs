@@ -270,23 +270,20 @@ pub fn post_binary(url: &str, json_len: usize, body: &[u8]) -> RawReply {
     }
 }
 
-/// A metric line without its leading `model="…",version="…"` labels.
+/// A metric line without its `model` and `version` labels (label values
+/// here hold no commas or quotes).
 pub fn without_model(line: &str) -> String {
-    let Some(at) = line.find("{model=\"") else {
+    let (Some(open), Some(close)) = (line.find('{'), line.find('}')) else {
         return line.to_string();
     };
-    let rest = &line[at + 1..];
-    let Some(v) = rest.find("version=\"") else {
-        return line.to_string();
+    let kept: Vec<&str> = line[open + 1..close]
+        .split(',')
+        .filter(|l| !l.starts_with("model=") && !l.starts_with("version="))
+        .collect();
+    let labels = if kept.is_empty() {
+        String::new()
+    } else {
+        format!("{{{}}}", kept.join(","))
     };
-    let after = &rest[v + 9..];
-    let Some(end) = after.find('"') else {
-        return line.to_string();
-    };
-    let tail = &after[end + 1..];
-    let tail = tail
-        .strip_prefix(',')
-        .map(|t| format!("{{{t}"))
-        .unwrap_or_else(|| tail.trim_start_matches('}').to_string());
-    format!("{}{tail}", &line[..at])
+    format!("{}{labels}{}", &line[..open], &line[close + 1..])
 }

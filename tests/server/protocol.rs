@@ -76,12 +76,16 @@ fn health_metadata_and_routing() {
     s.get("/v1/act").expect(405, "GET");
     let metrics = s.get("/metrics").expect(200, "");
     assert!(
-        metrics.content_type.starts_with("text/plain"),
+        metrics
+            .content_type
+            .starts_with("application/openmetrics-text; version=1.0.0"),
         "{}",
         metrics.content_type
     );
+    assert!(metrics.body.ends_with("# EOF\n"), "{}", metrics.body);
+    // OpenMetrics names a counter family without its `_total`.
     for name in [
-        "legible_requests_total",
+        "legible_requests",
         "legible_request_duration_seconds",
         "legible_queue_wait_seconds",
         "legible_batch_size",
@@ -93,7 +97,7 @@ fn health_metadata_and_routing() {
         );
     }
     assert_eq!(
-        s.metric("legible_requests_total{route=\"/v2/models/{name}\",code=\"404\"}"),
+        s.metric("legible_requests_total{route=\"/v2/models/{name}\",code=\"404\",protocol=\"http\"}"),
         1.0
     );
     s.stop().unwrap();

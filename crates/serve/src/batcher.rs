@@ -191,7 +191,7 @@ impl Batcher {
         self.metrics.queue_depth.fetch_sub(jobs.len(), Ordering::AcqRel);
         for j in &jobs {
             let waited = now.duration_since(j.enqueued);
-            self.metrics.queue_wait.observe_duration(waited);
+            self.metrics.queue_wait.observe(waited.as_secs_f64());
             self.metrics.stats.queue.add(waited);
         }
         Some(Batch { jobs, rows })

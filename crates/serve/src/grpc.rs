@@ -57,11 +57,12 @@ fn status(e: ApiError) -> Status {
 }
 
 impl Grpc {
-    /// Counts the answer in the metrics as route `grpc {method}` with the
+    /// Counts the answer in the metrics as route `{method}`, protocol
+    /// `grpc`, with the
     /// HTTP status of the same meaning, and turns it into a gRPC reply.
     fn answer<T>(&self, method: &str, r: Result<T, ApiError>) -> Result<Response<T>, Status> {
         let code = r.as_ref().map(|_| 200).unwrap_or_else(|e| e.status.as_u16());
-        self.app.metrics.record_request(&format!("grpc {method}"), code);
+        self.app.metrics.record_request("grpc", method, code);
         r.map(Response::new).map_err(status)
     }
 
@@ -397,7 +398,7 @@ impl GrpcInferenceService for Grpc {
         let result = run.await;
         self.app
             .metrics
-            .record_latency("grpc ModelInfer", start.elapsed());
+            .record_latency("grpc", "ModelInfer", start.elapsed());
         self.answer("ModelInfer", result)
     }
 

@@ -6,7 +6,8 @@
 //! The public API is small: [`ServerConfig`] (every knob, as clap flags,
 //! environment variables or serde), [`Server`] (bind, then run until a
 //! shutdown future completes), [`shutdown_signal`] (Ctrl-C or SIGTERM),
-//! [`Metrics`] and [`Histogram`] (what `GET /metrics` exports) and
+//! [`ServerMetrics`] and [`Metrics`] (what `GET /metrics` exports, per
+//! route and per model) and
 //! [`EngineGate`] (holds the engine, for tests and benches). The README's
 //! "Serving" section has the protocol.
 //!
@@ -22,7 +23,8 @@
 //!   into batches (Triton's dynamic batcher semantics);
 //! - `worker`: the engine (policy set and legibility head) on its own OS
 //!   thread, which owns the queue's receiving end;
-//! - `metrics`: Prometheus text at `/metrics`;
+//! - `metrics`: the prometheus-client registry, OpenMetrics text at
+//!   `/metrics`;
 //! - `repository`: `--model-repository DIR`, and the models the routes
 //!   look up by name and version.
 //!
@@ -95,7 +97,7 @@ use std::sync::Arc;
 use tokio::net::TcpListener;
 
 pub use config::ServerConfig;
-pub use metrics::{Histogram, Metrics};
+pub use metrics::{Metrics, ServerMetrics};
 pub use worker::EngineGate;
 
 pub use repository::{load as load_repository, ModelSource};
@@ -160,7 +162,7 @@ impl Server {
         if models.is_empty() {
             return Err(Error::argument("--model-repository", "no model to serve"));
         }
-        let routes_metrics = Arc::new(Metrics::default());
+        let routes_metrics = Arc::new(ServerMetrics::default());
         let ready = Arc::new(AtomicBool::new(true));
         let policy = batcher::BatchPolicy {
             max_batch: config.max_batch,
@@ -189,7 +191,7 @@ impl Server {
                 Ok((set, mut model)) => {
                     // The repository's folder names the model, not the set file.
                     model.name = m.name.clone();
-                    let metrics = Arc::new(Metrics::default());
+                    let metrics = routes_metrics.model(&m.name, &version);
                     let (queue, batcher) = batcher::queue(policy, metrics.clone());
                     workers.push(worker::spawn(set, batcher, metrics.clone(), gate.clone())?);
                     let episodes = Arc::new(EpisodeStore::new(
@@ -255,7 +257,7 @@ impl Server {
 
     /// The live per-route metrics (shared with the running server, so a
     /// handle taken before [`Server::run`] keeps counting while it serves).
-    pub fn metrics(&self) -> Arc<Metrics> {
+    pub fn metrics(&self) -> Arc<ServerMetrics> {
         self.served.metrics.clone()
     }
 

@@ -1,13 +1,30 @@
-//! The server's metrics, rendered in the Prometheus text format (0.0.4) at
-//! `GET /metrics`. Counters and histograms are atomics: recording costs a
-//! few uncontended atomic adds (the per-route request counter takes a
-//! short lock).
+//! The server's metrics through `prometheus-client` (typed families,
+//! labels, the OpenMetrics text exposition at `GET /metrics`).
+//!
+//! [`ServerMetrics`] owns the registry: the per-route families (labelled
+//! `route`, `code` and `protocol`) and the per-model histogram families
+//! (labelled `model` and `version`). Each model gets a [`Metrics`]: its
+//! handles into those histograms, plus plain atomics for the gauges and
+//! counters, because the queue admits requests by a compare-and-swap on its
+//! depth and the episode store sets its size; a collector reads those
+//! atomics at scrape time, so recording stays a few atomic adds.
 
-use std::collections::BTreeMap;
-use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
+
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, EncodeLabelSet, EncodeMetric};
+use prometheus_client::metrics::counter::{ConstCounter, Counter};
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::ConstGauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::metrics::MetricType;
+use prometheus_client::registry::Registry;
+
+/// What `GET /metrics` answers with (the OpenMetrics text format, which
+/// Prometheus scrapes natively).
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
 
 /// Latency buckets, seconds: 50 us to 10 s.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -18,93 +35,49 @@ const LATENCY_BUCKETS: &[f64] = &[
 /// Batch-size buckets, rows.
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0];
 
-/// A cumulative histogram with fixed bucket bounds (Prometheus
-/// semantics: bucket `le` counts observations `<= le`). Lock-free;
-/// [`Metrics`] holds the server's, which only the server records into.
-#[derive(Debug)]
-pub struct Histogram {
-    bounds: &'static [f64],
-    /// Per-bucket (not cumulative) counts, plus one for `+Inf`.
-    counts: Vec<AtomicU64>,
-    count: AtomicU64,
-    /// The sum of observations, as f64 bits.
-    sum: AtomicU64,
+fn latency_histogram() -> Histogram {
+    Histogram::new(LATENCY_BUCKETS.iter().copied())
 }
 
-impl Histogram {
-    fn new(bounds: &'static [f64]) -> Self {
-        Histogram {
-            bounds,
-            counts: (0..=bounds.len()).map(|_| AtomicU64::new(0)).collect(),
-            count: AtomicU64::new(0),
-            sum: AtomicU64::new(0f64.to_bits()),
-        }
-    }
-
-    /// Records one observation `v` (in the histogram's unit).
-    pub(crate) fn observe(&self, v: f64) {
-        let i = self
-            .bounds
-            .iter()
-            .position(|&b| v <= b)
-            .unwrap_or(self.bounds.len());
-        self.counts[i].fetch_add(1, Ordering::Relaxed);
-        self.count.fetch_add(1, Ordering::Relaxed);
-        let _ = self
-            .sum
-            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |bits| {
-                Some((f64::from_bits(bits) + v).to_bits())
-            });
-    }
-
-    /// Records a duration, in seconds.
-    pub(crate) fn observe_duration(&self, d: Duration) {
-        self.observe(d.as_secs_f64());
-    }
-
-    /// The sum of every observation so far (seconds for the latency
-    /// histograms, rows or requests for the batch ones).
-    pub fn sum(&self) -> f64 {
-        f64::from_bits(self.sum.load(Ordering::Relaxed))
-    }
-
-    /// How many observations there have been; `sum() / count()` is the mean.
-    pub fn count(&self) -> u64 {
-        self.count.load(Ordering::Relaxed)
-    }
-
-    fn render(&self, out: &mut String, name: &str, labels: &str) {
-        let sep = if labels.is_empty() { "" } else { "," };
-        let mut cum = 0;
-        for (i, b) in self.bounds.iter().enumerate() {
-            cum += self.counts[i].load(Ordering::Relaxed);
-            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {cum}");
-        }
-        cum += self.counts[self.bounds.len()].load(Ordering::Relaxed);
-        let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {cum}");
-        let braces = |s: &str| {
-            if s.is_empty() {
-                String::new()
-            } else {
-                format!("{{{s}}}")
-            }
-        };
-        let sum = f64::from_bits(self.sum.load(Ordering::Relaxed));
-        let _ = writeln!(out, "{name}_sum{} {sum}", braces(labels));
-        let _ = writeln!(out, "{name}_count{} {cum}", braces(labels));
-    }
+fn batch_histogram() -> Histogram {
+    Histogram::new(BATCH_BUCKETS.iter().copied())
 }
 
-/// Every metric the server exports: the histograms are readable here, all
-/// of it (per-route counters and latencies, gauges) through
-/// [`Metrics::render`]. [`Server::metrics`](crate::Server::metrics) hands
-/// out the live one.
+/// A histogram family whose members get `buckets`' bounds.
+fn hist<L: Clone + std::hash::Hash + Eq>(buckets: fn() -> Histogram) -> Histograms<L> {
+    Family::new_with_constructor(buckets)
+}
+
+/// A family of histograms built with fixed buckets.
+type Histograms<L> = Family<L, Histogram, fn() -> Histogram>;
+
+/// The labels of every per-model series.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ModelLabels {
+    model: String,
+    version: String,
+}
+
+/// `legible_requests_total`'s labels.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RequestLabels {
+    route: String,
+    code: String,
+    protocol: String,
+}
+
+/// `legible_request_duration_seconds`'s labels.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RouteLabels {
+    route: String,
+    protocol: String,
+}
+
+/// One model's metrics. The histograms are handles into the server's
+/// families; the rest are atomics that [`ServerMetrics`] exports at scrape
+/// time (see the module's note).
 #[derive(Debug)]
 pub struct Metrics {
-    /// Requests answered, by route template and status code.
-    requests: Mutex<BTreeMap<(String, u16), u64>>,
-    /// End-to-end latency of the inference routes, by route.
-    latency: Mutex<BTreeMap<String, std::sync::Arc<Histogram>>>,
     /// Enqueue to hand-over to the engine, seconds.
     pub queue_wait: Histogram,
     /// Rows per engine call.
@@ -130,14 +103,29 @@ pub struct Metrics {
 }
 
 impl Default for Metrics {
+    /// Metrics of their own, in no registry (unit tests).
     fn default() -> Self {
+        Self::with(
+            latency_histogram(),
+            batch_histogram(),
+            batch_histogram(),
+            latency_histogram(),
+        )
+    }
+}
+
+impl Metrics {
+    fn with(
+        queue_wait: Histogram,
+        batch_size: Histogram,
+        batch_requests: Histogram,
+        compute: Histogram,
+    ) -> Self {
         Metrics {
-            requests: Mutex::default(),
-            latency: Mutex::default(),
-            queue_wait: Histogram::new(LATENCY_BUCKETS),
-            batch_size: Histogram::new(BATCH_BUCKETS),
-            batch_requests: Histogram::new(BATCH_BUCKETS),
-            compute: Histogram::new(LATENCY_BUCKETS),
+            queue_wait,
+            batch_size,
+            batch_requests,
+            compute,
             queue_depth: AtomicUsize::new(0),
             in_flight: AtomicUsize::new(0),
             dropped_timed_out: AtomicU64::new(0),
@@ -149,161 +137,206 @@ impl Default for Metrics {
     }
 }
 
-impl Metrics {
-    /// Counts one answered request.
-    pub(crate) fn record_request(&self, route: &str, status: u16) {
-        let mut m = self.requests.lock().unwrap_or_else(|p| p.into_inner());
-        *m.entry((route.to_string(), status)).or_insert(0) += 1;
+/// The registry behind `GET /metrics`, and every family in it.
+/// [`Server::metrics`](crate::Server::metrics) hands out the live one.
+#[derive(Debug)]
+pub struct ServerMetrics {
+    registry: Registry,
+    requests: Family<RequestLabels, Counter>,
+    latency: Histograms<RouteLabels>,
+    queue_wait: Histograms<ModelLabels>,
+    batch_size: Histograms<ModelLabels>,
+    batch_requests: Histograms<ModelLabels>,
+    compute: Histograms<ModelLabels>,
+    models: Arc<Models>,
+}
+
+impl Default for ServerMetrics {
+    fn default() -> Self {
+        let mut registry = Registry::default();
+        let requests = Family::<RequestLabels, Counter>::default();
+        registry.register(
+            "legible_requests",
+            "Requests answered, by route (gRPC: the method), status code (gRPC: the HTTP status of the same meaning) and protocol",
+            requests.clone(),
+        );
+
+        let latency: Histograms<RouteLabels> = hist(latency_histogram);
+        registry.register(
+            "legible_request_duration_seconds",
+            "End-to-end latency of inference requests (parse, queue, engine, reply), by route and protocol",
+            latency.clone(),
+        );
+        let (queue_wait, compute) = (hist(latency_histogram), hist(latency_histogram));
+        let (batch_size, batch_requests) = (hist(batch_histogram), hist(batch_histogram));
+        for (name, help, f) in [
+            (
+                "legible_queue_wait_seconds",
+                "Time a request waited in the queue before the engine took it",
+                &queue_wait,
+            ),
+            ("legible_batch_size", "State rows per engine call", &batch_size),
+            (
+                "legible_batch_requests",
+                "Requests coalesced into one engine call",
+                &batch_requests,
+            ),
+            (
+                "legible_compute_seconds",
+                "Duration of one engine call (Q-values and legibility head)",
+                &compute,
+            ),
+        ] {
+            registry.register(name, help, f.clone());
+        }
+        let models = Arc::new(Models::default());
+        registry.register_collector(Box::new(models.clone()));
+        ServerMetrics {
+            registry,
+            requests,
+            latency,
+            queue_wait,
+            batch_size,
+            batch_requests,
+            compute,
+            models,
+        }
+    }
+}
+
+impl ServerMetrics {
+    /// A new model's metrics, its series labelled `model` and `version`.
+    pub(crate) fn model(&self, name: &str, version: &str) -> Arc<Metrics> {
+        let labels = ModelLabels {
+            model: name.to_string(),
+            version: version.to_string(),
+        };
+        let m = Arc::new(Metrics::with(
+            self.queue_wait.get_or_create_owned(&labels),
+            self.batch_size.get_or_create_owned(&labels),
+            self.batch_requests.get_or_create_owned(&labels),
+            self.compute.get_or_create_owned(&labels),
+        ));
+        self.models.lock().push((labels, m.clone()));
+        m
+    }
+
+    /// State rows computed and engine calls made so far, every model
+    /// together (`rows / calls` is the mean batch size; the load bench).
+    pub fn batches(&self) -> (u64, u64) {
+        self.models
+            .lock()
+            .iter()
+            .map(|(_, m)| m.stats.batches())
+            .fold((0, 0), |(r, c), (r2, c2)| (r + r2, c + c2))
+    }
+
+    /// Counts one answer (`protocol`: `http` or `grpc`).
+    pub(crate) fn record_request(&self, protocol: &str, route: &str, status: u16) {
+        let labels = RequestLabels {
+            route: route.to_string(),
+            code: status.to_string(),
+            protocol: protocol.to_string(),
+        };
+        self.requests.get_or_create(&labels).inc();
     }
 
     /// Observes the latency of one inference request.
-    pub(crate) fn record_latency(&self, route: &str, d: Duration) {
-        let h = {
-            let mut m = self.latency.lock().unwrap_or_else(|p| p.into_inner());
-            m.entry(route.to_string())
-                .or_insert_with(|| std::sync::Arc::new(Histogram::new(LATENCY_BUCKETS)))
-                .clone()
+    pub(crate) fn record_latency(&self, protocol: &str, route: &str, d: Duration) {
+        let labels = RouteLabels {
+            route: route.to_string(),
+            protocol: protocol.to_string(),
         };
-        h.observe_duration(d);
+        self.latency.get_or_create(&labels).observe(d.as_secs_f64());
     }
 
-    /// The Prometheus text exposition (format 0.0.4) of this one set of
-    /// metrics, every per-model series without a `model` label.
+    /// The OpenMetrics text exposition: exactly what `GET /metrics`
+    /// answers (`application/openmetrics-text`), ending in `# EOF`.
     pub fn render(&self) -> String {
-        render_all(self, &[("", "", self)])
+        let mut out = String::with_capacity(8192);
+        // Writing to a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut out, &self.registry);
+        out
     }
 }
 
-/// The Prometheus text exposition (format 0.0.4): exactly what
-/// `GET /metrics` answers. `routes` holds the per-route counters and
-/// latencies; each of `models` is `(name, version, metrics)`, its series
-/// labelled `model` and `version` (unlabelled when the name is empty).
-/// Every family has one `# HELP` and `# TYPE`, as the format requires,
-/// however many models there are.
-pub(crate) fn render_all(routes: &Metrics, models: &[(&str, &str, &Metrics)]) -> String {
-    let mut out = String::with_capacity(8192);
-    header(
-        &mut out,
-        "legible_requests_total",
-        "counter",
-        "HTTP requests answered, by route and status code.",
-    );
-    for ((route, code), n) in routes.requests.lock().unwrap_or_else(|p| p.into_inner()).iter() {
-        let _ = writeln!(
-            out,
-            "legible_requests_total{{route=\"{route}\",code=\"{code}\"}} {n}"
-        );
+/// Every model's atomics, exported at scrape time.
+#[derive(Debug, Default)]
+struct Models(Mutex<Vec<(ModelLabels, Arc<Metrics>)>>);
+
+impl Models {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<(ModelLabels, Arc<Metrics>)>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
     }
-    header(
-        &mut out,
-        "legible_request_duration_seconds",
-        "histogram",
-        "End-to-end latency of inference requests (parse, queue, engine, reply), by route.",
-    );
-    let latency: Vec<_> = routes
-        .latency
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .iter()
-        .map(|(r, h)| (r.clone(), h.clone()))
-        .collect();
-    for (route, h) in latency {
-        h.render(
-            &mut out,
-            "legible_request_duration_seconds",
-            &format!("route=\"{route}\""),
-        );
-    }
-    let label = |name: &str, version: &str| {
-        if name.is_empty() {
-            String::new()
-        } else {
-            format!("model=\"{name}\",version=\"{version}\"")
-        }
-    };
-    // `{labels}` or nothing, for a series with no other label.
-    let braces = |l: String| if l.is_empty() { l } else { format!("{{{l}}}") };
-    type Hist = fn(&Metrics) -> &Histogram;
-    let hists: [(&str, &str, Hist); 4] = [
-        (
-            "legible_queue_wait_seconds",
-            "Time a request waited in the queue before the engine took it.",
-            |m| &m.queue_wait,
-        ),
-        ("legible_batch_size", "State rows per engine call.", |m| {
-            &m.batch_size
-        }),
-        (
-            "legible_batch_requests",
-            "Requests coalesced into one engine call.",
-            |m| &m.batch_requests,
-        ),
-        (
-            "legible_compute_seconds",
-            "Duration of one engine call (Q-values and legibility head).",
-            |m| &m.compute,
-        ),
-    ];
-    for (name, help, h) in hists {
-        header(&mut out, name, "histogram", help);
-        for (n, v, m) in models {
-            h(m).render(&mut out, name, &label(n, v));
-        }
-    }
-    type Load = fn(&Metrics) -> u64;
-    let scalars: [(&str, &str, &str, Load); 4] = [
-        (
-            "legible_queue_depth",
-            "gauge",
-            "Requests waiting for the engine.",
-            |m| m.queue_depth.load(Ordering::Relaxed) as u64,
-        ),
-        (
-            "legible_requests_in_flight",
-            "gauge",
-            "Requests accepted and not yet answered.",
-            |m| m.in_flight.load(Ordering::Relaxed) as u64,
-        ),
-        (
-            "legible_episodes",
-            "gauge",
-            "Episodes whose observer belief the server holds.",
-            |m| m.episodes.load(Ordering::Relaxed) as u64,
-        ),
-        (
-            "legible_timed_out_in_queue_total",
-            "counter",
-            "Requests that timed out before the engine reached them (skipped, not computed).",
-            |m| m.dropped_timed_out.load(Ordering::Relaxed),
-        ),
-    ];
-    for (name, kind, help, v) in scalars {
-        header(&mut out, name, kind, help);
-        for (n, ver, m) in models {
-            let _ = writeln!(out, "{name}{} {}", braces(label(n, ver)), v(m));
-        }
-    }
-    header(
-        &mut out,
-        "legible_episodes_removed_total",
-        "counter",
-        "Episodes forgotten, by reason.",
-    );
-    for (n, ver, m) in models {
-        let l = label(n, ver);
-        let sep = if l.is_empty() { "" } else { "," };
-        for (reason, c) in [("ttl", &m.episodes_expired), ("capacity", &m.episodes_evicted)] {
-            let _ = writeln!(
-                out,
-                "legible_episodes_removed_total{{{l}{sep}reason=\"{reason}\"}} {}",
-                c.load(Ordering::Relaxed)
-            );
-        }
-    }
-    out
 }
 
-fn header(out: &mut String, name: &str, kind: &str, help: &str) {
-    let _ = writeln!(out, "# HELP {name} {help}");
-    let _ = writeln!(out, "# TYPE {name} {kind}");
+type Read = fn(&Metrics) -> u64;
+
+/// The gauges and counters read from each model's atomics.
+const SCALARS: &[(&str, &str, MetricType, Read)] = &[
+    (
+        "legible_queue_depth",
+        "Requests waiting for the engine.",
+        MetricType::Gauge,
+        |m| m.queue_depth.load(Ordering::Relaxed) as u64,
+    ),
+    (
+        "legible_requests_in_flight",
+        "Requests accepted and not yet answered.",
+        MetricType::Gauge,
+        |m| m.in_flight.load(Ordering::Relaxed) as u64,
+    ),
+    (
+        "legible_episodes",
+        "Episodes whose observer belief the server holds.",
+        MetricType::Gauge,
+        |m| m.episodes.load(Ordering::Relaxed) as u64,
+    ),
+    (
+        "legible_timed_out_in_queue",
+        "Requests that timed out before the engine reached them (skipped, not computed).",
+        MetricType::Counter,
+        |m| m.dropped_timed_out.load(Ordering::Relaxed),
+    ),
+];
+
+/// `legible_episodes_removed_total`'s labels.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RemovedLabels {
+    model: String,
+    version: String,
+    reason: String,
+}
+
+impl Collector for Models {
+    fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let models = self.lock();
+        for &(name, help, kind, read) in SCALARS {
+            let mut family = encoder.encode_descriptor(name, help, None, kind)?;
+            for (labels, m) in models.iter() {
+                let e = family.encode_family(labels)?;
+                match kind {
+                    MetricType::Counter => ConstCounter::new(read(m)).encode(e)?,
+                    _ => ConstGauge::new(read(m) as i64).encode(e)?,
+                }
+            }
+        }
+        let mut family = encoder.encode_descriptor(
+            "legible_episodes_removed",
+            "Episodes forgotten, by reason.",
+            None,
+            MetricType::Counter,
+        )?;
+        for (labels, m) in models.iter() {
+            for (reason, n) in [("ttl", &m.episodes_expired), ("capacity", &m.episodes_evicted)] {
+                let l = RemovedLabels {
+                    model: labels.model.clone(),
+                    version: labels.version.clone(),
+                    reason: reason.to_string(),
+                };
+                ConstCounter::new(n.load(Ordering::Relaxed)).encode(family.encode_family(&l)?)?;
+            }
+        }
+        Ok(())
+    }
 }

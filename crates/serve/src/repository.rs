@@ -17,7 +17,7 @@ use candle_core::Device;
 
 use super::config::ServerConfig;
 use super::infer::AppState;
-use super::metrics::Metrics;
+use super::metrics::ServerMetrics;
 use super::reply::ApiError;
 use legible_core::error::{Error, Result};
 use legible_policy::PolicySet;
@@ -140,7 +140,7 @@ pub struct Slot {
 pub struct Served {
     pub config: ServerConfig,
     /// Per-route counters and latencies (each model has its own metrics).
-    pub metrics: Arc<Metrics>,
+    pub metrics: Arc<ServerMetrics>,
     /// False once shutdown has begun (shared with every model).
     pub ready: Arc<AtomicBool>,
     /// By name, then version (ascending).

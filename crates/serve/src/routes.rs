@@ -62,9 +62,9 @@ async fn track(State(app): App, req: Request, next: Next) -> Response {
         .unwrap_or_else(|| "(unmatched)".to_string());
     let start = Instant::now();
     let resp = next.run(req).await;
-    app.metrics.record_request(&route, resp.status().as_u16());
+    app.metrics.record_request("http", &route, resp.status().as_u16());
     if route.ends_with("/infer") || route == "/v1/act" {
-        app.metrics.record_latency(&route, start.elapsed());
+        app.metrics.record_latency("http", &route, start.elapsed());
     }
     resp
 }
@@ -221,13 +221,8 @@ async fn act_route(State(app): App, b: Result<Bytes, BytesRejection>) -> Respons
 async fn metrics(State(app): App) -> Response {
     (
         StatusCode::OK,
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
-        Body::from(metrics::render_all(
-            &app.metrics,
-            &app.loaded()
-                .map(|m| (m.model.name.as_str(), m.version.as_str(), &*m.metrics))
-                .collect::<Vec<_>>(),
-        )),
+        [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
+        Body::from(app.metrics.render()),
     )
         .into_response()
 }

@@ -76,6 +76,14 @@ impl ModelStats {
         e.1 += d.as_nanos().min(u64::MAX as u128) as u64;
     }
 
+    /// `(rows, engine calls)` so far: `rows / calls` is the mean batch.
+    pub fn batches(&self) -> (u64, u64) {
+        (
+            self.inference_count.load(Ordering::Relaxed),
+            self.execution_count.load(Ordering::Relaxed),
+        )
+    }
+
     /// The model's entry of Triton's `model_stats` array.
     pub fn to_json(&self, name: &str, version: &str) -> Value {
         let zero = json!({"count": 0, "ns": 0});

@@ -74,7 +74,7 @@ pub fn spawn(
                         .collect(),
                 };
                 let took = start.elapsed();
-                metrics.compute.observe_duration(took);
+                metrics.compute.observe(took.as_secs_f64());
                 metrics.stats.record_batch(batch.rows, batch.jobs.len(), took);
                 metrics.batch_size.observe(batch.rows as f64);
                 metrics.batch_requests.observe(batch.jobs.len() as f64);
