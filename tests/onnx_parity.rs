@@ -153,12 +153,9 @@ fn shipped_cartpole_policy_matches_pytorch() {
 /// Convs that feed only convs hand their output on channels-last, and so
 /// does the tunnel net's Transpose from NHWC (the parity checks above run
 /// these plans); a conv read by anything else (Flatten, Reshape) stays NCHW.
-/// Only where the packed dense kernel exists (AVX-512), as the plan asks.
+/// Every SIMD level has the packed dense kernel, so on every CPU.
 #[test]
 fn conv_chains_run_channels_last() {
-    if !legible::engine::dense::has_packed_kernel() {
-        return;
-    }
     let labels = |net: &str| {
         let path = fixtures().join("onnx").join(net).join("legacy.onnx");
         OnnxModel::load(&path, &Device::Cpu).unwrap().plan.step_labels()

@@ -64,6 +64,11 @@ fn get_threads() -> usize {
 
 #[pymodule]
 fn _legible(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // The SIMD level settled at import, as the CLI does at start-up: a bad
+    // `LEGIBLE_SIMD` (unknown, or a level this CPU lacks) is a
+    // `LegibleValueError` from `import legible` naming the variable, not a
+    // silent fall-back to the detected level at the first call.
+    legible_core::engine::simd::init().map_err(errors::to_py)?;
     m.add_class::<policy_set::PyPolicySet>()?;
     m.add_class::<act::ActResult>()?;
     m.add_class::<episode::Episode>()?;

@@ -65,3 +65,19 @@ def test_set_threads():
     legible.set_threads(1)
     np.testing.assert_allclose(s.q_values(states), two, atol=1e-6)
     legible.set_threads(before)
+
+
+def test_bad_simd_level_fails_the_import():
+    """A bad LEGIBLE_SIMD is a ValueError naming it at `import legible`,
+    as the CLI's exit 2, not a silent fall-back to the detected level."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, LEGIBLE_SIMD="avx9")
+    r = subprocess.run(
+        [sys.executable, "-c", "import legible"], capture_output=True, text=True, env=env
+    )
+    assert r.returncode != 0
+    assert "LEGIBLE_SIMD" in r.stderr and "avx9" in r.stderr
+    assert "ValueError" in r.stderr

@@ -27,7 +27,7 @@
 //! let w = vec![1.0, 0.0,
 //!              0.0, 1.0,
 //!              1.0, -1.0];
-//! let layer = PackedDense::new(w, 3, 2, Some(&[0.5, 0.0]), Some(Activation::Relu));
+//! let layer = PackedDense::new(w, 3, 2, Some(&[0.5, 0.0]), Some(Activation::Relu))?;
 //! let x = [1.0, 2.0, 3.0,
 //!          -1.0, 0.0, 0.0];
 //! let mut out = [0f32; 4]; // [rows, M]

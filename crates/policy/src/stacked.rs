@@ -106,7 +106,7 @@ impl StackedMlp {
             let pack = |w: &Tensor, b: &Tensor, act| -> candle_core::Result<PackedDense> {
                 let (k, m) = w.dims2()?;
                 let b = host::to_f32_vec(b)?;
-                Ok(PackedDense::new(host::to_f32_vec(w)?, k, m, Some(&b), act))
+                PackedDense::new(host::to_f32_vec(w)?, k, m, Some(&b), act).map_err(candle_core::Error::wrap)
             };
             let first = pack(&first_dev.0, &first_dev.1, first_dev.2).map_err(ctx)?;
             let mut rest = Vec::new();

@@ -62,64 +62,70 @@ impl WithSimd for Gemv<'_> {
         let k4 = k - k % 4;
         let mut r = 0;
         while r < k4 {
-            let a = &x[r..r + 4];
+            let a = [x[r], x[r + 1], x[r + 2], x[r + 3]];
             let mut j = 0;
             while j + lanes <= m {
                 // SAFETY: see `step`'s comment above.
-                unsafe { step(s, o, w, stride, r, a, j, lanes) };
+                unsafe { step::<S, 4, true>(s, o, w, stride, r, a, j, lanes) };
                 j += lanes;
             }
             if j < m {
                 // SAFETY: as above.
-                unsafe { step(s, o, w, stride, r, a, j, m - j) };
+                unsafe { step::<S, 4, false>(s, o, w, stride, r, a, j, m - j) };
             }
             r += 4;
         }
-        for r in k4..k {
+        for (r, &xr) in x.iter().enumerate().skip(k4) {
+            let a = [xr];
             let mut j = 0;
-            while j < m {
-                let n = lanes.min(m - j);
+            while j + lanes <= m {
                 // SAFETY: as above.
-                unsafe { step(s, o, w, stride, r, &x[r..r + 1], j, n) };
-                j += n;
+                unsafe { step::<S, 1, true>(s, o, w, stride, r, a, j, lanes) };
+                j += lanes;
+            }
+            if j < m {
+                // SAFETY: as above.
+                unsafe { step::<S, 1, false>(s, o, w, stride, r, a, j, m - j) };
             }
         }
     }
 }
 
-/// `n` outputs from `j` (`n <= LANES`) of `o += sum_i a[i] * W[r + i]`,
-/// W's rows `stride` apart from `w`. A function, not a closure, so that it
-/// inlines into the SIMD level's build (a closure is compiled on its own).
+/// `n` outputs from `j` (`n <= LANES`, `n == LANES` when `FULL`) of
+/// `o += sum_i a[i] * W[r + i]`, W's rows `stride` apart from `w`. A
+/// function, not a closure, so that it inlines into the SIMD level's build
+/// (a closure is compiled on its own); `A` and `FULL` are constants so
+/// that the rows unroll and a whole vector has no mask (a run-time count
+/// and check per step cost the batch-1 MLPs ~0.1 us).
 ///
 /// # Safety
 /// `o + j .. o + j + n` is writable and each row `r + i` of W readable
 /// over `j..j + n`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn step<S: Simd>(
+unsafe fn step<S: Simd, const A: usize, const FULL: bool>(
     s: S,
     o: *mut f32,
     w: *const f32,
     stride: usize,
     r: usize,
-    a: &[f32],
+    a: [f32; A],
     j: usize,
     n: usize,
 ) {
     // SAFETY: the caller's contract (above).
     unsafe {
-        let full = n == S::LANES;
-        let mut acc = if full {
+        let mut acc = if FULL {
             s.load(o.add(j))
         } else {
             s.load_partial(o.add(j), n)
         };
         for (i, &ai) in a.iter().enumerate() {
             let row = w.add((r + i) * stride + j);
-            let wv = if full { s.load(row) } else { s.load_partial(row, n) };
+            let wv = if FULL { s.load(row) } else { s.load_partial(row, n) };
             acc = s.fma(s.splat(ai), wv, acc);
         }
-        if full {
+        if FULL {
             s.store(o.add(j), acc)
         } else {
             s.store_partial(o.add(j), acc, n)

@@ -148,7 +148,7 @@ impl DenseStack {
                 // candle's Linear holds [out, in]; the kernel takes x W, W [in, out].
                 let w = host::to_f32_vec(&l.weight().t()?.contiguous()?)?;
                 let b = l.bias().map(host::to_f32_vec).transpose()?;
-                Ok(PackedDense::new(w, k, m, b.as_deref(), self.act_after(i)))
+                PackedDense::new(w, k, m, b.as_deref(), self.act_after(i)).map_err(candle_core::Error::wrap)
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         let _ = self.host.set(packed);

@@ -1,8 +1,9 @@
 //! MatMul and Gemm. A multiplication by a constant matrix becomes one
 //! `Linear` kernel (`act(x W + b)`, W pre-transposed and pre-scaled at load
 //! time) which absorbs a following bias Add and activation; on the host it
-//! is a single `gemm` call (or a vectorised GEMV for a few rows) into the
-//! output buffer, with bias and activation applied in the same pass.
+//! is the packed dense kernel (`engine::dense`), or a vectorised GEMV for
+//! one row of a small layer, into the output buffer, with bias and
+//! activation applied in the same pass.
 
 use candle_core::{DType, Tensor};
 
@@ -84,75 +85,42 @@ impl Linear {
         Ok(true)
     }
 
-    fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> Vec<f32> {
+    fn run_host(&self, x: &[f32], rows: usize, w: &[f32]) -> candle_core::Result<Vec<f32>> {
         let (k, m) = (self.k, self.m);
         // The packed kernel streams the weights once for all rows: from 2
         // rows on (one GEMV pass per row read them `rows` times: the Nature
         // CNN at batch 4 took 1636 against 829 us), and for one row of a
         // layer past 1 MiB (its 3136 x 512: 252 against 226 us). One row of
-        // a small layer stays a GEMV (CartPole: 1.6 against 2.0 us).
-        if dense::has_packed_kernel() && (rows > 1 || k * m >= dense::SPLIT_K_FLOATS) {
-            let packed = self
-                .packed
-                .get_or_init(|| PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act));
+        // a small layer stays a GEMV (CartPole: 1.6 against 2.0 us). Every
+        // SIMD level has the packed kernel, so no `gemm` call is left here.
+        if rows > 1 || k * m >= dense::SPLIT_K_FLOATS {
+            let packed = match self.packed.get() {
+                Some(packed) => packed,
+                None => {
+                    let packed = PackedDense::new(w.to_vec(), k, m, self.bias_host.as_deref(), self.act)
+                        .map_err(candle_core::Error::wrap)?;
+                    self.packed.get_or_init(|| packed)
+                }
+            };
             let mut out = vec![0f32; rows * m];
             packed.run_split_k(x, rows, &mut out);
-            return out;
+            return Ok(out);
         }
-        // Start from the bias (or zeros): gemm then accumulates into it.
+        // One row of a small layer: start from the bias (or zeros), then
+        // the GEMV accumulates into it.
         let mut out = match &self.bias_host {
-            Some(b) => {
-                let mut out = Vec::with_capacity(rows * m);
-                for _ in 0..rows {
-                    out.extend_from_slice(b);
-                }
-                out
-            }
+            Some(b) => b.repeat(rows),
             None => vec![0f32; rows * m],
         };
-        if rows <= SMALL_ROWS {
-            for (r, row) in out.chunks_exact_mut(m).enumerate() {
-                gemv_row(&x[r * k..(r + 1) * k], w, m, row);
-            }
-        } else {
-            // One thread: the engine splits batches by rows (threads::map_parts).
-            let parallelism = gemm::Parallelism::None;
-            // SAFETY: dst is rows x m, lhs rows x k, rhs k x m, all row-major
-            // and fully in bounds; the three buffers do not overlap.
-            unsafe {
-                gemm::gemm(
-                    rows,
-                    m,
-                    k,
-                    out.as_mut_ptr(),
-                    1,
-                    m as isize,
-                    self.bias_host.is_some(),
-                    x.as_ptr(),
-                    1,
-                    k as isize,
-                    w.as_ptr(),
-                    1,
-                    m as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-            }
+        for (r, row) in out.chunks_exact_mut(m).enumerate() {
+            gemv_row(&x[r * k..(r + 1) * k], w, m, row);
         }
         if let Some(act) = &self.act {
             act.apply_slice(&mut out);
         }
-        out
+        Ok(out)
     }
 }
-
-/// Below this many rows a GEMV loop beats gemm's packing (CPUs without the
-/// packed kernel).
-const SMALL_ROWS: usize = 4;
 
 impl Kernel for Linear {
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
@@ -175,7 +143,7 @@ impl Kernel for Linear {
         if let (Some(w), DType::F32) = (&self.weight_host, x.dtype()) {
             let x = x.contiguous()?;
             if let Some(out) = host::with_f32(&x, |xs| self.run_host(xs, rows, w)) {
-                return Ok(vec![Tensor::from_vec(out, out_dims, x.device())?]);
+                return Ok(vec![Tensor::from_vec(out?, out_dims, x.device())?]);
             }
         }
         let mut y = x.reshape((rows, self.k))?.matmul(&self.weight)?;
@@ -432,7 +400,7 @@ mod tests {
         x.matmul(w).unwrap().broadcast_add(b).unwrap().relu().unwrap()
     }
 
-    /// Host GEMV (few rows), host gemm (many rows), threaded column split
+    /// Host GEMV (one row), the packed kernel (many rows), threaded column split
     /// and the candle-op path all compute `relu(x W + b)`.
     #[test]
     fn host_paths_match_candle() {

@@ -24,7 +24,7 @@ use candle_core::{DType, Tensor, D};
 
 use crate::fact::{Dim, Fact};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::engine::dense::{self, PackedDense};
+use legible_core::engine::dense::PackedDense;
 use legible_core::engine::vmath;
 use legible_core::error::Result;
 
@@ -173,21 +173,26 @@ struct HostWeights {
     r_t: Vec<f32>,
     rb: Vec<f32>,
     peepholes: Option<Vec<f32>>,
-    /// `H R^T + Rb` for a batch of rows, where the packed kernel exists.
-    dense: Option<PackedDense>,
+    /// `H R^T + Rb` for a batch of rows (every SIMD level has the packed
+    /// kernel).
+    dense: PackedDense,
 }
 
 impl HostWeights {
-    fn new(r_t: Vec<f32>, rb: Vec<f32>, peepholes: Option<Vec<f32>>, hidden: usize) -> HostWeights {
+    fn new(
+        r_t: Vec<f32>,
+        rb: Vec<f32>,
+        peepholes: Option<Vec<f32>>,
+        hidden: usize,
+    ) -> legible_core::Result<HostWeights> {
         let g = rb.len();
-        let dense =
-            dense::has_packed_kernel().then(|| PackedDense::new(r_t.clone(), hidden, g, Some(&rb), None));
-        HostWeights {
+        let dense = PackedDense::new(r_t.clone(), hidden, g, Some(&rb), None)?;
+        Ok(HostWeights {
             r_t,
             rb,
             peepholes,
             dense,
-        }
+        })
     }
 }
 
@@ -254,9 +259,9 @@ impl Recurrent {
         // Pre-activation `k` of output `(bi, j)`: input projection + recurrence.
         let at = |bi: usize, k: usize, j: usize| bi * g + k * hs + j;
         for t in time_steps(t_len, d.reverse) {
-            match &w.dense {
+            match b {
                 // Batches through the packed kernel; one row is a GEMV.
-                Some(dense) if b > 1 => dense.run(h, hs, b, &mut hr, g),
+                2.. => w.dense.run(h, hs, b, &mut hr, g),
                 _ => {
                     for bi in 0..b {
                         let hrow = &h[bi * hs..(bi + 1) * hs];
@@ -646,7 +651,8 @@ fn build(ctx: &BuildCtx, cell: Cell) -> Result<Built> {
                 None => None,
             },
             hidden,
-        );
+        )
+        .map_err(|err| ctx.err(err.to_string()))?;
         dirs.push(Direction {
             w_t: w.get(k).and_then(|t| t.t()?.contiguous()).map_err(e)?,
             r_t,

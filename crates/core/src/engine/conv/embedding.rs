@@ -255,29 +255,37 @@ impl WithSimd for Image<'_> {
                         oy * aw.out + xlo,
                         iy * aw.input + ix,
                     );
-                    let cells = cells[cell..].iter().step_by(stride).take(xhi - xlo);
+                    let count = xhi - xlo;
+                    // The run's last cell is inside the image (`valid_outputs`);
+                    // checked once here instead of per position.
+                    assert!(
+                        cell + (count - 1) * stride < cells.len(),
+                        "a tap run reads past the cells"
+                    );
+                    let run = TapRun {
+                        outs: dst.wrapping_add(first * m),
+                        table: taps.wrapping_add(table),
+                        cells: cells[cell..].as_ptr(),
+                        count,
+                        stride,
+                        m,
+                    };
                     // SAFETY: output position `first + o` is inside the image
                     // (`valid_outputs`), so its `M` values lie inside `out`;
                     // each cell is a checked offset below `V * M`
                     // (`cell_offsets`), so its row lies inside this tap's
-                    // `V * M` block; every vector covers `lane..lane + n`
-                    // with `lane + n <= M`.
+                    // `V * M` block; the cells read are inside `cells`
+                    // (asserted above).
                     unsafe {
-                        let (outs, table) = (dst.add(first * m), taps.add(table));
-                        for (o, &cell) in cells.enumerate() {
-                            let (o, row) = (outs.add(o * m), table.add(cell as usize));
-                            let mut lane = 0;
-                            while lane + lanes <= m {
-                                let sum = s.add(s.load(o.add(lane)), s.load(row.add(lane)));
-                                s.store(o.add(lane), sum);
-                                lane += lanes;
-                            }
-                            if lane < m {
-                                let n = m - lane;
-                                let sum =
-                                    s.add(s.load_partial(o.add(lane), n), s.load_partial(row.add(lane), n));
-                                s.store_partial(o.add(lane), sum, n);
-                            }
+                        // A row of exactly 1, 2 or 4 vectors (M = 16, 32, 64
+                        // with AVX-512): the per-position loop unrolled, no
+                        // lane loop or tail (the generic form cost the
+                        // tunnel-like net ~10% at batch 256).
+                        match (m % lanes == 0).then_some(m / lanes) {
+                            Some(1) => add_rows::<S, 1>(s, run),
+                            Some(2) => add_rows::<S, 2>(s, run),
+                            Some(4) => add_rows::<S, 4>(s, run),
+                            _ => add_rows::<S, 0>(s, run),
                         }
                     }
                 }
@@ -285,6 +293,55 @@ impl WithSimd for Image<'_> {
         }
         if let Some(a) = k.act {
             a.apply_slice(out);
+        }
+    }
+}
+
+/// One tap over one output row: outputs `outs`, `outs + M`, ... (`count`
+/// of them) add the table rows at `table` picked by the cells at `cells`,
+/// `cells + stride`, ...
+#[derive(Clone, Copy)]
+struct TapRun {
+    outs: *mut f32,
+    table: *const f32,
+    cells: *const u32,
+    count: usize,
+    stride: usize,
+    m: usize,
+}
+
+/// `run`'s rows added, `V` whole vectors per row (`M = V * LANES`), or
+/// with `V == 0` any `M` (whole vectors, then a masked tail).
+///
+/// # Safety
+/// `run.count` positions of `run.m` floats from `run.outs` are writable,
+/// the cells `run.cells + o * run.stride` (`o < count`) readable, and each
+/// cell an offset of a row of `m` floats inside the table at `run.table`.
+#[inline(always)]
+unsafe fn add_rows<S: Simd, const V: usize>(s: S, run: TapRun) {
+    let (m, lanes) = (run.m, S::LANES);
+    // SAFETY: the caller's contract (above) covers every pointer below.
+    unsafe {
+        for o in 0..run.count {
+            let out = run.outs.add(o * m);
+            let row = run.table.add(*run.cells.add(o * run.stride) as usize);
+            if V > 0 {
+                for v in 0..V {
+                    let at = v * lanes;
+                    s.store(out.add(at), s.add(s.load(out.add(at)), s.load(row.add(at))));
+                }
+                continue;
+            }
+            let mut lane = 0;
+            while lane + lanes <= m {
+                s.store(out.add(lane), s.add(s.load(out.add(lane)), s.load(row.add(lane))));
+                lane += lanes;
+            }
+            if lane < m {
+                let n = m - lane;
+                let sum = s.add(s.load_partial(out.add(lane), n), s.load_partial(row.add(lane), n));
+                s.store_partial(out.add(lane), sum, n);
+            }
         }
     }
 }

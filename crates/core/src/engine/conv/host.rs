@@ -238,19 +238,24 @@ impl HostConv {
     }
 
     /// The in-place path's weights, if it applies: no groups, constant
-    /// host weights, the packed dense kernel on this CPU.
+    /// host weights (every SIMD level has the packed dense kernel). Weights
+    /// the packing refuses (not the conv's own shape: a bug upstream) take
+    /// the im2col path, which checks its operands itself.
     fn rows_conv(&self) -> Option<&RowsConv> {
         self.rows
             .get_or_init(|| {
                 let [kh, kw] = self.window.kernel;
-                (self.group == 1 && crate::engine::dense::has_packed_kernel()).then(|| {
-                    RowsConv::new(ConvWeights {
-                        weight: &self.weight,
-                        dims: (self.c_out, self.c_in_group, kh, kw),
-                        bias: self.bias.as_deref(),
-                        act: self.act,
+                (self.group == 1)
+                    .then(|| {
+                        RowsConv::new(ConvWeights {
+                            weight: &self.weight,
+                            dims: (self.c_out, self.c_in_group, kh, kw),
+                            bias: self.bias.as_deref(),
+                            act: self.act,
+                        })
+                        .ok()
                     })
-                })
+                    .flatten()
             })
             .as_ref()
     }
@@ -258,7 +263,7 @@ impl HostConv {
     /// Whether [`HostConv::run`] would read a channels-last input without
     /// a copy (and can make channels-last output): the in-place path.
     pub fn reads_channels_last(&self) -> bool {
-        self.group == 1 && crate::engine::dense::has_packed_kernel()
+        self.group == 1
     }
 
     /// The in-place path: NCHW or channels-last input, NHWC result

@@ -29,6 +29,7 @@ use super::in_place::InPlace;
 use crate::activation::Activation;
 use crate::engine::dense::PackedDense;
 use crate::engine::threads;
+use crate::error::Error;
 
 /// Input shapes whose geometry a conv keeps.
 const GEOMETRIES: usize = 8;
@@ -69,7 +70,9 @@ pub(super) struct ConvWeights<'a> {
 }
 
 impl RowsConv {
-    pub fn new(cw: ConvWeights) -> RowsConv {
+    /// Both packings of `cw`; weights that are not `[m, cg, kh, kw]` or a
+    /// bias that is not `[m]` are an [`Error::Argument`].
+    pub fn new(cw: ConvWeights) -> Result<RowsConv, Error> {
         let ConvWeights {
             weight,
             dims: (m, cg, kh, kw),
@@ -77,7 +80,15 @@ impl RowsConv {
             act,
         } = cw;
         let kk = cg * kh * kw;
-        assert_eq!(weight.len(), m * kk, "conv weights are not [m, cg, kh, kw]");
+        if weight.len() != m * kk {
+            return Err(Error::Argument {
+                arg: "weight".into(),
+                reason: format!(
+                    "conv weights of {} floats are not [{m}, {cg}, {kh}, {kw}]",
+                    weight.len()
+                ),
+            });
+        }
         let mut nchw = vec![0f32; kk * m];
         let mut nhwc = vec![0f32; kk * m];
         for o in 0..m {
@@ -91,13 +102,13 @@ impl RowsConv {
                 }
             }
         }
-        RowsConv {
+        Ok(RowsConv {
             kk,
             m,
-            nchw: PackedDense::new(nchw, kk, m, bias, act),
-            nhwc: PackedDense::new(nhwc, kk, m, bias, act),
+            nchw: PackedDense::new(nchw, kk, m, bias, act)?,
+            nhwc: PackedDense::new(nhwc, kk, m, bias, act)?,
             geometries: Mutex::new(Vec::new()),
-        }
+        })
     }
 
     /// The in-place geometry of this input shape, built on first use.

@@ -15,6 +15,7 @@
 use candle_core::Tensor;
 
 use crate::activation::Activation;
+use crate::error::Error;
 
 mod kernel;
 use crate::engine::simd::{self, Simd, WithSimd};
@@ -41,13 +42,6 @@ impl DenseLayer {
     pub fn out_features(&self) -> usize {
         self.weight.dims()[1]
     }
-}
-
-/// Whether [`PackedDense::run`] has its register-tile kernel here: always,
-/// since every SIMD level (portable Rust included) has one; kept so that
-/// callers say which path they rely on.
-pub fn has_packed_kernel() -> bool {
-    true
 }
 
 const LANES: usize = 16;
@@ -125,9 +119,31 @@ pub struct PackedDense {
 }
 
 impl PackedDense {
-    /// `weight` row-major `[k, m]`; `bias` of length `m`.
-    pub fn new(weight: Vec<f32>, k: usize, m: usize, bias: Option<&[f32]>, act: Option<Activation>) -> Self {
-        assert_eq!(weight.len(), k * m, "weight is not [k, m]");
+    /// `weight` row-major `[k, m]`; `bias` of length `m`. A weight that is
+    /// not `k * m` floats, or a bias that is not `m`, is an
+    /// [`Error::Argument`] (a malformed checkpoint must not panic here).
+    pub fn new(
+        weight: Vec<f32>,
+        k: usize,
+        m: usize,
+        bias: Option<&[f32]>,
+        act: Option<Activation>,
+    ) -> Result<Self, Error> {
+        if Some(weight.len()) != k.checked_mul(m) {
+            return Err(Error::Argument {
+                arg: "weight".into(),
+                reason: format!(
+                    "a dense layer's weight has {} floats, not [{k}, {m}]",
+                    weight.len()
+                ),
+            });
+        }
+        if let Some(b) = bias.filter(|b| b.len() != m) {
+            return Err(Error::Argument {
+                arg: "bias".into(),
+                reason: format!("a dense layer's bias has {} floats, not {m}", b.len()),
+            });
+        }
         let n_panels = m.div_ceil(LANES);
         let mut panels = vec![0f32; n_panels * k * LANES];
         for kk in 0..k {
@@ -138,16 +154,15 @@ impl PackedDense {
         }
         let mut padded = vec![0f32; n_panels * LANES];
         if let Some(b) = bias {
-            assert_eq!(b.len(), m, "bias is not [m]");
             padded[..m].copy_from_slice(b);
         }
-        PackedDense {
+        Ok(PackedDense {
             k,
             m,
             panels,
             bias: padded,
             act,
-        }
+        })
     }
 
     /// `K`, the width of an input row.

@@ -25,7 +25,7 @@ mod tiles {
         for &(k, m, rows) in &[(4, 120, 7), (64, 64, 13), (3, 2, 1), (300, 40, 25)] {
             let w: Vec<f32> = (0..k * m).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect();
             for relu in [Some(Activation::Relu), Some(Activation::Clip(0.0, 6.0)), None] {
-                let layer = PackedDense::new(w.clone(), k, m, None, relu);
+                let layer = PackedDense::new(w.clone(), k, m, None, relu).unwrap();
                 for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
                     let mut x = vec![0.5f32; rows * k];
                     x[(rows - 1) * k] = bad;
@@ -71,7 +71,7 @@ mod tiles {
                 let x: Vec<f32> = (0..rows * k).map(|_| next()).collect();
                 let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
                 let b: Vec<f32> = (0..m).map(|_| next()).collect();
-                let layer = PackedDense::new(w.clone(), k, m, Some(&b), Some(Activation::Relu));
+                let layer = PackedDense::new(w.clone(), k, m, Some(&b), Some(Activation::Relu)).unwrap();
                 let want = reference(&x, k, &w, m, &b, rows);
                 simd::for_each_level(|level| {
                     // Strided output with a sentinel column that must survive.
@@ -116,7 +116,7 @@ mod gathered_tests {
             let starts: Vec<usize> = (0..rows).map(|r| (r * 53) % 300).collect();
             let w: Vec<f32> = (0..k * m).map(|_| next()).collect();
             let b: Vec<f32> = (0..m).map(|_| next()).collect();
-            let layer = PackedDense::new(w, k, m, Some(&b), Some(Activation::Relu));
+            let layer = PackedDense::new(w, k, m, Some(&b), Some(Activation::Relu)).unwrap();
             let g = Gather {
                 x: &x,
                 starts: &starts,
@@ -153,7 +153,7 @@ mod gathered_tests {
                 });
             }
         }
-        let layer = PackedDense::new(vec![1.0; 8], 4, 2, None, None);
+        let layer = PackedDense::new(vec![1.0; 8], 4, 2, None, None).unwrap();
         let x = [0f32; 10];
         let g = Gather {
             x: &x,
@@ -182,7 +182,7 @@ mod accumulate_tests {
             .map(|i| ((i * 104729) % 11) as f32 * 0.1 - 0.5)
             .collect();
         let b: Vec<f32> = (0..m).map(|i| i as f32).collect();
-        let layer = PackedDense::new(w.clone(), k, m, Some(&b), None);
+        let layer = PackedDense::new(w.clone(), k, m, Some(&b), None).unwrap();
         let start: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
         simd::for_each_level(|level| {
             let mut out = start.clone();
@@ -217,7 +217,7 @@ mod timing {
         ] {
             let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
             let w: Vec<f32> = (0..k * m).map(|i| (i % 5) as f32 * 0.1).collect();
-            let layer = PackedDense::new(w.clone(), k, m, None, Some(Activation::Relu));
+            let layer = PackedDense::new(w.clone(), k, m, None, Some(Activation::Relu)).unwrap();
             simd::for_each_level(|level| {
                 let mut out = vec![0f32; rows * m];
                 let best = (0..7)
