@@ -15,7 +15,8 @@ fn direction(cell: Cell, i: usize, hs: usize, reverse: bool, acts: Vec<Act>, pee
             .as_ref()
             .map(|p| legible_core::engine::host::to_f32_vec(&Tensor::cat(p, 0).unwrap()).unwrap()),
         hs,
-    );
+    )
+    .unwrap();
     Direction {
         w_t: r(&[i, g]),
         r_t,
