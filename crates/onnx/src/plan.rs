@@ -148,7 +148,9 @@ impl Plan {
 
     /// The plan as a chain of dense layers (one f32 input `[N, K]`, each
     /// step a `Linear` reading the previous step's output, the last one
-    /// the only output), or `None` when it is anything else.
+    /// the only output; before the first, only steps that give the rows
+    /// back unchanged, [`Kernel::keeps_rows`](crate::ops::Kernel::keeps_rows)),
+    /// or `None` when it is anything else.
     pub fn dense_chain(&self) -> Option<Vec<legible_core::engine::dense::DenseLayer>> {
         let [input] = self.inputs.as_slice() else {
             return None;
@@ -163,17 +165,24 @@ impl Plan {
         if !plain_rows || !self.constants.is_empty() || !self.dims.is_empty() || self.steps.is_empty() {
             return None;
         }
+        let features = input.shape[1].as_known()? as usize;
         let mut current = input.slot;
         let mut layers = Vec::with_capacity(self.steps.len());
         for step in &self.steps {
             if step.inputs != [current] || step.outputs.len() != 1 {
                 return None;
             }
+            // Ops that give the [N, F] rows back unchanged (the legacy
+            // exporter's Cast/Flatten) may come before the first layer.
+            if layers.is_empty() && step.kernel.keeps_rows(features) {
+                current = step.outputs[0]?;
+                continue;
+            }
             layers.push(step.kernel.as_dense()?);
             current = step.outputs[0]?;
         }
         match output.source {
-            Source::Slot(s) if s == current => Some(layers),
+            Source::Slot(s) if s == current && !layers.is_empty() => Some(layers),
             _ => None,
         }
     }

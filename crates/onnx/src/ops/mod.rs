@@ -77,6 +77,15 @@ pub trait Kernel: Send + Sync + Debug {
         None
     }
 
+    /// Whether the kernel gives its one run-time input back unchanged when
+    /// that is an f32 `[N, features]` tensor (Identity, a Cast to f32,
+    /// Flatten at axis 1, a Reshape to `[N, features]`): the legacy
+    /// exporter puts such ops before an MLP's first Gemm, and a dense chain
+    /// ([`crate::plan::Plan::dense_chain`]) may start after them.
+    fn keeps_rows(&self, _features: usize) -> bool {
+        false
+    }
+
     /// The kernel as a dense layer `act(x W + b)`, if that is what it is:
     /// lets a policy set stack the layers of several models.
     fn as_dense(&self) -> Option<legible_core::engine::dense::DenseLayer> {

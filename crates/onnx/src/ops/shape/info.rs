@@ -126,6 +126,10 @@ impl Kernel for PassThrough {
         Ok(out)
     }
 
+    fn keeps_rows(&self, _features: usize) -> bool {
+        self.mask.is_none() && matches!(self.x, Src::Input(0))
+    }
+
     fn label(&self) -> String {
         if self.mask.is_some() {
             "Dropout".into()
@@ -218,6 +222,11 @@ impl Kernel for CastKernel {
             x.to_dtype(self.to)?
         };
         Ok(vec![y])
+    }
+
+    fn keeps_rows(&self, _features: usize) -> bool {
+        // The input is f32 (the chain starts at an f32 input).
+        self.to == DType::F32 && !self.to_bool && matches!(self.x, Src::Input(0))
     }
 
     fn label(&self) -> String {

@@ -156,6 +156,21 @@ impl Kernel for ReshapeKernel {
         Ok(vec![x.reshape(target)?])
     }
 
+    fn keeps_rows(&self, features: usize) -> bool {
+        // [N, F] -> [N, F]: the batch copied (0) or inferred (-1), the
+        // features named or inferred after a copied batch.
+        let Ints::Known(spec) = &self.shape else {
+            return false;
+        };
+        let spec: Option<Vec<i64>> = spec.iter().map(|d| d.as_known()).collect();
+        let rows = match spec.as_deref() {
+            Some([0, f]) if !self.allowzero => *f == -1 || *f == features as i64,
+            Some([-1, f]) => *f == features as i64 && features > 0,
+            _ => false,
+        };
+        rows && matches!(self.x, Src::Input(0))
+    }
+
     fn label(&self) -> String {
         match &self.shape {
             Ints::Known(d) => format!("Reshape{}", shape_string(d)),
@@ -217,6 +232,11 @@ impl Kernel for FlattenKernel {
         let (lo, hi) = x.dims().split_at(a as usize);
         let shape = (lo.iter().product::<usize>(), hi.iter().product::<usize>());
         Ok(vec![x.reshape(shape)?])
+    }
+
+    fn keeps_rows(&self, _features: usize) -> bool {
+        // On a 2-D input, axes 1 and -1 both give [N, F] back.
+        matches!(self.axis, 1 | -1) && matches!(self.x, Src::Input(0))
     }
 
     fn label(&self) -> String {
