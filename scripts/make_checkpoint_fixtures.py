@@ -15,7 +15,9 @@ each ``NAME`` it writes ``NAME.states.npy`` (observations as the policy
 takes them) and ``NAME.q.npy`` (the Q-values the library computes from
 them: SB3's ``q_net`` after its own preprocessing, QR-DQN's quantiles
 averaged as its ``_predict`` does, CleanRL's ``QNetwork.forward``).
-``manifest.json`` says what each file is.
+``manifest.json`` says what each file is. The SB3 image zips also get
+``NAME.states_hwc.npy`` / ``NAME.q_hwc.npy``: channel-last frames and SB3's
+Q-values for them (``--channel-last-only`` writes just those).
 
 The SB3 image fixtures drop ``policy.optimizer.pth`` from the archive to
 stay small (legible never reads it); the MLP ones are kept as saved.
@@ -24,6 +26,7 @@ stay small (legible never reads it); the MLP ones are kept as saved.
 from __future__ import annotations
 
 import json
+import sys
 import zipfile
 from pathlib import Path
 
@@ -33,9 +36,14 @@ import torch
 import torch.nn as nn
 from sb3_contrib import QRDQN
 from stable_baselines3 import DQN
+from stable_baselines3.common.save_util import load_from_zip_file
 
 OUT = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "checkpoints"
 ROWS = 16
+# Channel-last copies of the image states: a few rows keep the fixtures small.
+CHANNEL_LAST_ROWS = 3
+SB3_CNN_KW = dict(features_extractor_kwargs=dict(features_dim=64))
+QRDQN_CNN_KW = dict(n_quantiles=3, net_arch=[32], features_extractor_kwargs=dict(features_dim=32))
 
 
 class ImageEnv(gym.Env):
@@ -151,7 +159,53 @@ def cleanrl_case(name: str, net: nn.Module, states: np.ndarray, manifest: dict, 
     manifest[f"{name}.cleanrl_model"] = what
 
 
+def channel_last_case(name: str, build, quantiles: bool, manifest: dict) -> None:
+    """Channel-last frames ``[N, H, W, C]`` (as the image env gives them) for
+    a committed SB3 image zip, and the Q-values SB3 computes from them: its
+    ``obs_to_tensor`` transposes them back (``maybe_transpose``), and
+    ``predict`` on them picks the same greedy actions."""
+    # `cls.load` wants the optimizer entry these zips dropped: build the
+    # model as `main` does and load the policy's saved weights into it.
+    model = build()
+    _, params, _ = load_from_zip_file(OUT / f"{name}.zip", device="cpu")
+    model.policy.load_state_dict(params["policy"])
+    model.policy.set_training_mode(False)
+    first = np.load(OUT / f"{name}.states.npy")[:CHANNEL_LAST_ROWS]
+    with torch.no_grad():
+        obs, _ = model.policy.obs_to_tensor(first)
+        net = model.policy.quantile_net(obs).mean(dim=1) if quantiles else model.policy.q_net(obs)
+    # The weights loaded are the committed ones.
+    assert np.allclose(net.numpy(), np.load(OUT / f"{name}.q.npy")[:CHANNEL_LAST_ROWS], atol=1e-6)
+    hwc = np.ascontiguousarray(first.transpose(0, 2, 3, 1))
+    assert hwc.shape[1:] != model.observation_space.shape
+    obs, _ = model.policy.obs_to_tensor(hwc)
+    with torch.no_grad():
+        q = model.policy.quantile_net(obs).mean(dim=1) if quantiles else model.policy.q_net(obs)
+        actions, _ = model.predict(hwc, deterministic=True)
+        assert (q.argmax(dim=1).numpy() == actions).all()
+    np.save(OUT / f"{name}.states_hwc.npy", hwc)
+    np.save(OUT / f"{name}.q_hwc.npy", q.numpy().astype(np.float32))
+    manifest[f"{name}.states_hwc.npy"] = (
+        f"the first {CHANNEL_LAST_ROWS} states of {name}.states.npy channel-last, "
+        f"Q-values from SB3's own obs_to_tensor/predict in {name}.q_hwc.npy"
+    )
+
+
+def channel_last_cases(manifest: dict) -> None:
+    """The channel-last fixtures of both SB3 image zips."""
+    kw = dict(learning_starts=0, buffer_size=100, seed=0, device="cpu")
+    channel_last_case("sb3_dqn_cnn", lambda: DQN("CnnPolicy", ImageEnv(44, 36, 4, 5), policy_kwargs=SB3_CNN_KW, **kw), False, manifest)
+    channel_last_case("sb3_qrdqn_cnn", lambda: QRDQN("CnnPolicy", ImageEnv(36, 36, 3, 4), policy_kwargs=QRDQN_CNN_KW, **kw), True, manifest)
+
+
 def main() -> None:
+    if "--channel-last-only" in sys.argv:
+        # Adds the channel-last fixtures to the committed zips without
+        # remaking (and so re-randomising) the rest.
+        manifest = json.loads((OUT / "manifest.json").read_text())
+        channel_last_cases(manifest)
+        (OUT / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        return
     OUT.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
     manifest: dict[str, str] = {}
@@ -190,7 +244,7 @@ def main() -> None:
         DQN(
             "CnnPolicy",
             ImageEnv(44, 36, 4, 5),
-            policy_kwargs=dict(features_extractor_kwargs=dict(features_dim=64)),
+            policy_kwargs=SB3_CNN_KW,
             **kw,
         ),
         False,
@@ -204,9 +258,7 @@ def main() -> None:
         QRDQN(
             "CnnPolicy",
             ImageEnv(36, 36, 3, 4),
-            policy_kwargs=dict(
-                n_quantiles=3, net_arch=[32], features_extractor_kwargs=dict(features_dim=32)
-            ),
+            policy_kwargs=QRDQN_CNN_KW,
             **kw,
         ),
         True,
@@ -230,6 +282,7 @@ def main() -> None:
         manifest,
         "CleanRL dqn_atari.py QNetwork (Nature CNN on 4x84x84 frames / 255), 6 actions",
     )
+    channel_last_cases(manifest)
     (OUT / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
 
 

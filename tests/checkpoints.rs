@@ -256,3 +256,68 @@ fn storages_that_do_not_hold_what_the_pickle_declares_are_refused() {
         assert!(e.contains(want) && e.contains(file), "{file}: {e}");
     }
 }
+
+/// Channel-last frames `[N, H, W, C]`, as gymnasium image envs give them,
+/// give the Q-values SB3 computes from them (its `obs_to_tensor` transposes
+/// them, `maybe_transpose`): through the network, a set, and `qvalues` /
+/// `act`. CleanRL's Atari network takes them too. A shape that is neither
+/// layout is refused naming both.
+#[test]
+fn channel_last_frames_are_transposed_as_sb3_does() {
+    let tmp = std::env::temp_dir().join(format!("legible-hwc-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    for stem in ["sb3_dqn_cnn", "sb3_qrdqn_cnn"] {
+        let zip = dir().join(format!("{stem}.zip"));
+        let hwc_path = dir().join(format!("{stem}.states_hwc.npy"));
+        let want = npy(&dir().join(format!("{stem}.q_hwc.npy")));
+        let hwc = legible::arrays::coerce("states", npy(&hwc_path), candle_core::DType::F32).unwrap();
+        let net = load_network(&zip, None, &Device::Cpu).unwrap();
+        assert_ne!(&hwc.dims()[1..], net.input().dims.as_slice());
+        let d = max_diff(&net.forward(&hwc).unwrap(), &want);
+        assert!(d < TOL, "{stem} network: {d} off");
+        let set = PolicySet::load_models(std::slice::from_ref(&zip), &Device::Cpu).unwrap();
+        let q = set.q_values(&hwc).unwrap().squeeze(1).unwrap();
+        assert!(max_diff(&q, &want) < TOL, "{stem} set");
+
+        let out = tmp.join(format!("{stem}.npy"));
+        let o = legible(&[
+            "qvalues",
+            zip.to_str().unwrap(),
+            "-i",
+            hwc_path.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(max_diff(&npy(&out), &want) < TOL, "{stem} qvalues");
+        let o = legible(&[
+            "act",
+            "--policies",
+            zip.to_str().unwrap(),
+            "--policy",
+            stem,
+            "-i",
+            hwc_path.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(String::from_utf8_lossy(&o.stdout).lines().count(), 3);
+    }
+
+    // CleanRL's Atari frames [4, 84, 84], given as [84, 84, 4].
+    let file = "cleanrl_dqn_atari.cleanrl_model";
+    let net = load_network(&dir().join(file), None, &Device::Cpu).unwrap();
+    let chw = states(file, candle_core::DType::F32);
+    let hwc = chw.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
+    let want = npy(&dir().join("cleanrl_dqn_atari.q.npy"));
+    assert!(max_diff(&net.forward(&hwc).unwrap(), &want) < TOL);
+
+    // Neither layout: the error names what the network takes.
+    let wrong = hwc.narrow(1, 0, 80).unwrap();
+    let e = net.forward(&wrong).unwrap_err().to_string();
+    assert!(
+        e.contains("[N, 4, 84, 84]") && e.contains("channel-last [N, 84, 84, 4]"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&tmp).ok();
+}

@@ -41,11 +41,16 @@ impl PyPolicySet {
         let data = arrays::borrow(obj, spec.dtype, "states")?;
         let given = data.dims();
         let tabular = matches!(self.set.form(), SetForm::Tabular(_));
-        let (dims, single) = if given == spec.dims {
+        // The spec decides the layouts it takes (channel-last frames too);
+        // the set transposes them.
+        let (dims, single) = if spec.layout_of(&given).is_some() && given.len() == spec.dims.len() {
             let mut d = vec![1];
             d.extend(&given);
             (d, true)
-        } else if given.len() == spec.dims.len() + 1 && given[1..] == spec.dims[..] {
+        } else if given
+            .split_first()
+            .is_some_and(|(_, row)| spec.layout_of(row).is_some())
+        {
             (given, false)
         } else if tabular && matches!(given.as_slice(), [_, 1]) {
             (vec![given[0]], false)

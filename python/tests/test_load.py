@@ -109,3 +109,16 @@ def test_sb3_and_cleanrl_checkpoints_load_as_they_are():
     states = np.load(d / "sb3_dqn_cartpole.states.npy")
     q = s.q_values(states)
     assert np.abs(q[0] - np.load(d / "sb3_dqn_cartpole.q.npy")).max() < 1e-5
+
+
+def test_channel_last_frames_give_sb3s_q_values():
+    # Frames [N, H, W, C] as the image env gives them: the set transposes
+    # them, as SB3's predict does (q_hwc.npy is SB3's own).
+    d = MODELS.parent / "tests" / "fixtures" / "checkpoints"
+    s = legible.PolicySet.load([d / "sb3_qrdqn_cnn.zip"])
+    assert s.state_shape == (3, 36, 36)
+    hwc = np.load(d / "sb3_qrdqn_cnn.states_hwc.npy").astype(np.float32)
+    want = np.load(d / "sb3_qrdqn_cnn.q_hwc.npy")
+    assert np.abs(s.q_values(hwc)[0] - want).max() < 1e-5
+    # One frame without the batch axis, channel-last too.
+    assert np.abs(s.q_values(hwc[0])[0] - want[0]).max() < 1e-5

@@ -54,4 +54,4 @@ pub use checkpoint::{load_network, ModelFile, Weights};
 pub use infer::{infer, inline_toml, Inferred};
 pub use models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 pub use models::{ArchSpec, SafetensorsNetwork};
-pub use network::{OnnxNetwork, QNetwork, StateSpec};
+pub use network::{Layout, OnnxNetwork, QNetwork, StateSpec};

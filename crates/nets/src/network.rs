@@ -38,6 +38,75 @@ impl std::fmt::Display for StateSpec {
     }
 }
 
+/// How the rows of a batch are laid out against a [`StateSpec`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// Rows are `..dims` exactly.
+    AsIs,
+    /// Rows are image frames `[H, W, C]` of a `[C, H, W]` spec, as
+    /// gymnasium image environments give them; they are transposed to
+    /// `[C, H, W]` before the network runs.
+    ChannelsLast,
+}
+
+impl StateSpec {
+    /// Whether the spec is an image frame `[C, H, W]` (3-D, f32), which
+    /// also takes its rows channel-last.
+    pub fn is_frame(&self) -> bool {
+        self.dtype == DType::F32 && self.dims.len() == 3
+    }
+
+    /// How rows of shape `row` (batch axis excluded) match this spec, or
+    /// `None` when they do not. Follows SB3's `maybe_transpose`: a row that
+    /// matches the spec as it is is taken as it is (so when both layouts
+    /// fit, e.g. square frames with C == H == W, the row is read
+    /// channel-first), else a frame's `[H, W, C]` is taken channel-last.
+    pub fn layout_of(&self, row: &[usize]) -> Option<Layout> {
+        if row == self.dims.as_slice() {
+            return Some(Layout::AsIs);
+        }
+        match (self.is_frame(), row) {
+            (true, [h, w, c]) if [*c, *h, *w] == self.dims[..] => Some(Layout::ChannelsLast),
+            _ => None,
+        }
+    }
+
+    /// A batch `[B, ..row]` this spec takes, in its own layout: as given,
+    /// or channel-last frames transposed to `[B, C, H, W]`. Errors
+    /// ([`Error::Input`]) on another dtype or shape.
+    pub fn adapt(&self, states: &Tensor) -> Result<Tensor> {
+        let layout = match states.dims().split_first() {
+            Some((_, row)) if states.dtype() == self.dtype => self.layout_of(row),
+            _ => None,
+        };
+        match layout {
+            Some(Layout::AsIs) => Ok(states.clone()),
+            Some(Layout::ChannelsLast) => states
+                .permute((0, 3, 1, 2))
+                .and_then(|t| t.contiguous())
+                .map_err(|e| Error::tensor("transposing channel-last frames", e)),
+            None => Err(Error::input(
+                "states",
+                format!(
+                    "expected {self}{}, got {:?} {:?}",
+                    self.channels_last_text(),
+                    states.dtype(),
+                    states.dims()
+                ),
+            )),
+        }
+    }
+
+    /// `" (or channel-last [N, H, W, C])"` for a frame, else empty: the
+    /// tail of a shape error.
+    pub fn channels_last_text(&self) -> String {
+        match (self.is_frame(), self.dims.as_slice()) {
+            (true, [c, h, w]) => format!(" (or channel-last [N, {h}, {w}, {c}])"),
+            _ => String::new(),
+        }
+    }
+}
+
 /// A Q-network: states `[B, ...]` in, Q-values out (`[B, A]`, or `[B, H, A]`
 /// / `[B, H*A]` for a multi-head network).
 pub trait QNetwork: Send + Sync + std::fmt::Debug {
@@ -172,5 +241,55 @@ impl QNetwork for OnnxNetwork {
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
         self.model.plan.dense_chain()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(dims: &[usize]) -> StateSpec {
+        StateSpec {
+            dtype: DType::F32,
+            dims: dims.to_vec(),
+        }
+    }
+
+    #[test]
+    fn frames_take_either_layout_and_channel_first_wins_a_tie() {
+        let s = spec(&[4, 44, 36]);
+        assert_eq!(s.layout_of(&[4, 44, 36]), Some(Layout::AsIs));
+        assert_eq!(s.layout_of(&[44, 36, 4]), Some(Layout::ChannelsLast));
+        assert_eq!(s.layout_of(&[36, 44, 4]), None);
+        // C == H: the two layouts differ in W's place, still unambiguous.
+        let s = spec(&[4, 4, 6]);
+        assert_eq!(s.layout_of(&[4, 6, 4]), Some(Layout::ChannelsLast));
+        assert_eq!(s.layout_of(&[4, 4, 6]), Some(Layout::AsIs));
+        // Both fit only when C == H == W: read as given, as SB3 does.
+        assert_eq!(spec(&[3, 3, 3]).layout_of(&[3, 3, 3]), Some(Layout::AsIs));
+        // Not a frame: a vector or an integer grid takes its one layout.
+        assert_eq!(spec(&[4]).layout_of(&[4]), Some(Layout::AsIs));
+        let grid = StateSpec {
+            dtype: DType::I64,
+            dims: vec![3, 12, 20],
+        };
+        assert_eq!(grid.layout_of(&[12, 20, 3]), None);
+    }
+
+    #[test]
+    fn adapt_transposes_channel_last_frames() {
+        let s = spec(&[2, 3, 4]);
+        let chw = Tensor::arange(0f32, 48., &Device::Cpu)
+            .unwrap()
+            .reshape((2, 2, 3, 4))
+            .unwrap();
+        let hwc = chw.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
+        let back = s.adapt(&hwc).unwrap();
+        assert_eq!(back.dims(), [2, 2, 3, 4]);
+        assert_eq!(
+            back.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            chw.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        assert!(s.adapt(&chw.narrow(3, 0, 3).unwrap()).is_err());
     }
 }

@@ -336,21 +336,35 @@ impl PolicySet {
     fn check(&self, states: &Tensor, check: StateCheck) -> Result<Tensor> {
         self.check_shape(states.dtype(), states.dims())?;
         check.check_tensor(states)?;
-        states
+        let states = states
             .to_device(&self.device)
-            .map_err(|e| Error::tensor("moving states to the device", e))
+            .map_err(|e| Error::tensor("moving states to the device", e))?;
+        match self.form {
+            SetForm::Tabular(_) => Ok(states),
+            // Channel-last frames become channel-first here, once for
+            // every front end (CLI, server, Python).
+            _ => self.state.adapt(&states),
+        }
     }
 
     /// States of `dtype` and shape `dims` are what the set takes: `[B,
-    /// ..state]` of its dtype (a tabular set checks its own), `B > 0`.
+    /// ..state]` of its dtype (or a frame state's channel-last `[B, H, W,
+    /// C]`, see [`StateSpec::layout_of`]; a tabular set checks its own),
+    /// `B > 0`.
     fn check_shape(&self, dtype: DType, dims: &[usize]) -> Result<()> {
         let want = &self.state;
-        let dims_ok = dims.len() == want.dims.len() + 1 && dims[1..] == want.dims[..];
+        let dims_ok = dims
+            .split_first()
+            .is_some_and(|(_, row)| want.layout_of(row).is_some());
         let tabular = matches!(self.form, SetForm::Tabular(_));
         if !tabular && (!dims_ok || dtype != want.dtype) {
             return Err(Error::input(
                 "states",
-                format!("set '{}' takes states {want}, got {dtype:?} {dims:?}", self.name),
+                format!(
+                    "set '{}' takes states {want}{}, got {dtype:?} {dims:?}",
+                    self.name,
+                    want.channels_last_text()
+                ),
             ));
         }
         if dims.first().copied().unwrap_or(0) == 0 {

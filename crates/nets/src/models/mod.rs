@@ -351,13 +351,7 @@ impl QNetwork for SafetensorsNetwork {
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
-        let want = &self.input;
-        if states.dtype() != want.dtype || states.dims().get(1..) != Some(want.dims.as_slice()) {
-            return Err(Error::input(
-                "states",
-                format!("expected {want}, got {:?} {:?}", states.dtype(), states.dims()),
-            ));
-        }
+        let states = &self.input.adapt(states)?;
         forward_in_chunks(states, self.chunk_rows_on(states.device()), |part| {
             self.module
                 .forward(&part)
