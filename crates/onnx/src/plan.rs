@@ -149,7 +149,7 @@ impl Plan {
     /// The plan as a chain of dense layers (one f32 input `[N, K]`, each
     /// step a `Linear` reading the previous step's output, the last one
     /// the only output; before the first, only steps that give the rows
-    /// back unchanged, [`Kernel::keeps_rows`](crate::ops::Kernel::keeps_rows)),
+    /// back unchanged, [`Kernel::keeps_rows`]),
     /// or `None` when it is anything else.
     pub fn dense_chain(&self) -> Option<Vec<legible_core::engine::dense::DenseLayer>> {
         let [input] = self.inputs.as_slice() else {
