@@ -282,3 +282,72 @@ fn act_refuses_non_finite_and_inexact_states_unless_allowed() {
     let (code, err) = act("big-ok", &npy_of("<i8", &big), &["--allow-inexact"]);
     assert_eq!(code, Some(0), "{err}");
 }
+
+/// `legible qvalues MODEL --input s.npy --output q.npy` plus `flags`: the
+/// exit code and stderr.
+fn qvalues(name: &str, model: &Path, states: &[u8], flags: &[&str]) -> (Option<i32>, String) {
+    let dir = scratch(name);
+    let p = dir.join("s.npy");
+    std::fs::write(&p, states).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+        .args(flags)
+        .arg("qvalues")
+        .arg(model)
+        .arg("--input")
+        .arg(&p)
+        .arg("--output")
+        .arg(dir.join("q.npy"))
+        .output()
+        .unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn qvalues_refuses_inexact_integer_states_unless_allowed() {
+    // The rule `act` applies: an integer past 2^24 would be rounded by the
+    // conversion to an f32 input, so it is refused unless asked for.
+    let mut big = [0i64; 8];
+    big[1] = (1 << 24) + 1;
+    let big: Vec<u8> = big.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let small: Vec<u8> = [3i64; 8].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let f = common::fixtures();
+    for model in [
+        f.join("onnx/cartpole_mlp/dynamo.onnx"),
+        f.join("onnx/cartpole_mlp/state_dict.safetensors"),
+        f.join("sets/cartpole.toml"),
+    ] {
+        let m = model.display();
+        let (code, err) = qvalues("qv-big", &model, &npy_of("<i8", &big), &[]);
+        assert_eq!(code, Some(2), "{m}: {err}");
+        assert!(
+            err.contains("element 1 is 16777217") && err.contains("--allow-inexact"),
+            "{m}: {err}"
+        );
+        let (code, err) = qvalues("qv-big-ok", &model, &npy_of("<i8", &big), &["--allow-inexact"]);
+        assert_eq!(code, Some(0), "{m}: {err}");
+        let (code, err) = qvalues("qv-small", &model, &npy_of("<i8", &small), &[]);
+        assert_eq!(code, Some(0), "{m}: {err}");
+    }
+}
+
+#[test]
+fn a_file_over_the_limit_says_its_size_once() {
+    let model = common::fixtures().join("onnx/cartpole_mlp/legacy.onnx");
+    let size = std::fs::metadata(&model).unwrap().len().to_string();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+        .args(["--max-memory", "1K", "inspect"])
+        .arg(&model)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(&format!("{size} bytes is over the memory limit of 1024 bytes")),
+        "{err}"
+    );
+    assert_eq!(err.matches(&size).count(), 1, "{err}");
+}

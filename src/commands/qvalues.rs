@@ -4,8 +4,8 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use legible::checkpoint::{load_network, ModelFile};
 use legible::onnx::OnnxModel;
-use legible::policy::PolicySet;
 use legible::policy::QNetwork;
+use legible::policy::{PolicySet, StateCheck};
 use legible::{arrays, Error};
 
 #[derive(clap::Args, Debug)]
@@ -26,11 +26,19 @@ pub struct Args {
     /// (named by output), .csv (one row per state) or .json.
     #[arg(long, short)]
     output: PathBuf,
+    /// Convert integer states beyond 2^24 in magnitude to float32, rounding
+    /// (refused by default, as `act` does).
+    #[arg(long)]
+    allow_inexact: bool,
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
     super::output::Format::of(&args.output)?;
     let arch = args.arch.as_deref().map(super::parse_arch).transpose()?;
+    let check = StateCheck {
+        allow_non_finite: false,
+        allow_inexact: args.allow_inexact,
+    };
     let named = if args
         .model
         .extension()
@@ -39,13 +47,14 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         if arch.is_some() {
             return Err(Error::argument("--arch", "a set file names its own architectures").into());
         }
-        let set = PolicySet::load(&args.model, device)?;
+        let mut set = PolicySet::load(&args.model, device)?;
+        set.set_state_check(set.state_check().or(check));
         let states = super::act::read_states(&set, &args.input)?;
         vec![("q_values".to_string(), set.q_values(&states)?)]
     } else if ModelFile::of(&args.model)? == ModelFile::Onnx && arch.is_none() {
         let model = OnnxModel::load(&args.model, device)?;
         let arrays_in = arrays::read(&args.input)?;
-        let inputs = match_inputs(&model, arrays_in, &args.input)?;
+        let inputs = match_inputs(&model, arrays_in, &args.input, check)?;
         let outputs = model.run_batched(&inputs)?;
         model
             .info
@@ -56,7 +65,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             .collect()
     } else {
         let net = load_network(&args.model, arch.as_ref(), device)?;
-        let states = network_states(net.as_ref(), &args.input)?;
+        let states = network_states(net.as_ref(), &args.input, check)?;
         vec![("q_values".to_string(), net.forward(&states)?)]
     };
     super::output::write(&args.output, &named, false)?;
@@ -72,7 +81,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
 }
 
 /// The one array of states in `path`, in the network's dtype.
-fn network_states(net: &dyn QNetwork, path: &std::path::Path) -> Result<Tensor, Error> {
+fn network_states(net: &dyn QNetwork, path: &std::path::Path, check: StateCheck) -> Result<Tensor, Error> {
     let mut given = arrays::read(path)?;
     if given.len() != 1 {
         return Err(Error::input(
@@ -84,21 +93,23 @@ fn network_states(net: &dyn QNetwork, path: &std::path::Path) -> Result<Tensor, 
             ),
         ));
     }
-    arrays::coerce("states", given.remove(0).1, net.input().dtype)
+    check.coerce_input("states", given.remove(0).1, net.input().dtype)
 }
 
 /// Pair the arrays of an .npy/.npz file with the model's inputs: by name,
-/// or positionally when there is one of each.
+/// or positionally when there is one of each; converted to each input's
+/// dtype under `check` (integers an f32 input cannot hold exactly refused).
 pub fn match_inputs(
     model: &OnnxModel,
     mut given: Vec<(String, Tensor)>,
     path: &std::path::Path,
+    check: StateCheck,
 ) -> Result<Vec<Tensor>, Error> {
     let specs = &model.plan.inputs;
     let mut out = Vec::with_capacity(specs.len());
     if specs.len() == 1 && given.len() == 1 {
         let (_, t) = given.remove(0);
-        out.push(arrays::coerce(&specs[0].name, t, specs[0].dtype)?);
+        out.push(check.coerce_input(&specs[0].name, t, specs[0].dtype)?);
         return Ok(out);
     }
     for spec in specs {
@@ -122,7 +133,7 @@ pub fn match_inputs(
             )
         })?;
         let (_, t) = given.remove(pos);
-        out.push(arrays::coerce(&spec.name, t, spec.dtype)?);
+        out.push(check.coerce_input(&spec.name, t, spec.dtype)?);
     }
     Ok(out)
 }

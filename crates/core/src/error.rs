@@ -164,11 +164,13 @@ pub enum Error {
     /// A size read from a file or a request (a shape, a count, a length)
     /// whose element count overflows or whose bytes pass the memory limit
     /// (`limits`), refused before anything of that size is allocated.
-    #[error("{what}: {size}{} is over the memory limit of {limit} bytes (raise it with --max-memory or LEGIBLE_MAX_MEMORY)", bytes_text(.bytes))]
+    #[error("{what}: {} is over the memory limit of {limit} bytes (raise it with --max-memory or LEGIBLE_MAX_MEMORY)", size_text(.size, .bytes))]
     TooLarge {
         /// The file, tensor, node or argument the size belongs to.
         what: String,
-        /// The size as declared (`shape [1099511627776, 4] of 4-byte elements`).
+        /// The size as declared (`shape [1099511627776, 4] of 4-byte elements`);
+        /// empty when it is a plain byte count (a file's, a range's), which
+        /// `bytes` already says.
         size: String,
         /// Its bytes; `None` when the count overflows.
         bytes: Option<u64>,
@@ -213,10 +215,14 @@ pub enum Error {
     },
 }
 
-fn bytes_text(bytes: &Option<u64>) -> String {
-    match bytes {
-        Some(b) => format!(" ({b} bytes)"),
-        None => " (its element count overflows)".to_string(),
+/// The declared size and its bytes, each said once: a plain byte count has
+/// no separate declaration (`44691 bytes`, not `44691 bytes (44691 bytes)`).
+fn size_text(size: &str, bytes: &Option<u64>) -> String {
+    match (size.is_empty(), bytes) {
+        (true, Some(b)) => format!("{b} bytes"),
+        (false, Some(b)) => format!("{size} ({b} bytes)"),
+        (true, None) => "a size whose count overflows".to_string(),
+        (false, None) => format!("{size} (its element count overflows)"),
     }
 }
 

@@ -169,7 +169,9 @@ pub fn check_dims<T: Copy + std::fmt::Debug + TryInto<usize>>(
 pub fn check_bytes(what: &str, bytes: u64) -> Result<usize> {
     match usize::try_from(bytes) {
         Ok(b) if b <= max_memory() => Ok(b),
-        _ => Err(too_large(what, format!("{bytes} bytes"), Some(bytes))),
+        // The size is the byte count itself: leave `size` empty so the
+        // message says it once.
+        _ => Err(too_large(what, String::new(), Some(bytes))),
     }
 }
 
@@ -210,6 +212,19 @@ mod tests {
         assert_eq!(check_elements("t", &[], 4).unwrap(), 1);
         assert!(check_dims("t", &[-1i64, 2], 4).is_err());
         assert_eq!(check_dims("t", &[2i64, 3], 8).unwrap(), (vec![2, 3], 6));
+    }
+
+    #[test]
+    fn a_byte_count_is_said_once() {
+        // u64::MAX passes any limit the process can have, so the test does
+        // not touch the global limit other tests share.
+        let e = check_bytes("f.onnx", u64::MAX).unwrap_err().to_string();
+        let n = u64::MAX.to_string();
+        assert!(
+            e.starts_with(&format!("f.onnx: {n} bytes is over the memory limit")),
+            "{e}"
+        );
+        assert_eq!(e.matches(&n).count(), 1, "{e}");
     }
 
     #[test]

@@ -63,6 +63,12 @@ impl StateCheck {
 
     /// Refuse the first integer of `values` that f32 cannot hold exactly.
     pub fn check_ints_for_f32(self, values: &[i64]) -> Result<()> {
+        self.check_input_ints_for_f32("states", values)
+    }
+
+    /// [`Self::check_ints_for_f32`] for the input named `input` (a model's
+    /// input name, so a multi-input model's refusal says which).
+    fn check_input_ints_for_f32(self, input: &str, values: &[i64]) -> Result<()> {
         if self.allow_inexact {
             return Ok(());
         }
@@ -71,7 +77,7 @@ impl StateCheck {
             .position(|v| v.unsigned_abs() > F32_EXACT_INT as u64)
         {
             Some(i) => Err(Error::StateValue {
-                input: "states".into(),
+                input: input.into(),
                 index: i,
                 value: values[i].to_string(),
                 reason: "an integer beyond 2^24 in magnitude, which float32 cannot hold exactly \
@@ -137,6 +143,24 @@ impl PolicySet {
 }
 
 impl StateCheck {
+    /// `values` (input `input` of a network or model, outside a policy set)
+    /// converted to `want` with [`arrays::coerce`], refusing integers an f32
+    /// input cannot hold exactly unless [`Self::allow_inexact`]: the rule
+    /// [`PolicySet::states_from`] applies, so `legible qvalues` on a bare
+    /// network does not silently round what `act` refuses. Non-finite floats
+    /// pass: a bare network's Q-values of them are the caller's to inspect.
+    pub fn coerce_input(self, input: &str, values: Tensor, want: DType) -> Result<Tensor> {
+        if want == DType::F32 && !values.dtype().is_float() {
+            let v = values
+                .flatten_all()
+                .and_then(|t| t.to_dtype(DType::I64))
+                .and_then(|t| t.to_vec1::<i64>())
+                .map_err(|e| Error::tensor(input, e))?;
+            self.check_input_ints_for_f32(input, &v)?;
+        }
+        arrays::coerce(input, values, want)
+    }
+
     /// [`Self::check_f32`] on a batch of f32 states about to run (other
     /// dtypes pass: integer states are what the set takes).
     pub(crate) fn check_tensor(self, states: &Tensor) -> Result<()> {
