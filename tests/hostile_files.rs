@@ -290,13 +290,13 @@ fn qvalues(name: &str, model: &Path, states: &[u8], flags: &[&str]) -> (Option<i
     let p = dir.join("s.npy");
     std::fs::write(&p, states).unwrap();
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
-        .args(flags)
         .arg("qvalues")
         .arg(model)
         .arg("--input")
         .arg(&p)
         .arg("--output")
         .arg(dir.join("q.npy"))
+        .args(flags)
         .output()
         .unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
