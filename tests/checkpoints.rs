@@ -9,6 +9,8 @@
 //! untrained, |q| < 1, and a wrong layer, scale or quantile fold is off by
 //! 1e-2 or more).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -17,7 +19,7 @@ use legible::checkpoint::{load_network, ModelFile, Weights};
 use legible::models::ArchSpec;
 use legible::policy::PolicySet;
 
-const TOL: f32 = 1e-5;
+const TOL: f64 = 1e-5;
 
 const FILES: &[&str] = &[
     "sb3_dqn_cartpole.zip",
@@ -41,18 +43,6 @@ fn npy(path: &Path) -> Tensor {
     legible::arrays::read(path).unwrap().remove(0).1
 }
 
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 fn states(file: &str, dtype: candle_core::DType) -> Tensor {
     let t = npy(&dir().join(format!("{}.states.npy", stem(file))));
     legible::arrays::coerce("states", t, dtype).unwrap()
@@ -65,7 +55,7 @@ fn every_checkpoint_gives_the_q_values_its_library_computed() {
         let net = load_network(&path, None, &Device::Cpu).unwrap_or_else(|e| panic!("{file}: {e:#}"));
         let q = net.forward(&states(file, net.input().dtype)).unwrap();
         let want = npy(&dir().join(format!("{}.q.npy", stem(file))));
-        let d = max_diff(&q, &want);
+        let d = common::max_abs_diff(&q, &want);
         assert!(d < TOL, "{file}: {d} off");
     }
 }
@@ -118,7 +108,7 @@ fn a_set_of_checkpoints_stacks_and_a_spec_still_overrides() {
     let q = set.q_values(&states(FILES[0], candle_core::DType::F32)).unwrap();
     assert_eq!(q.dims(), [16, 2, 2]);
     let sb3 = q.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
-    assert!(max_diff(&sb3, &npy(&dir().join("sb3_dqn_cartpole.q.npy"))) < TOL);
+    assert!(common::max_abs_diff(&sb3, &npy(&dir().join("sb3_dqn_cartpole.q.npy"))) < TOL);
     // Same-size MLPs from checkpoints stack, as ONNX and safetensors ones do.
     let same = [files[0].clone(), files[0].clone()];
     let set = PolicySet::load_models(&same, &Device::Cpu).unwrap();
@@ -126,7 +116,7 @@ fn a_set_of_checkpoints_stacks_and_a_spec_still_overrides() {
     assert_eq!(set.policies(), ["sb3_dqn_cartpole", "sb3_dqn_cartpole-2"]);
     let q = set.q_values(&states(FILES[0], candle_core::DType::F32)).unwrap();
     let second = q.narrow(1, 1, 1).unwrap().squeeze(1).unwrap();
-    assert!(max_diff(&second, &npy(&dir().join("sb3_dqn_cartpole.q.npy"))) < TOL);
+    assert!(common::max_abs_diff(&second, &npy(&dir().join("sb3_dqn_cartpole.q.npy"))) < TOL);
 
     // The spec a user writes wins over inference; a wrong one names the key.
     let path = dir().join("cleanrl_dqn_cartpole.cleanrl_model");
@@ -163,7 +153,7 @@ fn the_cli_takes_checkpoints_in_qvalues_inspect_act_and_convert() {
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(max_diff(&npy(&out), &npy(&dir().join("sb3_qrdqn_cnn.q.npy"))) < TOL);
+    assert!(common::max_abs_diff(&npy(&out), &npy(&dir().join("sb3_qrdqn_cnn.q.npy"))) < TOL);
 
     let o = legible(&["inspect", zip.to_str().unwrap()]);
     let text = String::from_utf8_lossy(&o.stdout);
@@ -203,7 +193,7 @@ fn the_cli_takes_checkpoints_in_qvalues_inspect_act_and_convert() {
     let q = net
         .forward(&self::states("sb3_qrdqn_cnn.zip", candle_core::DType::F32))
         .unwrap();
-    assert!(max_diff(&q, &npy(&dir().join("sb3_qrdqn_cnn.q.npy"))) < TOL);
+    assert!(common::max_abs_diff(&q, &npy(&dir().join("sb3_qrdqn_cnn.q.npy"))) < TOL);
     std::fs::remove_dir_all(&tmp).ok();
 }
 
@@ -231,7 +221,7 @@ fn a_static_batch_onnx_graph_runs_any_batch_in_chunks_of_it() {
     let want = npy(&dir().join("static_b8.q.npy"));
     for n in [20, 8, 3, 1] {
         let q = net.forward(&all.narrow(0, 0, n).unwrap()).unwrap();
-        let d = max_diff(&q, &want.narrow(0, 0, n).unwrap());
+        let d = common::max_abs_diff(&q, &want.narrow(0, 0, n).unwrap());
         assert!(d < TOL, "batch {n}: {d} off");
     }
 }
@@ -273,11 +263,11 @@ fn channel_last_frames_are_transposed_as_sb3_does() {
         let hwc = legible::arrays::coerce("states", npy(&hwc_path), candle_core::DType::F32).unwrap();
         let net = load_network(&zip, None, &Device::Cpu).unwrap();
         assert_ne!(&hwc.dims()[1..], net.input().dims.as_slice());
-        let d = max_diff(&net.forward(&hwc).unwrap(), &want);
+        let d = common::max_abs_diff(&net.forward(&hwc).unwrap(), &want);
         assert!(d < TOL, "{stem} network: {d} off");
         let set = PolicySet::load_models(std::slice::from_ref(&zip), &Device::Cpu).unwrap();
         let q = set.q_values(&hwc).unwrap().squeeze(1).unwrap();
-        assert!(max_diff(&q, &want) < TOL, "{stem} set");
+        assert!(common::max_abs_diff(&q, &want) < TOL, "{stem} set");
 
         let out = tmp.join(format!("{stem}.npy"));
         let o = legible(&[
@@ -289,7 +279,7 @@ fn channel_last_frames_are_transposed_as_sb3_does() {
             out.to_str().unwrap(),
         ]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        assert!(max_diff(&npy(&out), &want) < TOL, "{stem} qvalues");
+        assert!(common::max_abs_diff(&npy(&out), &want) < TOL, "{stem} qvalues");
         let o = legible(&[
             "act",
             "--policies",
@@ -310,7 +300,7 @@ fn channel_last_frames_are_transposed_as_sb3_does() {
     let chw = states(file, candle_core::DType::F32);
     let hwc = chw.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
     let want = npy(&dir().join("cleanrl_dqn_atari.q.npy"));
-    assert!(max_diff(&net.forward(&hwc).unwrap(), &want) < TOL);
+    assert!(common::max_abs_diff(&net.forward(&hwc).unwrap(), &want) < TOL);
 
     // Neither layout: the error names what the network takes.
     let wrong = hwc.narrow(1, 0, 80).unwrap();

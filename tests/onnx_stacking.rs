@@ -5,6 +5,8 @@
 //! still exposes its dense layers. Each policy's Q-values in the stacked
 //! set are the model's own, run alone (1e-5).
 
+mod common;
+
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
@@ -17,18 +19,6 @@ fn root() -> PathBuf {
 
 fn npy(path: &std::path::Path) -> Tensor {
     legible::arrays::read(path).unwrap().remove(0).1
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
@@ -66,9 +56,9 @@ fn a_set_of_legacy_exports_stacks_and_gives_each_models_q_values() {
             .forward(&x)
             .unwrap();
         let got = q.narrow(1, c, 1).unwrap().squeeze(1).unwrap();
-        let d = max_diff(&got, &alone);
+        let d = common::max_abs_diff(&got, &alone);
         assert!(d <= 1e-5, "policy {c} ({file}): {d} off");
-        assert!(max_diff(&got, &npy(&dir.join("expected_b5.npy"))) <= 1e-4);
+        assert!(common::max_abs_diff(&got, &npy(&dir.join("expected_b5.npy"))) <= 1e-4);
     }
     // Batch 1 goes through the same stacked pass.
     let x1 = npy(&dir.join("input_b1.npy"));
@@ -76,6 +66,6 @@ fn a_set_of_legacy_exports_stacks_and_gives_each_models_q_values() {
     let want = npy(&dir.join("expected_b1.npy"));
     for c in 0..3 {
         let got = q1.narrow(1, c, 1).unwrap().squeeze(1).unwrap();
-        assert!(max_diff(&got, &want) <= 1e-4);
+        assert!(common::max_abs_diff(&got, &want) <= 1e-4);
     }
 }
