@@ -50,6 +50,15 @@ pub enum Layout {
 }
 
 impl StateSpec {
+    /// An f32 state of shape `dims` per row: what every safetensors
+    /// architecture takes.
+    pub fn f32(dims: Vec<usize>) -> StateSpec {
+        StateSpec {
+            dtype: DType::F32,
+            dims,
+        }
+    }
+
     /// Whether the spec is an image frame `[C, H, W]` (3-D, f32), which
     /// also takes its rows channel-last.
     pub fn is_frame(&self) -> bool {
@@ -249,10 +258,7 @@ mod tests {
     use super::*;
 
     fn spec(dims: &[usize]) -> StateSpec {
-        StateSpec {
-            dtype: DType::F32,
-            dims: dims.to_vec(),
-        }
+        StateSpec::f32(dims.to_vec())
     }
 
     #[test]

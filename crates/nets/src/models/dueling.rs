@@ -143,10 +143,7 @@ impl Module for Dueling {
 
 impl Architecture for DuelingConfig {
     fn input(&self) -> StateSpec {
-        StateSpec {
-            dtype: candle_core::DType::F32,
-            dims: vec![self.input],
-        }
+        StateSpec::f32(vec![self.input])
     }
 
     fn actions(&self) -> usize {

@@ -192,10 +192,7 @@ pub(crate) fn linear_layers(
 
 impl Architecture for MlpConfig {
     fn input(&self) -> StateSpec {
-        StateSpec {
-            dtype: candle_core::DType::F32,
-            dims: vec![self.input],
-        }
+        StateSpec::f32(vec![self.input])
     }
 
     fn actions(&self) -> usize {

@@ -232,10 +232,7 @@ impl Module for NatureCnn {
 
 impl Architecture for NatureCnnConfig {
     fn input(&self) -> StateSpec {
-        StateSpec {
-            dtype: candle_core::DType::F32,
-            dims: vec![self.channels, self.height, self.width],
-        }
+        StateSpec::f32(vec![self.channels, self.height, self.width])
     }
 
     fn actions(&self) -> usize {
