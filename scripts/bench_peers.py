@@ -26,7 +26,12 @@ The runners are
 
 Inputs are random data of each model's declared input dtype/shape (float32
 uniform in [0,1), integer inputs in {0,1}; a symbolic first dim takes the batch
-size). For fairness every engine gets the same --threads (default 1) and the
+size). With --simd avx2 (legible's AVX2 kernels on an AVX-512 machine) the peers
+are shown an AVX2-only CPU too (--peer-simd, default avx2 then): their
+process is started with scripts/peers/cpuid_avx2.c preloaded, which hides
+AVX-512, AMX and AVX-VNNI from CPUID (Linux CPUID faulting), so onnxruntime's
+MLAS and tract pick the kernels an AMD Zen 3 or an Intel laptop gets.
+--peer-simd native keeps their AVX-512 kernels. For fairness every engine gets the same --threads (default 1) and the
 same batch sizes; every (model, engine) pair runs --rounds times (default 3),
 each round a fresh process, the engine order rotating from round to round; the
 table reports the median over rounds of each engine's per-round median (and
@@ -74,6 +79,9 @@ repo, --scratch (default ~/.cache/legible-peers):
     <scratch>/tract-runner/  Cargo.toml, Cargo.lock, src/main.rs and target/, built with
                              `cargo build --release` (crates.io) when the binary is
                              missing or its sources changed
+    <scratch>/cpuid_avx2.so  scripts/peers/cpuid_avx2.c built with `cc` (--peer-simd avx2
+                             only): preloaded into the peers so that they see an AVX2-only
+                             CPU, as legible does under --simd avx2
 
 The only thing built inside the repo is legible itself: if
 target/release/legible is missing (or --rebuild-legible), `cargo build
@@ -129,6 +137,10 @@ def parse_args(argv):
     p.add_argument("--simd", default=None, metavar="LEVEL",
                    help="LEGIBLE_SIMD for legible (avx512, avx2, neon, portable): run a lower "
                         "kernel level than the CPU's best, e.g. the AVX2 path on an AVX-512 machine")
+    p.add_argument("--peer-simd", choices=("native", "avx2"), default=None,
+                   help="what CPU the peers (onnxruntime, tract) see: native, or avx2 (AVX-512, AMX "
+                        "and AVX-VNNI hidden from CPUID by scripts/peers/cpuid_avx2.c, so they run "
+                        "the kernels an AVX2-only CPU gets); default avx2 with --simd avx2, else native")
     p.add_argument("--batch", default="1,8,64,256", help="batch sizes (default 1,8,64,256)")
     p.add_argument("--rounds", type=int, default=3, help="fresh-process rounds per engine (default 3)")
     p.add_argument("--warmup-ms", type=int, default=200, help="warm-up per batch size (default 200)")
@@ -166,6 +178,8 @@ def parse_args(argv):
         p.error("more --legible-policies than --set")
     a.scratch = os.path.abspath(os.path.expanduser(a.scratch))
     a.repo = os.path.abspath(a.repo)
+    if a.peer_simd is None:
+        a.peer_simd = "avx2" if (a.simd or "").strip().lower() == "avx2" else "native"
     return a
 
 
@@ -247,6 +261,32 @@ def ensure_tract_runner(args):
     with open(stamp, "w") as f:
         f.write(digest + "\n")
     return binary, None
+
+
+def ensure_cpuid_shim(args):
+    """Build <scratch>/cpuid_avx2.so from scripts/peers/cpuid_avx2.c (when missing or older than
+    its source); returns (path, None) or (None, error). Needs CPUID faulting (the `cpuid_fault`
+    flag) and a C compiler."""
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        flags = ""
+    if not re.search(r"\bcpuid_fault\b", flags):
+        return None, ("this CPU (or its hypervisor) has no CPUID faulting (no cpuid_fault in "
+                      "/proc/cpuinfo): cannot hide AVX-512 from the peers; use --peer-simd native")
+    src = os.path.join(PEERS, "cpuid_avx2.c")
+    lib = os.path.join(args.scratch, "cpuid_avx2.so")
+    if os.path.exists(lib) and os.path.getmtime(lib) >= os.path.getmtime(src):
+        return lib, None
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None:
+        return None, "no C compiler (cc) to build scripts/peers/cpuid_avx2.c"
+    os.makedirs(args.scratch, exist_ok=True)
+    r = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", lib, src],
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if r.returncode != 0:
+        return None, f"building cpuid_avx2.so failed: {r.stdout.strip().splitlines()[-1:]}"
+    return lib, None
 
 
 def ensure_legible(args):
@@ -503,6 +543,10 @@ def runner_cmd(engine, case, args, bins):
     return [bins["legible"], "bench", case["models"][0]] + common, None
 
 
+# The peers whose CPU view --peer-simd avx2 changes (through LD_PRELOAD).
+PEERS_MASKABLE = ("onnxruntime", "tract")
+
+
 def run_all(args, cases, bins, bin_errors):
     env = dict(os.environ)
     t = str(args.threads)
@@ -538,7 +582,15 @@ def run_all(args, cases, bins, bin_errors):
                 run["cmd"] = cmd
                 log(f"{case['label']}  {engine:<11} round {rnd + 1}/{args.rounds}: "
                     + " ".join(shlex.quote(c) for c in cmd[-12:]))
-                rc, out, errtxt, rss, method, wall = run_process(cmd, env, args.timeout_s, args.scratch)
+                run_env = env
+                if engine in PEERS_MASKABLE and bins.get("cpuid_shim"):
+                    run_env = dict(env, LD_PRELOAD=bins["cpuid_shim"], CPUID_AVX2_VERBOSE="1")
+                rc, out, errtxt, rss, method, wall = run_process(cmd, run_env, args.timeout_s, args.scratch)
+                if run_env is not env:
+                    # The shim says at exit how many CPUID leaf-7 reads it answered with AVX-512 hidden.
+                    masked = [int(m) for m in re.findall(r"cpuid_avx2: masked (\d+)", errtxt)]
+                    run["peer_cpuid_masked"] = sum(masked)
+                    errtxt = "\n".join(l for l in errtxt.splitlines() if not l.startswith("cpuid_avx2: "))
                 run.update(rc=rc, rss_kib=rss, rss_method=method, wall_s=round(wall, 2),
                            records=parse_records(out, engine))
                 if errtxt.strip():
@@ -637,7 +689,10 @@ def render_md(args, info, cases, summary, runs, engines_skipped, cmdline):
     L.append("")
     L.append(f"**CPU: {cpu_model or info.get('cpu_model')}; legible SIMD level: {simd or '?'}"
              + (f" (forced with LEGIBLE_SIMD={args.simd})" if args.simd else " (detected)")
-             + f"; threads: {threads_label(args, runs)}**")
+             + f"; threads: {threads_label(args, runs)}"
+             + ("; peers see an AVX2-only CPU (AVX-512, AMX, AVX-VNNI hidden from CPUID by "
+                "scripts/peers/cpuid_avx2.c)" if args.peer_simd == "avx2" else "")
+             + "**")
     L.append("")
     L.append(f"Generated {datetime.datetime.now().isoformat(timespec='seconds')} by "
              f"`scripts/bench_peers.py`.")
@@ -836,7 +891,15 @@ def main(argv):
             bin_errors["legible"] = err
             log(f"legible: {err}")
 
+    if args.peer_simd == "avx2" and any(e in args.engines for e in PEERS_MASKABLE):
+        bins["cpuid_shim"], err = ensure_cpuid_shim(args)
+        if err:
+            for e in PEERS_MASKABLE:
+                bin_errors[e] = err
+            log(f"peers: {err}")
+
     info = machine_info(args)
+    info["peer_simd"] = args.peer_simd
     cases = build_cases(args)
     t0 = time.time()
     runs = run_all(args, cases, bins, bin_errors)

@@ -1,10 +1,13 @@
 //! The register tile of [`super::PackedDense`], written once over
-//! [`Simd`]: up to `R` rows x `P` panels of output accumulated over a block
+//! [`Simd`]: up to `R` rows x `W` vectors of output accumulated over a block
 //! of K, the left operand's values broadcast from wherever its rows start.
 //! Tile shapes follow the register file: about 24 accumulators with
-//! AVX-512's 32 zmm (6 x 4 panels, 8 x 3, 12 x 2, 12 x 1) and NEON's 32 q
-//! registers (6 x 1 panel: 24 vectors of 4), 12 with AVX2's 16 ymm (6 rows
-//! x 1 panel = 2 vectors per row) and for the portable level (3 x 1).
+//! AVX-512's 32 zmm (6 rows x 4 vectors of 16, 8 x 3, 12 x 2, 12 x 1) and
+//! NEON's 32 q registers (6 x 4 vectors of 4: one 16-column panel), 12 with
+//! AVX2's 16 ymm (6 x 2 vectors of 8) and for the portable level (3 x 4).
+//! A tile's last vectors may fall past the layer's columns: a tile is cut
+//! to the vectors that hold any (a Q head of 2 to 8 actions is one ymm,
+//! not a zero-padded panel of two), and takes more rows instead.
 
 use super::LANES;
 use crate::engine::simd::{Simd, WithSimd};
@@ -25,19 +28,32 @@ pub(super) const fn tile_panels<S: Simd>() -> usize {
     let p = S::TILE_ACCUMULATORS / (vectors_per_panel::<S>() * TILE_ROWS);
     if p == 0 {
         1
-    } else if p > MAX_PANELS {
-        MAX_PANELS
+    } else if p > MAX_VECTORS {
+        MAX_VECTORS
     } else {
         p
     }
 }
 
-/// Rows per tile of `panels` panels at this level: the accumulator budget
-/// (at most 12), so that narrow layers (a conv with 16 or 32 output
+/// The vectors a tile of `panels` panels computes when `cols` of its
+/// columns are the layer's: whole vectors up to the last one holding any.
+#[inline(always)]
+pub(super) const fn tile_vectors<S: Simd>(panels: usize, cols: usize) -> usize {
+    let all = panels * vectors_per_panel::<S>();
+    let used = cols.div_ceil(S::LANES);
+    if used < all {
+        used
+    } else {
+        all
+    }
+}
+
+/// Rows per tile of `vectors` vectors at this level: the accumulator
+/// budget (at most 12), so that narrow layers (a conv with 16 or 32 output
 /// channels, a Q head) still keep both FMA ports busy past their latency.
 #[inline(always)]
-pub(super) const fn tile_rows<S: Simd>(panels: usize) -> usize {
-    let r = S::TILE_ACCUMULATORS / (panels * vectors_per_panel::<S>());
+pub(super) const fn tile_rows<S: Simd>(vectors: usize) -> usize {
+    let r = S::TILE_ACCUMULATORS / vectors;
     if r == 0 {
         1
     } else if r > MAX_ROWS {
@@ -49,7 +65,7 @@ pub(super) const fn tile_rows<S: Simd>(panels: usize) -> usize {
 
 /// The largest tile any level uses (what `tile_dispatch` is compiled for).
 const MAX_ROWS: usize = 12;
-const MAX_PANELS: usize = 4;
+const MAX_VECTORS: usize = 4;
 
 /// The K block of one pass: all of K unless the call has enough row tiles
 /// to reuse a block and K is long enough to spill a tile's weights out of
@@ -68,6 +84,29 @@ pub(super) fn k_block(k: usize, rows: usize) -> usize {
         kc
     }
 }
+
+/// Rows per block of one K pass, each block met by every column tile
+/// before the next: all rows, unless this level's tile is one panel wide
+/// and the call has several, when each panel would read every row's K block
+/// again (from L2 at batch 256): then 48 rows (a multiple of every tile's
+/// rows), whose K block stays in L1 across the panels. With AVX2 that took
+/// the CartPole MLP at batch 256 from 72.8 to 68.1 us and a 3136 x 576 x
+/// 64 product from 28.6 to 40.4 GMAC/s; AVX-512's four-panel tile reads
+/// the rows once for most layers, and blocking measured 1-2% slower there.
+/// `LEGIBLE_RB` overrides (0: all rows), for measurements.
+pub(super) fn row_block<S: Simd>(rows: usize, panels: usize) -> usize {
+    static RB: std::sync::OnceLock<Option<usize>> = std::sync::OnceLock::new();
+    let forced = *RB.get_or_init(|| std::env::var("LEGIBLE_RB").ok().and_then(|v| v.parse().ok()));
+    match forced {
+        Some(0) => rows,
+        Some(rb) => rb,
+        None if tile_panels::<S>() == 1 && panels > 1 => ROW_BLOCK,
+        None => rows,
+    }
+}
+
+/// The row block of [`row_block`].
+const ROW_BLOCK: usize = 48;
 
 /// One column tile: up to `tile_panels` panels starting at `w`.
 pub(super) struct Tile<'a> {
@@ -97,8 +136,9 @@ pub(super) enum TileRows<'a> {
     Starts(&'a [*const f32]),
 }
 
-/// `r` rows x `p` panels of output into `out` (row stride `os`), with
-/// `r <= tile_rows::<S>(p)` and `p <= tile_panels::<S>()`.
+/// `r` rows x `v` vectors of output into `out` (row stride `os`), with
+/// `v <= tile_vectors::<S>(tile_panels::<S>(), t.cols)` and
+/// `r <= tile_rows::<S>(v)`.
 ///
 /// # Safety
 /// Every row start plus every piece is in bounds, as are `t.w` over the
@@ -107,7 +147,7 @@ pub(super) enum TileRows<'a> {
 pub(super) unsafe fn tile_dispatch<S: Simd>(
     s: S,
     r: usize,
-    p: usize,
+    v: usize,
     t: &Tile,
     rows: TileRows,
     out: *mut f32,
@@ -116,10 +156,10 @@ pub(super) unsafe fn tile_dispatch<S: Simd>(
     // Each shape in a function of its own; `TileCall` relies on this
     // function's contract (above), which is the one `tile` needs.
     macro_rules! go {
-        ($($r:literal, $p:literal);*) => {
-            match (r, p) {
-                $(($r, $p) => s.compiled(TileCall::<$r, $p> { t, rows, out, os }),)*
-                _ => unreachable!("tile sizes are bounded by tile_rows and tile_panels"),
+        ($($r:literal, $v:literal);*) => {
+            match (r, v) {
+                $(($r, $v) => s.compiled(TileCall::<$r, $v> { t, rows, out, os }),)*
+                _ => unreachable!("tile sizes are bounded by tile_rows and tile_vectors"),
             }
         };
     }
@@ -130,24 +170,24 @@ pub(super) unsafe fn tile_dispatch<S: Simd>(
 
 /// One tile shape's call, run by [`Simd::compiled`] as a function of its
 /// own: `tile_dispatch`'s arguments, whose contract its caller upholds.
-struct TileCall<'a, const R: usize, const P: usize> {
+struct TileCall<'a, const R: usize, const W: usize> {
     t: &'a Tile<'a>,
     rows: TileRows<'a>,
     out: *mut f32,
     os: usize,
 }
 
-impl<const R: usize, const P: usize> WithSimd for TileCall<'_, R, P> {
+impl<const R: usize, const W: usize> WithSimd for TileCall<'_, R, W> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, s: S) {
         // SAFETY: only `tile_dispatch` builds a `TileCall`, from arguments
         // its own contract (the one `tile` needs) covers.
-        unsafe { tile::<S, R, P>(s, self.t, self.rows, self.out, self.os) }
+        unsafe { tile::<S, R, W>(s, self.t, self.rows, self.out, self.os) }
     }
 }
 
-/// `R` rows x `P` panels of output, accumulated in registers over the
+/// `R` rows x `W` vectors of output, accumulated in registers over the
 /// block's pieces. A strided call has one piece; a convolution read in place
 /// one per contiguous run of its receptive field, which costs about as
 /// little (runs of 8 floats: 79 against 83 G multiply-adds/s from L1 with
@@ -156,7 +196,7 @@ impl<const R: usize, const P: usize> WithSimd for TileCall<'_, R, P> {
 /// # Safety
 /// As for [`tile_dispatch`].
 #[inline(always)]
-unsafe fn tile<S: Simd, const R: usize, const P: usize>(
+unsafe fn tile<S: Simd, const R: usize, const W: usize>(
     s: S,
     t: &Tile,
     rows: TileRows,
@@ -164,14 +204,14 @@ unsafe fn tile<S: Simd, const R: usize, const P: usize>(
     os: usize,
 ) {
     // Shapes this level never asks for: compiled to nothing.
-    if P > tile_panels::<S>() || R > tile_rows::<S>(P) {
-        unreachable!("tile sizes are bounded by tile_rows and tile_panels");
+    if W > tile_panels::<S>() * vectors_per_panel::<S>() || R > tile_rows::<S>(W) {
+        unreachable!("tile sizes are bounded by tile_rows and tile_vectors");
     }
     // SAFETY: the caller upholds `tile_dispatch`'s contract: every row the pieces address is in bounds.
     unsafe {
         match rows {
-            TileRows::Strided(x, stride) => tile_over::<S, R, P>(s, t, Strided(x, stride), out, os),
-            TileRows::Starts(starts) => tile_over::<S, R, P>(s, t, Starts(starts), out, os),
+            TileRows::Strided(x, stride) => tile_over::<S, R, W>(s, t, Strided(x, stride), out, os),
+            TileRows::Starts(starts) => tile_over::<S, R, W>(s, t, Starts(starts), out, os),
         }
     }
 }
@@ -203,37 +243,46 @@ impl RowStart for Starts<'_> {
     }
 }
 
-/// `R` rows x `P` panels of output, over rows addressed by `row`.
+/// `R` rows x `W` vectors of output, over rows addressed by `row`.
 ///
 /// # Safety
 /// As for [`tile_dispatch`], with `rows.row(r)` the start of row `r`.
 #[inline(always)]
-unsafe fn tile_over<S: Simd, const R: usize, const P: usize>(
+unsafe fn tile_over<S: Simd, const R: usize, const W: usize>(
     s: S,
     t: &Tile,
     rows: impl RowStart,
     out: *mut f32,
     os: usize,
 ) {
-    // SAFETY: the caller upholds `tile_dispatch`'s contract: `row(r) + piece` and `t.w` stay inside their buffers over the block, and `out` holds `R` rows of `t.cols` columns at stride `os` (panels past `t.cols` are cut to it).
+    // Vector `c` of the tile is part `c % per` of panel `c / per`: its
+    // weights for one step of K are 16 floats apart from the panel's start
+    // (`panel` floats from one panel to the next), its columns `c * LANES`
+    // on; all constants once the loops over `W` are unrolled.
+    let per = vectors_per_panel::<S>();
+    let weight = |c: usize| (c / per) * t.panel + (c % per) * S::LANES;
+    // SAFETY: the caller upholds `tile_dispatch`'s contract: `row(r) + piece` and `t.w` stay inside their buffers over the block, and `out` holds `R` rows of `t.cols` columns at stride `os` (vectors past `t.cols` are cut to it; `W` vectors reach column `t.cols` at least, and the last holds one of them).
     unsafe {
-        let mut acc = [[s.panel_zero(); P]; R];
+        let mut acc = [[s.zero(); W]; R];
         if t.accumulate {
             for (r, row) in acc.iter_mut().enumerate() {
-                for (p, v) in row.iter_mut().enumerate() {
-                    let c0 = p * LANES;
-                    *v = s.panel_load_first(out.add(r * os + c0), t.cols - c0);
+                for (c, v) in row.iter_mut().enumerate() {
+                    let c0 = c * S::LANES;
+                    let p = out.add(r * os + c0);
+                    *v = match t.cols - c0 {
+                        n if n >= S::LANES => s.load(p),
+                        n => s.load_partial(p, n),
+                    };
                 }
             }
         } else {
-            for p in 0..P {
-                let b = s.panel_load(t.bias.add(p * LANES));
+            for c in 0..W {
+                let b = s.load(t.bias.add(c * S::LANES));
                 for row in acc.iter_mut() {
-                    row[p] = b;
+                    row[c] = b;
                 }
             }
         }
-        let panel = t.panel;
         let mut w = t.w;
         for &(offset, len) in t.pieces {
             let mut x = [std::ptr::null::<f32>(); R];
@@ -241,24 +290,28 @@ unsafe fn tile_over<S: Simd, const R: usize, const P: usize>(
                 *x = rows.row(r).add(offset);
             }
             for kk in 0..len {
-                let mut wv = [s.panel_zero(); P];
-                for (p, wp) in wv.iter_mut().enumerate() {
-                    *wp = s.panel_load(w.add(p * panel + kk * LANES));
+                let mut wv = [s.zero(); W];
+                for (c, wc) in wv.iter_mut().enumerate() {
+                    *wc = s.load(w.add(weight(c) + kk * LANES));
                 }
                 for (r, row) in acc.iter_mut().enumerate() {
                     let xv = s.splat(*x[r].add(kk));
-                    for p in 0..P {
-                        row[p] = s.panel_fma(xv, wv[p], row[p]);
+                    for c in 0..W {
+                        row[c] = s.fma(xv, wv[c], row[c]);
                     }
                 }
             }
             w = w.add(len * LANES);
         }
         for (r, row) in acc.iter().enumerate() {
-            for (p, &v) in row.iter().enumerate() {
-                let v = if t.relu { s.panel_relu(v) } else { v };
-                let c0 = p * LANES;
-                s.panel_store_first(out.add(r * os + c0), v, t.cols - c0);
+            for (c, &v) in row.iter().enumerate() {
+                let v = if t.relu { s.relu(v) } else { v };
+                let c0 = c * S::LANES;
+                let p = out.add(r * os + c0);
+                match t.cols - c0 {
+                    n if n >= S::LANES => s.store(p, v),
+                    n => s.store_partial(p, v, n),
+                }
             }
         }
     }

@@ -19,7 +19,7 @@ use crate::error::Error;
 
 mod kernel;
 use crate::engine::simd::{self, Simd, WithSimd};
-use kernel::{k_block, tile_dispatch, tile_panels, tile_rows, Tile, TileRows};
+use kernel::{k_block, row_block, tile_dispatch, tile_panels, tile_rows, tile_vectors, Tile, TileRows};
 
 /// One dense layer as the importer or a safetensors architecture found it.
 #[derive(Debug, Clone)]
@@ -229,36 +229,47 @@ impl PackedDense {
                         &gathered
                     }
                 };
-                let mut p0 = ps.start;
-                while p0 < n_panels {
-                    let p = (n_panels - p0).min(tile_panels::<S>());
-                    let cols = (self.m - p0 * LANES).min(p * LANES);
-                    let t = Tile {
-                        pieces,
-                        panel: self.k * LANES,
-                        w: self.panels.as_ptr().add(p0 * self.k * LANES + k0 * LANES),
-                        bias: self.bias.as_ptr().add(p0 * LANES),
-                        cols,
-                        accumulate: accumulate || !first,
-                        relu: relu && last,
-                    };
-                    let mut r0 = 0;
-                    while r0 < rows {
-                        let r = (rows - r0).min(tile_rows::<S>(p));
-                        let tile_rows = match lhs {
-                            Rows::Strided { stride, .. } => TileRows::Strided(x.add(r0 * stride), *stride),
-                            Rows::Gathered(g) => {
-                                for (start, &at) in starts.iter_mut().zip(&g.starts[r0..r0 + r]) {
-                                    *start = x.add(at);
-                                }
-                                TileRows::Starts(&starts[..r])
-                            }
+                // Rows in blocks (see `row_block`), each met by every
+                // column tile before the next.
+                let rb = row_block::<S>(rows, n_panels - ps.start);
+                let mut b0 = 0;
+                while b0 < rows {
+                    let b_end = (b0 + rb).min(rows);
+                    let mut p0 = ps.start;
+                    while p0 < n_panels {
+                        let p = (n_panels - p0).min(tile_panels::<S>());
+                        let cols = (self.m - p0 * LANES).min(p * LANES);
+                        let t = Tile {
+                            pieces,
+                            panel: self.k * LANES,
+                            w: self.panels.as_ptr().add(p0 * self.k * LANES + k0 * LANES),
+                            bias: self.bias.as_ptr().add(p0 * LANES),
+                            cols,
+                            accumulate: accumulate || !first,
+                            relu: relu && last,
                         };
-                        let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
-                        tile_dispatch(s, r, p, &t, tile_rows, op, out_stride);
-                        r0 += r;
+                        let v = tile_vectors::<S>(p, cols);
+                        let mut r0 = b0;
+                        while r0 < b_end {
+                            let r = (b_end - r0).min(tile_rows::<S>(v));
+                            let tile_rows = match lhs {
+                                Rows::Strided { stride, .. } => {
+                                    TileRows::Strided(x.add(r0 * stride), *stride)
+                                }
+                                Rows::Gathered(g) => {
+                                    for (start, &at) in starts.iter_mut().zip(&g.starts[r0..r0 + r]) {
+                                        *start = x.add(at);
+                                    }
+                                    TileRows::Starts(&starts[..r])
+                                }
+                            };
+                            let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
+                            tile_dispatch(s, r, v, &t, tile_rows, op, out_stride);
+                            r0 += r;
+                        }
+                        p0 += p;
                     }
-                    p0 += p;
+                    b0 = b_end;
                 }
                 k0 += kn;
             }

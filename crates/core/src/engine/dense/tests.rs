@@ -59,6 +59,13 @@ mod tiles {
             (4, 120),
             (120, 84),
             (84, 2),
+            // Tiles cut to the vectors holding columns: exactly one AVX2
+            // vector, one and a bit, a panel and one vector, a NEON-width
+            // remainder.
+            (10, 8),
+            (5, 9),
+            (12, 24),
+            (7, 6),
             (1, 1),
             (17, 65),
             (64, 64),

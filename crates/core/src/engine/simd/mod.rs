@@ -237,11 +237,6 @@ pub trait Simd: Copy + Send + Sync {
     const TILE_ACCUMULATORS: usize;
     /// One vector of `LANES` f32.
     type V: Copy;
-    /// One 16-float panel of the dense kernel as this level's vectors
-    /// (one zmm, two ymm, four q registers): a fixed-size value, so that a
-    /// register tile of panels stays in registers.
-    type Panel: Copy;
-
     /// All lanes 0.
     fn zero(self) -> Self::V;
     /// All lanes `x`.
@@ -271,28 +266,6 @@ pub trait Simd: Copy + Send + Sync {
     /// whose accumulators it keeps in registers (inlined into one large
     /// function they spilled to the stack every step of K).
     fn compiled<K: WithSimd>(self, k: K) -> K::Output;
-
-    /// A panel of zeros.
-    fn panel_zero(self) -> Self::Panel;
-    /// `x * w + acc` for each of the panel's 16 floats.
-    fn panel_fma(self, x: Self::V, w: Self::Panel, acc: Self::Panel) -> Self::Panel;
-    /// [`Simd::relu`] of each of the panel's floats.
-    fn panel_relu(self, p: Self::Panel) -> Self::Panel;
-    /// 16 floats from `p`.
-    ///
-    /// # Safety
-    /// `p..p + 16` is readable.
-    unsafe fn panel_load(self, p: *const f32) -> Self::Panel;
-    /// The first `n` (1 to 16) floats from `p`, the others 0.
-    ///
-    /// # Safety
-    /// `p..p + n` is readable.
-    unsafe fn panel_load_first(self, p: *const f32, n: usize) -> Self::Panel;
-    /// The first `n` (1 to 16) floats of the panel to `p`.
-    ///
-    /// # Safety
-    /// `p..p + n` is writable.
-    unsafe fn panel_store_first(self, p: *mut f32, v: Self::Panel, n: usize);
 
     /// The first `n < LANES` floats from `p`, the other lanes 0.
     ///
@@ -324,80 +297,6 @@ pub trait Simd: Copy + Send + Sync {
         }
     }
 }
-
-/// The panel methods of a [`Simd`] impl whose panel is `$n` vectors:
-/// arrays of known length with loops of constant trip count, which the
-/// compiler unrolls and keeps in registers.
-macro_rules! panel_of_vectors {
-    ($n:literal) => {
-        type Panel = [Self::V; $n];
-
-        #[inline(always)]
-        fn panel_zero(self) -> Self::Panel {
-            [self.zero(); $n]
-        }
-        #[inline(always)]
-        fn panel_fma(self, x: Self::V, w: Self::Panel, acc: Self::Panel) -> Self::Panel {
-            let mut out = acc;
-            for i in 0..$n {
-                out[i] = self.fma(x, w[i], acc[i]);
-            }
-            out
-        }
-        #[inline(always)]
-        fn panel_relu(self, p: Self::Panel) -> Self::Panel {
-            // Loops, not closures, here and below: a closure is compiled
-            // on its own, without the level's target features.
-            let mut out = p;
-            for i in 0..$n {
-                out[i] = self.relu(p[i]);
-            }
-            out
-        }
-        #[inline(always)]
-        unsafe fn panel_load(self, p: *const f32) -> Self::Panel {
-            let mut out = [self.zero(); $n];
-            for (i, v) in out.iter_mut().enumerate() {
-                // SAFETY: the caller guarantees 16 readable floats: `$n` vectors.
-                *v = unsafe { self.load(p.add(i * Self::LANES)) };
-            }
-            out
-        }
-        #[inline(always)]
-        unsafe fn panel_load_first(self, p: *const f32, n: usize) -> Self::Panel {
-            let mut out = [self.zero(); $n];
-            for (i, v) in out.iter_mut().enumerate() {
-                let c0 = i * Self::LANES;
-                // SAFETY: vector `i` reads floats `c0..min(n, c0 + LANES)`,
-                // inside the `n` the caller guarantees readable.
-                unsafe {
-                    if n >= c0 + Self::LANES {
-                        *v = self.load(p.add(c0));
-                    } else if n > c0 {
-                        *v = self.load_partial(p.add(c0), n - c0);
-                    }
-                }
-            }
-            out
-        }
-        #[inline(always)]
-        unsafe fn panel_store_first(self, p: *mut f32, v: Self::Panel, n: usize) {
-            for (i, &v) in v.iter().enumerate() {
-                let c0 = i * Self::LANES;
-                // SAFETY: vector `i` writes floats `c0..min(n, c0 + LANES)`,
-                // inside the `n` the caller guarantees writable.
-                unsafe {
-                    if n >= c0 + Self::LANES {
-                        self.store(p.add(c0), v);
-                    } else if n > c0 {
-                        self.store_partial(p.add(c0), v, n - c0);
-                    }
-                }
-            }
-        }
-    };
-}
-pub(crate) use panel_of_vectors;
 
 /// A kernel body generic over the level: [`dispatch`] calls
 /// `with_simd` with the process's token, inside a function compiled for

@@ -27,7 +27,6 @@ impl Simd for Neon {
     const LANES: usize = 4;
     const TILE_ACCUMULATORS: usize = 24;
     type V = float32x4_t;
-    super::panel_of_vectors!(4);
 
     #[inline(always)]
     fn compiled<K: WithSimd>(self, k: K) -> K::Output {

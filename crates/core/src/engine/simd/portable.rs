@@ -21,7 +21,6 @@ impl Simd for Portable {
     const LANES: usize = 4;
     const TILE_ACCUMULATORS: usize = 12;
     type V = [f32; 4];
-    super::panel_of_vectors!(4);
 
     #[inline(always)]
     fn compiled<K: super::WithSimd>(self, k: K) -> K::Output {

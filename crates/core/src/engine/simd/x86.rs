@@ -42,7 +42,6 @@ impl Simd for Avx512 {
     const LANES: usize = 16;
     const TILE_ACCUMULATORS: usize = 24;
     type V = __m512;
-    type Panel = __m512;
 
     #[inline(always)]
     fn compiled<K: WithSimd>(self, k: K) -> K::Output {
@@ -88,43 +87,6 @@ impl Simd for Avx512 {
         unsafe { _mm512_storeu_ps(p, v) }
     }
     #[inline(always)]
-    fn panel_zero(self) -> __m512 {
-        self.zero()
-    }
-    #[inline(always)]
-    fn panel_fma(self, x: __m512, w: __m512, acc: __m512) -> __m512 {
-        self.fma(x, w, acc)
-    }
-    #[inline(always)]
-    fn panel_relu(self, p: __m512) -> __m512 {
-        self.relu(p)
-    }
-    #[inline(always)]
-    unsafe fn panel_load(self, p: *const f32) -> __m512 {
-        // SAFETY: the caller guarantees 16 readable floats.
-        unsafe { self.load(p) }
-    }
-    #[inline(always)]
-    unsafe fn panel_load_first(self, p: *const f32, n: usize) -> __m512 {
-        // SAFETY: the caller guarantees `n` readable floats.
-        unsafe {
-            match n {
-                16.. => self.load(p),
-                _ => self.load_partial(p, n),
-            }
-        }
-    }
-    #[inline(always)]
-    unsafe fn panel_store_first(self, p: *mut f32, v: __m512, n: usize) {
-        // SAFETY: the caller guarantees `n` writable floats.
-        unsafe {
-            match n {
-                16.. => self.store(p, v),
-                _ => self.store_partial(p, v, n),
-            }
-        }
-    }
-    #[inline(always)]
     unsafe fn load_partial(self, p: *const f32, n: usize) -> __m512 {
         // SAFETY: the mask touches only the first `n` floats, which the
         // caller guarantees readable (masked-off lanes do not fault).
@@ -157,7 +119,6 @@ impl Simd for Avx2 {
     const LANES: usize = 8;
     const TILE_ACCUMULATORS: usize = 12;
     type V = __m256;
-    super::panel_of_vectors!(2);
 
     #[inline(always)]
     fn compiled<K: WithSimd>(self, k: K) -> K::Output {
