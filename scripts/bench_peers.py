@@ -289,6 +289,20 @@ def ensure_cpuid_shim(args):
     return lib, None
 
 
+def fma_peak(legible):
+    """One thread's measured FMA GFLOP/s per SIMD level (`legible bench --fma-peak`), or None."""
+    env = {k: v for k, v in os.environ.items() if k != "LEGIBLE_SIMD"}
+    try:
+        r = subprocess.run([legible, "bench", "--fma-peak", "--json", "--min-time-ms", "300"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, timeout=60)
+        for line in r.stdout.splitlines():
+            if line.startswith("{"):
+                return json.loads(line).get("fma_peak_gflops")
+    except (OSError, subprocess.SubprocessError, ValueError):
+        pass
+    return None
+
+
 def ensure_legible(args):
     binary = args.legible_bin or os.path.join(args.repo, "target", "release", "legible")
     if args.legible_bin:
@@ -703,6 +717,10 @@ def render_md(args, info, cases, summary, runs, engines_skipped, cmdline):
     if info.get("simd"):
         cpu += f"; {info['simd']}"
     L.append(f"- Machine: {cpu}; {info.get('mem_gib', '?')} GiB RAM; {info.get('kernel')}")
+    peaks = info.get("fma_peak_gflops")
+    if peaks:
+        L.append("- FMA peak of one thread, measured (`legible bench --fma-peak`): "
+                 + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in sorted(peaks.items(), key=lambda kv: -kv[1])))
     la0, la1 = info.get("loadavg_start"), info.get("loadavg_end")
     if la0:
         L.append(f"- Load average (1/5/15 min) at start: {' '.join(la0)}"
@@ -900,6 +918,8 @@ def main(argv):
 
     info = machine_info(args)
     info["peer_simd"] = args.peer_simd
+    if bins.get("legible"):
+        info["fma_peak_gflops"] = fma_peak(bins["legible"])
     cases = build_cases(args)
     t0 = time.time()
     runs = run_all(args, cases, bins, bin_errors)

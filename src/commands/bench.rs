@@ -13,7 +13,7 @@ use legible::Error;
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// ONNX model file (or --policies SET.toml).
-    #[arg(required_unless_present = "policies", conflicts_with = "policies")]
+    #[arg(required_unless_present_any = ["policies", "fma_peak"], conflicts_with = "policies")]
     model: Option<PathBuf>,
     /// A policy set file: time the Q-values of all its policies per call,
     /// batched, against the same policies run one after another.
@@ -39,6 +39,11 @@ pub struct Args {
     /// spends its time.
     #[arg(long, conflicts_with = "policies")]
     profile: bool,
+    /// Measure one thread's FMA throughput (GFLOP/s) at every SIMD level
+    /// this CPU has, before timing a model if one is given: the ceiling a
+    /// model's GFLOP/s is a fraction of.
+    #[arg(long)]
+    fma_peak: bool,
 }
 
 /// Random states of the shape and dtype an input wants at `batch`:
@@ -70,13 +75,16 @@ pub fn run(args: Args, device: &Device, quiet: bool) -> Result<()> {
         min_time: Duration::from_millis(args.min_time_ms),
         ..BenchConfig::default()
     };
+    if args.fma_peak {
+        fma_peak(&args, &cfg)?;
+    }
     if let Some(set) = &args.policies {
         return run_set(&args, set, &cfg, device, quiet);
     }
-    let path = args
-        .model
-        .clone()
-        .expect("clap requires a model without --policies");
+    let Some(path) = args.model.clone() else {
+        // `--fma-peak` alone (clap requires a model or a set otherwise).
+        return Ok(());
+    };
     let model = OnnxModel::load(&path, device)?;
     if !args.json {
         println!("engine: {}", legible::engine::machine::summary());
@@ -144,6 +152,36 @@ pub fn run(args: Args, device: &Device, quiet: bool) -> Result<()> {
     }
     bar.set(args.batch.len() as u64);
     bar.clear();
+    Ok(())
+}
+
+/// `bench --fma-peak`: one thread's FMA GFLOP/s at each level this CPU
+/// has, highest first, each measured over the timing's minimum duration.
+fn fma_peak(args: &Args, cfg: &BenchConfig) -> Result<()> {
+    use legible::engine::simd;
+    let mut peaks = serde_json::Map::new();
+    if !args.json {
+        let cpu = legible::engine::machine::cpu_model().unwrap_or_else(|| "unknown CPU".into());
+        println!("fma peak, one thread ({cpu}):");
+    }
+    for level in simd::supported_levels().into_iter().rev() {
+        let gflops = simd::fma_peak_gflops(level, cfg.min_time)?;
+        if args.json {
+            peaks.insert(level.name().into(), round3(gflops).into());
+        } else {
+            println!("  {:<9} {gflops:8.1} GFLOP/s", level.name());
+        }
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "fma_peak_gflops": peaks,
+                "simd": simd::level().name(),
+                "cpu": legible::engine::machine::cpu_model(),
+            })
+        );
+    }
     Ok(())
 }
 

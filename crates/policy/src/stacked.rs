@@ -193,15 +193,27 @@ impl StackedMlp {
     fn run_host(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
         let c = self.policies;
         let mut width = h.first.m();
-        let mut cur = vec![0f32; rows * width];
-        h.first.run(x, self.input, rows, &mut cur, width);
+        let mut cur = h.first.run_new(x, rows);
         let mut per_policy = width / c;
         for layer in &h.rest {
             let m = layer[0].m();
-            let mut next = vec![0f32; rows * c * m];
+            assert!(
+                layer.len() == c && layer.iter().all(|d| d.m() == m),
+                "stacked policies' layers share one shape"
+            );
+            let n = rows * c * m;
+            // Policy `p` writes columns `p * m..(p + 1) * m` of every row:
+            // together the whole buffer, which is not zero-filled first.
+            let mut next = Vec::with_capacity(n);
+            let spare = &mut next.spare_capacity_mut()[..n];
             for (p, dense) in layer.iter().enumerate() {
-                dense.run(&cur[p * per_policy..], width, rows, &mut next[p * m..], c * m);
+                dense.run_uninit(&cur[p * per_policy..], width, rows, &mut spare[p * m..], c * m);
             }
+            // SAFETY: `run_uninit` wrote columns `0..m` of each of the
+            // `rows` rows at stride `c * m` from column `p * m`, for every
+            // `p < c` (each policy's layer `m` wide, asserted above): all
+            // `n` floats.
+            unsafe { next.set_len(n) };
             cur = next;
             width = c * m;
             per_policy = m;

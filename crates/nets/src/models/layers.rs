@@ -156,16 +156,13 @@ impl DenseStack {
     }
 
     fn forward_host(&self, packed: &[PackedDense], xs: &Tensor) -> Option<candle_core::Result<Tensor>> {
-        let (rows, k) = xs.dims2().ok()?;
+        let (rows, _) = xs.dims2().ok()?;
         let xs = xs.contiguous().ok()?;
         let out = host::with_f32(&xs, |x| {
             let mut cur: Vec<f32> = Vec::new();
-            let mut width = k;
             for (i, layer) in packed.iter().enumerate() {
-                let mut next = vec![0f32; rows * layer.m()];
                 let input = if i == 0 { x } else { cur.as_slice() };
-                layer.run(input, width, rows, &mut next, layer.m());
-                width = layer.m();
+                let next = layer.run_new(input, rows);
                 cur = next;
             }
             cur

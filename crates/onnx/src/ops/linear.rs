@@ -102,9 +102,7 @@ impl Linear {
                     self.packed.get_or_init(|| packed)
                 }
             };
-            let mut out = vec![0f32; rows * m];
-            packed.run_split_k(x, rows, &mut out);
-            return Ok(out);
+            return Ok(packed.run_split_k_new(x, rows));
         }
         // One row of a small layer: start from the bias (or zeros), then
         // the GEMV accumulates into it.

@@ -294,8 +294,20 @@ impl HostConv {
             vec![ah.out, aw.out]
         };
         if self.channels_last_out {
-            let mut out = vec![0f32; n * p * m];
-            rows.run(data, order, n, cg, (&ah, &aw), &mut out, &mut scratch.patches);
+            // Not zero-filled: `rows.run` writes every float (a Nature CNN's
+            // conv outputs at batch 256 are 21 MB a call).
+            let mut out = Vec::with_capacity(n * p * m);
+            rows.run(
+                data,
+                order,
+                n,
+                cg,
+                (&ah, &aw),
+                &mut out.spare_capacity_mut()[..n * p * m],
+                &mut scratch.patches,
+            );
+            // SAFETY: `RowsConv::run` wrote all `n * p * m` floats of its output.
+            unsafe { out.set_len(n * p * m) };
             let mut dims = vec![n];
             dims.extend(&spatial);
             dims.push(m);
@@ -310,7 +322,11 @@ impl HostConv {
             scratch.nhwc.resize(n * p * m, 0.0);
         }
         let Scratch { patches, nhwc, .. } = scratch;
-        rows.run(data, order, n, cg, (&ah, &aw), &mut nhwc[..n * p * m], patches);
+        let nhwc = &mut nhwc[..n * p * m];
+        // SAFETY: `[f32]` and `[MaybeUninit<f32>]` have one layout, and
+        // `rows.run` only writes initialised floats into it.
+        let nhwc_out = unsafe { &mut *(nhwc as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]) };
+        rows.run(data, order, n, cg, (&ah, &aw), nhwc_out, patches);
         let mut out = vec![0f32; n * p * m];
         crate::engine::transpose::transpose_batched(nhwc, n, p, m, &mut out);
         let mut dims = vec![n, m];

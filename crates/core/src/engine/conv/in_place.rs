@@ -11,6 +11,7 @@
 //! `(kh, kw, c)`). A padded conv reads a zero-padded copy of each image,
 //! one write of the input instead of one per tap.
 
+use std::mem::MaybeUninit;
 use std::ops::Range;
 
 use super::geometry::Axis;
@@ -91,8 +92,9 @@ impl InPlace {
     }
 
     /// Convolve `n` images of `x` (laid out as `order`) into `out`, `[n *
-    /// oh * ow, width]`, for the output channels of panels `ps`. `scratch`
-    /// holds the padded image when the conv pads.
+    /// oh * ow, width]`, for the output channels of panels `ps`: every float
+    /// of it written, so it may start uninitialised. `scratch` holds the
+    /// padded image when the conv pads.
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &self,
@@ -101,7 +103,7 @@ impl InPlace {
         (order, cg): (Order, usize),
         n: usize,
         (ah, aw): (&Axis, &Axis),
-        out: &mut [f32],
+        out: &mut [MaybeUninit<f32>],
         scratch: &mut Vec<f32>,
         ps: Range<usize>,
     ) {
@@ -130,11 +132,10 @@ impl InPlace {
                 segments: &self.segments,
                 run: self.run,
             };
-            dense.run_gathered(
+            dense.run_gathered_uninit(
                 &gather,
                 &mut out[img * p * width..][..p * width],
                 width,
-                false,
                 ps.clone(),
             );
         }

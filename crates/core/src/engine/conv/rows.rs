@@ -21,6 +21,7 @@
 //! Weights are packed in both patch orders, `(c, kh, kw)` for NCHW inputs
 //! and `(kh, kw, c)` for channels-last ones.
 
+use std::mem::MaybeUninit;
 use std::ops::Range;
 use std::sync::{Arc, Mutex};
 
@@ -126,7 +127,8 @@ impl RowsConv {
     }
 
     /// Convolve `n` images of `x` (`cg` channels, laid out as `order`) into
-    /// `out`, `[n * oh * ow, m]` row-major (NHWC). `scratch` holds a
+    /// `out`, `[n * oh * ow, m]` row-major (NHWC), every float of it written
+    /// (so it may start uninitialised). `scratch` holds a
     /// padded copy of an image when the conv pads.
     ///
     /// Outside a batch split (a batch too small for the plan to split by
@@ -145,7 +147,7 @@ impl RowsConv {
         n: usize,
         cg: usize,
         (ah, aw): (&Axis, &Axis),
-        out: &mut [f32],
+        out: &mut [MaybeUninit<f32>],
         scratch: &mut Vec<f32>,
     ) {
         let (p, image) = (ah.out * aw.out, cg * ah.input * aw.input);
@@ -160,7 +162,7 @@ impl RowsConv {
             return self.run_images(x, order, n, cg, (ah, aw), out, scratch, all);
         }
         let per = n.div_ceil(threads);
-        let parts: Vec<Mutex<&mut [f32]>> = out[..n * p * self.m]
+        let parts: Vec<Mutex<&mut [MaybeUninit<f32>]>> = out[..n * p * self.m]
             .chunks_mut(per * p * self.m)
             .map(Mutex::new)
             .collect();
@@ -189,7 +191,7 @@ impl RowsConv {
         order: Order,
         cg: usize,
         (ah, aw): (&Axis, &Axis),
-        out: &mut [f32],
+        out: &mut [MaybeUninit<f32>],
         parts: usize,
     ) {
         let (p, m, n_panels) = (ah.out * aw.out, self.m, self.nhwc.n_panels());
@@ -197,7 +199,7 @@ impl RowsConv {
         let work = p * self.kk * m;
         let columns = threads::map_parts(parts, work, |i| {
             let ps = range(i);
-            let mut buf = vec![0f32; p * panel_width(m, &ps)];
+            let mut buf = vec![MaybeUninit::uninit(); p * panel_width(m, &ps)];
             let mut scratch = Vec::new();
             self.run_images(x, order, 1, cg, (ah, aw), &mut buf, &mut scratch, ps);
             buf
@@ -206,6 +208,7 @@ impl RowsConv {
             let ps = range(i);
             let (c0, width) = (ps.start * 16, panel_width(m, &ps));
             for (dst, src) in out[..p * m].chunks_exact_mut(m).zip(buf.chunks_exact(width)) {
+                // `src` was written whole by `run_images`.
                 dst[c0..c0 + width].copy_from_slice(src);
             }
         }
@@ -221,7 +224,7 @@ impl RowsConv {
         n: usize,
         cg: usize,
         (ah, aw): (&Axis, &Axis),
-        out: &mut [f32],
+        out: &mut [MaybeUninit<f32>],
         scratch: &mut Vec<f32>,
         ps: Range<usize>,
     ) {

@@ -46,6 +46,11 @@ impl DenseLayer {
 
 const LANES: usize = 16;
 
+/// 16 floats on a cache line of their own.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Line([f32; LANES]);
+
 /// The left operand of a call: where each row's K values are.
 #[derive(Clone, Copy)]
 pub(crate) enum Rows<'a> {
@@ -111,8 +116,9 @@ pub const SPLIT_K_FLOATS: usize = 1 << 18;
 pub struct PackedDense {
     k: usize,
     m: usize,
-    /// `ceil(M / 16)` panels, each `[K, 16]` (zero-padded).
-    panels: Vec<f32>,
+    /// `ceil(M / 16)` panels, each `[K, 16]` (zero-padded), one cache line
+    /// per step of K (so that no vector load of them splits two lines).
+    panels: Vec<Line>,
     /// `[ceil(M / 16) * 16]`, zero-padded (zeros when there is no bias).
     bias: Vec<f32>,
     act: Option<Activation>,
@@ -145,11 +151,11 @@ impl PackedDense {
             });
         }
         let n_panels = m.div_ceil(LANES);
-        let mut panels = vec![0f32; n_panels * k * LANES];
+        let mut panels = vec![Line([0.0; LANES]); n_panels * k];
         for kk in 0..k {
             for j in 0..m {
                 let (p, lane) = (j / LANES, j % LANES);
-                panels[p * k * LANES + kk * LANES + lane] = weight[kk * m + j];
+                panels[p * k + kk].0[lane] = weight[kk * m + j];
             }
         }
         let mut padded = vec![0f32; n_panels * LANES];
@@ -190,7 +196,8 @@ impl PackedDense {
     /// # Safety
     /// `lhs`, `rows`, `out` and `out_stride` have been checked against the
     /// layer's `k` and `m` (as `run_panels` does): every row of `lhs` holds
-    /// `k` values and `out` holds `rows` rows of `out_stride >= m` floats.
+    /// `k` values and `out` holds `rows` rows of `out_stride >= m` floats,
+    /// initialised where the call reads them (with `accumulate`).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn run_range<S: Simd>(
@@ -198,7 +205,7 @@ impl PackedDense {
         s: S,
         lhs: &Rows,
         rows: usize,
-        out: &mut [f32],
+        out: OutBuf,
         out_stride: usize,
         accumulate: bool,
         (ks, ps): (std::ops::Range<usize>, std::ops::Range<usize>),
@@ -242,7 +249,11 @@ impl PackedDense {
                         let t = Tile {
                             pieces,
                             panel: self.k * LANES,
-                            w: self.panels.as_ptr().add(p0 * self.k * LANES + k0 * LANES),
+                            w: self
+                                .panels
+                                .as_ptr()
+                                .cast::<f32>()
+                                .add(p0 * self.k * LANES + k0 * LANES),
                             bias: self.bias.as_ptr().add(p0 * LANES),
                             cols,
                             accumulate: accumulate || !first,
@@ -263,7 +274,7 @@ impl PackedDense {
                                     TileRows::Starts(&starts[..r])
                                 }
                             };
-                            let op = out.as_mut_ptr().add(r0 * out_stride + (p0 - ps.start) * LANES);
+                            let op = out.ptr.add(r0 * out_stride + (p0 - ps.start) * LANES);
                             tile_dispatch(s, r, v, &t, tile_rows, op, out_stride);
                             r0 += r;
                         }
@@ -275,7 +286,8 @@ impl PackedDense {
             }
             if let Some(act) = self.act.filter(|a| finish && *a != Activation::Relu) {
                 for r in 0..rows {
-                    act.apply_slice(&mut out[r * out_stride..r * out_stride + width]);
+                    // Every row's `width` columns were written above.
+                    act.apply_slice(std::slice::from_raw_parts_mut(out.ptr.add(r * out_stride), width));
                 }
             }
         }
@@ -309,7 +321,7 @@ impl PackedDense {
         self.run_rows(
             &Rows::Strided { x, stride: x_stride },
             rows,
-            out,
+            OutBuf::from(out),
             out_stride,
             accumulate,
             ps,
@@ -317,7 +329,10 @@ impl PackedDense {
     }
 
     /// [`PackedDense::run_panels`] for `g.starts.len()` rows read in place
-    /// from `g.x` (see [`Gather`]).
+    /// from `g.x` (see [`Gather`]), accumulating or not: the in-place conv
+    /// runs [`PackedDense::run_gathered_uninit`]; the tests check both
+    /// against strided rows.
+    #[cfg(test)]
     pub(crate) fn run_gathered(
         &self,
         g: &Gather,
@@ -326,27 +341,53 @@ impl PackedDense {
         accumulate: bool,
         ps: std::ops::Range<usize>,
     ) {
-        assert_eq!(g.segments.len() * g.run, self.k, "gathered rows are not K long");
-        let reach = g.segments.iter().max().map_or(0, |s| s + g.run);
-        let last = g.starts.iter().max().map_or(0, |s| s + reach);
-        assert!(g.x.len() >= last, "a gathered row reads past x");
+        self.check_gather(g);
         self.run_rows(
             &Rows::Gathered(*g),
             g.starts.len(),
-            out,
+            OutBuf::from(out),
             out_stride,
             accumulate,
             ps,
         )
     }
 
+    /// [`PackedDense::run_gathered`] without `accumulate`, into memory that
+    /// need not be initialised: when it returns, the panels' columns of
+    /// every row are written (as for [`PackedDense::run_uninit`]).
+    pub(crate) fn run_gathered_uninit(
+        &self,
+        g: &Gather,
+        out: &mut [std::mem::MaybeUninit<f32>],
+        out_stride: usize,
+        ps: std::ops::Range<usize>,
+    ) {
+        self.check_gather(g);
+        self.run_rows(
+            &Rows::Gathered(*g),
+            g.starts.len(),
+            OutBuf::from(out),
+            out_stride,
+            false,
+            ps,
+        )
+    }
+
+    /// That `g`'s rows are K long and inside its buffer.
+    fn check_gather(&self, g: &Gather) {
+        assert_eq!(g.segments.len() * g.run, self.k, "gathered rows are not K long");
+        let reach = g.segments.iter().max().map_or(0, |s| s + g.run);
+        let last = g.starts.iter().max().map_or(0, |s| s + reach);
+        assert!(g.x.len() >= last, "a gathered row reads past x");
+    }
+
     /// The checks and dispatch of `run_panels` and `run_gathered`, whose
-    /// rows are in bounds.
+    /// rows are in bounds. `out` may be uninitialised unless `accumulate`.
     fn run_rows(
         &self,
         lhs: &Rows,
         rows: usize,
-        out: &mut [f32],
+        out: OutBuf,
         out_stride: usize,
         accumulate: bool,
         ps: std::ops::Range<usize>,
@@ -355,7 +396,7 @@ impl PackedDense {
         if rows == 0 || width == 0 {
             return;
         }
-        assert!(out.len() >= (rows - 1) * out_stride + width, "out is too short");
+        assert!(out.len >= (rows - 1) * out_stride + width, "out is too short");
         simd::dispatch(RangeCall {
             layer: self,
             lhs,
@@ -368,13 +409,9 @@ impl PackedDense {
         })
     }
 
-    /// [`PackedDense::run`] for a few rows of a layer too large for the
-    /// cache (the Nature CNN's 3136 x 512 at batch 8), with K split across
-    /// up to `parts` threads: each streams a contiguous block of every
-    /// panel into a partial sum, the partials are added and the activation
-    /// applied after. Memory bound, so each core brings its own bandwidth;
-    /// the batch split (`engine::chunks`) does not cover so few rows.
-    pub fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+    /// The K block of each thread's part when [`PackedDense::run_split_k`]
+    /// splits `rows` rows, or `None` when it runs them on this thread.
+    fn split_k_block(&self, rows: usize) -> Option<usize> {
         let (k, m) = (self.k, self.m);
         // Only weights past 1 MiB (a quarter of this machine's L2 pair) are
         // worth a hand-over: smaller ones stay in cache between calls.
@@ -384,7 +421,71 @@ impl PackedDense {
         };
         // Blocks of at least 256 rows of W.
         let block = k.div_ceil(threads.max(1)).div_ceil(16) * 16;
-        if threads > 1 && block >= 256 && block < k {
+        (threads > 1 && block >= 256 && block < k).then_some(block)
+    }
+
+    /// [`PackedDense::run`] of `x`'s `rows` rows (`k` apart) into a new
+    /// `[rows, m]` buffer. The kernel writes every float of it before
+    /// anything reads one, so the buffer is not zero-filled first (at batch
+    /// 256 that fill was 6-8% of a CartPole MLP's call).
+    pub fn run_new(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let n = rows * self.m;
+        let mut out = Vec::with_capacity(n);
+        self.run_uninit(x, self.k, rows, &mut out.spare_capacity_mut()[..n], self.m);
+        // SAFETY: `run_uninit` wrote columns `0..m` of rows `0..rows` at
+        // stride `m`: the first `n` floats.
+        unsafe { out.set_len(n) };
+        out
+    }
+
+    /// [`PackedDense::run_split_k`] into a new `[rows, m]` buffer: as
+    /// [`PackedDense::run_new`] when K is not split.
+    pub fn run_split_k_new(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        if self.split_k_block(rows).is_none() {
+            return self.run_new(x, rows);
+        }
+        let mut out = vec![0f32; rows * self.m];
+        self.run_split_k(x, rows, &mut out);
+        out
+    }
+
+    /// [`PackedDense::run`] into memory that need not be initialised: when
+    /// it returns, `out[r * out_stride + j]` holds its value for every
+    /// `r < rows`, `j < m` (and nothing else was written), so a caller that
+    /// covers a buffer's every float with such calls (a policy set's
+    /// column blocks) may then take it as initialised without a zero fill.
+    pub fn run_uninit(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        out: &mut [std::mem::MaybeUninit<f32>],
+        out_stride: usize,
+    ) {
+        if rows > 0 {
+            assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
+        }
+        // Without `accumulate` nothing of `out` is read before the first K
+        // block has written it (`run_range`).
+        self.run_rows(
+            &Rows::Strided { x, stride: x_stride },
+            rows,
+            OutBuf::from(out),
+            out_stride,
+            false,
+            0..self.n_panels(),
+        )
+    }
+
+    /// [`PackedDense::run`] for a few rows of a layer too large for the
+    /// cache (the Nature CNN's 3136 x 512 at batch 8), with K split across
+    /// up to `parts` threads: each streams a contiguous block of every
+    /// panel into a partial sum, the partials are added and the activation
+    /// applied after. Memory bound, so each core brings its own bandwidth;
+    /// the batch split (`engine::chunks`) does not cover so few rows.
+    pub fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        let (k, m) = (self.k, self.m);
+        if let Some(block) = self.split_k_block(rows) {
             assert!(
                 x.len() >= rows * k && out.len() >= rows * m,
                 "x or out is too short"
@@ -404,7 +505,7 @@ impl PackedDense {
                         layer: self,
                         lhs: &lhs,
                         rows,
-                        out,
+                        out: OutBuf::from(out),
                         out_stride: m,
                         accumulate,
                         ranges: (ks.clone(), 0..self.n_panels()),
@@ -445,7 +546,7 @@ struct RangeCall<'a, 'b> {
     layer: &'a PackedDense,
     lhs: &'a Rows<'a>,
     rows: usize,
-    out: &'b mut [f32],
+    out: OutBuf<'b>,
     out_stride: usize,
     accumulate: bool,
     ranges: (std::ops::Range<usize>, std::ops::Range<usize>),
@@ -469,6 +570,37 @@ impl WithSimd for RangeCall<'_, '_> {
                 self.ranges,
                 self.finish,
             )
+        }
+    }
+}
+
+/// Where a call writes: `len` floats at `ptr`, borrowed mutably for `'a`,
+/// from an initialised slice or from a buffer's spare capacity (which a
+/// call that does not accumulate writes whole before anything reads it:
+/// see [`PackedDense::run_new`]).
+#[derive(Clone, Copy)]
+struct OutBuf<'a> {
+    ptr: *mut f32,
+    len: usize,
+    _borrow: std::marker::PhantomData<&'a mut [f32]>,
+}
+
+impl<'a> From<&'a mut [f32]> for OutBuf<'a> {
+    fn from(out: &'a mut [f32]) -> Self {
+        OutBuf {
+            ptr: out.as_mut_ptr(),
+            len: out.len(),
+            _borrow: std::marker::PhantomData,
+        }
+    }
+}
+
+impl<'a> From<&'a mut [std::mem::MaybeUninit<f32>]> for OutBuf<'a> {
+    fn from(out: &'a mut [std::mem::MaybeUninit<f32>]) -> Self {
+        OutBuf {
+            ptr: out.as_mut_ptr().cast(),
+            len: out.len(),
+            _borrow: std::marker::PhantomData,
         }
     }
 }

@@ -150,7 +150,18 @@ mod gathered_tests {
                 .unwrap();
                 simd::for_each_level(|level| {
                     let mut got = start.clone();
-                    layer.run_gathered(&g, &mut got, width, accumulate, ps.clone());
+                    if accumulate {
+                        layer.run_gathered(&g, &mut got, width, true, ps.clone());
+                    } else {
+                        // What the in-place conv calls, into a buffer whose old
+                        // contents must not matter.
+                        let mut fresh = vec![std::mem::MaybeUninit::new(f32::NAN); got.len()];
+                        layer.run_gathered_uninit(&g, &mut fresh, width, ps.clone());
+                        for (o, f) in got.iter_mut().zip(&fresh) {
+                            // SAFETY: initialised with NaN, then written.
+                            *o = unsafe { f.assume_init() };
+                        }
+                    }
                     for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                         assert!(
                             (g - e).abs() <= 1e-5 * (1.0 + e.abs()),

@@ -24,6 +24,8 @@ use std::sync::OnceLock;
 
 use crate::error::Error;
 
+mod peak;
+pub use peak::fma_peak_gflops;
 mod portable;
 pub use portable::Portable;
 #[cfg(target_arch = "x86_64")]
