@@ -99,6 +99,50 @@ fn bench_json_prints_one_object_per_batch() {
     }
 }
 
+/// `--fma-peak` alone: one JSON object with a positive figure for every
+/// level the CPU has (portable always) and the level in use among them;
+/// with a model, that object first and then the model's batches.
+#[test]
+fn bench_fma_peak_measures_every_level() {
+    let o = legible(&["bench", "--fma-peak", "--json", "--min-time-ms", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("each line is JSON"))
+        .collect();
+    assert_eq!(lines.len(), 1, "{lines:?}");
+    let peaks = lines[0]["fma_peak_gflops"].as_object().expect("a map of levels");
+    assert!(peaks.contains_key("portable"), "{peaks:?}");
+    assert!(
+        peaks.values().all(|g| g.as_f64().is_some_and(|g| g > 0.0)),
+        "{peaks:?}"
+    );
+    let level = lines[0]["simd"].as_str().unwrap();
+    assert!(peaks.contains_key(level), "{level} not among {peaks:?}");
+
+    let o = legible(&[
+        "bench",
+        s(&fixture("cartpole_mlp", "legacy.onnx")),
+        "--fma-peak",
+        "--batch",
+        "1",
+        "--json",
+        "--warmup-ms",
+        "1",
+        "--iters",
+        "5",
+        "--min-time-ms",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    assert!(lines[0]["fma_peak_gflops"].is_object() && lines[1]["batch"] == 1);
+}
+
 /// `--profile`: after each batch's timing line, one line per plan step
 /// (in plan order, as `inspect --plan` lists them) whose shares sum to 1.
 #[test]
