@@ -87,3 +87,22 @@ fn staged_pass_matches_one_call_and_profiles_per_chunk() {
     assert_eq!(times[conv1].calls, 3, "{times:?}");
     assert_eq!(times[fc].calls, 1, "{times:?}");
 }
+
+/// The plan's multiply-adds per row (what decides a batch split across
+/// threads): every Gemm's K x M and every Conv's Cg x kh x kw per output
+/// value; unknown where a kernel's work is not counted (the tunnel net's
+/// embedding convs).
+#[test]
+fn the_plan_counts_multiply_adds_per_row() {
+    let cartpole = load("cartpole_mlp");
+    let all = |m: &OnnxModel| m.plan.macs_per_row(0..m.plan.step_count());
+    assert_eq!(all(&cartpole), Some(4 * 120 + 120 * 84 + 84 * 2));
+    // The Nature CNN: 9.35 M multiply-adds, the 18.7 MFLOP per image of
+    // its three convs and two Linears.
+    let cnn = load("nature_cnn");
+    let convs = 400 * 32 * (4 * 8 * 8) + 81 * 64 * (32 * 4 * 4) + 49 * 64 * (64 * 3 * 3);
+    assert_eq!(all(&cnn), Some(convs + 3136 * 512 + 512 * 6));
+    let fc = step_of(&cnn, "/fc/Gemm");
+    assert_eq!(cnn.plan.macs_per_row(fc..fc + 1), Some(3136 * 512));
+    assert_eq!(all(&load("tunnel_embed")), None);
+}

@@ -233,13 +233,15 @@ impl OnnxModel {
         }
         let chunk = self.chunk_rows(rows)?;
         let Some(stages) = self.stages(rows, chunk) else {
-            return legible_core::engine::chunks::forward_in_chunks(rows, chunk, |part| {
+            let macs = self.plan.macs_per_row(0..self.plan.step_count());
+            return legible_core::engine::chunks::forward_in_chunks(rows, chunk, macs, |part| {
                 Ok(self.plan.run(&[part])?.swap_remove(0))
             });
         };
         let mut x = rows.clone();
         for stage in stages {
-            x = legible_core::engine::chunks::forward_in_chunks(&x, stage.chunk(), |part| {
+            let macs = self.plan.macs_per_row(stage.steps());
+            x = legible_core::engine::chunks::forward_in_chunks(&x, stage.chunk(), macs, |part| {
                 self.plan.run_stage(&stage, &part, None)
             })?;
         }

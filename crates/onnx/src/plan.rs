@@ -265,6 +265,11 @@ impl Plan {
         self.run_timed(inputs, None)
     }
 
+    /// Kernel steps in the plan (what `inspect --plan` lists).
+    pub fn step_count(&self) -> usize {
+        self.steps.len()
+    }
+
     /// One empty [`StepTime`] per kernel step, for [`Self::run_profiled`].
     pub fn step_times(&self) -> Vec<StepTime> {
         self.steps

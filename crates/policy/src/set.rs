@@ -187,7 +187,8 @@ impl PolicySet {
                     .map(|idx| Tensor::cat(&idx, 0))
                     .transpose()
                     .map_err(|e| Error::tensor("joining the policies' views", e))?;
-                forward_in_chunks(&states, per_chunk, |part| {
+                // The views' shared network: its work is not counted here (the row rule).
+                forward_in_chunks(&states, per_chunk, None, |part| {
                     let n = part.dims()[0];
                     let rows = match &all_idx {
                         Some(idx) => part.index_select(idx, 1).and_then(|t| {

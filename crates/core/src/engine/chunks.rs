@@ -17,8 +17,12 @@ use crate::error::{Error, Result};
 /// overrides it (0: never split a batch).
 const CHUNK_BYTES: usize = 256 << 10;
 const MIN_CHUNK_ROWS: usize = 16;
-/// Rows per thread from which a batch is split across threads: a
-/// CartPole-size MLP takes ~7 us for 32 rows, well above the hand-over.
+/// Rows per thread from which a batch is split across threads (and only
+/// when each thread's rows are also `threads::min_work_per_thread`
+/// multiply-adds, where the network's work per row is known): a
+/// CartPole-size MLP takes ~7 us for 32 rows, well above the hand-over,
+/// but the 4-64-8 multi-head net ~1 us, and split at batch 64 it took 9.6
+/// against 2.4 us.
 const MIN_SPLIT_ROWS: usize = 32;
 
 /// Rows per chunk for a network whose largest per-row intermediate takes
@@ -46,20 +50,24 @@ pub fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
 /// when the next layer reads it.
 ///
 /// With more than one thread allowed (`engine::threads`), the chunks run
-/// on several threads at once: they share nothing but the weights.
+/// on several threads at once: they share nothing but the weights. A batch
+/// that fits one chunk is split across threads too when each thread gets
+/// at least `MIN_SPLIT_ROWS` rows and, if `macs_per_row` (the network's
+/// multiply-adds per row) is known, enough work to pay for the hand-over.
 pub fn forward_in_chunks(
     states: &Tensor,
     chunk: usize,
+    macs_per_row: Option<usize>,
     run: impl Fn(Tensor) -> Result<Tensor> + Sync,
 ) -> Result<Tensor> {
     let rows = states.dims().first().copied().unwrap_or(0);
-    // With several threads, a batch of at least MIN_SPLIT_ROWS rows per
-    // thread is split across them even when it fits the cache.
-    let threads = threads::max_threads();
-    let chunk = match rows.div_ceil(threads.max(1)) {
-        per_thread if threads > 1 && per_thread >= MIN_SPLIT_ROWS => chunk.min(per_thread),
-        _ => chunk,
-    };
+    let chunk = split_chunk(
+        rows,
+        chunk,
+        macs_per_row,
+        threads::max_threads(),
+        threads::min_work_per_thread(),
+    );
     if rows <= chunk {
         return run(states.clone());
     }
@@ -80,6 +88,26 @@ pub fn forward_in_chunks(
     Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
 }
 
+/// The chunk [`forward_in_chunks`] runs `rows` rows in: `chunk`, or a
+/// thread's share of the batch when `threads` may split it and each gets
+/// `MIN_SPLIT_ROWS` rows and, where the work per row is known, `min_work`
+/// multiply-adds.
+fn split_chunk(
+    rows: usize,
+    chunk: usize,
+    macs_per_row: Option<usize>,
+    threads: usize,
+    min_work: usize,
+) -> usize {
+    let per_thread = rows.div_ceil(threads.max(1));
+    let worth =
+        per_thread >= MIN_SPLIT_ROWS && macs_per_row.is_none_or(|w| w.saturating_mul(per_thread) >= min_work);
+    match threads > 1 && worth {
+        true => chunk.min(per_thread),
+        false => chunk,
+    }
+}
+
 /// Rows per chunk for a network whose intermediates are not known (the
 /// safetensors convolutional architectures): `MIN_CHUNK_ROWS`, the size
 /// from which their per-row cost stops falling. 0 in `LEGIBLE_CHUNK_BYTES`
@@ -88,5 +116,27 @@ pub fn conv_chunk_rows(device: &Device) -> usize {
     match chunk_rows(Some(usize::MAX), device) {
         usize::MAX => usize::MAX,
         _ => MIN_CHUNK_ROWS,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_batch_splits_only_when_each_thread_gets_the_rows_and_the_work() {
+        let min = 1 << 18;
+        // CartPole's 10,728 multiply-adds per row: batch 64 splits on two
+        // threads (32 rows, 343 k each), batch 32 does not (16 rows).
+        assert_eq!(split_chunk(64, usize::MAX, Some(10_728), 2, min), 32);
+        assert_eq!(split_chunk(32, usize::MAX, Some(10_728), 2, min), usize::MAX);
+        // The 4-64-8 multi-head net (768 per row): not at batch 64, nor 256.
+        assert_eq!(split_chunk(64, usize::MAX, Some(768), 2, min), usize::MAX);
+        assert_eq!(split_chunk(256, usize::MAX, Some(768), 2, min), usize::MAX);
+        // Work not known: the row rule alone.
+        assert_eq!(split_chunk(64, usize::MAX, None, 2, min), 32);
+        // One thread, or a cache-sized chunk already smaller.
+        assert_eq!(split_chunk(4096, usize::MAX, Some(10_728), 1, min), usize::MAX);
+        assert_eq!(split_chunk(4096, 100, Some(10_728), 2, min), 100);
     }
 }

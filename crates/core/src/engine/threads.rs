@@ -68,7 +68,9 @@ pub fn max_threads() -> usize {
     }
 }
 
-fn min_work_per_thread() -> usize {
+/// Multiply-adds each extra thread must get (`LEGIBLE_MIN_WORK_PER_THREAD`,
+/// default 2^18): below it the hand-over costs more than it saves.
+pub fn min_work_per_thread() -> usize {
     match MIN_WORK.load(Ordering::Relaxed) {
         0 => {
             let n = env_usize("LEGIBLE_MIN_WORK_PER_THREAD").unwrap_or(DEFAULT_MIN_WORK_PER_THREAD);

@@ -352,7 +352,13 @@ impl QNetwork for SafetensorsNetwork {
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
         let states = &self.input.adapt(states)?;
-        forward_in_chunks(states, self.chunk_rows_on(states.device()), |part| {
+        // An MLP's multiply-adds per row are its weights; a conv net's
+        // are not counted (its batch split keeps the row rule).
+        let macs = self
+            .dense
+            .as_ref()
+            .map(|layers| layers.iter().map(|l| l.in_features() * l.out_features()).sum());
+        forward_in_chunks(states, self.chunk_rows_on(states.device()), macs, |part| {
             self.module
                 .forward(&part)
                 .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))

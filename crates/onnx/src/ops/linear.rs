@@ -173,6 +173,7 @@ impl Kernel for Linear {
 
     fn info(&self) -> KernelInfo {
         KernelInfo {
+            macs_per_output: Some(self.k),
             weight_bytes: self.weight_bytes(),
             ..KernelInfo::default()
         }
@@ -215,6 +216,14 @@ struct GeneralMatMul {
 }
 
 impl Kernel for GeneralMatMul {
+    fn info(&self) -> KernelInfo {
+        // a product of two run-time tensors: its work is not known at plan time.
+        KernelInfo {
+            macs_per_output: None,
+            ..KernelInfo::default()
+        }
+    }
+
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let (a, b) = (&inputs[0], &inputs[1]);
         let y = match self.gemm {

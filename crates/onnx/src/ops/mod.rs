@@ -99,8 +99,15 @@ pub trait Kernel: Send + Sync + Debug {
 }
 
 /// What the planning passes may learn about a kernel ([`Kernel::info`]).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct KernelInfo {
+    /// Multiply-adds per output value: `K` for a dense layer, `Cg x kh x
+    /// kw` for a conv; 0 (the default) for an op of a few operations per
+    /// value; `None` where it depends on run-time operands (a product of
+    /// two run-time tensors, a recurrence). The plan sums it into a
+    /// network's work per row, which decides whether a batch is worth
+    /// splitting across threads (`engine::chunks`).
+    pub macs_per_output: Option<usize>,
     /// The kernel reads input 0 without a copy when it is a channels-last
     /// view (an NCHW-shaped tensor over NHWC memory).
     pub reads_channels_last: bool,
@@ -114,6 +121,18 @@ pub struct KernelInfo {
     pub embedding_table: Option<Tensor>,
     /// For a Transpose of its one run-time input: the permutation.
     pub permutation: Option<Vec<usize>>,
+}
+
+impl Default for KernelInfo {
+    fn default() -> Self {
+        KernelInfo {
+            macs_per_output: Some(0),
+            reads_channels_last: false,
+            weight_bytes: 0,
+            embedding_table: None,
+            permutation: None,
+        }
+    }
 }
 
 /// A computation next to a kernel that the planner offers it

@@ -23,7 +23,7 @@
 use candle_core::{DType, Tensor, D};
 
 use crate::fact::{Dim, Fact};
-use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+use crate::ops::{BuildCtx, Built, Kernel, KernelInfo, Registry, RunCtx};
 use legible_core::engine::dense::PackedDense;
 use legible_core::engine::vmath;
 use legible_core::error::Result;
@@ -431,6 +431,14 @@ impl Recurrent {
 }
 
 impl Kernel for Recurrent {
+    fn info(&self) -> KernelInfo {
+        // a recurrence over the sequence: counted as unknown.
+        KernelInfo {
+            macs_per_output: None,
+            ..KernelInfo::default()
+        }
+    }
+
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = if self.batch_first {
             inputs[0].transpose(0, 1)?.contiguous()?

@@ -31,6 +31,9 @@ pub(super) struct StepSize {
     /// The largest of its outputs per batch row, when known.
     row_bytes: Option<usize>,
     weight_bytes: usize,
+    /// Its multiply-adds per batch row (`KernelInfo::macs_per_output`
+    /// times its first output's values per row), when known.
+    macs_per_row: Option<usize>,
 }
 
 /// One stage of a forward pass: steps `steps`, from the value in slot
@@ -139,19 +142,46 @@ pub(super) fn find_cuts(
 pub(super) fn step_sizes(steps: &[Step], facts: &[Option<Fact>]) -> Vec<StepSize> {
     steps
         .iter()
-        .map(|s| StepSize {
-            row_bytes: s
-                .outputs
-                .iter()
-                .flatten()
-                .filter_map(|&o| facts[o].as_ref().and_then(batch_row_bytes))
-                .max(),
-            weight_bytes: s.kernel.info().weight_bytes,
+        .map(|s| {
+            let info = s.kernel.info();
+            let first_row_values = || {
+                let fact = s
+                    .outputs
+                    .first()
+                    .copied()
+                    .flatten()
+                    .and_then(|o| facts[o].as_ref())?;
+                Some(batch_row_bytes(fact)? / fact.dtype.size_in_bytes().max(1))
+            };
+            StepSize {
+                row_bytes: s
+                    .outputs
+                    .iter()
+                    .flatten()
+                    .filter_map(|&o| facts[o].as_ref().and_then(batch_row_bytes))
+                    .max(),
+                weight_bytes: info.weight_bytes,
+                macs_per_row: match info.macs_per_output {
+                    Some(0) => Some(0),
+                    Some(per_value) => first_row_values().and_then(|v| v.checked_mul(per_value)),
+                    None => None,
+                },
+            }
         })
         .collect()
 }
 
 impl Plan {
+    /// The multiply-adds per batch row of plan steps `steps` (all of them:
+    /// `0..Plan::step_count()`), where every step's are known: what
+    /// `engine::chunks` weighs against a thread hand-over.
+    pub fn macs_per_row(&self, steps: Range<usize>) -> Option<usize> {
+        self.step_sizes
+            .get(steps)?
+            .iter()
+            .try_fold(0usize, |sum, s| sum.checked_add(s.macs_per_row?))
+    }
+
     /// The stages of a forward pass over `rows` rows of a one-input,
     /// one-output plan, each with its chunk size (at most `rows`):
     /// `chunk_of(row bytes)` rows (a cache-sized chunk, `engine::chunks`),

@@ -304,7 +304,9 @@ impl Kernel for ConvKernel {
     }
 
     fn info(&self) -> KernelInfo {
+        let [kh, kw] = self.window.kernel;
         KernelInfo {
+            macs_per_output: self.c_in_group.map(|cg| cg * kh * kw),
             reads_channels_last: self.reads_channels_last(),
             weight_bytes: self.weight_bytes(),
             ..KernelInfo::default()

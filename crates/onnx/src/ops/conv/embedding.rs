@@ -28,7 +28,7 @@ use candle_core::Tensor;
 
 use super::super::activation::Activation;
 use super::super::shape::with_host_indices;
-use super::super::{Absorb, Kernel, RunCtx};
+use super::super::{Absorb, Kernel, KernelInfo, RunCtx};
 use legible_core::engine::conv::{Axis, HostEmbeddingConv};
 
 /// The embedding a conv reads, as the plan found it.
@@ -125,6 +125,14 @@ fn broadcast_offset(p: &Tensor, h: usize, w: usize, d: usize) -> Option<Vec<f32>
 }
 
 impl Kernel for EmbeddingConv {
+    fn info(&self) -> KernelInfo {
+        // table lookups and adds per tap, not multiply-adds: left unknown, so the batch split keeps its row rule.
+        KernelInfo {
+            macs_per_output: None,
+            ..KernelInfo::default()
+        }
+    }
+
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let idx = inputs
             .first()
