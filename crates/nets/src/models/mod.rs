@@ -266,6 +266,9 @@ pub struct SafetensorsNetwork {
     input: StateSpec,
     module: Box<dyn Module + Send + Sync>,
     dense: Option<Vec<DenseLayer>>,
+    /// Multiply-adds per state where known: an MLP's weights (a conv net's
+    /// are not counted, so its batch split keeps the row rule).
+    macs_per_row: Option<usize>,
 }
 
 impl std::fmt::Debug for SafetensorsNetwork {
@@ -327,6 +330,9 @@ impl SafetensorsNetwork {
             input: spec.input(),
             spec: spec.clone(),
             module,
+            macs_per_row: dense
+                .as_ref()
+                .map(|layers| layers.iter().map(|l| l.in_features() * l.out_features()).sum()),
             dense,
         })
     }
@@ -352,17 +358,16 @@ impl QNetwork for SafetensorsNetwork {
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
         let states = &self.input.adapt(states)?;
-        // An MLP's multiply-adds per row are its weights; a conv net's
-        // are not counted (its batch split keeps the row rule).
-        let macs = self
-            .dense
-            .as_ref()
-            .map(|layers| layers.iter().map(|l| l.in_features() * l.out_features()).sum());
-        forward_in_chunks(states, self.chunk_rows_on(states.device()), macs, |part| {
-            self.module
-                .forward(&part)
-                .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))
-        })
+        forward_in_chunks(
+            states,
+            self.chunk_rows_on(states.device()),
+            self.macs_per_row,
+            |part| {
+                self.module
+                    .forward(&part)
+                    .map_err(|e| Error::tensor(format!("running {}", self.path.display()), e))
+            },
+        )
     }
 
     fn dense_layers(&self) -> Option<Vec<DenseLayer>> {

@@ -302,8 +302,7 @@ impl PackedDense {
     /// [`PackedDense::run`] for the output columns of panels `ps` only,
     /// written from column 0 of `out` (`out_stride` at least their width),
     /// or with `accumulate` adding `x W` to what `out` holds instead of to
-    /// the bias (the activation is applied to the sum). Without AVX-512 a
-    /// part of the panels is computed whole and its columns copied out.
+    /// the bias (the activation is applied to the sum).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn run_panels(
         &self,
@@ -315,9 +314,6 @@ impl PackedDense {
         accumulate: bool,
         ps: std::ops::Range<usize>,
     ) {
-        if rows > 0 {
-            assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
-        }
         self.run_rows(
             &Rows::Strided { x, stride: x_stride },
             rows,
@@ -341,7 +337,6 @@ impl PackedDense {
         accumulate: bool,
         ps: std::ops::Range<usize>,
     ) {
-        self.check_gather(g);
         self.run_rows(
             &Rows::Gathered(*g),
             g.starts.len(),
@@ -362,7 +357,6 @@ impl PackedDense {
         out_stride: usize,
         ps: std::ops::Range<usize>,
     ) {
-        self.check_gather(g);
         self.run_rows(
             &Rows::Gathered(*g),
             g.starts.len(),
@@ -373,16 +367,10 @@ impl PackedDense {
         )
     }
 
-    /// That `g`'s rows are K long and inside its buffer.
-    fn check_gather(&self, g: &Gather) {
-        assert_eq!(g.segments.len() * g.run, self.k, "gathered rows are not K long");
-        let reach = g.segments.iter().max().map_or(0, |s| s + g.run);
-        let last = g.starts.iter().max().map_or(0, |s| s + reach);
-        assert!(g.x.len() >= last, "a gathered row reads past x");
-    }
-
-    /// The checks and dispatch of `run_panels` and `run_gathered`, whose
-    /// rows are in bounds. `out` may be uninitialised unless `accumulate`.
+    /// The checks and dispatch of every call but `run_split_k`'s parts:
+    /// that each of `lhs`'s `rows` rows holds `k` values inside its buffer
+    /// and that `out` holds `rows` rows of the panels' width. `out` may be
+    /// uninitialised unless `accumulate`.
     fn run_rows(
         &self,
         lhs: &Rows,
@@ -392,6 +380,19 @@ impl PackedDense {
         accumulate: bool,
         ps: std::ops::Range<usize>,
     ) {
+        match lhs {
+            Rows::Strided { x, stride } => {
+                if rows > 0 {
+                    assert!(x.len() >= (rows - 1) * stride + self.k, "x is too short");
+                }
+            }
+            Rows::Gathered(g) => {
+                assert_eq!(g.segments.len() * g.run, self.k, "gathered rows are not K long");
+                let reach = g.segments.iter().max().map_or(0, |s| s + g.run);
+                let last = g.starts.iter().max().map_or(0, |s| s + reach);
+                assert!(g.x.len() >= last, "a gathered row reads past x");
+            }
+        }
         let width = self.m.min(ps.end * LANES).saturating_sub(ps.start * LANES);
         if rows == 0 || width == 0 {
             return;
@@ -462,9 +463,6 @@ impl PackedDense {
         out: &mut [std::mem::MaybeUninit<f32>],
         out_stride: usize,
     ) {
-        if rows > 0 {
-            assert!(x.len() >= (rows - 1) * x_stride + self.k, "x is too short");
-        }
         // Without `accumulate` nothing of `out` is read before the first K
         // block has written it (`run_range`).
         self.run_rows(

@@ -31,7 +31,7 @@ pub fn fma_peak_gflops(level: SimdLevel, min_time: Duration) -> Result<f64, Erro
     let mut lanes = 0;
     while best == f64::MAX || start.elapsed() < min_time {
         let t = Instant::now();
-        let (sum, l) = run_at(level, || super::dispatch(Chains { steps: STEPS }));
+        let (sum, l) = run_at(level, || super::dispatch(ChainsLoop { steps: STEPS }));
         best = best.min(t.elapsed().as_secs_f64());
         lanes = l;
         std::hint::black_box(sum);
@@ -40,21 +40,9 @@ pub fn fma_peak_gflops(level: SimdLevel, min_time: Duration) -> Result<f64, Erro
     Ok(flops / best / 1e9)
 }
 
-/// `CHAINS` chains of `steps` dependent FMAs each, at the level's width:
-/// returns their sum (so the loop is not optimised away) and the lanes.
-struct Chains {
-    steps: u64,
-}
-
-impl WithSimd for Chains {
-    type Output = (f32, usize);
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, s: S) -> (f32, usize) {
-        s.compiled(ChainsLoop { steps: self.steps })
-    }
-}
-
-/// [`Chains`]'s loop, in a function compiled for the level.
+/// `CHAINS` chains of `steps` dependent FMAs each, at the level's width
+/// ([`super::dispatch`] compiles it for the level): returns their sum (so
+/// the loop is not optimised away) and the lanes.
 struct ChainsLoop {
     steps: u64,
 }
