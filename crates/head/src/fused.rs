@@ -10,6 +10,8 @@
 
 use std::cell::RefCell;
 
+use legible_core::engine::simd::{self, Simd, WithSimd};
+
 use super::math::{ln_pos, madd};
 use super::observer::ObserverModel;
 use super::probs::{fill_weights, observer_probs};
@@ -88,15 +90,17 @@ pub(crate) fn run(inp: &HostInputs<'_>) -> HostOutputs {
     })
 }
 
-/// Whether every value is finite, with the widest vectors the CPU has.
+/// Whether every value is finite, compiled at the engine's SIMD level.
 pub(crate) fn all_finite(q: &[f32]) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if legible_core::engine::simd::level() >= legible_core::engine::simd::SimdLevel::Avx2 {
-        // SAFETY: the AVX2 and AVX-512 levels are returned only where the
-        // CPU has AVX2.
-        return unsafe { all_finite_avx2(q) };
+    struct AllFinite<'a>(&'a [f32]);
+    impl WithSimd for AllFinite<'_> {
+        type Output = bool;
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, _: S) -> bool {
+            all_finite_generic(self.0)
+        }
     }
-    all_finite_generic(q)
+    simd::dispatch(AllFinite(q))
 }
 
 #[inline(always)]
@@ -109,54 +113,25 @@ fn all_finite_generic(q: &[f32]) -> bool {
     ok
 }
 
-/// Whether every value of `q` is finite, compiled for AVX2.
-///
-/// # Safety
-/// The CPU supports AVX2 (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn all_finite_avx2(q: &[f32]) -> bool {
-    all_finite_generic(q)
-}
-
-/// The same kernel compiled three ways, at the engine's SIMD level
-/// (`legible_core::engine::simd::level`, so `LEGIBLE_SIMD` lowers it too):
-/// AVX-512 or AVX2 with FMA (flat loops of `exp`/`ln` vectorize 8 or 4
-/// wide), the baseline otherwise.
+/// The kernel at the engine's SIMD level (`legible_core::engine::simd`,
+/// so `LEGIBLE_SIMD` lowers it too), through the same [`simd::dispatch`]
+/// as every engine kernel: flat loops of `exp` / `ln` vectorize at the
+/// level's width, with fused multiply-adds where it has them
+/// ([`Simd::HAS_FMA`]).
 fn dispatch(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use legible_core::engine::simd::{level, SimdLevel};
-        match level() {
-            // SAFETY: `level()` returns only levels the CPU supports: this
-            // one has AVX-512F, AVX2 and FMA.
-            SimdLevel::Avx512 => return unsafe { run_avx512(inp, s) },
-            // SAFETY: as above: AVX2 and FMA.
-            SimdLevel::Avx2 => return unsafe { run_avx2(inp, s) },
-            _ => {}
+    struct Head<'a, 'b>(&'a HostInputs<'b>, &'a mut Scratch);
+    impl WithSimd for Head<'_, '_> {
+        type Output = HostOutputs;
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, _: S) -> HostOutputs {
+            if S::HAS_FMA {
+                by_actions::<true>(self.0, self.1)
+            } else {
+                by_actions::<false>(self.0, self.1)
+            }
         }
     }
-    by_actions::<false>(inp, s)
-}
-
-/// The fused head compiled for AVX-512.
-///
-/// # Safety
-/// The CPU supports AVX-512F, AVX2 and FMA (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn run_avx512(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
-    by_actions::<true>(inp, s)
-}
-
-/// The fused head compiled for AVX2 and FMA.
-///
-/// # Safety
-/// The CPU supports AVX2 and FMA (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn run_avx2(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
-    by_actions::<true>(inp, s)
+    simd::dispatch(Head(inp, s))
 }
 
 /// Two actions (CartPole, most classic-control tasks) get a build with the

@@ -85,7 +85,9 @@ fn every_build_agrees() {
                 let what = format!("{model:?} dims {:?} prior {prior_kind}", (b, c, a));
                 let base = run_with::<false, 0>(&inp, &mut Scratch::default());
                 same(&base, &run_with::<true, 0>(&inp, &mut Scratch::default()), &what);
-                same(&base, &run(&inp), &what);
+                legible_core::engine::simd::for_each_level(|level| {
+                    same(&base, &run(&inp), &format!("{what} at {level}"));
+                });
                 if a == 2 {
                     same(&base, &run_with::<false, 2>(&inp, &mut Scratch::default()), &what);
                     same(&base, &run_with::<true, 2>(&inp, &mut Scratch::default()), &what);
@@ -122,10 +124,12 @@ fn every_build_agrees() {
 #[test]
 fn finiteness_check() {
     let mut q = vec![1.0f32; 37];
-    assert!(all_finite(&q));
-    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
-        q[29] = bad;
-        assert!(!all_finite(&q) && !all_finite_generic(&q));
-        q[29] = 0.0;
-    }
+    legible_core::engine::simd::for_each_level(|level| {
+        assert!(all_finite(&q), "{level}");
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            q[29] = bad;
+            assert!(!all_finite(&q) && !all_finite_generic(&q), "{level}");
+            q[29] = 0.0;
+        }
+    });
 }

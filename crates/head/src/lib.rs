@@ -59,8 +59,9 @@
 //! # Paths
 //!
 //! Contiguous f32 CPU tensors take a fused host kernel: a few flat passes
-//! over the batch in f64 with inlined, vectorizable `exp`/`ln` (built for
-//! AVX-512 or AVX2+FMA where the CPU has them), linear space where that is
+//! over the batch in f64 with inlined, vectorizable `exp`/`ln` (compiled at
+//! the engine's SIMD level through `simd::dispatch`, with FMA where the
+//! level has it), linear space where that is
 //! exact and log space for the entries that would underflow, no candle ops
 //! and one allocation per output. Anything else (another device, another
 //! dtype, a strided view) takes a chain of candle ops on the tensors'

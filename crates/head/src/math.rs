@@ -1,8 +1,9 @@
 //! Branch-free `exp` and `ln` for the fused kernel's flat loops. Unlike the
 //! libm calls they inline, so LLVM vectorizes the loops over a whole batch;
 //! both are accurate to a few ulp (relative error below 1e-14). `FMA`
-//! selects fused multiply-adds, for the kernel's AVX2/AVX-512 builds only
-//! (elsewhere `mul_add` is a slow libm call).
+//! selects fused multiply-adds, for the levels that have them
+//! (`Simd::HAS_FMA`: AVX2, AVX-512, NEON; elsewhere `mul_add` is a slow
+//! libm call).
 
 const MAGIC: f64 = 6755399441055744.0; // 1.5 * 2^52: adding it rounds to an integer
 

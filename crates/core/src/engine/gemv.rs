@@ -1,7 +1,8 @@
 //! GEMV: one row of `x · W` for row-major weights, the kernel a dense layer
 //! runs at a few rows (where packing the weights for the tiled kernel costs
-//! more than it saves), with FMA and AVX-512 builds picked at run time and
-//! large layers split by weight rows across threads.
+//! more than it saves), generic over the `Simd` token like every kernel and
+//! run at the process's level, with large layers split by weight rows
+//! across threads.
 
 use super::simd::{Simd, WithSimd};
 use super::threads;

@@ -6,8 +6,10 @@
 //! Cephes' `expf` (range reduction by `ln 2`, a degree-5 polynomial,
 //! scaling by `2^n` through the exponent bits): within 2 ulp of the exact
 //! value on `[-87, 88]`, and `0` / `+inf`-free clamping outside. The slice
-//! loops are compiled per SIMD level (`engine::simd::level`): the same
-//! scalar source, vectorised by the compiler for each.
+//! loops go through [`dispatch`] like every kernel: the same scalar
+//! source, vectorised by the compiler for each level.
+
+use crate::engine::simd::{dispatch, Simd, WithSimd};
 
 /// `e^x` for one value (inlined into the slice loops).
 #[inline(always)]
@@ -50,52 +52,30 @@ pub fn tanh(x: f32) -> f32 {
     }
 }
 
-macro_rules! slice_fn {
-    ($(#[$doc:meta])* $name:ident, $f:ident) => {
-        $(#[$doc])*
-        pub fn $name(v: &mut [f32]) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                /// The slice function compiled for AVX-512.
-                ///
-                /// # Safety
-                /// The CPU supports AVX-512F, AVX2 and FMA.
-                #[target_feature(enable = "avx512f,avx2,fma")]
-                unsafe fn wide(v: &mut [f32]) {
-                    v.iter_mut().for_each(|x| *x = $f(*x));
-                }
-                /// The slice function compiled for AVX2 and FMA.
-                ///
-                /// # Safety
-                /// The CPU supports AVX2 and FMA.
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2(v: &mut [f32]) {
-                    v.iter_mut().for_each(|x| *x = $f(*x));
-                }
-                use crate::engine::simd::{level, SimdLevel};
-                match level() {
-                    // SAFETY: `level()` returns only levels the CPU supports.
-                    SimdLevel::Avx512 => return unsafe { wide(v) },
-                    // SAFETY: as above.
-                    SimdLevel::Avx2 => return unsafe { avx2(v) },
-                    _ => {}
-                }
-            }
-            v.iter_mut().for_each(|x| *x = $f(*x));
-        }
-    };
+/// `f` over a slice in place, compiled at the thread's SIMD level
+/// ([`dispatch`]), where the compiler vectorises the scalar source for that
+/// instruction set.
+struct Map<'a, F: Fn(f32) -> f32>(&'a mut [f32], F);
+
+impl<F: Fn(f32) -> f32> WithSimd for Map<'_, F> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Map(v, f) = self;
+        v.iter_mut().for_each(|x| *x = f(*x));
+    }
 }
 
-slice_fn!(
-    /// [`sigmoid`] over a slice, in place.
-    sigmoid_slice,
-    sigmoid
-);
-slice_fn!(
-    /// [`tanh`] over a slice, in place.
-    tanh_slice,
-    tanh
-);
+/// [`sigmoid`] over a slice, in place.
+pub fn sigmoid_slice(v: &mut [f32]) {
+    dispatch(Map(v, sigmoid));
+}
+
+/// [`tanh`] over a slice, in place.
+pub fn tanh_slice(v: &mut [f32]) {
+    dispatch(Map(v, tanh));
+}
 
 #[cfg(test)]
 mod tests {
@@ -126,5 +106,27 @@ mod tests {
             );
         }
         assert_eq!(tanh(1e-6), 1e-6);
+    }
+
+    /// The slice functions give the scalar functions' values at every level.
+    #[test]
+    fn slices_match_the_scalar_functions_at_every_level() {
+        let x: Vec<f32> = (-300..300)
+            .map(|i| i as f32 * 0.07)
+            .chain([f32::NAN, 1e30, -1e30])
+            .collect();
+        crate::engine::simd::for_each_level(|level| {
+            let (mut s, mut t) = (x.clone(), x.clone());
+            sigmoid_slice(&mut s);
+            tanh_slice(&mut t);
+            for (i, &v) in x.iter().enumerate() {
+                let (ws, wt) = (sigmoid(v), tanh(v));
+                assert!(
+                    s[i] == ws || (ws.is_nan() && s[i].is_nan()),
+                    "{level}: sigmoid({v})"
+                );
+                assert!(t[i] == wt || (wt.is_nan() && t[i].is_nan()), "{level}: tanh({v})");
+            }
+        });
     }
 }

@@ -2,8 +2,8 @@
 //! weights on contiguous or channels-last f32 CPU inputs, 1-D and 2-D.
 //!
 //! Two paths, chosen per call by the input's memory order:
-//! - an ungrouped conv, where the packed dense kernel exists (AVX-512),
-//!   reads its receptive fields in place (`rows.rs`, `in_place.rs`), from
+//! - an ungrouped conv reads its receptive fields in place with the packed
+//!   dense kernel (at every SIMD level) (`rows.rs`, `in_place.rs`), from
 //!   NCHW input or from a channels-last one (an NCHW-shaped view of NHWC
 //!   memory, which the ONNX plan arranges between a conv, or a Transpose
 //!   from NHWC, and the convs reading it; see

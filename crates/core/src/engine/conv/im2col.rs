@@ -10,6 +10,7 @@
 //! so they are copied with fixed-size moves rather than `memcpy` calls.
 
 use super::geometry::Axis;
+use crate::engine::simd::{dispatch, Simd, WithSimd};
 
 /// `dst = src` for short slices of equal length, without a `memcpy` call.
 /// Every move has a length known at compile time (`t..t + 16`): a range
@@ -110,56 +111,45 @@ pub(super) fn im2col(
     ld: usize,
     phases: &mut Vec<f32>,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    match crate::engine::simd::level() {
-        crate::engine::simd::SimdLevel::Avx512 => {
-            // SAFETY: `level()` returns only levels the CPU supports.
-            return unsafe { im2col_avx512(x, cg, ah, aw, col, ld, phases) };
-        }
-        crate::engine::simd::SimdLevel::Avx2 => {
-            // SAFETY: as above.
-            return unsafe { im2col_avx2(x, cg, ah, aw, col, ld, phases) };
-        }
-        _ => {}
+    dispatch(Im2col {
+        x,
+        cg,
+        ah,
+        aw,
+        col,
+        ld,
+        phases,
+    });
+}
+
+/// [`im2col`] at the thread's SIMD level: the copies are plain slices,
+/// which the compiler turns into the level's widest moves.
+struct Im2col<'a> {
+    x: &'a [f32],
+    cg: usize,
+    ah: &'a Axis,
+    aw: &'a Axis,
+    col: &'a mut [f32],
+    ld: usize,
+    phases: &'a mut Vec<f32>,
+}
+
+impl WithSimd for Im2col<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Im2col {
+            x,
+            cg,
+            ah,
+            aw,
+            col,
+            ld,
+            phases,
+        } = self;
+        im2col_impl(x, cg, ah, aw, col, ld, phases)
     }
-    im2col_impl(x, cg, ah, aw, col, ld, phases)
-}
-
-/// [`im2col_impl`] compiled with AVX-512, so that the short copies use wide
-/// moves (the crate is otherwise built for baseline x86-64).
-///
-/// # Safety
-/// The CPU supports AVX-512F (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn im2col_avx512(
-    x: &[f32],
-    cg: usize,
-    ah: &Axis,
-    aw: &Axis,
-    col: &mut [f32],
-    ld: usize,
-    phases: &mut Vec<f32>,
-) {
-    im2col_impl(x, cg, ah, aw, col, ld, phases)
-}
-
-/// [`im2col_impl`] compiled with AVX2.
-///
-/// # Safety
-/// The CPU supports AVX2 (checked with `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn im2col_avx2(
-    x: &[f32],
-    cg: usize,
-    ah: &Axis,
-    aw: &Axis,
-    col: &mut [f32],
-    ld: usize,
-    phases: &mut Vec<f32>,
-) {
-    im2col_impl(x, cg, ah, aw, col, ld, phases)
 }
 
 #[inline(always)]
@@ -297,8 +287,13 @@ mod tests {
         })
     }
 
+    /// At every SIMD level the CPU has (the copies compile per level).
     #[test]
     fn matches_naive() {
+        crate::engine::simd::for_each_level(|_| matches_naive_at_this_level());
+    }
+
+    fn matches_naive_at_this_level() {
         let mut cases = 0;
         let mut phases = Vec::new();
         for (h, w) in [(1, 7), (5, 5), (9, 11), (20, 20), (84, 84)] {

@@ -3,8 +3,8 @@
 //! layers ([`HostConv2d`]) run on f32 CPU tensors.
 //!
 //! - [`HostConv`] (`host.rs`): receptive fields read in place by the packed
-//!   dense kernel (`rows.rs`, `in_place.rs`) for ungrouped convs where it
-//!   exists (AVX-512), im2col + `gemm` otherwise (`im2col.rs`); and
+//!   dense kernel (`rows.rs`, `in_place.rs`) for ungrouped convs, at every
+//!   SIMD level, im2col + `gemm` otherwise (`im2col.rs`); and
 //!   [`HostConv2d`] (`conv2d.rs`), the same behind candle-nn's
 //!   `Conv2dConfig`;
 //! - [`HostEmbeddingConv`] (`embedding.rs`): a conv over embedded integer

@@ -237,6 +237,12 @@ pub trait Simd: Copy + Send + Sync {
     /// Accumulator vectors a register tile may keep (the rest of the
     /// register file holds weights and a broadcast value).
     const TILE_ACCUMULATORS: usize;
+    /// Whether `f32::mul_add` / `f64::mul_add` are one instruction at this
+    /// level (without hardware FMA they are libm calls, so scalar code
+    /// such as the legibility head's `exp` / `ln` multiplies and adds).
+    const HAS_FMA: bool;
+    /// The side of the square block [`Simd::transpose_block`] moves.
+    const TRANSPOSE_BLOCK: usize = 4;
     /// One vector of `LANES` f32.
     type V: Copy;
     /// All lanes 0.
@@ -268,6 +274,24 @@ pub trait Simd: Copy + Send + Sync {
     /// whose accumulators it keeps in registers (inlined into one large
     /// function they spilled to the stack every step of K).
     fn compiled<K: WithSimd>(self, k: K) -> K::Output;
+
+    /// `d[c * ds + r] = s[r * ss + c]` for `r, c < TRANSPOSE_BLOCK`: one
+    /// square block of a transpose (`engine::transpose`). The default moves
+    /// scalars; levels with shuffles override it.
+    ///
+    /// # Safety
+    /// Rows `r < TRANSPOSE_BLOCK` of `TRANSPOSE_BLOCK` floats at
+    /// `s + r * ss` are readable and at `d + r * ds` writable.
+    #[inline(always)]
+    unsafe fn transpose_block(self, s: *const f32, ss: usize, d: *mut f32, ds: usize) {
+        let n = Self::TRANSPOSE_BLOCK;
+        for r in 0..n {
+            for c in 0..n {
+                // SAFETY: `r, c < TRANSPOSE_BLOCK`, inside the caller's rows.
+                unsafe { *d.add(c * ds + r) = *s.add(r * ss + c) };
+            }
+        }
+    }
 
     /// The first `n < LANES` floats from `p`, the other lanes 0.
     ///

@@ -20,6 +20,7 @@ impl Simd for Portable {
     const LEVEL: SimdLevel = SimdLevel::Portable;
     const LANES: usize = 4;
     const TILE_ACCUMULATORS: usize = 12;
+    const HAS_FMA: bool = false;
     type V = [f32; 4];
 
     #[inline(always)]

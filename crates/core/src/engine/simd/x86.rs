@@ -41,6 +41,8 @@ impl Simd for Avx512 {
     const LEVEL: SimdLevel = SimdLevel::Avx512;
     const LANES: usize = 16;
     const TILE_ACCUMULATORS: usize = 24;
+    const HAS_FMA: bool = true;
+    const TRANSPOSE_BLOCK: usize = 8;
     type V = __m512;
 
     #[inline(always)]
@@ -97,6 +99,11 @@ impl Simd for Avx512 {
         // SAFETY: as for `load_partial`, writing.
         unsafe { _mm512_mask_storeu_ps(p, ((1u32 << n) - 1) as u16, v) }
     }
+    #[inline(always)]
+    unsafe fn transpose_block(self, s: *const f32, ss: usize, d: *mut f32, ds: usize) {
+        // SAFETY: the caller's rows as for `Avx2`'s; AVX-512 implies AVX.
+        unsafe { transpose_8x8_avx(s, ss, d, ds) }
+    }
 }
 
 /// `-1` (all bits) for the first `n` of 8 lanes, read from `MASKS[8 - n..]`.
@@ -118,6 +125,8 @@ impl Simd for Avx2 {
     const LEVEL: SimdLevel = SimdLevel::Avx2;
     const LANES: usize = 8;
     const TILE_ACCUMULATORS: usize = 12;
+    const HAS_FMA: bool = true;
+    const TRANSPOSE_BLOCK: usize = 8;
     type V = __m256;
 
     #[inline(always)]
@@ -172,5 +181,51 @@ impl Simd for Avx2 {
     unsafe fn store_partial(self, p: *mut f32, v: __m256, n: usize) {
         // SAFETY: as for `load_partial`, writing.
         unsafe { _mm256_maskstore_ps(p, self.mask(n), v) }
+    }
+    #[inline(always)]
+    unsafe fn transpose_block(self, s: *const f32, ss: usize, d: *mut f32, ds: usize) {
+        // SAFETY: the caller guarantees the block's rows; AVX2 implies AVX.
+        unsafe { transpose_8x8_avx(s, ss, d, ds) }
+    }
+}
+
+/// One 8 x 8 block transposed in AVX registers: eight loads, 24 shuffles,
+/// eight stores.
+///
+/// # Safety
+/// The CPU has AVX; rows `r < 8` of 8 floats at `s + r * ss` are readable
+/// and at `d + r * ds` writable.
+#[inline(always)]
+unsafe fn transpose_8x8_avx(s: *const f32, ss: usize, d: *mut f32, ds: usize) {
+    // SAFETY: the caller's guarantees, row by row.
+    unsafe {
+        let ld = |i: usize| _mm256_loadu_ps(s.add(i * ss));
+        let (r0, r1, r2, r3) = (ld(0), ld(1), ld(2), ld(3));
+        let (r4, r5, r6, r7) = (ld(4), ld(5), ld(6), ld(7));
+        let t0 = _mm256_unpacklo_ps(r0, r1);
+        let t1 = _mm256_unpackhi_ps(r0, r1);
+        let t2 = _mm256_unpacklo_ps(r2, r3);
+        let t3 = _mm256_unpackhi_ps(r2, r3);
+        let t4 = _mm256_unpacklo_ps(r4, r5);
+        let t5 = _mm256_unpackhi_ps(r4, r5);
+        let t6 = _mm256_unpacklo_ps(r6, r7);
+        let t7 = _mm256_unpackhi_ps(r6, r7);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        let st = |i: usize, v: __m256| _mm256_storeu_ps(d.add(i * ds), v);
+        st(0, _mm256_permute2f128_ps::<0x20>(u0, u4));
+        st(1, _mm256_permute2f128_ps::<0x20>(u1, u5));
+        st(2, _mm256_permute2f128_ps::<0x20>(u2, u6));
+        st(3, _mm256_permute2f128_ps::<0x20>(u3, u7));
+        st(4, _mm256_permute2f128_ps::<0x31>(u0, u4));
+        st(5, _mm256_permute2f128_ps::<0x31>(u1, u5));
+        st(6, _mm256_permute2f128_ps::<0x31>(u2, u6));
+        st(7, _mm256_permute2f128_ps::<0x31>(u3, u7));
     }
 }

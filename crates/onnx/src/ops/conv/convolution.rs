@@ -3,8 +3,8 @@
 //! CPU paths (constant f32 weights, f32 CPU input), chosen per call by the
 //! input's memory order, are the engine's host kernel
 //! (`legible_core::engine::conv::HostConv`, `crates/core/src/engine/conv/`):
-//! - an ungrouped conv with constant weights, where the packed dense kernel
-//!   exists (AVX-512), reads its receptive fields in place (`rows.rs`,
+//! - an ungrouped conv with constant weights reads its receptive fields in
+//!   place with the packed dense kernel (at every SIMD level) (`rows.rs`,
 //!   `in_place.rs`), from NCHW input or from a channels-last one (an
 //!   NCHW-shaped view of NHWC memory, which the plan arranges between a
 //!   conv, or a Transpose from NHWC, and the convs reading it; see
