@@ -12,7 +12,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use candle_core::{Device, Tensor};
 use legible::checkpoint::{load_network, ModelFile, Weights};
@@ -131,10 +130,7 @@ fn a_set_of_checkpoints_stacks_and_a_spec_still_overrides() {
 }
 
 fn legible(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_legible"))
-        .args(args)
-        .output()
-        .unwrap()
+    common::legible_command().args(args).output().unwrap()
 }
 
 #[test]

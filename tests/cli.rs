@@ -5,12 +5,12 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use common::*;
 
 fn legible(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_legible"))
+    common::legible_command()
         .args(args)
         .output()
         .expect("runs the binary")
@@ -433,7 +433,7 @@ fn bench_policies_json_reports_batched_and_sequential() {
 fn a_closed_output_pipe_is_not_a_panic() {
     use std::os::unix::process::ExitStatusExt;
     use std::process::Stdio;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_legible"))
+    let mut child = common::legible_command()
         .args(["inspect", "--plan", s(&fixture("nature_cnn", "legacy.onnx"))])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -5,10 +5,10 @@
 mod common;
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::Output;
 
 fn legible(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_legible"))
+    common::legible_command()
         .args(args)
         .output()
         .expect("runs the binary")

@@ -7,7 +7,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use legible::convert::{self, Options};
 use safetensors::{Dtype, SafeTensors};
@@ -381,7 +381,7 @@ fn mutated_files_are_errors_not_panics() {
 }
 
 fn legible(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_legible"))
+    common::legible_command()
         .args(args)
         .output()
         .expect("runs the binary")

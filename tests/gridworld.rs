@@ -18,8 +18,9 @@
 //! describes, but its per-step choice gives up the top wall, where the
 //! original's steps are the most legible ones (see the README).
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use candle_core::Device;
 use legible::experiments::gridworld::{
@@ -340,7 +341,7 @@ fn png_size(path: &Path) -> (u32, u32) {
 #[test]
 fn train_then_eval_commands_write_the_set_and_a_png() {
     let dir = tmp("trained");
-    let o = Command::new(env!("CARGO_BIN_EXE_legible"))
+    let o = common::legible_command()
         .args([
             "train",
             "gridworld",
@@ -356,7 +357,7 @@ fn train_then_eval_commands_write_the_set_and_a_png() {
         assert!(dir.join(f).exists(), "{f}");
     }
     let png = tmp("gridworld.png");
-    let o = Command::new(env!("CARGO_BIN_EXE_legible"))
+    let o = common::legible_command()
         .args(["eval", "gridworld", "--policies"])
         .arg(dir.join("set.toml"))
         .arg("--out")
@@ -373,7 +374,7 @@ fn train_then_eval_commands_write_the_set_and_a_png() {
 #[test]
 fn eval_command_on_the_shipped_set_and_bad_arguments() {
     let png = tmp("shipped.png");
-    let o = Command::new(env!("CARGO_BIN_EXE_legible"))
+    let o = common::legible_command()
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["eval", "gridworld", "--out"])
         .arg(&png)
@@ -412,7 +413,7 @@ fn eval_command_on_the_shipped_set_and_bad_arguments() {
     };
     assert!(dark(0, figure::TITLE) > 200, "no title");
     assert!(dark(h - figure::LEGEND - figure::MARGIN, h) > 200, "no legend");
-    let o = Command::new(env!("CARGO_BIN_EXE_legible"))
+    let o = common::legible_command()
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["eval", "gridworld", "--start", "49", "--out"])
         .arg(tmp("bad.png"))

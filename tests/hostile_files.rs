@@ -232,7 +232,7 @@ fn act(name: &str, states: &[u8], flags: &[&str]) -> (Option<i32>, String) {
     let p = dir.join("s.npy");
     std::fs::write(&p, states).unwrap();
     let set = common::fixtures().join("sets/cartpole.toml");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+    let out = common::legible_command()
         .args([
             "act",
             "--policies",
@@ -289,7 +289,7 @@ fn qvalues(name: &str, model: &Path, states: &[u8], flags: &[&str]) -> (Option<i
     let dir = scratch(name);
     let p = dir.join("s.npy");
     std::fs::write(&p, states).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+    let out = common::legible_command()
         .arg("qvalues")
         .arg(model)
         .arg("--input")
@@ -338,7 +338,7 @@ fn qvalues_refuses_inexact_integer_states_unless_allowed() {
 fn a_file_over_the_limit_says_its_size_once() {
     let model = common::fixtures().join("onnx/cartpole_mlp/legacy.onnx");
     let size = std::fs::metadata(&model).unwrap().len().to_string();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+    let out = common::legible_command()
         .args(["--max-memory", "1K", "inspect"])
         .arg(&model)
         .output()

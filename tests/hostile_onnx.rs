@@ -213,7 +213,7 @@ fn bench_refuses_a_declared_batch_of_2_pow_31() {
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("big.onnx");
     std::fs::write(&p, prost::Message::encode_to_vec(&m)).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_legible"))
+    let out = common::legible_command()
         .args([
             "bench",
             p.to_str().unwrap(),

@@ -5,8 +5,10 @@
 //! stay off stderr when it is not a terminal; a training run stopped by
 //! its time limit says so.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use legible::experiments::tunnel::figure;
 
@@ -15,7 +17,7 @@ fn root() -> PathBuf {
 }
 
 fn legible(args: &[&str]) -> Output {
-    let o = Command::new(env!("CARGO_BIN_EXE_legible"))
+    let o = common::legible_command()
         .current_dir(root())
         .args(args)
         .output()

@@ -2,8 +2,27 @@
 //! Helpers shared by the integration tests.
 
 use std::path::PathBuf;
+use std::process::Command;
 
 use candle_core::{DType, Tensor};
+
+/// The `legible` binary this test build made, as a [`Command`]. Under
+/// `LEGIBLE_TEST_RUNNER` (words split on white space: an emulator such as
+/// `qemu-aarch64-static`, which `scripts/test-aarch64` sets, since a
+/// cross-built binary cannot be started directly) it runs through that.
+pub fn legible_command() -> Command {
+    let bin = env!("CARGO_BIN_EXE_legible");
+    let runner = std::env::var("LEGIBLE_TEST_RUNNER").unwrap_or_default();
+    let mut words = runner.split_whitespace();
+    match words.next() {
+        Some(first) => {
+            let mut c = Command::new(first);
+            c.args(words).arg(bin);
+            c
+        }
+        None => Command::new(bin),
+    }
+}
 
 pub fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
