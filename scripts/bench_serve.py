@@ -71,6 +71,36 @@ def lone_http(server, n):
     return times
 
 
+def lone_ready_http(server, n):
+    """The same client's is_server_ready round trip: the floor an infer is
+    held to (the issue's target: infer within 1.3x of it)."""
+    import tritonclient.http as httpclient
+
+    c = httpclient.InferenceServerClient(url=server["http"])
+    c.is_server_ready()
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        c.is_server_ready()
+        times.append(time.perf_counter() - t)
+    c.close()
+    return times
+
+
+def lone_ready_grpc(server, n):
+    import tritonclient.grpc as grpcclient
+
+    c = grpcclient.InferenceServerClient(url=server["grpc"])
+    c.is_server_ready()
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        c.is_server_ready()
+        times.append(time.perf_counter() - t)
+    c.close()
+    return times
+
+
 def lone_grpc(server, n):
     import tritonclient.grpc as grpcclient
 
@@ -139,24 +169,35 @@ def main():
         start(a.binary, "legible", grpc),
         start(a.binary, "do-nothing", ["--bench-echo", *grpc]),
         start(a.binary, "batching off", ["--max-batch", "1", *grpc]),
+        # Every request through the queue and the engine thread, a lone one
+        # too: the design before the inline path.
+        start(a.binary, "queue only", ["--bench-no-inline", *grpc]),
     ]
     try:
         lone = {s["name"]: [] for s in servers}
         lone_g = {s["name"]: [] for s in servers}
+        ready, ready_g = [], []
         for _ in range(a.rounds):
             for s in servers:
                 lone[s["name"]] += lone_http(s, a.per_round)
                 if a.grpc:
                     lone_g[s["name"]] += lone_grpc(s, a.per_round)
+            ready += lone_ready_http(servers[0], a.per_round)
+            if a.grpc:
+                ready_g += lone_ready_grpc(servers[0], a.per_round)
         med = {k: statistics.median(v) * 1e6 for k, v in lone.items()}
+        rdy = statistics.median(ready) * 1e6
         print(f"lone client, tritonclient HTTP binary, {a.rounds} x {a.per_round} requests each, interleaved:")
+        print(f"  {'is_server_ready':13s} median {rdy:8.1f} us")
         for k, v in med.items():
-            print(f"  {k:13s} median {v:8.1f} us  ({v / med['do-nothing']:.2f}x do-nothing)")
+            print(f"  {k:13s} median {v:8.1f} us  ({v / med['do-nothing']:.2f}x do-nothing, {v / rdy:.2f}x is_server_ready)")
         if a.grpc:
             med_g = {k: statistics.median(v) * 1e6 for k, v in lone_g.items()}
+            rdy_g = statistics.median(ready_g) * 1e6
             print("lone client, tritonclient gRPC:")
+            print(f"  {'is_server_ready':13s} median {rdy_g:8.1f} us")
             for k, v in med_g.items():
-                print(f"  {k:13s} median {v:8.1f} us  ({v / med[k]:.2f}x its HTTP)")
+                print(f"  {k:13s} median {v:8.1f} us  ({v / med[k]:.2f}x its HTTP, {v / rdy_g:.2f}x is_server_ready)")
         rates = {s["name"]: [] for s in servers}
         for _ in range(a.load_rounds):
             for s in servers:

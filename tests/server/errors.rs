@@ -95,8 +95,8 @@ fn bad_requests_are_named_and_do_not_disturb_others() {
         json!([state(json!([1, 4]), "FP32", json!([0, "NaN", 0, 0])), policy()]),
     )
     .expect(400, "expected a number");
-    infer(&s, json!([state(json!([1, 4]), "FP32", json!([0, 0, 0, 0]))]))
-        .expect(400, "missing input 'policy'");
+    // Without 'policy' the request is state-only (issue 27), not an error.
+    infer(&s, json!([state(json!([1, 4]), "FP32", json!([0, 0, 0, 0]))])).expect(200, "");
     infer(&s, json!([policy()])).expect(400, "missing input 'state'");
     let bad_policy = json!({"name": "policy", "shape": [1], "datatype": "INT64", "data": [5]});
     infer(

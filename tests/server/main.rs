@@ -11,4 +11,5 @@ mod errors;
 mod grpc;
 mod protocol;
 mod repository;
+mod sequences;
 mod triton;

@@ -266,3 +266,84 @@ fn integer_states_with_views_on_the_tunnel_like_set() {
     assert_eq!(load_set("tunnel").state().dtype, DType::I64);
     s.stop().unwrap();
 }
+
+/// A request with only `state` (generic KServe tooling): Q-values of every
+/// policy, each policy's greedy action and the observer's posterior over
+/// the policies for every candidate action, as the library computes them.
+#[test]
+fn state_only_requests_answer_about_every_policy() {
+    let s = TestServer::start("cartpole", |_| {});
+    let states = [[0.01f32, -0.2, 0.03, 0.25], [0.1, 0.5, -0.05, -0.6]];
+    let flat: Vec<f32> = states.iter().flatten().copied().collect();
+    let set = load_set("cartpole");
+    let x = Tensor::new(&states, &Device::Cpu).unwrap();
+    let q = set.q_values(&x).unwrap();
+    let (b, c, a) = q.dims3().unwrap();
+    let head = LegibilityHead::new(set.settings().head.observer(), set.settings().head.alpha()).unwrap();
+    let post = head
+        .compute(&LegibilityInputs::new(&q, &[0, 0]))
+        .unwrap()
+        .posterior;
+    let post = post.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let qv = q.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let body = json!({"inputs": [{"name": "state", "shape": [2, 4], "datatype": "FP32", "data": flat}]});
+    let r = s
+        .post("/v2/models/cartpole/infer", &body.to_string())
+        .expect(200, "")
+        .json();
+    let outs = r["outputs"].as_array().unwrap();
+    let names: Vec<&str> = outs.iter().map(|o| o["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["q_values", "greedy_actions", "posteriors"]);
+    close(&f32s(&outs[0]["data"]), &qv);
+    assert_eq!(outs[1]["shape"], json!([b, c]));
+    assert_eq!(outs[2]["shape"], json!([b, a, c]));
+    let greedy: Vec<u64> = outs[1]["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    let posteriors = f32s(&outs[2]["data"]);
+    for r in 0..b {
+        for pi in 0..c {
+            let row = &qv[(r * c + pi) * a..][..a];
+            let best = (0..a).fold(0, |best, k| if row[k] > row[best] { k } else { best });
+            assert_eq!(greedy[r * c + pi], best as u64, "row {r} policy {pi}");
+            for k in 0..a {
+                let got = posteriors[(r * a + k) * c + pi];
+                let want = post[(r * c + pi) * a + k];
+                assert!(
+                    (got - want).abs() <= 1e-6,
+                    "row {r} action {k} policy {pi}: {got} vs {want}"
+                );
+            }
+        }
+        for k in 0..a {
+            let sum: f32 = posteriors[(r * a + k) * c..][..c].iter().sum();
+            assert!((sum - 1.0).abs() < 1e-5, "a posterior sums to 1: {sum}");
+        }
+    }
+    // Outputs that need a pursued policy are refused by name; an episode too.
+    let ask = json!({"inputs": body["inputs"], "outputs": [{"name": "action"}]});
+    s.post("/v2/models/cartpole/infer", &ask.to_string())
+        .expect(400, "output 'action' needs input 'policy'");
+    let ep = json!({"inputs": [
+        {"name": "state", "shape": [1, 4], "datatype": "FP32", "data": [0.0, 0.0, 0.0, 0.0]},
+        {"name": "episode", "shape": [1], "datatype": "BYTES", "data": ["e"]},
+    ]});
+    s.post("/v2/models/cartpole/infer", &ep.to_string())
+        .expect(400, "input 'episode' needs input 'policy'");
+    // With a policy, the new outputs can be asked for too.
+    let both = json!({"inputs": [
+        {"name": "state", "shape": [2, 4], "datatype": "FP32", "data": flat},
+        {"name": "policy", "shape": [1], "datatype": "BYTES", "data": ["trained"]},
+    ], "outputs": [{"name": "posteriors"}, {"name": "action"}]});
+    let r = s
+        .post("/v2/models/cartpole/infer", &both.to_string())
+        .expect(200, "")
+        .json();
+    close(&f32s(&r["outputs"][0]["data"]), &posteriors);
+    let cfg = s.get("/v2/models/cartpole/config").expect(200, "").json();
+    assert_eq!(cfg["input"][1]["optional"], true);
+    s.stop().unwrap();
+}

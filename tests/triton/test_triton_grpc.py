@@ -34,7 +34,9 @@ def test_health_metadata_config(cartpole):
     assert cfg["name"] == MODEL and cfg["max_batch_size"] == 64
     assert cfg["input"][0]["data_type"] == "TYPE_FP32" and cfg["input"][0]["dims"] == ["4"]
     assert cfg["output"][0]["dims"] == ["4", "2"]
-    assert "dynamic_batching" in cfg
+    # The protobuf has one scheduling choice: the sequence batcher (its
+    # "oldest" strategy batches across sequences and plain requests).
+    assert "max_sequence_idle_microseconds" in cfg["sequence_batching"]
     with pytest.raises(InferenceServerException, match="unknown version '3'"):
         c.get_model_metadata(MODEL, "3")
 

@@ -246,6 +246,8 @@ fn parse(app: &AppState, req: ActRequest) -> Result<(bool, Inference), ApiError>
         alpha,
         episodes,
         previous_actions,
+        state_only: false,
+        posteriors: false,
     };
     Ok((single, inf))
 }

@@ -44,6 +44,9 @@ pub struct Job {
     pub pursued: Vec<usize>,
     pub priors: Vec<Belief>,
     pub alpha: f64,
+    /// Whether the answer carries every action's posterior
+    /// ([`JobOutput::posteriors`]): a state-only request's.
+    pub posteriors: bool,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<JobResult>,
 }
@@ -60,6 +63,9 @@ pub struct JobOutput {
     pub posterior: Vec<f32>,
     /// `P^H(pi_R | s, a)` for the legible action, per row.
     pub legibility: Vec<f32>,
+    /// `P^H(pi | s, a)` for every action, `[rows, C, A]`, when the job
+    /// asked for it (else empty).
+    pub posteriors: Vec<f32>,
 }
 
 /// An engine failure for one job; `user` when the input caused it (a
@@ -222,6 +228,7 @@ mod tests {
             pursued: vec![0; rows],
             priors: vec![Belief::uniform(1); rows],
             alpha: 1.0,
+            posteriors: false,
             enqueued: Instant::now(),
             reply: tx,
         };

@@ -75,6 +75,13 @@ pub struct ServerConfig {
     #[arg(long, env = "LEGIBLE_EPISODE_TTL_S", default_value_t = 900)]
     pub episode_ttl_s: u64,
 
+    /// A Triton sequence (`sequence_id`) with no request for this long is
+    /// reaped, and a later step for it is refused (Triton's
+    /// max_sequence_idle_microseconds; Triton's own default is 1 s, this
+    /// one a minute, for environments that render or wait between steps).
+    #[arg(long, env = "LEGIBLE_MAX_SEQUENCE_IDLE_US", default_value_t = 60_000_000)]
+    pub max_sequence_idle_us: u64,
+
     /// On SIGTERM / Ctrl-C, how long in-flight requests get to finish.
     #[arg(long, env = "LEGIBLE_SHUTDOWN_TIMEOUT_S", default_value_t = 30)]
     pub shutdown_timeout_s: u64,
@@ -84,6 +91,12 @@ pub struct ServerConfig {
     /// server on the same stack, `scripts/bench_serve.py`).
     #[arg(long, hide = true, env = "LEGIBLE_BENCH_ECHO")]
     pub bench_echo: bool,
+
+    /// Benchmarks only: every request goes through the queue and the
+    /// engine thread, a lone one too (the design before the inline path;
+    /// `scripts/bench_serve.py` measures both).
+    #[arg(long, hide = true, env = "LEGIBLE_BENCH_NO_INLINE")]
+    pub bench_no_inline: bool,
 }
 
 impl Default for ServerConfig {
@@ -100,16 +113,19 @@ impl Default for ServerConfig {
             max_body_bytes: 4 << 20,
             max_episodes: 100_000,
             episode_ttl_s: 900,
+            max_sequence_idle_us: 60_000_000,
             shutdown_timeout_s: 30,
             bench_echo: false,
+            bench_no_inline: false,
         }
     }
 }
 
 impl ServerConfig {
     /// Checks the values that have a lower bound: `max_batch`, `max_queue`,
-    /// `request_timeout_ms`, `max_body_bytes`, `max_episodes` and
-    /// `episode_ttl_s` must be at least 1 (`max_queue_delay_us` and
+    /// `request_timeout_ms`, `max_body_bytes`, `max_episodes`,
+    /// `episode_ttl_s` and `max_sequence_idle_us` must be at least 1
+    /// (`max_queue_delay_us` and
     /// `shutdown_timeout_s` may be 0). The error is an `Error::Argument`
     /// naming the flag; [`Server::bind`](crate::Server::bind) calls this.
     pub fn validate(&self) -> Result<()> {
@@ -120,6 +136,7 @@ impl ServerConfig {
             ("--max-body-bytes", self.max_body_bytes as u64),
             ("--max-episodes", self.max_episodes as u64),
             ("--episode-ttl-s", self.episode_ttl_s),
+            ("--max-sequence-idle-us", self.max_sequence_idle_us),
         ];
         for (flag, v) in at_least_one {
             if v == 0 {
@@ -142,6 +159,11 @@ impl ServerConfig {
     /// `episode_ttl_s` as a [`Duration`].
     pub fn episode_ttl(&self) -> Duration {
         Duration::from_secs(self.episode_ttl_s)
+    }
+
+    /// `max_sequence_idle_us` as a [`Duration`].
+    pub fn max_sequence_idle(&self) -> Duration {
+        Duration::from_micros(self.max_sequence_idle_us)
     }
 
     /// `shutdown_timeout_s` as a [`Duration`].

@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use super::metrics::Metrics;
+use super::metrics::StoreCounters;
 use legible_core::error::{Error, Result};
 use legible_head::{Belief, SequentialObserver};
 
@@ -125,6 +125,15 @@ impl EpisodeState {
 #[derive(Debug)]
 pub struct Busy;
 
+/// Why a sequence could not be resumed ([`EpisodeStore::resume`]).
+#[derive(Debug, PartialEq, Eq)]
+pub enum Resume {
+    /// Another request holds it.
+    Busy,
+    /// Not held: never started, ended, reaped when idle, or evicted.
+    NotStarted,
+}
+
 struct Entry {
     state: EpisodeState,
     last_used: Instant,
@@ -143,21 +152,94 @@ struct Inner {
 
 /// Server-side episodes: at most `max` entries, each forgotten `ttl` after
 /// its last use; the least recently used one goes when a new one needs room.
+/// `infer` keeps two: the `episode` ids' (created on first use) and the
+/// Triton sequences' ([`start`](Self::start) / [`resume`](Self::resume) /
+/// [`end`](Self::end): never created implicitly).
 pub struct EpisodeStore {
     inner: Mutex<Inner>,
     ttl: Duration,
     max: usize,
-    metrics: Arc<Metrics>,
+    counters: Arc<StoreCounters>,
 }
 
 impl EpisodeStore {
-    pub fn new(max: usize, ttl: Duration, metrics: Arc<Metrics>) -> Self {
+    /// A store counting into `counters` (its size, and what it forgot).
+    pub fn new(max: usize, ttl: Duration, counters: Arc<StoreCounters>) -> Self {
         EpisodeStore {
             inner: Mutex::default(),
             ttl,
             max: max.max(1),
-            metrics,
+            counters,
         }
+    }
+
+    /// How long an idle entry is kept.
+    pub fn ttl(&self) -> Duration {
+        self.ttl
+    }
+
+    /// Starts `id` anew (a sequence's START): a fresh state from `prior`,
+    /// checked out, whether or not `id` was held. `Busy` if another request
+    /// holds it.
+    pub fn start(&self, id: &str, prior: &Belief) -> std::result::Result<EpisodeState, Busy> {
+        let now = Instant::now();
+        let mut g = self.lock();
+        self.sweep(&mut g, now);
+        let inner = &mut *g;
+        if let Some(e) = inner.map.get(id) {
+            if e.busy {
+                return Err(Busy);
+            }
+            let tick = e.tick;
+            inner.order.remove(&tick);
+            inner.map.remove(id);
+        }
+        let state = EpisodeState::new(prior.clone());
+        self.insert(inner, id, state.clone(), now, true);
+        Ok(state)
+    }
+
+    /// Continues `id` (a sequence's later step), never creating it: its
+    /// state, checked out; `NotStarted` if it is not held (never started,
+    /// ended, idle past the TTL, or evicted).
+    pub fn resume(&self, id: &str) -> std::result::Result<EpisodeState, Resume> {
+        let now = Instant::now();
+        let mut g = self.lock();
+        self.sweep(&mut g, now);
+        let inner = &mut *g;
+        inner.tick += 1;
+        let tick = inner.tick;
+        let e = inner.map.get_mut(id).ok_or(Resume::NotStarted)?;
+        if e.busy {
+            return Err(Resume::Busy);
+        }
+        if now.duration_since(e.last_used) > self.ttl {
+            // Past the TTL but not swept yet (the sweep stops at a busy
+            // entry): reaped now.
+            let old = e.tick;
+            inner.order.remove(&old);
+            inner.map.remove(id);
+            self.counters.expired.fetch_add(1, Ordering::Relaxed);
+            self.counters.size.store(inner.map.len(), Ordering::Relaxed);
+            return Err(Resume::NotStarted);
+        }
+        inner.order.remove(&e.tick);
+        inner.order.insert(tick, id.to_string());
+        e.tick = tick;
+        e.last_used = now;
+        e.busy = true;
+        Ok(e.state.clone())
+    }
+
+    /// Forgets `id` (a sequence's END, once answered).
+    pub fn end(&self, id: &str) {
+        let mut g = self.lock();
+        let inner = &mut *g;
+        if let Some(e) = inner.map.remove(id) {
+            inner.order.remove(&e.tick);
+            self.counters.ended.fetch_add(1, Ordering::Relaxed);
+        }
+        self.counters.size.store(inner.map.len(), Ordering::Relaxed);
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
@@ -181,7 +263,7 @@ impl EpisodeStore {
             inner.order.insert(tick, id.to_string());
             if now.duration_since(e.last_used) > self.ttl {
                 e.state = EpisodeState::new(prior.clone());
-                self.metrics.episodes_expired.fetch_add(1, Ordering::Relaxed);
+                self.counters.expired.fetch_add(1, Ordering::Relaxed);
             }
             e.tick = tick;
             e.last_used = now;
@@ -232,7 +314,7 @@ impl EpisodeStore {
                 break;
             };
             inner.map.remove(&old);
-            self.metrics.episodes_evicted.fetch_add(1, Ordering::Relaxed);
+            self.counters.evicted.fetch_add(1, Ordering::Relaxed);
         }
         inner.tick += 1;
         let tick = inner.tick;
@@ -246,7 +328,7 @@ impl EpisodeStore {
                 busy,
             },
         );
-        self.metrics.episodes.store(inner.map.len(), Ordering::Relaxed);
+        self.counters.size.store(inner.map.len(), Ordering::Relaxed);
     }
 
     /// Drops expired episodes, oldest first (use order is expiry order).
@@ -262,9 +344,9 @@ impl EpisodeStore {
             let id = id.clone();
             inner.order.remove(&tick);
             inner.map.remove(&id);
-            self.metrics.episodes_expired.fetch_add(1, Ordering::Relaxed);
+            self.counters.expired.fetch_add(1, Ordering::Relaxed);
         }
-        self.metrics.episodes.store(inner.map.len(), Ordering::Relaxed);
+        self.counters.size.store(inner.map.len(), Ordering::Relaxed);
     }
 }
 
@@ -274,7 +356,7 @@ mod tests {
     use legible_head::{LegibilityHead, ObserverModel};
 
     fn store(max: usize, ttl_ms: u64) -> EpisodeStore {
-        EpisodeStore::new(max, Duration::from_millis(ttl_ms), Arc::new(Metrics::default()))
+        EpisodeStore::new(max, Duration::from_millis(ttl_ms), Arc::default())
     }
 
     #[test]
@@ -313,6 +395,35 @@ mod tests {
         short.finish("x", st);
         std::thread::sleep(Duration::from_millis(5));
         assert_eq!(short.checkout("x", &prior).unwrap().step, 0, "expired");
+    }
+
+    #[test]
+    fn sequences_start_resume_end_and_are_never_created_by_a_step() {
+        let s = store(10, 60_000);
+        let prior = Belief::uniform(2);
+        assert_eq!(s.resume("q").unwrap_err(), Resume::NotStarted);
+        let mut st = s.start("q", &prior).unwrap();
+        assert!(s.start("q", &prior).is_err(), "busy while checked out");
+        assert_eq!(s.resume("q").unwrap_err(), Resume::Busy);
+        st.record(vec![0.0; 4], 1);
+        s.finish("q", st);
+        let st = s.resume("q").unwrap();
+        assert_eq!(st.step, 1);
+        s.finish("q", st);
+        // A new START resets it.
+        assert_eq!(s.start("q", &prior).unwrap().step, 0);
+        s.release("q");
+        s.end("q");
+        assert_eq!(s.resume("q").unwrap_err(), Resume::NotStarted, "ended");
+        assert_eq!(s.counters.ended.load(Ordering::Relaxed), 1);
+        // Idle past the TTL: reaped, and a later step is refused.
+        let short = store(10, 1);
+        let st = short.start("r", &prior).unwrap();
+        short.finish("r", st);
+        std::thread::sleep(Duration::from_millis(5));
+        assert_eq!(short.resume("r").unwrap_err(), Resume::NotStarted, "reaped");
+        assert_eq!(short.counters.expired.load(Ordering::Relaxed), 1);
+        assert_eq!(short.len(), 0);
     }
 
     #[test]

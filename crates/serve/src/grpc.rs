@@ -5,7 +5,10 @@
 //! through `kserve::run`, so both transports share the parsing, the checks
 //! and the batcher. Tensors come in as typed `contents` or as
 //! `raw_input_contents`; outputs go back as `raw_output_contents`, as
-//! Triton sends them.
+//! Triton sends them. `ModelStreamInfer` (bidirectional streaming, how
+//! tritonclient's `start_stream` / `async_stream_infer` send sequences)
+//! answers each request of a stream in order, an error as the response's
+//! `error_message` without closing the stream, as Triton does.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -13,7 +16,9 @@ use std::time::Instant;
 
 use axum::http::StatusCode;
 use serde_json::Value;
-use tonic::{Request, Response, Status};
+use tonic::codegen::tokio_stream::wrappers::ReceiverStream;
+use tonic::codegen::tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
 
 use super::binary;
 use super::infer::{is_ready, AppState};
@@ -73,6 +78,41 @@ impl Grpc {
     }
 }
 
+/// One inference, as `ModelInfer` and each request of `ModelStreamInfer`
+/// run it.
+async fn infer_one(served: &Served, r: pb::ModelInferRequest) -> Result<pb::ModelInferResponse, ApiError> {
+    let app = served.find(&r.model_name, Some(&r.model_version))?;
+    let (model_name, version) = (r.model_name.clone(), app.version.clone());
+    let req = infer_request(r)?;
+    let tensors = kserve::run(app, &req).await?;
+    let mut outputs = Vec::with_capacity(tensors.len());
+    let mut raw = Vec::with_capacity(tensors.len());
+    for t in &tensors {
+        outputs.push(pb::model_infer_response::InferOutputTensor {
+            name: t.name.to_string(),
+            datatype: t.datatype().to_string(),
+            shape: t.shape.iter().map(|&d| d as i64).collect(),
+            parameters: HashMap::new(),
+            contents: None,
+        });
+        let mut bytes = Vec::new();
+        t.data.write_le(&mut bytes);
+        raw.push(bytes);
+    }
+    Ok(pb::ModelInferResponse {
+        model_name,
+        model_version: version,
+        id: req.id.unwrap_or_default(),
+        parameters: HashMap::new(),
+        outputs,
+        raw_output_contents: raw,
+    })
+}
+
+/// `ModelStreamInfer`'s answers.
+type ResponseStream =
+    std::pin::Pin<Box<dyn Stream<Item = Result<pb::ModelStreamInferResponse, Status>> + Send>>;
+
 fn text(v: &Value) -> String {
     v.as_str().unwrap_or_default().to_string()
 }
@@ -115,8 +155,8 @@ fn reshape(v: &Value) -> Option<pb::ModelTensorReshape> {
 /// `triton::config`'s JSON as the protobuf `ModelConfig`.
 fn model_config(c: &Value) -> pb::ModelConfig {
     let arr = |k: &str| c[k].as_array().cloned().unwrap_or_default();
-    let db = &c["dynamic_batching"];
-    let qp = &db["default_queue_policy"];
+    let sb = &c["sequence_batching"];
+    let oldest = &sb["oldest"];
     pb::ModelConfig {
         name: text(&c["name"]),
         platform: text(&c["platform"]),
@@ -155,17 +195,25 @@ fn model_config(c: &Value) -> pb::ModelConfig {
             count: 1,
             kind: pb::model_instance_group::Kind::Cpu as i32,
         }],
-        scheduling_choice: Some(pb::model_config::SchedulingChoice::DynamicBatching(
-            pb::ModelDynamicBatching {
-                preferred_batch_size: vec![],
-                max_queue_delay_microseconds: db["max_queue_delay_microseconds"].as_u64().unwrap_or(0),
-                preserve_ordering: false,
-                default_queue_policy: Some(pb::ModelQueuePolicy {
-                    timeout_action: pb::model_queue_policy::TimeoutAction::Reject as i32,
-                    default_timeout_microseconds: qp["default_timeout_microseconds"].as_u64().unwrap_or(0),
-                    allow_timeout_override: false,
-                    max_queue_size: qp["max_queue_size"].as_u64().unwrap_or(0).min(u32::MAX as u64) as u32,
-                }),
+        // One scheduling choice in the protobuf: the sequence batcher,
+        // whose "oldest" strategy batches requests of many sequences (and
+        // requests outside any) as the dynamic batcher does.
+        scheduling_choice: Some(pb::model_config::SchedulingChoice::SequenceBatching(
+            pb::ModelSequenceBatching {
+                max_sequence_idle_microseconds: sb["max_sequence_idle_microseconds"].as_u64().unwrap_or(0),
+                strategy_choice: Some(pb::model_sequence_batching::StrategyChoice::Oldest(
+                    pb::model_sequence_batching::StrategyOldest {
+                        max_candidate_sequences: oldest["max_candidate_sequences"]
+                            .as_u64()
+                            .unwrap_or(0)
+                            .min(i32::MAX as u64) as i32,
+                        preferred_batch_size: vec![],
+                        max_queue_delay_microseconds: oldest["max_queue_delay_microseconds"]
+                            .as_u64()
+                            .unwrap_or(0),
+                        preserve_ordering: false,
+                    },
+                )),
             },
         )),
         parameters: c["parameters"]
@@ -250,6 +298,25 @@ fn contents(t: &pb::model_infer_request::InferInputTensor) -> Result<Vec<Value>,
     }
 }
 
+/// Request parameters as the HTTP JSON has them (the sequence extension's
+/// `sequence_id` arrives as `int64_param`, `uint64_param` or
+/// `string_param`, its flags as `bool_param`).
+fn parameters(p: &HashMap<String, pb::InferParameter>) -> serde_json::Map<String, Value> {
+    use pb::infer_parameter::ParameterChoice as P;
+    p.iter()
+        .filter_map(|(k, v)| {
+            let v = match v.parameter_choice.as_ref()? {
+                P::BoolParam(b) => Value::Bool(*b),
+                P::Int64Param(i) => Value::from(*i),
+                P::Uint64Param(u) => Value::from(*u),
+                P::StringParam(s) => Value::String(s.clone()),
+                P::DoubleParam(d) => serde_json::Number::from_f64(*d).map(Value::Number)?,
+            };
+            Some((k.clone(), v))
+        })
+        .collect()
+}
+
 /// A gRPC inference request as the KServe request both transports run.
 fn infer_request(r: pb::ModelInferRequest) -> Result<InferRequest, ApiError> {
     let raw = !r.raw_input_contents.is_empty();
@@ -301,7 +368,7 @@ fn infer_request(r: pb::ModelInferRequest) -> Result<InferRequest, ApiError> {
         id: (!r.id.is_empty()).then_some(r.id),
         inputs,
         outputs: (!outputs.is_empty()).then_some(outputs),
-        parameters: None,
+        parameters: Some(parameters(&r.parameters)),
     })
 }
 
@@ -366,40 +433,63 @@ impl GrpcInferenceService for Grpc {
         r: Request<pb::ModelInferRequest>,
     ) -> Result<Response<pb::ModelInferResponse>, Status> {
         let start = Instant::now();
-        let r = r.into_inner();
-        let run = async {
-            let app = self.check(&r.model_name, &r.model_version)?;
-            let (model_name, version) = (r.model_name.clone(), app.version.clone());
-            let req = infer_request(r)?;
-            let tensors = kserve::run(app, &req).await?;
-            let mut outputs = Vec::with_capacity(tensors.len());
-            let mut raw = Vec::with_capacity(tensors.len());
-            for t in &tensors {
-                outputs.push(pb::model_infer_response::InferOutputTensor {
-                    name: t.name.to_string(),
-                    datatype: t.datatype().to_string(),
-                    shape: t.shape.iter().map(|&d| d as i64).collect(),
-                    parameters: HashMap::new(),
-                    contents: None,
-                });
-                let mut bytes = Vec::new();
-                t.data.write_le(&mut bytes);
-                raw.push(bytes);
-            }
-            Ok(pb::ModelInferResponse {
-                model_name,
-                model_version: version,
-                id: req.id.unwrap_or_default(),
-                parameters: HashMap::new(),
-                outputs,
-                raw_output_contents: raw,
-            })
-        };
-        let result = run.await;
+        let result = infer_one(&self.app, r.into_inner()).await;
         self.app
             .metrics
             .record_latency("grpc", "ModelInfer", start.elapsed());
         self.answer("ModelInfer", result)
+    }
+
+    type ModelStreamInferStream = ResponseStream;
+
+    /// Each request of the stream in turn (a sequence's steps stay in
+    /// order), each answer or error sent back before the next is read.
+    async fn model_stream_infer(
+        &self,
+        r: Request<Streaming<pb::ModelInferRequest>>,
+    ) -> Result<Response<Self::ModelStreamInferStream>, Status> {
+        let mut incoming = r.into_inner();
+        let served = self.app.clone();
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        tokio::spawn(async move {
+            loop {
+                let req = match incoming.message().await {
+                    Ok(Some(req)) => req,
+                    // The client closed its side, or the stream broke.
+                    Ok(None) | Err(_) => break,
+                };
+                let start = Instant::now();
+                let (id, model_name, model_version) =
+                    (req.id.clone(), req.model_name.clone(), req.model_version.clone());
+                let result = infer_one(&served, req).await;
+                served
+                    .metrics
+                    .record_latency("grpc", "ModelStreamInfer", start.elapsed());
+                let code = result.as_ref().map(|_| 200).unwrap_or_else(|e| e.status.as_u16());
+                served.metrics.record_request("grpc", "ModelStreamInfer", code);
+                let msg = match result {
+                    Ok(resp) => pb::ModelStreamInferResponse {
+                        error_message: String::new(),
+                        infer_response: Some(resp),
+                    },
+                    // Triton's form: the error in the message, the stream open.
+                    Err(e) => pb::ModelStreamInferResponse {
+                        error_message: e.message,
+                        infer_response: Some(pb::ModelInferResponse {
+                            model_name,
+                            model_version,
+                            id,
+                            ..Default::default()
+                        }),
+                    },
+                };
+                if tx.send(Ok(msg)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        let stream: ResponseStream = Box::pin(ReceiverStream::new(rx));
+        Ok(Response::new(stream))
     }
 
     async fn model_statistics(

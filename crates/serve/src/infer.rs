@@ -12,9 +12,10 @@ use tokio::sync::oneshot;
 
 use super::batcher::{Job, Queue, StateData, SubmitError};
 use super::config::ServerConfig;
-use super::episodes::{EpisodeState, EpisodeStore};
+use super::episodes::{EpisodeState, EpisodeStore, Resume};
 use super::metrics::Metrics;
 use super::reply::ApiError;
+use super::sequence::Sequence;
 use legible_head::{Belief, LegibilityHead, ObserverModel, SequentialObserver};
 use legible_policy::PolicySet;
 
@@ -94,7 +95,13 @@ pub struct AppState {
     pub version: String,
     pub versions: Vec<String>,
     pub queue: Queue,
+    /// Server-side episodes by `episode` id.
     pub episodes: Arc<EpisodeStore>,
+    /// Triton sequences by `sequence_id` (reaped after
+    /// `max_sequence_idle_us`).
+    pub sequences: Arc<EpisodeStore>,
+    /// A lone request's way past the queue (`worker::Inline`).
+    pub inline: super::worker::Inline,
     pub metrics: Arc<Metrics>,
     /// False once shutdown has begun (one flag for every model).
     pub ready: Arc<AtomicBool>,
@@ -120,6 +127,8 @@ pub enum Episode {
     /// Client-carried: the state the previous response gave back (`None`
     /// for the first step).
     Client(Option<Box<EpisodeState>>),
+    /// A Triton sequence (the request's `sequence_id` parameters).
+    Sequence(Sequence),
 }
 
 impl Episode {
@@ -151,6 +160,12 @@ pub struct Inference {
     /// The action each row's episode executed at its previous step, if the
     /// client says (else the one the server returned is assumed).
     pub previous_actions: Vec<Option<u32>>,
+    /// No pursued policy (a KServe request without `policy`): the answer
+    /// is about every policy; no episode.
+    pub state_only: bool,
+    /// Whether the answer carries every action's posterior
+    /// ([`RowResult::posteriors`]).
+    pub posteriors: bool,
 }
 
 /// The episode part of a row's answer.
@@ -169,20 +184,23 @@ pub struct RowResult {
     pub legibility: f32,
     /// `[C * A]`.
     pub q: Vec<f32>,
+    /// `P^H(pi | s, a)` for every action, `[C * A]`, when the request asked
+    /// for `posteriors` (else empty).
+    pub posteriors: Vec<f32>,
     pub episode: Option<EpisodeOut>,
 }
 
-/// Releases checked-out episodes on every path out of [`run`] (errors,
-/// timeouts, a client that hung up and dropped the future).
+/// Releases checked-out episodes and sequences on every path out of
+/// [`run`] (errors, timeouts, a client that hung up and dropped the future).
+#[derive(Default)]
 struct Checkouts {
-    store: Arc<EpisodeStore>,
-    ids: Vec<String>,
+    held: Vec<(Arc<EpisodeStore>, String)>,
 }
 
 impl Drop for Checkouts {
     fn drop(&mut self) {
-        for id in &self.ids {
-            self.store.release(id);
+        for (store, id) in &self.held {
+            store.release(id);
         }
     }
 }
@@ -211,10 +229,7 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
             inf.rows
         )));
     }
-    let mut checkouts = Checkouts {
-        store: app.episodes.clone(),
-        ids: Vec::new(),
-    };
+    let mut checkouts = Checkouts::default();
     let mut states: Vec<Option<EpisodeState>> = Vec::with_capacity(inf.rows);
     for (row, ep) in inf.episodes.iter().enumerate() {
         let taken = inf.previous_actions.get(row).copied().flatten();
@@ -230,7 +245,30 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
                         format!("episode '{id}' is in use by another request: send an episode's steps one at a time"),
                     )
                 })?;
-                checkouts.ids.push(id.clone());
+                checkouts.held.push((app.episodes.clone(), id.clone()));
+                st
+            }
+            Episode::Sequence(seq) => {
+                let busy = || {
+                    ApiError::new(
+                        StatusCode::CONFLICT,
+                        format!(
+                            "sequence {} is in use by another request: send a sequence's steps one at a time",
+                            seq.id
+                        ),
+                    )
+                };
+                let st = if seq.start {
+                    app.sequences.start(&seq.key, &m.prior).map_err(|_| busy())?
+                } else {
+                    app.sequences.resume(&seq.key).map_err(|e| match e {
+                        Resume::Busy => busy(),
+                        Resume::NotStarted => {
+                            seq.not_started(&m.name, app.sequences.ttl().as_micros() as u64)
+                        }
+                    })?
+                };
+                checkouts.held.push((app.sequences.clone(), seq.key.clone()));
                 st
             }
             Episode::Client(Some(st)) => {
@@ -258,8 +296,16 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
         pursued: inf.pursued.clone(),
         priors,
         alpha: inf.alpha,
+        posteriors: inf.posteriors,
         enqueued: Instant::now(),
         reply: tx,
+    };
+    // A lone request on an idle engine runs here, on its own task.
+    let job = match app.inline.try_run(job) {
+        Ok(result) => {
+            return finish_rows(app, &inf.episodes, inf.posteriors, states, checkouts, result);
+        }
+        Err(job) => job,
     };
     match app.queue.submit(job) {
         Ok(()) => {}
@@ -288,7 +334,24 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
             ))
         }
         Ok(Err(_)) => return Err(ApiError::internal("the engine dropped the request")),
-        Ok(Ok(Err(e))) => {
+        Ok(Ok(result)) => result,
+    };
+    finish_rows(app, &inf.episodes, inf.posteriors, states, checkouts, out)
+}
+
+/// The engine's answer as per-row results, each row's episode recorded
+/// and stored (or freed, for a sequence's end).
+fn finish_rows(
+    app: &AppState,
+    episodes: &[Episode],
+    posteriors: bool,
+    states: Vec<Option<EpisodeState>>,
+    mut checkouts: Checkouts,
+    result: super::batcher::JobResult,
+) -> Result<Vec<RowResult>, ApiError> {
+    let (c, a) = (app.model.n_policies(), app.model.n_actions);
+    let out = match result {
+        Err(e) => {
             let status = if e.user {
                 StatusCode::BAD_REQUEST
             } else {
@@ -296,25 +359,38 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
             };
             return Err(ApiError::new(status, e.message));
         }
-        Ok(Ok(Ok(out))) => out,
+        Ok(out) => out,
     };
 
-    let mut results = Vec::with_capacity(inf.rows);
+    let mut results = Vec::with_capacity(episodes.len());
     for (r, st) in states
         .into_iter()
         .chain(std::iter::repeat(None))
-        .take(inf.rows)
+        .take(episodes.len())
         .enumerate()
     {
         let q = out.q[r * c * a..(r + 1) * c * a].to_vec();
         let action = out.action[r];
         let episode = st.map(|mut st| {
             st.record(q.clone(), action);
-            match &inf.episodes[r] {
+            match &episodes[r] {
                 Episode::Server(id) => {
                     let step = st.step;
                     app.episodes.finish(id, st);
                     EpisodeOut::Server { id: id.clone(), step }
+                }
+                Episode::Sequence(seq) => {
+                    let step = st.step;
+                    if seq.end {
+                        // Answered: the sequence is over, its belief freed.
+                        app.sequences.end(&seq.key);
+                    } else {
+                        app.sequences.finish(&seq.key, st);
+                    }
+                    EpisodeOut::Server {
+                        id: seq.id.clone(),
+                        step,
+                    }
                 }
                 _ => EpisodeOut::Client(Box::new(st)),
             }
@@ -325,11 +401,16 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
             posterior: out.posterior[r * c..(r + 1) * c].to_vec(),
             legibility: out.legibility[r],
             q,
+            posteriors: if posteriors {
+                out.posteriors[r * c * a..(r + 1) * c * a].to_vec()
+            } else {
+                Vec::new()
+            },
             episode,
         });
     }
     // Finished episodes are stored and released; nothing left to undo.
-    checkouts.ids.clear();
+    checkouts.held.clear();
     Ok(results)
 }
 

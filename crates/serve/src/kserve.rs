@@ -3,12 +3,17 @@
 //! binary tensor data extension (`binary`), mixed freely per tensor.
 //!
 //! Inputs: `state` (`[B, ...state dims]`, FP32 / FP64 / INT32 / INT64,
-//! converted to the set's dtype; data flat or nested), `policy` (`[B]` or
-//! `[1]`: BYTES names or INT32 / INT64 indices), optional `alpha` (`[1]`,
-//! FP32 / FP64) and `episode` (`[B]` BYTES ids, server-side episodes).
-//! Outputs: `q_values` FP32 `[B, C, A]`, `action` and `greedy_action` INT64
-//! `[B]`, `posterior` FP32 `[B, C]` (for the returned action), `legibility`
-//! FP32 `[B]`; all of them unless the request names some in `outputs`.
+//! converted to the set's dtype; data flat or nested), optional `policy`
+//! (`[B]` or `[1]`: BYTES names or INT32 / INT64 indices), optional `alpha`
+//! (`[1]`, FP32 / FP64) and `episode` (`[B]` BYTES ids, server-side
+//! episodes); the sequence extension's request parameters (`sequence`).
+//! Outputs with `policy`: `q_values` FP32 `[B, C, A]`, `action` and
+//! `greedy_action` INT64 `[B]`, `posterior` FP32 `[B, C]` (for the returned
+//! action), `legibility` FP32 `[B]`. Without it (a state-only request, what
+//! generic KServe tooling sends): `q_values`, `greedy_actions` INT64
+//! `[B, C]` (each policy's greedy action) and `posteriors` FP32 `[B, A, C]`
+//! (the observer's posterior over the policies for every candidate
+//! action). All of them unless the request names some in `outputs`.
 //! An output is binary when it asks for `parameters.binary_data`, or when
 //! the request's `parameters.binary_data_output` is true.
 
@@ -20,27 +25,41 @@ use serde_json::{json, Map, Value};
 use super::binary::{self, Chunks, OutputData};
 use super::infer::{self, AppState, Episode, Inference};
 use super::reply::ApiError;
+use super::sequence::Sequence;
 use super::state::{kind, leaves, shape_text, StateBuilder};
 
 const INPUTS: &[&str] = &["state", "policy", "alpha", "episode"];
-const OUTPUTS: &[&str] = &["q_values", "action", "greedy_action", "posterior", "legibility"];
+const OUTPUTS: &[&str] = &[
+    "q_values",
+    "action",
+    "greedy_action",
+    "posterior",
+    "legibility",
+    "greedy_actions",
+    "posteriors",
+];
+/// A request with a pursued policy answers these by default.
+const PURSUED_OUTPUTS: &[&str] = &["q_values", "action", "greedy_action", "posterior", "legibility"];
+/// A state-only request's outputs (the others need a pursued policy).
+const STATE_ONLY_OUTPUTS: &[&str] = &["q_values", "greedy_actions", "posteriors"];
 
 /// A KServe inference request (the HTTP JSON; the gRPC transport builds
-/// the same).
+/// the same). Fields the server does not use (`model_name`,
+/// `model_version`, ... as some clients send) are ignored, as Triton's and
+/// KServe's servers ignore them; the fields it uses are checked.
 #[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct InferRequest {
     pub id: Option<String>,
     pub inputs: Vec<InferInput>,
     pub outputs: Option<Vec<RequestedOutput>>,
-    /// `binary_data_output` is read; others (Triton's `sequence_id`,
-    /// `priority`, `timeout`) are accepted and ignored.
+    /// `binary_data_output` and the sequence extension's `sequence_id`,
+    /// `sequence_start`, `sequence_end` are read; others (`priority`,
+    /// `timeout`, ...) are accepted and ignored.
     pub parameters: Option<Map<String, Value>>,
 }
 
 /// One input tensor.
 #[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct InferInput {
     pub name: String,
     pub shape: Vec<i64>,
@@ -59,7 +78,6 @@ impl InferInput {
 
 /// An output the request asks for.
 #[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct RequestedOutput {
     pub name: String,
     pub parameters: Option<Map<String, Value>>,
@@ -103,6 +121,8 @@ pub fn metadata(app: &AppState) -> Value {
             {"name": "greedy_action", "datatype": "INT64", "shape": [-1]},
             {"name": "posterior", "datatype": "FP32", "shape": [-1, c]},
             {"name": "legibility", "datatype": "FP32", "shape": [-1]},
+            {"name": "greedy_actions", "datatype": "INT64", "shape": [-1, c]},
+            {"name": "posteriors", "datatype": "FP32", "shape": [-1, a, c]},
         ],
         "parameters": {
             "policies": m.policies,
@@ -162,8 +182,14 @@ impl IntoResponse for EncodedReply {
 /// JSON when it is there).
 pub async fn infer(app: &AppState, header: Option<&str>, body: &[u8]) -> Result<EncodedReply, ApiError> {
     let (json_part, binary_part) = binary::split(header, body)?;
-    let mut req: InferRequest = serde_json::from_slice(json_part)
-        .map_err(|e| ApiError::bad_request(format!("malformed request body: {e}")))?;
+    let de = &mut serde_json::Deserializer::from_slice(json_part);
+    let mut req: InferRequest = serde_path_to_error::deserialize(de).map_err(|e| {
+        let at = e.path().to_string();
+        match at.as_str() {
+            "." | "" => ApiError::bad_request(format!("malformed request body: {}", e.inner())),
+            _ => ApiError::bad_request(format!("malformed request body: {at}: {}", e.inner())),
+        }
+    })?;
     resolve(&mut req.inputs, binary_part)?;
     let tensors = run(app, &req).await?;
     let mut outputs = Vec::with_capacity(tensors.len());
@@ -199,8 +225,9 @@ pub async fn infer(app: &AppState, header: Option<&str>, body: &[u8]) -> Result<
 /// Runs a request whose inputs all hold their values (binary ones
 /// decoded): the tensors to answer with, in the order asked for.
 pub async fn run(app: &AppState, req: &InferRequest) -> Result<Vec<OutputTensor>, ApiError> {
-    let wanted = requested_outputs(req)?;
-    let inf = parse(app, req)?;
+    let mut inf = parse(app, req)?;
+    let wanted = requested_outputs(req, inf.state_only)?;
+    inf.posteriors = wanted.iter().any(|&(n, _)| n == "posteriors");
     let b = inf.rows;
     let rows = infer::run(app, inf).await?;
     let (c, a) = (app.model.n_policies(), app.model.n_actions);
@@ -223,6 +250,26 @@ pub async fn run(app: &AppState, req: &InferRequest) -> Result<Vec<OutputTensor>
                 "posterior" => (
                     vec![b, c],
                     OutputData::F32(rows.iter().flat_map(|r| r.posterior.iter().copied()).collect()),
+                ),
+                "greedy_actions" => (
+                    vec![b, c],
+                    OutputData::I64(
+                        rows.iter()
+                            .flat_map(|r| r.q.chunks(a).map(|q| first_max(q) as i64))
+                            .collect(),
+                    ),
+                ),
+                // The head's [C, A] per row, as [A, C]: a distribution over
+                // the policies per candidate action.
+                "posteriors" => (
+                    vec![b, a, c],
+                    OutputData::F32(
+                        rows.iter()
+                            .flat_map(|r| {
+                                (0..a).flat_map(move |k| (0..c).map(move |pi| r.posteriors[pi * a + k]))
+                            })
+                            .collect(),
+                    ),
                 ),
                 _ => (
                     vec![b],
@@ -296,11 +343,28 @@ fn flag(params: Option<&Map<String, Value>>, key: &str, what: &str) -> Result<bo
     }
 }
 
+/// The index of the first largest value (the head's tie rule: the lowest
+/// action wins).
+fn first_max(q: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in q.iter().enumerate() {
+        if v > q[best] {
+            best = i;
+        }
+    }
+    best
+}
+
 /// The outputs to return, each with whether it goes in binary form.
-fn requested_outputs(req: &InferRequest) -> Result<Vec<(&'static str, bool)>, ApiError> {
+fn requested_outputs(req: &InferRequest, state_only: bool) -> Result<Vec<(&'static str, bool)>, ApiError> {
     let all_binary = flag(req.parameters.as_ref(), "binary_data_output", "the request")?;
     let Some(outs) = &req.outputs else {
-        return Ok(OUTPUTS.iter().map(|&n| (n, all_binary)).collect());
+        let names = if state_only {
+            STATE_ONLY_OUTPUTS
+        } else {
+            PURSUED_OUTPUTS
+        };
+        return Ok(names.iter().map(|&n| (n, all_binary)).collect());
     };
     outs.iter()
         .map(|o| {
@@ -311,6 +375,13 @@ fn requested_outputs(req: &InferRequest) -> Result<Vec<(&'static str, bool)>, Ap
                     OUTPUTS.join(", ")
                 ))
             })?;
+            if state_only && !STATE_ONLY_OUTPUTS.contains(&name) {
+                return Err(ApiError::bad_request(format!(
+                    "output '{name}' needs input 'policy' (the pursued policy); without it the \
+                     outputs are {}",
+                    STATE_ONLY_OUTPUTS.join(", ")
+                )));
+            }
             let what = format!("output '{name}'");
             if o.parameters
                 .as_ref()
@@ -370,13 +441,14 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
     let mut b = StateBuilder::new(m.dtype);
     b.push_tensor(&values, &state.datatype, "input 'state'")?;
 
+    let mut state_only = false;
     let pursued = match find("policy") {
         None if m.n_policies() == 1 => vec![0; rows],
+        // A state-only request: about every policy (the head's posterior
+        // does not depend on the pursued one).
         None => {
-            return Err(ApiError::bad_request(format!(
-                "missing input 'policy': the pursued policy per row, one of {}",
-                m.policies.join(", ")
-            )))
+            state_only = true;
+            vec![0; rows]
         }
         Some(p) => {
             let v = per_row(p, rows)?;
@@ -421,9 +493,35 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
             }
         }
     };
-    let episodes = match find("episode") {
-        None => vec![Episode::None; rows],
-        Some(e) => per_row(e, rows)?
+    let sequence = Sequence::of(req.parameters.as_ref())?;
+    let episodes = match (find("episode"), sequence) {
+        (Some(_), Some(seq)) => {
+            return Err(ApiError::bad_request(format!(
+                "the request is in sequence {} (parameters.sequence_id) and has an 'episode' input: \
+                 give one of the two",
+                seq.id
+            )))
+        }
+        (None, Some(seq)) if rows != 1 => {
+            return Err(ApiError::bad_request(format!(
+                "a request in sequence {} carries one state (input 'state' of shape [1, ...]), not {rows}",
+                seq.id
+            )))
+        }
+        (_, Some(seq)) if state_only => {
+            return Err(ApiError::bad_request(format!(
+                "a request in sequence {} needs input 'policy': a step of a sequence chooses an action",
+                seq.id
+            )))
+        }
+        (None, Some(seq)) => vec![Episode::Sequence(seq)],
+        (None, None) => vec![Episode::None; rows],
+        (Some(_), None) if state_only => {
+            return Err(ApiError::bad_request(
+                "input 'episode' needs input 'policy': an episode's step chooses an action",
+            ))
+        }
+        (Some(e), None) => per_row(e, rows)?
             .into_iter()
             .enumerate()
             .map(|(i, v)| match (e.datatype.as_str(), v) {
@@ -445,6 +543,8 @@ fn parse(app: &AppState, req: &InferRequest) -> Result<Inference, ApiError> {
         alpha: m.alpha(alpha)?,
         episodes,
         previous_actions: vec![None; rows],
+        state_only,
+        posteriors: false,
     })
 }
 

@@ -84,6 +84,7 @@ mod metrics;
 mod reply;
 mod repository;
 mod routes;
+mod sequence;
 mod state;
 mod stats;
 mod triton;
@@ -193,11 +194,21 @@ impl Server {
                     model.name = m.name.clone();
                     let metrics = routes_metrics.model(&m.name, &version);
                     let (queue, batcher) = batcher::queue(policy, metrics.clone());
-                    workers.push(worker::spawn(set, batcher, metrics.clone(), gate.clone())?);
+                    let engine = worker::Engine::new(set, gate.clone(), metrics.clone());
+                    let inline = worker::Inline::new(
+                        engine.clone(),
+                        config.max_queue_delay_us == 0 && !config.bench_no_inline,
+                    );
+                    workers.push(worker::spawn(engine, batcher)?);
                     let episodes = Arc::new(EpisodeStore::new(
                         config.max_episodes,
                         config.episode_ttl(),
-                        metrics.clone(),
+                        metrics.episodes.clone(),
+                    ));
+                    let sequences = Arc::new(EpisodeStore::new(
+                        config.max_episodes,
+                        config.max_sequence_idle(),
+                        metrics.sequences.clone(),
                     ));
                     Ok(Arc::new(AppState {
                         config: config.clone(),
@@ -206,6 +217,8 @@ impl Server {
                         versions,
                         queue,
                         episodes,
+                        sequences,
+                        inline,
                         metrics,
                         ready: ready.clone(),
                         echo: std::sync::OnceLock::new(),

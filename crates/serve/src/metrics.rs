@@ -92,12 +92,10 @@ pub struct Metrics {
     pub(crate) in_flight: AtomicUsize,
     /// Requests that timed out before the engine reached them.
     pub(crate) dropped_timed_out: AtomicU64,
-    /// Episodes in the store.
-    pub(crate) episodes: AtomicUsize,
-    /// Episodes forgotten after the TTL.
-    pub(crate) episodes_expired: AtomicU64,
-    /// Episodes evicted to make room (least recently used first).
-    pub(crate) episodes_evicted: AtomicU64,
+    /// The `episode` ids' store.
+    pub(crate) episodes: Arc<StoreCounters>,
+    /// The Triton sequences' store.
+    pub(crate) sequences: Arc<StoreCounters>,
     /// Triton's per-model statistics (`/v2/models/{name}/stats`).
     pub(crate) stats: crate::stats::ModelStats,
 }
@@ -129,12 +127,24 @@ impl Metrics {
             queue_depth: AtomicUsize::new(0),
             in_flight: AtomicUsize::new(0),
             dropped_timed_out: AtomicU64::new(0),
-            episodes: AtomicUsize::new(0),
-            episodes_expired: AtomicU64::new(0),
-            episodes_evicted: AtomicU64::new(0),
+            episodes: Arc::default(),
+            sequences: Arc::default(),
             stats: crate::stats::ModelStats::default(),
         }
     }
+}
+
+/// One episode store's size and what it forgot (`episodes::EpisodeStore`).
+#[derive(Debug, Default)]
+pub struct StoreCounters {
+    /// Entries held.
+    pub(crate) size: AtomicUsize,
+    /// Forgotten after the TTL (idle).
+    pub(crate) expired: AtomicU64,
+    /// Evicted to make room (least recently used first).
+    pub(crate) evicted: AtomicU64,
+    /// Ended by the client (a sequence's END).
+    pub(crate) ended: AtomicU64,
 }
 
 /// The registry behind `GET /metrics`, and every family in it.
@@ -290,7 +300,13 @@ const SCALARS: &[(&str, &str, MetricType, Read)] = &[
         "legible_episodes",
         "Episodes whose observer belief the server holds.",
         MetricType::Gauge,
-        |m| m.episodes.load(Ordering::Relaxed) as u64,
+        |m| m.episodes.size.load(Ordering::Relaxed) as u64,
+    ),
+    (
+        "legible_sequences",
+        "Triton sequences (sequence_id) whose observer belief the server holds.",
+        MetricType::Gauge,
+        |m| m.sequences.size.load(Ordering::Relaxed) as u64,
     ),
     (
         "legible_timed_out_in_queue",
@@ -299,6 +315,14 @@ const SCALARS: &[(&str, &str, MetricType, Read)] = &[
         |m| m.dropped_timed_out.load(Ordering::Relaxed),
     ),
 ];
+
+/// A `*_removed_total` family: name, help, the store it counts, reasons.
+type RemovedFamily = (
+    &'static str,
+    &'static str,
+    fn(&Metrics) -> &StoreCounters,
+    &'static [&'static str],
+);
 
 /// `legible_episodes_removed_total`'s labels.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -321,20 +345,37 @@ impl Collector for Models {
                 }
             }
         }
-        let mut family = encoder.encode_descriptor(
-            "legible_episodes_removed",
-            "Episodes forgotten, by reason.",
-            None,
-            MetricType::Counter,
-        )?;
-        for (labels, m) in models.iter() {
-            for (reason, n) in [("ttl", &m.episodes_expired), ("capacity", &m.episodes_evicted)] {
-                let l = RemovedLabels {
-                    model: labels.model.clone(),
-                    version: labels.version.clone(),
-                    reason: reason.to_string(),
-                };
-                ConstCounter::new(n.load(Ordering::Relaxed)).encode(family.encode_family(&l)?)?;
+        let stores: [RemovedFamily; 2] = [
+            (
+                "legible_episodes_removed",
+                "Episodes forgotten, by reason.",
+                |m| &m.episodes,
+                &["ttl", "capacity"],
+            ),
+            (
+                "legible_sequences_removed",
+                "Triton sequences forgotten, by reason (end: the client's sequence_end).",
+                |m| &m.sequences,
+                &["ttl", "capacity", "end"],
+            ),
+        ];
+        for (name, help, store, reasons) in stores {
+            let mut family = encoder.encode_descriptor(name, help, None, MetricType::Counter)?;
+            for (labels, m) in models.iter() {
+                let c = store(m);
+                for &reason in reasons {
+                    let n = match reason {
+                        "ttl" => &c.expired,
+                        "capacity" => &c.evicted,
+                        _ => &c.ended,
+                    };
+                    let l = RemovedLabels {
+                        model: labels.model.clone(),
+                        version: labels.version.clone(),
+                        reason: reason.to_string(),
+                    };
+                    ConstCounter::new(n.load(Ordering::Relaxed)).encode(family.encode_family(&l)?)?;
+                }
             }
         }
         Ok(())

@@ -18,6 +18,7 @@ pub const EXTENSIONS: &[&str] = &[
     "model_configuration",
     "statistics",
     "model_repository",
+    "sequence",
 ];
 
 fn data_type(dtype: candle_core::DType) -> &'static str {
@@ -55,7 +56,8 @@ pub fn config(app: &AppState) -> Value {
         "max_batch_size": cfg.max_batch,
         "input": [
             state,
-            per_row("policy", "TYPE_STRING", m.n_policies() == 1),
+            // Optional: without it, an answer about every policy.
+            per_row("policy", "TYPE_STRING", true),
             // One value for the whole request, not one per row.
             {"name": "alpha", "data_type": "TYPE_FP64", "format": "FORMAT_NONE", "dims": [1], "optional": true},
             per_row("episode", "TYPE_STRING", true),
@@ -66,7 +68,24 @@ pub fn config(app: &AppState) -> Value {
             {"name": "greedy_action", "data_type": "TYPE_INT64", "dims": [1], "reshape": {"shape": []}},
             {"name": "posterior", "data_type": "TYPE_FP32", "dims": [c]},
             {"name": "legibility", "data_type": "TYPE_FP32", "dims": [1], "reshape": {"shape": []}},
+            {"name": "greedy_actions", "data_type": "TYPE_INT64", "dims": [c]},
+            {"name": "posteriors", "data_type": "TYPE_FP32", "dims": [a, c]},
         ],
+        // The sequence extension (parameters sequence_id / sequence_start /
+        // sequence_end), requests of many sequences batched together as
+        // Triton's "oldest" strategy does. Requests outside any sequence
+        // are batched as `dynamic_batching` says (in Triton the two are
+        // one choice; this JSON gives both, the gRPC config the sequence
+        // one).
+        "sequence_batching": {
+            "max_sequence_idle_microseconds": cfg.max_sequence_idle_us,
+            "oldest": {
+                "max_candidate_sequences": cfg.max_episodes,
+                "preferred_batch_size": [],
+                "max_queue_delay_microseconds": cfg.max_queue_delay_us,
+                "preserve_ordering": false,
+            },
+        },
         "dynamic_batching": {
             "preferred_batch_size": [],
             "max_queue_delay_microseconds": cfg.max_queue_delay_us,

@@ -7,6 +7,14 @@
 //! A batch that fails is retried request by request, so one request whose
 //! state makes the network give non-finite Q-values fails alone; a panic in
 //! the engine fails its batch with a 500 and the thread keeps serving.
+//!
+//! No handoff for a lone client: [`Inline`] runs a one-row request on the
+//! request's own task when the engine is idle (nothing queued, the engine
+//! lock free, the gate open), which saves the trip to the engine thread and
+//! back; a request that arrives while the engine is busy is queued and
+//! gathered into the next batch as before. The engine thread and the inline
+//! path take the same engine lock around each computation, so one
+//! computation runs at a time either way.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::{Arc, Condvar, Mutex};
@@ -30,6 +38,11 @@ pub struct EngineGate {
 }
 
 impl EngineGate {
+    /// Whether the engine is held (the inline path then queues instead).
+    pub fn is_closed(&self) -> bool {
+        *self.closed.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     /// Holds the engine: the next batch waits until [`EngineGate::open`]
     /// (the batch already running finishes). Requests keep queueing, up to
     /// `max_queue`, and time out as usual.
@@ -53,31 +66,93 @@ impl EngineGate {
 
 /// Starts the engine thread: it takes the next batch whenever it is free
 /// and ends when every queue handle is dropped and the queue is drained.
-pub fn spawn(
-    set: PolicySet,
-    mut batcher: Batcher,
-    metrics: Arc<Metrics>,
+/// The engine's share between its thread and the inline path: the set, the
+/// lock one computation holds, the gate and the model's metrics.
+#[derive(Clone)]
+pub struct Engine {
+    set: Arc<PolicySet>,
+    lock: Arc<Mutex<()>>,
     gate: Arc<EngineGate>,
-) -> Result<std::thread::JoinHandle<()>> {
+    metrics: Arc<Metrics>,
+}
+
+impl Engine {
+    pub fn new(set: PolicySet, gate: Arc<EngineGate>, metrics: Arc<Metrics>) -> Engine {
+        Engine {
+            set: Arc::new(set),
+            lock: Arc::default(),
+            gate,
+            metrics,
+        }
+    }
+
+    /// `jobs` computed as one batch (a panic fails them all with a 500),
+    /// counted in the metrics.
+    fn run(&self, jobs: &[Job], rows: usize) -> Vec<JobResult> {
+        let start = Instant::now();
+        let results = match catch_unwind(AssertUnwindSafe(|| compute(&self.set, jobs))) {
+            Ok(r) => r,
+            Err(_) => jobs
+                .iter()
+                .map(|_| Err(internal("the engine panicked on this batch")))
+                .collect(),
+        };
+        let took = start.elapsed();
+        let m = &self.metrics;
+        m.compute.observe(took.as_secs_f64());
+        m.stats.record_batch(rows, jobs.len(), took);
+        m.batch_size.observe(rows as f64);
+        m.batch_requests.observe(jobs.len() as f64);
+        results
+    }
+}
+
+/// The inline path ([`Engine`] seen from a request).
+#[derive(Clone)]
+pub struct Inline {
+    engine: Engine,
+    /// Off with an opt-in `max_queue_delay` (a lone request then waits
+    /// for company, as Triton's dynamic batcher makes it).
+    enabled: bool,
+}
+
+/// The most rows a request may have to run inline: one state, the lone
+/// client's step (a larger request would hold a runtime thread longer).
+pub const INLINE_MAX_ROWS: usize = 1;
+
+impl Inline {
+    pub fn new(engine: Engine, enabled: bool) -> Inline {
+        Inline { engine, enabled }
+    }
+
+    /// Runs `job` here and now if the engine is idle; otherwise gives it
+    /// back for the queue.
+    pub fn try_run(&self, job: Job) -> std::result::Result<JobResult, Job> {
+        let e = &self.engine;
+        let queued = e.metrics.queue_depth.load(std::sync::atomic::Ordering::Acquire);
+        if !self.enabled || job.rows > INLINE_MAX_ROWS || queued != 0 || e.gate.is_closed() {
+            return Err(job);
+        }
+        let Ok(_held) = e.lock.try_lock() else {
+            return Err(job);
+        };
+        e.metrics.queue_wait.observe(0.0);
+        e.metrics.stats.queue.add(std::time::Duration::ZERO);
+        let rows = job.rows;
+        Ok(e.run(std::slice::from_ref(&job), rows).remove(0))
+    }
+}
+
+pub fn spawn(engine: Engine, mut batcher: Batcher) -> Result<std::thread::JoinHandle<()>> {
     std::thread::Builder::new()
         .name("legible-engine".to_string())
         .spawn(move || {
             while let Some(batch) = batcher.next_batch() {
-                gate.wait();
-                let start = Instant::now();
-                let results = match catch_unwind(AssertUnwindSafe(|| compute(&set, &batch.jobs))) {
-                    Ok(r) => r,
-                    Err(_) => batch
-                        .jobs
-                        .iter()
-                        .map(|_| Err(internal("the engine panicked on this batch")))
-                        .collect(),
+                engine.gate.wait();
+                let results = {
+                    let _held = engine.lock.lock().unwrap_or_else(|p| p.into_inner());
+                    engine.run(&batch.jobs, batch.rows)
                 };
-                let took = start.elapsed();
-                metrics.compute.observe(took.as_secs_f64());
-                metrics.stats.record_batch(batch.rows, batch.jobs.len(), took);
-                metrics.batch_size.observe(batch.rows as f64);
-                metrics.batch_requests.observe(batch.jobs.len() as f64);
                 for (job, result) in batch.jobs.into_iter().zip(results) {
                     let _ = job.reply.send(result);
                 }
@@ -151,6 +226,9 @@ fn compute_batch(set: &PolicySet, jobs: &[Job]) -> Result<Vec<JobOutput>> {
     let mut greedy = vec![0u32; n];
     let mut posterior = vec![0f32; n * c];
     let mut legibility = vec![0f32; n];
+    // Every action's posterior, kept only when a job asks for it.
+    let full = jobs.iter().any(|j| j.posteriors);
+    let mut posteriors = if full { vec![0f32; n * c * a] } else { Vec::new() };
 
     // Rows of each distinct alpha (the set's default or a request's own).
     let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
@@ -191,6 +269,9 @@ fn compute_batch(set: &PolicySet, jobs: &[Job]) -> Result<Vec<JobOutput>> {
                 posterior[r * c + pi] = post[(k * c + pi) * a + act];
             }
             legibility[r] = posterior[r * c + pursued[r]];
+            if full {
+                posteriors[r * c * a..(r + 1) * c * a].copy_from_slice(&post[k * c * a..(k + 1) * c * a]);
+            }
         }
     }
 
@@ -204,6 +285,11 @@ fn compute_batch(set: &PolicySet, jobs: &[Job]) -> Result<Vec<JobOutput>> {
             greedy: greedy[r0..r1].to_vec(),
             posterior: posterior[r0 * c..r1 * c].to_vec(),
             legibility: legibility[r0..r1].to_vec(),
+            posteriors: if j.posteriors {
+                posteriors[r0 * c * a..r1 * c * a].to_vec()
+            } else {
+                Vec::new()
+            },
         });
         r0 = r1;
     }
