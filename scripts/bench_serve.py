@@ -71,26 +71,15 @@ def lone_http(server, n):
     return times
 
 
-def lone_ready_http(server, n):
+def lone_ready(server, n, grpc=False):
     """The same client's is_server_ready round trip: the floor an infer is
-    held to (the issue's target: infer within 1.3x of it)."""
-    import tritonclient.http as httpclient
+    held to (issue 27's target: infer within 1.3x of it)."""
+    if grpc:
+        import tritonclient.grpc as client
+    else:
+        import tritonclient.http as client
 
-    c = httpclient.InferenceServerClient(url=server["http"])
-    c.is_server_ready()
-    times = []
-    for _ in range(n):
-        t = time.perf_counter()
-        c.is_server_ready()
-        times.append(time.perf_counter() - t)
-    c.close()
-    return times
-
-
-def lone_ready_grpc(server, n):
-    import tritonclient.grpc as grpcclient
-
-    c = grpcclient.InferenceServerClient(url=server["grpc"])
+    c = client.InferenceServerClient(url=server["grpc" if grpc else "http"])
     c.is_server_ready()
     times = []
     for _ in range(n):
@@ -182,9 +171,9 @@ def main():
                 lone[s["name"]] += lone_http(s, a.per_round)
                 if a.grpc:
                     lone_g[s["name"]] += lone_grpc(s, a.per_round)
-            ready += lone_ready_http(servers[0], a.per_round)
+            ready += lone_ready(servers[0], a.per_round)
             if a.grpc:
-                ready_g += lone_ready_grpc(servers[0], a.per_round)
+                ready_g += lone_ready(servers[0], a.per_round, grpc=True)
         med = {k: statistics.median(v) * 1e6 for k, v in lone.items()}
         rdy = statistics.median(ready) * 1e6
         print(f"lone client, tritonclient HTTP binary, {a.rounds} x {a.per_round} requests each, interleaved:")

@@ -203,32 +203,7 @@ impl EpisodeStore {
     /// state, checked out; `NotStarted` if it is not held (never started,
     /// ended, idle past the TTL, or evicted).
     pub fn resume(&self, id: &str) -> std::result::Result<EpisodeState, Resume> {
-        let now = Instant::now();
-        let mut g = self.lock();
-        self.sweep(&mut g, now);
-        let inner = &mut *g;
-        inner.tick += 1;
-        let tick = inner.tick;
-        let e = inner.map.get_mut(id).ok_or(Resume::NotStarted)?;
-        if e.busy {
-            return Err(Resume::Busy);
-        }
-        if now.duration_since(e.last_used) > self.ttl {
-            // Past the TTL but not swept yet (the sweep stops at a busy
-            // entry): reaped now.
-            let old = e.tick;
-            inner.order.remove(&old);
-            inner.map.remove(id);
-            self.counters.expired.fetch_add(1, Ordering::Relaxed);
-            self.counters.size.store(inner.map.len(), Ordering::Relaxed);
-            return Err(Resume::NotStarted);
-        }
-        inner.order.remove(&e.tick);
-        inner.order.insert(tick, id.to_string());
-        e.tick = tick;
-        e.last_used = now;
-        e.busy = true;
-        Ok(e.state.clone())
+        self.take(id, None)
     }
 
     /// Forgets `id` (a sequence's END, once answered).
@@ -249,30 +224,46 @@ impl EpisodeStore {
     /// Takes episode `id` for one request: its state, or a new one from
     /// `prior` if unknown or expired. `Busy` if another request holds it.
     pub fn checkout(&self, id: &str, prior: &Belief) -> std::result::Result<EpisodeState, Busy> {
+        self.take(id, Some(prior)).map_err(|_| Busy)
+    }
+
+    /// [`checkout`](Self::checkout) with a `prior` (unknown or expired:
+    /// a new episode from it), [`resume`](Self::resume) without one
+    /// (unknown or expired: `NotStarted`, the expired entry reaped).
+    fn take(&self, id: &str, prior: Option<&Belief>) -> std::result::Result<EpisodeState, Resume> {
         let now = Instant::now();
         let mut g = self.lock();
         self.sweep(&mut g, now);
         let inner = &mut *g;
         inner.tick += 1;
         let tick = inner.tick;
-        if let Some(e) = inner.map.get_mut(id) {
-            if e.busy {
-                return Err(Busy);
-            }
-            inner.order.remove(&e.tick);
-            inner.order.insert(tick, id.to_string());
-            if now.duration_since(e.last_used) > self.ttl {
-                e.state = EpisodeState::new(prior.clone());
-                self.counters.expired.fetch_add(1, Ordering::Relaxed);
-            }
-            e.tick = tick;
-            e.last_used = now;
-            e.busy = true;
-            return Ok(e.state.clone());
+        let Some(e) = inner.map.get_mut(id) else {
+            let prior = prior.ok_or(Resume::NotStarted)?;
+            let state = EpisodeState::new(prior.clone());
+            self.insert(inner, id, state.clone(), now, true);
+            return Ok(state);
+        };
+        if e.busy {
+            return Err(Resume::Busy);
         }
-        let state = EpisodeState::new(prior.clone());
-        self.insert(inner, id, state.clone(), now, true);
-        Ok(state)
+        // Past the TTL but not swept yet (the sweep stops at a busy entry).
+        if now.duration_since(e.last_used) > self.ttl {
+            self.counters.expired.fetch_add(1, Ordering::Relaxed);
+            let Some(prior) = prior else {
+                let old = e.tick;
+                inner.order.remove(&old);
+                inner.map.remove(id);
+                self.counters.size.store(inner.map.len(), Ordering::Relaxed);
+                return Err(Resume::NotStarted);
+            };
+            e.state = EpisodeState::new(prior.clone());
+        }
+        inner.order.remove(&e.tick);
+        inner.order.insert(tick, id.to_string());
+        e.tick = tick;
+        e.last_used = now;
+        e.busy = true;
+        Ok(e.state.clone())
     }
 
     /// Stores the episode's new state and releases it.

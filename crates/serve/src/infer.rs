@@ -301,12 +301,9 @@ async fn run_counted(app: &AppState, inf: Inference) -> Result<Vec<RowResult>, A
         reply: tx,
     };
     // A lone request on an idle engine runs here, on its own task.
-    let job = match app.inline.try_run(job) {
-        Ok(result) => {
-            return finish_rows(app, &inf.episodes, inf.posteriors, states, checkouts, result);
-        }
-        Err(job) => job,
-    };
+    if let Some(result) = app.inline.try_run(&job) {
+        return finish_rows(app, &inf.episodes, inf.posteriors, states, checkouts, result);
+    }
     match app.queue.submit(job) {
         Ok(()) => {}
         Err(SubmitError::Full) => {

@@ -125,21 +125,18 @@ impl Inline {
         Inline { engine, enabled }
     }
 
-    /// Runs `job` here and now if the engine is idle; otherwise gives it
-    /// back for the queue.
-    pub fn try_run(&self, job: Job) -> std::result::Result<JobResult, Job> {
+    /// Runs `job` here and now if the engine is idle; `None`: it goes to
+    /// the queue.
+    pub fn try_run(&self, job: &Job) -> Option<JobResult> {
         let e = &self.engine;
         let queued = e.metrics.queue_depth.load(std::sync::atomic::Ordering::Acquire);
         if !self.enabled || job.rows > INLINE_MAX_ROWS || queued != 0 || e.gate.is_closed() {
-            return Err(job);
+            return None;
         }
-        let Ok(_held) = e.lock.try_lock() else {
-            return Err(job);
-        };
+        let _held = e.lock.try_lock().ok()?;
         e.metrics.queue_wait.observe(0.0);
         e.metrics.stats.queue.add(std::time::Duration::ZERO);
-        let rows = job.rows;
-        Ok(e.run(std::slice::from_ref(&job), rows).remove(0))
+        e.run(std::slice::from_ref(job), job.rows).pop()
     }
 }
 
