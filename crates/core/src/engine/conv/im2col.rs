@@ -139,16 +139,7 @@ impl WithSimd for Im2col<'_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, _: S) {
-        let Im2col {
-            x,
-            cg,
-            ah,
-            aw,
-            col,
-            ld,
-            phases,
-        } = self;
-        im2col_impl(x, cg, ah, aw, col, ld, phases)
+        im2col_impl(self.x, self.cg, self.ah, self.aw, self.col, self.ld, self.phases)
     }
 }
 
