@@ -27,6 +27,7 @@ use super::infer::{self, AppState, Episode, Inference};
 use super::reply::ApiError;
 use super::sequence::Sequence;
 use super::state::{kind, leaves, shape_text, StateBuilder};
+use legible_head::argmax_lowest;
 
 const INPUTS: &[&str] = &["state", "policy", "alpha", "episode"];
 const OUTPUTS: &[&str] = &[
@@ -255,7 +256,8 @@ pub async fn run(app: &AppState, req: &InferRequest) -> Result<Vec<OutputTensor>
                     vec![b, c],
                     OutputData::I64(
                         rows.iter()
-                            .flat_map(|r| r.q.chunks(a).map(|q| first_max(q) as i64))
+                            // The head's tie rule (the Q-values are finite).
+                            .flat_map(|r| r.q.chunks(a).map(|q| argmax_lowest(q).unwrap_or(0) as i64))
                             .collect(),
                     ),
                 ),
@@ -332,7 +334,7 @@ fn resolve(inputs: &mut [InferInput], binary_part: &[u8]) -> Result<(), ApiError
 }
 
 /// A boolean parameter, or a 400 naming it when it is not a boolean.
-fn flag(params: Option<&Map<String, Value>>, key: &str, what: &str) -> Result<bool, ApiError> {
+pub(crate) fn flag(params: Option<&Map<String, Value>>, key: &str, what: &str) -> Result<bool, ApiError> {
     match params.and_then(|p| p.get(key)) {
         None => Ok(false),
         Some(Value::Bool(b)) => Ok(*b),
@@ -341,18 +343,6 @@ fn flag(params: Option<&Map<String, Value>>, key: &str, what: &str) -> Result<bo
             kind(v)
         ))),
     }
-}
-
-/// The index of the first largest value (the head's tie rule: the lowest
-/// action wins).
-fn first_max(q: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &v) in q.iter().enumerate() {
-        if v > q[best] {
-            best = i;
-        }
-    }
-    best
 }
 
 /// The outputs to return, each with whether it goes in binary form.

@@ -40,15 +40,7 @@ impl Sequence {
         let Some(p) = params else {
             return Ok(None);
         };
-        let flag = |key: &str| -> Result<bool, ApiError> {
-            match p.get(key) {
-                None => Ok(false),
-                Some(Value::Bool(b)) => Ok(*b),
-                Some(v) => Err(ApiError::bad_request(format!(
-                    "parameters.{key} must be true or false, got {v}"
-                ))),
-            }
-        };
+        let flag = |key| super::kserve::flag(params, key, "the request");
         let (start, end) = (flag("sequence_start")?, flag("sequence_end")?);
         let id = match p.get("sequence_id") {
             None => None,
