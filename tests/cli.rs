@@ -2,15 +2,13 @@
 //! real exports, and the errors bad input must give (exit status 2 and a
 //! message naming the problem, never a panic).
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use common::*;
+use legible_testing::{fixtures, max_abs_diff, npy};
 
 fn legible(args: &[&str]) -> Output {
-    common::legible_command()
+    legible_testing::legible_command!()
         .args(args)
         .output()
         .expect("runs the binary")
@@ -433,7 +431,7 @@ fn bench_policies_json_reports_batched_and_sequential() {
 fn a_closed_output_pipe_is_not_a_panic() {
     use std::os::unix::process::ExitStatusExt;
     use std::process::Stdio;
-    let mut child = common::legible_command()
+    let mut child = legible_testing::legible_command!()
         .args(["inspect", "--plan", s(&fixture("nature_cnn", "legacy.onnx"))])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -2,13 +2,11 @@
 //! refuses any other; `act --json` carries the state index and Q-values;
 //! a missing file's error says the OS reason once.
 
-mod common;
-
 use std::path::PathBuf;
 use std::process::Output;
 
 fn legible(args: &[&str]) -> Output {
-    common::legible_command()
+    legible_testing::legible_command!()
         .args(args)
         .output()
         .expect("runs the binary")
@@ -73,7 +71,7 @@ fn qvalues_csv_has_a_header_and_one_row_per_state() {
         "one column per action: {}",
         lines[0]
     );
-    let want = common::npy(&root().join("models/cartpole/qvalues.npy"))
+    let want = legible_testing::npy(&root().join("models/cartpole/qvalues.npy"))
         .flatten_all()
         .unwrap()
         .to_vec1::<f32>()

@@ -5,8 +5,6 @@
 //! stay off stderr when it is not a terminal; a training run stopped by
 //! its time limit says so.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
@@ -17,7 +15,7 @@ fn root() -> PathBuf {
 }
 
 fn legible(args: &[&str]) -> Output {
-    let o = common::legible_command()
+    let o = legible_testing::legible_command!()
         .current_dir(root())
         .args(args)
         .output()

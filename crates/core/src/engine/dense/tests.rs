@@ -31,7 +31,7 @@ mod tiles {
                     x[(rows - 1) * k] = bad;
                     simd::for_each_level(|level| {
                         let mut out = vec![0f32; rows * m];
-                        layer.run(&x, k, rows, &mut out, m);
+                        layer.run(Input::strided(&x, k, rows), Output::to(&mut out, m));
                         for j in 0..m {
                             let (got, wj) = (out[(rows - 1) * m + j], w[j]);
                             let raw = bad * wj + (0.5 * w[m..].iter().skip(j).step_by(m).sum::<f32>());
@@ -84,7 +84,7 @@ mod tiles {
                     // Strided output with a sentinel column that must survive.
                     let os = m + 1;
                     let mut out = vec![7f32; rows * os];
-                    layer.run(&x, k, rows, &mut out, os);
+                    layer.run(Input::strided(&x, k, rows), Output::to(&mut out, os));
                     for r in 0..rows {
                         for j in 0..m {
                             let (g, e) = (out[r * os + j], want[r * m + j]);
@@ -145,18 +145,29 @@ mod gathered_tests {
                 let start: Vec<f32> = (0..rows * width).map(|i| (i % 3) as f32).collect();
                 let mut want = start.clone();
                 simd::with_level(simd::SimdLevel::Portable, || {
-                    layer.run_panels(&copied, k, rows, &mut want, width, accumulate, ps.clone())
+                    layer.run(
+                        Input::strided(&copied, k, rows),
+                        Output::to(&mut want, width)
+                            .accumulate(accumulate)
+                            .panels(ps.clone()),
+                    )
                 })
                 .unwrap();
                 simd::for_each_level(|level| {
                     let mut got = start.clone();
                     if accumulate {
-                        layer.run_gathered(&g, &mut got, width, true, ps.clone());
+                        layer.run(
+                            Input::gathered(g),
+                            Output::to(&mut got, width).accumulate(true).panels(ps.clone()),
+                        );
                     } else {
                         // What the in-place conv calls, into a buffer whose old
                         // contents must not matter.
                         let mut fresh = vec![std::mem::MaybeUninit::new(f32::NAN); got.len()];
-                        layer.run_gathered_uninit(&g, &mut fresh, width, ps.clone());
+                        layer.run(
+                            Input::gathered(g),
+                            Output::uninit(&mut fresh, width).panels(ps.clone()),
+                        );
                         for (o, f) in got.iter_mut().zip(&fresh) {
                             // SAFETY: initialised with NaN, then written.
                             *o = unsafe { f.assume_init() };
@@ -179,7 +190,9 @@ mod gathered_tests {
             segments: &[0, 2],
             run: 2,
         };
-        let refused = std::panic::catch_unwind(|| layer.run_gathered(&g, &mut [0.0; 4], 2, false, 0..1));
+        let refused = std::panic::catch_unwind(|| {
+            layer.run(Input::gathered(g), Output::to(&mut [0.0; 4], 2).panels(0..1))
+        });
         assert!(refused.is_err(), "a row reading past x must be refused");
     }
 }
@@ -204,7 +217,10 @@ mod accumulate_tests {
         let start: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
         simd::for_each_level(|level| {
             let mut out = start.clone();
-            layer.run_panels(&x, k, rows, &mut out, m, true, 0..layer.n_panels());
+            layer.run(
+                Input::strided(&x, k, rows),
+                Output::to(&mut out, m).accumulate(true),
+            );
             for r in 0..rows {
                 for j in 0..m {
                     let dot: f64 = (0..k).map(|i| x[r * k + i] as f64 * w[i * m + j] as f64).sum();
@@ -242,7 +258,7 @@ mod timing {
                     .map(|_| {
                         let t = std::time::Instant::now();
                         for _ in 0..5 {
-                            layer.run(&x, k, rows, &mut out, m);
+                            layer.run(Input::strided(&x, k, rows), Output::to(&mut out, m));
                         }
                         t.elapsed().as_secs_f64() / 5.0
                     })

@@ -1,5 +1,5 @@
 //! Test helpers for the conv family: build nodes with a BuildCtx, run
-//! kernels, random data, and comparisons.
+//! kernels, random data; comparisons from `legible-testing`.
 
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto};
@@ -160,25 +160,12 @@ pub fn values(t: &Tensor) -> Vec<f32> {
         .unwrap()
 }
 
-/// The largest `|a - b|` over two tensors of the same shape.
-pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shapes differ");
-    values(a)
-        .iter()
-        .zip(&values(b))
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
+// The comparisons are the workspace's (`legible-testing`, a dev-dependency:
+// crates above take `max_abs_diff` from it directly).
+#[cfg(test)]
+pub use legible_testing::{assert_close, max_abs_diff};
 
-pub fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
-    assert_eq!(got.dims(), want.dims(), "{what}: shapes differ");
-    let (g, w) = (values(got), values(want));
-    for (i, (a, b)) in g.iter().zip(&w).enumerate() {
-        let ok = (a - b).abs() <= tol * (1.0 + b.abs()) || (a.is_nan() && b.is_nan());
-        assert!(ok, "{what}: element {i}: got {a}, want {b}");
-    }
-}
-
+#[cfg(test)]
 pub fn assert_values(got: &Tensor, dims: &[usize], want: &[f32]) {
     assert_close(got, &tensor(want, dims), 1e-5, "values");
 }

@@ -201,10 +201,4 @@ pub fn i64s(t: &Tensor) -> Vec<i64> {
         .unwrap()
 }
 
-pub fn assert_close(got: &[f32], want: &[f32], tol: f32) {
-    assert_eq!(got.len(), want.len(), "got {got:?}, want {want:?}");
-    for (g, w) in got.iter().zip(want) {
-        let ok = (g.is_nan() && w.is_nan()) || g == w || (g - w).abs() <= tol * (1.0 + w.abs());
-        assert!(ok, "got {got:?}, want {want:?}");
-    }
-}
+pub use legible_testing::assert_close_slice as assert_close;
