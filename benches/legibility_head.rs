@@ -9,7 +9,7 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use legible::legibility::{LegibilityHead, LegibilityInputs, ObserverModel};
+use legible::head::{LegibilityHead, LegibilityInputs, ObserverModel};
 
 /// Deterministic Q-values in [-5, 5).
 fn q_values(n: usize, seed: u64) -> Vec<f32> {

@@ -44,7 +44,18 @@ fn policy_set(crit: &mut Criterion) {
             group.bench_with_input(
                 BenchmarkId::new(format!("sequential/C={c}"), batch),
                 &x,
-                |b, x| b.iter(|| set.q_values_sequential(x).expect("runs")),
+                |b, x| {
+                    b.iter(|| {
+                        set.q_values_with(
+                            x,
+                            legible::policy::Query {
+                                one_policy_at_a_time: true,
+                                ..Default::default()
+                            },
+                        )
+                        .expect("runs")
+                    })
+                },
             );
         }
     }

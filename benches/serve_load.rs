@@ -19,9 +19,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
-use legible::legibility::{LegibilityInputs, Prior};
+use legible::head::{LegibilityInputs, Prior};
 use legible::policy::PolicySet;
-use legible::server::{Server, ServerConfig};
+use legible::serve::{Server, ServerConfig};
 use serde_json::{json, Value};
 
 struct Args {

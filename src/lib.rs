@@ -2,8 +2,8 @@
 //! (Persiani & Hellstrom, "Policy Regularization for Legible Behavior").
 //!
 //! This crate is the workspace's front door: the `legible` binary (CLI) and
-//! one import path for the layer crates below it, re-exported under the
-//! module names the CLI, the tests and the benches use. A Rust user who
+//! one import path for the layer crates below it, each re-exported under
+//! its crate's own name (`legible::head` is `legible-head`, and so on). A Rust user who
 //! wants only the engine depends on a layer crate directly (`legible-policy`
 //! for sets and the legibility head, `legible-onnx` for ONNX plans), which
 //! compiles no server, training or plotting code.
@@ -12,11 +12,11 @@
 //! |---|---|---|
 //! | [`error`], [`engine`], [`arrays`] | `legible-core` | typed error, host kernels, threads, npy |
 //! | [`onnx`] | `legible-onnx` | ONNX load -> graph -> plan |
-//! | [`convert`] | `legible-torch` | PyTorch checkpoints without Python |
-//! | [`models`], [`policy::network`] | `legible-nets` | Q-networks (QNetwork, safetensors architectures) |
-//! | [`legibility`] | `legible-head` | the legibility head |
+//! | [`torch`] | `legible-torch` | PyTorch checkpoints without Python |
+//! | [`nets`] | `legible-nets` | Q-networks (QNetwork, safetensors architectures, checkpoints) |
+//! | [`head`] | `legible-head` | the legibility head |
 //! | [`policy`] | `legible-policy` | policy sets |
-//! | [`server`] | `legible-serve` | HTTP serving |
+//! | [`serve`] | `legible-serve` | HTTP and gRPC serving |
 //! | [`experiments`] | `legible-experiments` | the paper's experiments |
 //! | [`bench`](mod@bench) | this crate | timing statistics for `legible bench` |
 //! | [`build_info`] | this crate | the git commit the build came from |
@@ -51,10 +51,27 @@ pub mod build_info;
 
 pub use legible_core::{activation, arrays, engine, error, files, limits, Error, Result};
 pub use legible_experiments as experiments;
-pub use legible_head as legibility;
-pub use legible_nets::models;
-pub use legible_nets::{checkpoint, infer};
+pub use legible_head as head;
+pub use legible_nets as nets;
 pub use legible_onnx as onnx;
 pub use legible_policy as policy;
-pub use legible_serve as server;
-pub use legible_torch as convert;
+pub use legible_serve as serve;
+pub use legible_torch as torch;
+
+/// The book's Rust examples (`docs/src/*.md`), compiled and run as this
+/// crate's doctests so that the book cannot drift from the API: one item
+/// per page that has ```` ```rust ```` blocks (CONTRIBUTING.md, "Examples
+/// in the book are tests"). Only built by `cargo test --doc`.
+#[cfg(doctest)]
+// `console,no-run` and `python,no-run` mark blocks for tests/book.rs and
+// python/tests/test_book.py; rustdoc skips them (not Rust) but takes
+// `no-run` for a misspelt `no_run`.
+#[allow(rustdoc::invalid_codeblock_attributes)]
+pub mod book {
+    #[doc = include_str!("../docs/src/getting-started.md")]
+    pub struct GettingStarted;
+    #[doc = include_str!("../docs/src/checkpoints.md")]
+    pub struct Checkpoints;
+    #[doc = include_str!("../docs/src/legibility.md")]
+    pub struct Legibility;
+}

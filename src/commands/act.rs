@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use legible::legibility::LegibilityOutput;
+use legible::head::LegibilityOutput;
 use legible::policy::{PolicySet, StateCheck};
 use legible::{arrays, Error};
 
@@ -149,9 +149,9 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
 
 fn observer_name(set: &PolicySet) -> String {
     match set.settings().head.observer() {
-        legible::legibility::ObserverModel::Boltzmann { tau } => format!("Boltzmann tau={tau}"),
-        legible::legibility::ObserverModel::EpsilonGreedy { eps } => format!("epsilon-greedy eps={eps}"),
-        legible::legibility::ObserverModel::Greedy => "greedy".to_string(),
+        legible::head::ObserverModel::Boltzmann { tau } => format!("Boltzmann tau={tau}"),
+        legible::head::ObserverModel::EpsilonGreedy { eps } => format!("epsilon-greedy eps={eps}"),
+        legible::head::ObserverModel::Greedy => "greedy".to_string(),
     }
 }
 

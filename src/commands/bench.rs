@@ -87,7 +87,7 @@ pub fn run(args: Args, device: &Device, quiet: bool) -> Result<()> {
     };
     let model = OnnxModel::load(&path, device)?;
     if !args.json {
-        println!("engine: {}", legible::engine::machine::summary());
+        println!("engine: {}", legible::engine::summary());
         println!(
             "{:>6} {:>12} {:>12} {:>14} {:>8}",
             "batch", "median_us", "p99_us", "rows_per_s", "iters"
@@ -267,7 +267,7 @@ fn run_set(
 ) -> Result<()> {
     let set = PolicySet::load(path, device)?;
     if !args.json {
-        println!("engine: {}", legible::engine::machine::summary());
+        println!("engine: {}", legible::engine::summary());
         println!(
             "{} ({} policies, {} actions): {}",
             set.name(),
@@ -291,7 +291,16 @@ fn run_set(
         let (batched, sequential) = measure_pair(
             cfg,
             || set.q_values(&states).map(|_| ()),
-            || set.q_values_sequential(&states).map(|_| ()),
+            || {
+                set.q_values_with(
+                    &states,
+                    legible::policy::Query {
+                        one_policy_at_a_time: true,
+                        ..Default::default()
+                    },
+                )
+                .map(|_| ())
+            },
         )?;
         // The legibility head on these Q-values, with the set's settings,
         // pursuing policy 0 in every row.

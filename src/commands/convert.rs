@@ -1,10 +1,10 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use legible::checkpoint::{ModelFile, Weights};
-use legible::convert::{self, Options};
 use legible::experiments::progress::Progress;
-use legible::infer::inline_toml;
+use legible::nets::checkpoint::{ModelFile, Weights};
+use legible::nets::infer::inline_toml;
+use legible::torch::{self, Options};
 use legible::Error;
 
 #[derive(clap::Args, Debug)]
@@ -34,7 +34,7 @@ pub struct Args {
 pub fn run(args: Args, quiet: bool) -> Result<()> {
     let dtype = match &args.dtype {
         Some(s) => Some(
-            convert::parse_float_dtype(s)
+            torch::parse_float_dtype(s)
                 .ok_or_else(|| Error::argument("--dtype", format!("'{s}' is not f32, f16, bf16 or f64")))?,
         ),
         None => None,
@@ -71,7 +71,7 @@ pub fn run(args: Args, quiet: bool) -> Result<()> {
         ),
         quiet,
     );
-    let converted = convert::convert(&args.model, &out, &opts);
+    let converted = torch::convert(&args.model, &out, &opts);
     spinner.clear();
     let s = converted?;
     for note in &s.notes {

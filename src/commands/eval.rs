@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use candle_core::Device;
 use legible::experiments::gridworld::{self, figure, CENTRE_START, CORNER_START};
-use legible::legibility::{LegibilityHead, ObserverModel};
+use legible::head::{LegibilityHead, ObserverModel};
 use legible::policy::PolicySet;
 
 #[derive(clap::Subcommand, Debug)]

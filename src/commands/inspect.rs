@@ -2,8 +2,8 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use candle_core::Device;
-use legible::checkpoint::{ModelFile, Weights};
-use legible::infer::inline_toml;
+use legible::nets::checkpoint::{ModelFile, Weights};
+use legible::nets::infer::inline_toml;
 use legible::onnx::OnnxModel;
 use legible::policy::QNetwork;
 
@@ -131,7 +131,7 @@ fn onnx(args: Args, device: &Device) -> Result<()> {
             let labels = p.step_labels();
             println!("plan:       {} kernel steps", labels.len());
             if args.plan {
-                println!("engine:     {}", legible::engine::machine::summary());
+                println!("engine:     {}", legible::engine::summary());
                 for (i, l) in labels.iter().enumerate() {
                     println!("  {i:>3} {l}");
                 }

@@ -15,7 +15,7 @@ mod tunnel;
 use anyhow::Result;
 use candle_core::Device;
 use clap::{Parser, Subcommand};
-use legible::models::ArchSpec;
+use legible::nets::models::ArchSpec;
 
 #[derive(Parser, Debug)]
 #[command(

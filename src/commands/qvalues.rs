@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use legible::checkpoint::{load_network, ModelFile};
+use legible::nets::checkpoint::{load_network, ModelFile};
 use legible::onnx::OnnxModel;
 use legible::policy::QNetwork;
 use legible::policy::{PolicySet, StateCheck};

@@ -4,7 +4,7 @@
 use anyhow::{Context, Result};
 use candle_core::Device;
 use legible::policy::PolicySet;
-use legible::server::{shutdown_signal, ModelSource, Server, ServerConfig};
+use legible::serve::{shutdown_signal, ModelSource, Server, ServerConfig};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -16,7 +16,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let config = args.config;
     config.validate()?;
     let models = match (&config.model_repository, &config.policies) {
-        (Some(dir), _) => legible::server::load_repository(dir, device)?,
+        (Some(dir), _) => legible::serve::load_repository(dir, device)?,
         (None, Some(file)) => {
             let set = PolicySet::load(file, device)?;
             vec![ModelSource {

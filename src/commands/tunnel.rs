@@ -7,8 +7,8 @@ use std::time::Duration;
 use anyhow::Result;
 use candle_core::Device;
 use legible::experiments::tunnel::{self as exp, env::TunnelParams};
-use legible::legibility::ObserverModel;
-use legible::models::paper_tunnel::PaperTunnelConfig;
+use legible::head::ObserverModel;
+use legible::nets::models::paper_tunnel::PaperTunnelConfig;
 
 /// Tunnel parameters shared by training and evaluation (defaults: the paper's text).
 #[derive(clap::Args, Debug, Clone)]

@@ -232,6 +232,33 @@ fn list_ops(ops: &[UnsupportedOp]) -> String {
     ops.iter().map(|o| o.to_string()).collect::<Vec<_>>().join(", ")
 }
 
+/// A kernel's error: candle's message error, which the ONNX plan wraps in
+/// [`Error::Kernel`] with the node and its input shapes. Kernels run inside
+/// candle's tensor code and return its `Result`; they build their own
+/// failures with this, [`kernel_bail!`](crate::kernel_bail) or
+/// [`kernel_ensure!`](crate::kernel_ensure).
+pub fn kernel_error(reason: impl Into<String>) -> candle_core::Error {
+    candle_core::Error::Msg(reason.into())
+}
+
+/// Return early from a kernel with [`kernel_error`], `format!`-style.
+#[macro_export]
+macro_rules! kernel_bail {
+    ($($arg:tt)+) => {
+        return Err($crate::error::kernel_error(format!($($arg)+)))
+    };
+}
+
+/// [`kernel_bail!`] unless the condition holds.
+#[macro_export]
+macro_rules! kernel_ensure {
+    ($cond:expr, $($arg:tt)+) => {
+        if !($cond) {
+            $crate::kernel_bail!($($arg)+);
+        }
+    };
+}
+
 /// `std::result::Result` with [`Error`] as the default error type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
@@ -296,6 +323,30 @@ impl Error {
         Error::Policy {
             policy: policy.to_string(),
             file: file.to_path_buf(),
+            reason: reason.into(),
+        }
+    }
+
+    /// [`Error::Io`] for `path`.
+    pub fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    /// [`Error::Initializer`] for the ONNX initializer `name`.
+    pub fn initializer(name: &str, reason: impl Into<String>) -> Self {
+        Error::Initializer {
+            name: name.to_string(),
+            reason: reason.into(),
+        }
+    }
+
+    /// [`Error::Convert`] for the checkpoint (or converted file) `path`.
+    pub fn convert(path: &std::path::Path, reason: impl Into<String>) -> Self {
+        Error::Convert {
+            path: path.to_path_buf(),
             reason: reason.into(),
         }
     }

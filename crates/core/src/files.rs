@@ -15,13 +15,6 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::limits;
 
-fn io(path: &Path, source: std::io::Error) -> Error {
-    Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
 /// What a non-regular file is, for [`Error::NotRegularFile`].
 fn kind(meta: &std::fs::Metadata) -> &'static str {
     let t = meta.file_type();
@@ -58,8 +51,8 @@ pub fn open_regular(path: &Path) -> Result<(File, u64)> {
         use std::os::unix::fs::OpenOptionsExt;
         options.custom_flags(libc::O_NONBLOCK);
     }
-    let file = options.open(path).map_err(|e| io(path, e))?;
-    let meta = file.metadata().map_err(|e| io(path, e))?;
+    let file = options.open(path).map_err(|e| Error::io(path, e))?;
+    let meta = file.metadata().map_err(|e| Error::io(path, e))?;
     if !meta.is_file() {
         return Err(Error::NotRegularFile {
             path: path.to_path_buf(),
@@ -89,7 +82,7 @@ fn read_at_most(file: File, path: &Path, len: usize) -> Result<Vec<u8>> {
     let mut bytes = Vec::with_capacity(len);
     file.take(len as u64)
         .read_to_end(&mut bytes)
-        .map_err(|e| io(path, e))?;
+        .map_err(|e| Error::io(path, e))?;
     Ok(bytes)
 }
 
@@ -117,7 +110,8 @@ pub fn read_range(path: &Path, offset: u64, length: Option<u64>, what: &str) -> 
         }
     };
     let len = limits::check_bytes(what, len)?;
-    file.seek(SeekFrom::Start(offset)).map_err(|e| io(path, e))?;
+    file.seek(SeekFrom::Start(offset))
+        .map_err(|e| Error::io(path, e))?;
     read_at_most(file, path, len)
 }
 

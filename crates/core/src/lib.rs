@@ -22,6 +22,7 @@
 //! run on two rows held `[rows, K]` row-major, then a `.npy` file read:
 //!
 //! ```rust
+//! use legible_core::engine::dense::{Input, Output};
 //! use legible_core::{Activation, PackedDense};
 //!
 //! let w = vec![1.0, 0.0,
@@ -31,7 +32,8 @@
 //! let x = [1.0, 2.0, 3.0,
 //!          -1.0, 0.0, 0.0];
 //! let mut out = [0f32; 4]; // [rows, M]
-//! layer.run(&x, 3, 2, &mut out, 2); // x row stride K, 2 rows, out row stride M
+//! // 2 rows of x, K = 3 apart, into out's rows, M = 2 apart
+//! layer.run(Input::strided(&x, 3, 2), Output::to(&mut out, 2));
 //! assert_eq!(out, [4.5, 0.0, 0.0, 0.0]);
 //!
 //! let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cartpole-targets/states.npy");

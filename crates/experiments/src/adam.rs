@@ -142,7 +142,7 @@ mod tests {
             theirs.backward_step(&loss(&wb, &bb)).unwrap();
         }
         for (a, b) in [(&wa, &wb), (&ba, &bb)] {
-            let d = legible_onnx::ops::conv::test_util::max_abs_diff(a.as_tensor(), b.as_tensor());
+            let d = legible_testing::max_abs_diff(a.as_tensor(), b.as_tensor());
             assert!(d < 1e-5, "weights differ by {d}");
         }
         // And they moved: the loss fell.

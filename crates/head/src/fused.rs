@@ -2,7 +2,7 @@
 //! contiguous f32 host memory, f64 arithmetic, no candle ops.
 //!
 //! Probabilities are handled in linear space while they are safely normal
-//! (every product `P(a|pi,s) P(pi)` that matters at least [`TINY`]), which
+//! (every product `P(a|pi,s) P(pi)` that matters at least [`TINY`](super::host::TINY)), which
 //! needs one `exp` per Q-value and one `ln` per `(row, action)`. Anything
 //! smaller (large Q gaps over a small `tau`, a tiny belief) is recomputed
 //! exactly in log space for that `(row, action)` only, so the result is the
@@ -12,42 +12,11 @@ use std::cell::RefCell;
 
 use legible_core::engine::simd::{self, Simd, WithSimd};
 
+use super::host::{linear_ok, prior_column, zeros_are_exact, HostInputs, HostOutputs};
 use super::math::{ln_pos, madd};
-use super::observer::ObserverModel;
 use super::probs::{fill_weights, observer_probs};
 use super::rare::Rare;
 use super::select::argmax_lowest;
-
-/// Linear-space values below this are recomputed in log space.
-pub(crate) const TINY: f64 = 1e-250;
-
-/// The prior as the kernel reads it (already validated).
-#[derive(Clone, Copy)]
-pub(crate) enum HostPrior<'a> {
-    Uniform,
-    /// `[B, C]` probabilities.
-    Probs(&'a [f32]),
-    /// `[B, C]` log-probabilities (`-inf` for zero).
-    Log(&'a [f64]),
-}
-
-pub(crate) struct HostInputs<'a> {
-    pub q_r: &'a [f32],
-    pub q_h: &'a [f32],
-    pub dims: (usize, usize, usize),
-    pub pursued: &'a [usize],
-    pub prior: HostPrior<'a>,
-    pub model: ObserverModel,
-    pub alpha: f64,
-}
-
-pub(crate) struct HostOutputs {
-    pub action_probs: Vec<f32>,
-    pub posterior: Vec<f32>,
-    pub q_leg: Vec<f32>,
-    pub legible: Vec<u32>,
-    pub greedy: Vec<u32>,
-}
 
 /// Per-thread scratch, reused across calls so that the hot path allocates
 /// only its outputs.
@@ -328,40 +297,5 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
     }
 }
 
-/// Writes the prior (`w` normalised, uniform if empty) into column `j` of
-/// one row `[C, A]` of the posterior.
-pub(crate) fn prior_column(w: &[f64], c: usize, a: usize, j: usize, post_row: &mut [f32]) {
-    if w.is_empty() {
-        for k in 0..c {
-            post_row[k * a + j] = 1.0 / c as f32;
-        }
-    } else {
-        let mut sum_w = 0.0;
-        for &x in w {
-            sum_w += x;
-        }
-        for (k, &wk) in w.iter().enumerate() {
-            post_row[k * a + j] = (wk / sum_w) as f32;
-        }
-    }
-}
-
-/// Whether a zero joint `P(a | pi, s) P(pi)` is exactly zero rather than
-/// an underflow: true for the `eps = 0` observers (whose masses are exact)
-/// unless the prior is a belief (whose weights can underflow).
-#[inline(always)]
-pub(crate) fn zeros_are_exact(inp: &HostInputs<'_>) -> bool {
-    inp.model.has_zeros() && !matches!(inp.prior, HostPrior::Log(_))
-}
-
-/// Whether linear space got `(row, action)` right: the column's total is
-/// normal (`inv` finite and not huge) and pi_R's joint `x` normal or an
-/// exact zero (its log is then `-inf`, which the log pass gives for 0).
-#[inline(always)]
-pub(crate) fn linear_ok(inv: f64, x: f64, zero_ok: bool) -> bool {
-    inv <= 1.0 / TINY && (x >= TINY || (zero_ok && x == 0.0))
-}
-
 #[cfg(test)]
-#[path = "fused_tests.rs"]
 mod tests;

@@ -4,7 +4,8 @@
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::fused::{self, HostInputs, HostPrior};
+use super::fused;
+use super::host::{HostInputs, HostPrior};
 use super::observer::ObserverModel;
 use super::{ops, LegibilityInputs, LegibilityOutput, Prior, Pursued};
 use legible_core::engine::host::{to_f32_vec, with_f32};

@@ -77,6 +77,7 @@
 
 mod fused;
 mod head;
+mod host;
 mod math;
 pub mod metrics;
 pub mod observer;

@@ -2,7 +2,7 @@
 //! row, and the prior as linear weights. Everything here is inlined into
 //! the kernel's target-feature builds (`FMA` as there).
 
-use super::fused::{HostInputs, HostPrior};
+use super::host::{HostInputs, HostPrior};
 use super::math::exp_neg;
 use super::observer::{eps_greedy_masses, ObserverModel};
 

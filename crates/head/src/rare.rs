@@ -2,7 +2,7 @@
 //! space underflows (huge Q gaps over a small `tau`, tiny beliefs) or a
 //! probability is exactly zero. Each is redone exactly in log space.
 
-use super::fused::{prior_column, HostInputs, HostPrior, TINY};
+use super::host::{prior_column, HostInputs, HostPrior, TINY};
 
 /// What the fix-up reads: the kernel's linear-space intermediates.
 pub(crate) struct Rare<'a, 'b> {

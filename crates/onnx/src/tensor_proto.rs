@@ -43,12 +43,13 @@ impl ExternalData {
                 _ => {}
             }
         }
-        let location = location.ok_or_else(|| init_err(name, "external data without a location"))?;
+        let location =
+            location.ok_or_else(|| Error::initializer(name, "external data without a location"))?;
         let path = self.resolve(name, &location)?;
         legible_core::files::read_range(&path, offset, length, &format!("initializer '{name}'")).map_err(
             |e| match e {
-                Error::Argument { reason, .. } => init_err(name, format!("external data {reason}")),
-                Error::Io { source, .. } => init_err(
+                Error::Argument { reason, .. } => Error::initializer(name, format!("external data {reason}")),
+                Error::Io { source, .. } => Error::initializer(
                     name,
                     format!("cannot read external data file {}: {source}", path.display()),
                 ),
@@ -62,7 +63,7 @@ impl ExternalData {
     /// a symlink (or a symlinked folder on the way) must not lead out.
     fn resolve(&mut self, name: &str, location: &str) -> Result<PathBuf> {
         let outside = || {
-            init_err(
+            Error::initializer(
                 name,
                 format!(
                     "external data location '{location}' must be a relative path inside the model's folder"
@@ -79,7 +80,7 @@ impl ExternalData {
             return Err(outside());
         }
         let cannot = |what: &Path, e: std::io::Error| {
-            init_err(
+            Error::initializer(
                 name,
                 format!("cannot read external data file {}: {e}", what.display()),
             )
@@ -96,7 +97,7 @@ impl ExternalData {
         let joined = self.base_dir.join(rel);
         let real = joined.canonicalize().map_err(|e| cannot(&joined, e))?;
         if !real.starts_with(base) {
-            return Err(init_err(
+            return Err(Error::initializer(
                 name,
                 format!(
                     "external data location '{location}' resolves to {}, outside the model's folder {}",
@@ -112,14 +113,7 @@ impl ExternalData {
 fn parse_u64(name: &str, key: &str, value: &str) -> Result<u64> {
     value
         .parse()
-        .map_err(|_| init_err(name, format!("external data {key} '{value}' is not a number")))
-}
-
-fn init_err(name: &str, reason: impl Into<String>) -> Error {
-    Error::Initializer {
-        name: name.to_string(),
-        reason: reason.into(),
-    }
+        .map_err(|_| Error::initializer(name, format!("external data {key} '{value}' is not a number")))
 }
 
 /// The candle dtype an ONNX element type is held in. Narrow integer types
@@ -155,13 +149,13 @@ pub fn elem_type_name(elem_type: i32) -> String {
 pub fn to_tensor(tensor: &TensorProto, external: &mut ExternalData, device: &Device) -> Result<Tensor> {
     let name = tensor.name.as_str();
     if let Some(d) = tensor.dims.iter().find(|&&d| d < 0) {
-        return Err(init_err(
+        return Err(Error::initializer(
             name,
             format!("negative dimension {d} in {:?}", tensor.dims),
         ));
     }
     let dtype = DataType::try_from(tensor.data_type)
-        .map_err(|_| init_err(name, format!("unknown element type {}", tensor.data_type)))?;
+        .map_err(|_| Error::initializer(name, format!("unknown element type {}", tensor.data_type)))?;
     // Checked before anything is allocated: the count must not wrap, and
     // the tensor (in the dtype it is held in) must fit the memory limit.
     let held = candle_dtype(tensor.data_type).map_or(8, |d| d.size_in_bytes());
@@ -294,21 +288,22 @@ pub fn to_tensor(tensor: &TensorProto, external: &mut ExternalData, device: &Dev
             Tensor::from_vec(v, dims.as_slice(), &Device::Cpu)
         }
         other => {
-            return Err(init_err(
+            return Err(Error::initializer(
                 name,
                 format!("element type {} is not supported", other.as_str_name()),
             ));
         }
     }
-    .map_err(|e| init_err(name, e.to_string()))?;
-    t.to_device(device).map_err(|e| init_err(name, e.to_string()))
+    .map_err(|e| Error::initializer(name, e.to_string()))?;
+    t.to_device(device)
+        .map_err(|e| Error::initializer(name, e.to_string()))
 }
 
 fn check_len(name: &str, want: usize, got: usize) -> Result<()> {
     if want == got {
         Ok(())
     } else {
-        Err(init_err(
+        Err(Error::initializer(
             name,
             format!("holds {got} values but its shape needs {want}"),
         ))
@@ -322,7 +317,7 @@ fn decode<T, const N: usize>(
     f: impl Fn([u8; N]) -> T,
 ) -> Result<Vec<T>> {
     if count.checked_mul(N) != Some(raw.len()) {
-        return Err(init_err(
+        return Err(Error::initializer(
             name,
             format!(
                 "holds {} bytes but its shape needs {} ({count} values of {N} bytes)",

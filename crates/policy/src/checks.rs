@@ -1,14 +1,13 @@
 //! What a policy set refuses to act on: non-finite states (NaN, +Inf,
 //! -Inf), and integers an f32 input cannot hold exactly (beyond 2^24 in
 //! magnitude), unless the caller opts in. Every front end shares these
-//! checks: [`PolicySet::q_values`] and [`PolicySet::q_values_f32`] apply the
+//! checks: [`crate::PolicySet::q_values`] (a tensor or host values) applies the
 //! set's own [`StateCheck`] (the file's `[checks]`, or what
-//! [`PolicySet::set_state_check`] made it), and [`PolicySet::states_from`]
+//! [`crate::PolicySet::set_state_check`] made it), and [`crate::PolicySet::states_from`]
 //! converts a caller's array to the set's dtype under the same rules.
 
 use candle_core::{DType, Tensor};
 
-use super::set::{PolicySet, SetForm};
 use legible_core::arrays;
 use legible_core::engine::host;
 use legible_core::error::{Error, Result};
@@ -100,53 +99,11 @@ fn non_finite(index: usize, value: f64) -> Error {
     }
 }
 
-impl PolicySet {
-    /// The checks [`Self::q_values`] applies to states.
-    pub fn state_check(&self) -> StateCheck {
-        self.settings.checks
-    }
-
-    /// Replace the checks [`Self::q_values`] applies (a front end's
-    /// opt-in flags, or'ed with the file's with [`StateCheck::or`]).
-    pub fn set_state_check(&mut self, check: StateCheck) {
-        self.settings.checks = check;
-    }
-
-    /// `states`, any numeric dtype, converted to the dtype the set takes
-    /// (i64 for a tabular set) under `check`: integers past 2^24 for an f32
-    /// set, and values that are or become non-finite, refused unless it
-    /// allows them; floats for an integer set must be integral.
-    pub fn states_from(&self, states: Tensor, check: StateCheck) -> Result<Tensor> {
-        let want = match self.form {
-            SetForm::Tabular(_) => DType::I64,
-            _ => self.state.dtype,
-        };
-        let have = states.dtype();
-        if want == DType::F32 && have != DType::F32 {
-            let flat = states.flatten_all().map_err(|e| Error::tensor("states", e))?;
-            if have.is_float() {
-                let v = flat
-                    .to_dtype(DType::F64)
-                    .and_then(|t| t.to_vec1::<f64>())
-                    .map_err(|e| Error::tensor("states", e))?;
-                check.check_f64_for_f32(&v)?;
-            } else {
-                let v = flat
-                    .to_dtype(DType::I64)
-                    .and_then(|t| t.to_vec1::<i64>())
-                    .map_err(|e| Error::tensor("states", e))?;
-                check.check_ints_for_f32(&v)?;
-            }
-        }
-        arrays::coerce("states", states, want)
-    }
-}
-
 impl StateCheck {
     /// `values` (input `input` of a network or model, outside a policy set)
     /// converted to `want` with [`arrays::coerce`], refusing integers an f32
     /// input cannot hold exactly unless [`Self::allow_inexact`]: the rule
-    /// [`PolicySet::states_from`] applies, so `legible qvalues` on a bare
+    /// [`crate::PolicySet::states_from`] applies, so `legible qvalues` on a bare
     /// network does not silently round what `act` refuses. Non-finite floats
     /// pass: a bare network's Q-values of them are the caller's to inspect.
     pub fn coerce_input(self, input: &str, values: Tensor, want: DType) -> Result<Tensor> {

@@ -55,7 +55,7 @@ pub use config::{
 /// The network layer, re-exported: a policy set is built of [`QNetwork`]s.
 pub use legible_nets::network;
 pub use legible_nets::{Layout, QNetwork, StateSpec};
-pub use set::{PolicySet, SetForm, SetSettings};
+pub use set::{PolicySet, Query, SetForm, SetSettings, States};
 pub use stacked::StackedMlp;
 pub use tabular::Tables;
 pub use view::View;

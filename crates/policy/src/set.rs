@@ -11,6 +11,7 @@ use super::network::{QNetwork, StateSpec};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
+use legible_core::arrays;
 use legible_core::engine::chunks::forward_in_chunks;
 use legible_core::error::{Error, Result};
 use legible_head::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior};
@@ -20,7 +21,7 @@ use legible_head::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior};
 #[derive(Debug)]
 pub enum SetForm {
     /// One network per policy, same architecture: stacked into one pass.
-    /// The networks stay for [`PolicySet::q_values_sequential`].
+    /// The networks stay for [`Query::one_policy_at_a_time`].
     Stacked {
         /// The policies' dense layers side by side, run as one pass.
         stacked: Box<StackedMlp>,
@@ -156,16 +157,43 @@ impl PolicySet {
 
     /// Q-values of every policy, `[B, C, A]` f32, on the set's device, for
     /// states `[B, ..state().dims]` of `state().dtype` (a tabular set takes
-    /// integer states `[B]` or `[B, 1]`). Errors on another shape or dtype,
-    /// an empty batch, or a non-finite state the set's [`StateCheck`] does
-    /// not allow.
-    pub fn q_values(&self, states: &Tensor) -> Result<Tensor> {
-        self.q_values_with(states, self.settings.checks)
+    /// integer states `[B]` or `[B, 1]`): a tensor, or host values with
+    /// their shape ([`States`]). Errors on another shape or dtype, an empty
+    /// batch, or a non-finite state the set's [`StateCheck`] does not allow.
+    pub fn q_values<'a>(&self, states: impl Into<States<'a>>) -> Result<Tensor> {
+        self.q_values_with(states, Query::default())
     }
 
-    /// [`Self::q_values`] under `check` instead of the set's own (a
-    /// caller's per-call opt-in).
-    pub fn q_values_with(&self, states: &Tensor, check: StateCheck) -> Result<Tensor> {
+    /// [`Self::q_values`] with the query's options: another [`StateCheck`]
+    /// than the set's own (a caller's per-call opt-in), or the policies run
+    /// one at a time (the baseline `bench --policies` compares against).
+    ///
+    /// Host f32 states of a stacked set on the CPU are read in place (no
+    /// copy into a tensor: what the Python package's zero-copy promise
+    /// rests on); every other form copies host states into a tensor first.
+    pub fn q_values_with<'a>(&self, states: impl Into<States<'a>>, query: Query) -> Result<Tensor> {
+        let check = query.check.unwrap_or(self.settings.checks);
+        match states.into() {
+            States::Tensor(t) if query.one_policy_at_a_time => self.run_sequential(t, check),
+            States::Tensor(t) => self.run_tensor(t, check),
+            States::F32(x, dims) if !query.one_policy_at_a_time => self.run_f32(x, dims, check),
+            States::F32(x, dims) => {
+                self.check_host(DType::F32, x.len(), dims)?;
+                let t = Tensor::from_slice(x, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
+                self.run_sequential(&t, check)
+            }
+            States::I64(x, dims) => {
+                self.check_host(DType::I64, x.len(), dims)?;
+                let t = Tensor::from_slice(x, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
+                match query.one_policy_at_a_time {
+                    true => self.run_sequential(&t, check),
+                    false => self.run_tensor(&t, check),
+                }
+            }
+        }
+    }
+
+    fn run_tensor(&self, states: &Tensor, check: StateCheck) -> Result<Tensor> {
         let states = self.check(states, check)?;
         let b = states.dims()[0];
         let q = match &self.form {
@@ -233,17 +261,9 @@ impl PolicySet {
             .map_err(|e| Error::tensor("Q-values to f32", e))
     }
 
-    /// [`Self::q_values`] for f32 states held by the caller, `[B, ..state]`
-    /// row-major in `states` with `dims` their shape. A stacked set on the
-    /// CPU reads them in place (no copy into a tensor: what the Python
-    /// package's zero-copy promise rests on); every other form copies them
-    /// into a tensor first.
-    pub fn q_values_f32(&self, states: &[f32], dims: &[usize]) -> Result<Tensor> {
-        self.q_values_f32_with(states, dims, self.settings.checks)
-    }
-
-    /// [`Self::q_values_f32`] under `check` instead of the set's own.
-    pub fn q_values_f32_with(&self, states: &[f32], dims: &[usize], check: StateCheck) -> Result<Tensor> {
+    /// Host f32 states `[B, ..state]`, row-major in `states` with `dims`
+    /// their shape: a stacked set on the CPU reads them in place.
+    fn run_f32(&self, states: &[f32], dims: &[usize], check: StateCheck) -> Result<Tensor> {
         self.check_host(DType::F32, states.len(), dims)?;
         check.check_f32(states)?;
         if let SetForm::Stacked { stacked, .. } = &self.form {
@@ -253,21 +273,13 @@ impl PolicySet {
         }
         let t = Tensor::from_slice(states, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
         // Checked above.
-        self.q_values_with(
+        self.run_tensor(
             &t,
             StateCheck {
                 allow_non_finite: true,
                 ..check
             },
         )
-    }
-
-    /// [`Self::q_values`] for i64 states held by the caller (copied into a
-    /// tensor).
-    pub fn q_values_i64(&self, states: &[i64], dims: &[usize]) -> Result<Tensor> {
-        self.check_host(DType::I64, states.len(), dims)?;
-        let t = Tensor::from_slice(states, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
-        self.q_values(&t)
     }
 
     /// [`Self::check_shape`] for host states of `dtype`, whose `len`
@@ -284,10 +296,9 @@ impl PolicySet {
     }
 
     /// The same Q-values computed one policy at a time, as a user of a
-    /// per-model engine would: the baseline `bench --policies` compares
-    /// the batched pass against.
-    pub fn q_values_sequential(&self, states: &Tensor) -> Result<Tensor> {
-        let states = self.check(states, self.settings.checks)?;
+    /// per-model engine would ([`Query::one_policy_at_a_time`]).
+    fn run_sequential(&self, states: &Tensor, check: StateCheck) -> Result<Tensor> {
+        let states = self.check(states, check)?;
         match &self.form {
             SetForm::Stacked { networks, .. } | SetForm::Separate(networks) => run_each(networks, &states),
             SetForm::Shared { network, views } => {
@@ -297,7 +308,7 @@ impl PolicySet {
                     .collect::<Result<Vec<_>>>()?;
                 Tensor::stack(&per, 1).map_err(|e| Error::tensor("stacking Q-values", e))
             }
-            SetForm::MultiHead { .. } | SetForm::Tabular(_) => self.q_values(&states),
+            SetForm::MultiHead { .. } | SetForm::Tabular(_) => self.run_tensor(&states, check),
         }
     }
 
@@ -384,4 +395,76 @@ fn run_each(nets: &[Box<dyn QNetwork>], states: &Tensor) -> Result<Tensor> {
         .map(|n| n.forward(states))
         .collect::<Result<Vec<_>>>()?;
     Tensor::stack(&qs, 1).map_err(|e| Error::tensor("stacking Q-values", e))
+}
+
+impl PolicySet {
+    /// The checks [`Self::q_values`] applies to states.
+    pub fn state_check(&self) -> StateCheck {
+        self.settings.checks
+    }
+
+    /// Replace the checks [`Self::q_values`] applies (a front end's
+    /// opt-in flags, or'ed with the file's with [`StateCheck::or`]).
+    pub fn set_state_check(&mut self, check: StateCheck) {
+        self.settings.checks = check;
+    }
+
+    /// `states`, any numeric dtype, converted to the dtype the set takes
+    /// (i64 for a tabular set) under `check`: integers past 2^24 for an f32
+    /// set, and values that are or become non-finite, refused unless it
+    /// allows them; floats for an integer set must be integral.
+    pub fn states_from(&self, states: Tensor, check: StateCheck) -> Result<Tensor> {
+        let want = match self.form {
+            SetForm::Tabular(_) => DType::I64,
+            _ => self.state.dtype,
+        };
+        let have = states.dtype();
+        if want == DType::F32 && have != DType::F32 {
+            let flat = states.flatten_all().map_err(|e| Error::tensor("states", e))?;
+            if have.is_float() {
+                let v = flat
+                    .to_dtype(DType::F64)
+                    .and_then(|t| t.to_vec1::<f64>())
+                    .map_err(|e| Error::tensor("states", e))?;
+                check.check_f64_for_f32(&v)?;
+            } else {
+                let v = flat
+                    .to_dtype(DType::I64)
+                    .and_then(|t| t.to_vec1::<i64>())
+                    .map_err(|e| Error::tensor("states", e))?;
+                check.check_ints_for_f32(&v)?;
+            }
+        }
+        arrays::coerce("states", states, want)
+    }
+}
+
+/// The states a [`PolicySet::q_values`] query reads: a tensor, or values
+/// the caller holds on the host with their shape (`[B, ..state]`,
+/// row-major).
+#[derive(Debug, Clone, Copy)]
+pub enum States<'a> {
+    /// A tensor of any device and numeric dtype the set takes.
+    Tensor(&'a Tensor),
+    /// f32 values and their shape.
+    F32(&'a [f32], &'a [usize]),
+    /// i64 values (a tabular set's indices, or integer states) and their shape.
+    I64(&'a [i64], &'a [usize]),
+}
+
+impl<'a> From<&'a Tensor> for States<'a> {
+    fn from(t: &'a Tensor) -> Self {
+        States::Tensor(t)
+    }
+}
+
+/// A [`PolicySet::q_values_with`] query's options; the default is what
+/// [`PolicySet::q_values`] does.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Query {
+    /// The checks states pass; `None`: the set's own ([`PolicySet::state_check`]).
+    pub check: Option<StateCheck>,
+    /// Run the policies one at a time instead of in one batched pass (the
+    /// same values: the baseline a per-model engine gives).
+    pub one_policy_at_a_time: bool,
 }

@@ -11,7 +11,7 @@
 
 use candle_core::{DType, Device, Tensor};
 
-use legible_core::engine::dense::{DenseLayer, PackedDense};
+use legible_core::engine::dense::{DenseLayer, Input, Output, PackedDense};
 use legible_core::engine::{host, threads};
 use legible_core::error::{Error, Result};
 use legible_onnx::ops::activation::Activation;
@@ -193,7 +193,9 @@ impl StackedMlp {
     fn run_host(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
         let c = self.policies;
         let mut width = h.first.m();
-        let mut cur = h.first.run_new(x, rows);
+        let mut cur = Vec::new();
+        h.first
+            .run(Input::strided(x, h.first.k(), rows), Output::vec(&mut cur));
         let mut per_policy = width / c;
         for layer in &h.rest {
             let m = layer[0].m();
@@ -207,9 +209,12 @@ impl StackedMlp {
             let mut next = Vec::with_capacity(n);
             let spare = &mut next.spare_capacity_mut()[..n];
             for (p, dense) in layer.iter().enumerate() {
-                dense.run_uninit(&cur[p * per_policy..], width, rows, &mut spare[p * m..], c * m);
+                dense.run(
+                    Input::strided(&cur[p * per_policy..], width, rows),
+                    Output::uninit(&mut spare[p * m..], c * m),
+                );
             }
-            // SAFETY: `run_uninit` wrote columns `0..m` of each of the
+            // SAFETY: `Output::uninit`'s call wrote columns `0..m` of each of the
             // `rows` rows at stride `c * m` from column `p * m`, for every
             // `p < c` (each policy's layer `m` wide, asserted above): all
             // `n` floats.

@@ -11,6 +11,9 @@
 
 use serde_json::{Number, Value};
 
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+
 use super::reply::ApiError;
 
 /// The header naming the JSON part's length in a binary body.
@@ -183,6 +186,28 @@ impl OutputData {
             OutputData::I64(v) => v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes())),
         }
         out.len() - start
+    }
+}
+
+/// An encoded HTTP answer: JSON, or a JSON header of `json_len` bytes and
+/// binary tensors after it.
+#[derive(Debug, Clone)]
+pub struct EncodedReply {
+    pub json_len: Option<usize>,
+    pub body: Vec<u8>,
+}
+
+impl IntoResponse for EncodedReply {
+    fn into_response(self) -> Response {
+        let content_type = match self.json_len {
+            None => "application/json",
+            Some(_) => "application/octet-stream",
+        };
+        let mut r = (StatusCode::OK, [(header::CONTENT_TYPE, content_type)], self.body).into_response();
+        if let Some(n) = self.json_len {
+            r.headers_mut().insert(HEADER_LENGTH, HeaderValue::from(n));
+        }
+        r
     }
 }
 

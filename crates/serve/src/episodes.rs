@@ -26,6 +26,10 @@ use super::metrics::StoreCounters;
 use legible_core::error::{Error, Result};
 use legible_head::{Belief, SequentialObserver};
 
+/// The longest episode id the server keeps, in bytes (UTF-8): ids are held
+/// for the episode's life, so one request cannot park megabytes in the store.
+pub const MAX_EPISODE_ID_BYTES: usize = 256;
+
 /// One episode's observer state (plain data: the client-carried form is
 /// this, as JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

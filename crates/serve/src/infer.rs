@@ -12,7 +12,7 @@ use tokio::sync::oneshot;
 
 use super::batcher::{Job, Queue, StateData, SubmitError};
 use super::config::ServerConfig;
-use super::episodes::{EpisodeState, EpisodeStore, Resume};
+use super::episodes::{EpisodeState, EpisodeStore, Resume, MAX_EPISODE_ID_BYTES};
 use super::metrics::Metrics;
 use super::reply::ApiError;
 use super::sequence::Sequence;
@@ -106,17 +106,13 @@ pub struct AppState {
     /// False once shutdown has begun (one flag for every model).
     pub ready: Arc<AtomicBool>,
     /// `--bench-echo`'s canned answer.
-    pub echo: std::sync::OnceLock<super::kserve::EncodedReply>,
+    pub echo: std::sync::OnceLock<super::binary::EncodedReply>,
 }
 
 /// The largest `alpha` a request may set (the set file's own is not bound):
 /// past it the legibility term outweighs any Q-value difference a network
 /// makes, so a larger one is a client's mistake, not a setting.
 pub const MAX_REQUEST_ALPHA: f64 = 1e6;
-
-/// The longest episode id the server keeps, in bytes (UTF-8): ids are held
-/// for the episode's life, so one request cannot park megabytes in the store.
-pub const MAX_EPISODE_ID_BYTES: usize = 256;
 
 /// How one row takes part in an episode.
 #[derive(Debug, Clone)]

@@ -17,13 +17,12 @@
 //! An output is binary when it asks for `parameters.binary_data`, or when
 //! the request's `parameters.binary_data_output` is true.
 
-use axum::http::{header, HeaderValue, StatusCode};
-use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Map, Value};
 
-use super::binary::{self, Chunks, OutputData};
+use super::binary::{self, Chunks, EncodedReply, OutputData};
 use super::infer::{self, AppState, Episode, Inference};
+use super::params::flag;
 use super::reply::ApiError;
 use super::sequence::Sequence;
 use super::state::{kind, leaves, shape_text, StateBuilder};
@@ -152,29 +151,6 @@ impl OutputTensor {
             OutputData::F32(_) => "FP32",
             OutputData::I64(_) => "INT64",
         }
-    }
-}
-
-/// An encoded HTTP answer: JSON, or a JSON header of `json_len` bytes and
-/// binary tensors after it.
-#[derive(Debug, Clone)]
-pub struct EncodedReply {
-    pub json_len: Option<usize>,
-    pub body: Vec<u8>,
-}
-
-impl IntoResponse for EncodedReply {
-    fn into_response(self) -> Response {
-        let content_type = match self.json_len {
-            None => "application/json",
-            Some(_) => "application/octet-stream",
-        };
-        let mut r = (StatusCode::OK, [(header::CONTENT_TYPE, content_type)], self.body).into_response();
-        if let Some(n) = self.json_len {
-            r.headers_mut()
-                .insert(binary::HEADER_LENGTH, HeaderValue::from(n));
-        }
-        r
     }
 }
 
@@ -331,18 +307,6 @@ fn resolve(inputs: &mut [InferInput], binary_part: &[u8]) -> Result<(), ApiError
         }
     }
     chunks.finish()
-}
-
-/// A boolean parameter, or a 400 naming it when it is not a boolean.
-pub(crate) fn flag(params: Option<&Map<String, Value>>, key: &str, what: &str) -> Result<bool, ApiError> {
-    match params.and_then(|p| p.get(key)) {
-        None => Ok(false),
-        Some(Value::Bool(b)) => Ok(*b),
-        Some(v) => Err(ApiError::bad_request(format!(
-            "{what}: parameters.{key} must be true or false, got {}",
-            kind(v)
-        ))),
-    }
 }
 
 /// The outputs to return, each with whether it goes in binary form.

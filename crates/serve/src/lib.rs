@@ -81,6 +81,7 @@ mod grpc;
 mod infer;
 mod kserve;
 mod metrics;
+mod params;
 mod reply;
 mod repository;
 mod routes;

@@ -202,7 +202,7 @@ async fn infer(
 
 /// `--bench-echo`: the first answer, computed, then its bytes again for
 /// every request, unread: the do-nothing server benchmarks compare with.
-async fn echo(app: &AppState, length: Option<&str>, body: &[u8]) -> Result<kserve::EncodedReply, ApiError> {
+async fn echo(app: &AppState, length: Option<&str>, body: &[u8]) -> Result<binary::EncodedReply, ApiError> {
     if let Some(r) = app.echo.get() {
         return Ok(r.clone());
     }

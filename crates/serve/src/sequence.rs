@@ -29,7 +29,7 @@ pub struct Sequence {
 }
 
 /// The longest string sequence id, in bytes (as for episode ids).
-const MAX_ID_BYTES: usize = super::infer::MAX_EPISODE_ID_BYTES;
+const MAX_ID_BYTES: usize = super::episodes::MAX_EPISODE_ID_BYTES;
 
 impl Sequence {
     /// The sequence named by `params`, or `None` when the request is not
@@ -40,7 +40,7 @@ impl Sequence {
         let Some(p) = params else {
             return Ok(None);
         };
-        let flag = |key| super::kserve::flag(params, key, "the request");
+        let flag = |key| super::params::flag(params, key, "the request");
         let (start, end) = (flag("sequence_start")?, flag("sequence_end")?);
         let id = match p.get("sequence_id") {
             None => None,

@@ -69,13 +69,6 @@ pub struct Archive {
     storages: Storages,
 }
 
-fn bad(path: &Path, reason: impl Into<String>) -> Error {
-    Error::Convert {
-        path: path.to_path_buf(),
-        reason: reason.into(),
-    }
-}
-
 /// Check a pickle stream, then let candle build it. Returns the object and
 /// the bytes consumed.
 fn unpickle(data: &[u8], what: &str, globals: &mut Vec<String>) -> Result<(Object, usize), String> {
@@ -129,21 +122,21 @@ impl Archive {
             })?;
             Self::open_legacy(path, data)
         } else if head.is_empty() {
-            Err(bad(path, "the file is empty"))
+            Err(Error::convert(path, "the file is empty"))
         } else if head[0] == 0x80 {
-            Err(bad(
+            Err(Error::convert(
                 path,
                 "a pickle without PyTorch's magic number: a plain pickle.dump, not torch.save \
                  (legible reads what torch.save writes)",
             ))
         } else if head.len() > 8 && head[8] == b'{' {
-            Err(bad(
+            Err(Error::convert(
                 path,
                 "it looks like a safetensors file already (a JSON header)",
             ))
         } else {
             let shown: String = head.iter().take(8).map(|b| format!("{b:02x} ")).collect();
-            Err(bad(
+            Err(Error::convert(
                 path,
                 format!(
                     "not a PyTorch file: it starts with bytes {}, neither a zip archive \
@@ -163,7 +156,7 @@ impl Archive {
         } else if data.starts_with(&LEGACY_MAGIC[..4]) {
             Self::open_legacy(path, data)
         } else {
-            Err(bad(
+            Err(Error::convert(
                 path,
                 "neither a zip archive (torch.save since 1.6) nor a legacy torch.save pickle",
             ))
@@ -172,7 +165,7 @@ impl Archive {
 
     fn open_zip(path: &Path, source: Box<dyn Source>, file_len: u64) -> Result<Archive> {
         let mut zip = zip::ZipArchive::new(source)
-            .map_err(|e| bad(path, format!("truncated or corrupt zip archive: {e}")))?;
+            .map_err(|e| Error::convert(path, format!("truncated or corrupt zip archive: {e}")))?;
         let names: Vec<String> = zip
             .file_names()
             .filter_map(|n| n.ok().map(|n| n.into_owned()))
@@ -181,7 +174,7 @@ impl Archive {
             .iter()
             .any(|n| n.ends_with("/constants.pkl") || n.contains("/code/"))
         {
-            return Err(bad(
+            return Err(Error::convert(
                 path,
                 "a TorchScript archive (torch.jit.save / torch.jit.script), not a state dict: \
                  save model.state_dict() with torch.save, or export ONNX (scripts/export_onnx.py)",
@@ -191,7 +184,7 @@ impl Archive {
         let pkl = match pkls.as_slice() {
             [one] => (*one).clone(),
             [] if names.iter().any(|n| n == "policy.pth") => {
-                return Err(bad(
+                return Err(Error::convert(
                     path,
                     "a stable-baselines3 model archive, not a torch.save file: \
                      legible_torch::read_state_dict reads it (its policy.pth)",
@@ -199,7 +192,7 @@ impl Archive {
             }
             [] => {
                 let some: Vec<&str> = names.iter().take(6).map(|s| s.as_str()).collect();
-                return Err(bad(
+                return Err(Error::convert(
                     path,
                     format!(
                         "a zip archive without data.pkl, not a torch.save file (entries: {})",
@@ -208,7 +201,7 @@ impl Archive {
                 ));
             }
             many => {
-                return Err(bad(
+                return Err(Error::convert(
                     path,
                     format!("{} data.pkl entries in one archive", many.len()),
                 ))
@@ -218,19 +211,23 @@ impl Archive {
         let mut read_entry = |name: &str| -> Result<Vec<u8>> {
             let mut e = zip
                 .by_name(name)
-                .map_err(|e| bad(path, format!("zip entry {name}: {e}")))?;
+                .map_err(|e| Error::convert(path, format!("zip entry {name}: {e}")))?;
             if e.size() > file_len {
-                return Err(bad(path, format!("zip entry {name} claims {} bytes", e.size())));
+                return Err(Error::convert(
+                    path,
+                    format!("zip entry {name} claims {} bytes", e.size()),
+                ));
             }
             let mut buf = Vec::with_capacity(e.size() as usize);
-            e.read_to_end(&mut buf)
-                .map_err(|err| bad(path, format!("zip entry {name}: {err} (truncated or corrupt?)")))?;
+            e.read_to_end(&mut buf).map_err(|err| {
+                Error::convert(path, format!("zip entry {name}: {err} (truncated or corrupt?)"))
+            })?;
             Ok(buf)
         };
         if names.contains(&format!("{prefix}byteorder")) {
             let order = read_entry(&format!("{prefix}byteorder"))?;
             if order.trim_ascii() != b"little" {
-                return Err(bad(
+                return Err(Error::convert(
                     path,
                     format!(
                         "saved on a {} machine: only little-endian storages are read",
@@ -241,7 +238,7 @@ impl Archive {
         }
         let data = read_entry(&pkl)?;
         let mut globals = Vec::new();
-        let (obj, _) = unpickle(&data, &pkl, &mut globals).map_err(|e| bad(path, e))?;
+        let (obj, _) = unpickle(&data, &pkl, &mut globals).map_err(|e| Error::convert(path, e))?;
         Ok(Archive {
             path: path.to_path_buf(),
             format: Format::Zip,
@@ -257,7 +254,7 @@ impl Archive {
     }
 
     fn open_legacy(path: &Path, data: Vec<u8>) -> Result<Archive> {
-        let err = |e: String| bad(path, format!("legacy torch.save file: {e}"));
+        let err = |e: String| Error::convert(path, format!("legacy torch.save file: {e}"));
         if !data.starts_with(&LEGACY_MAGIC) {
             return Err(err("it starts like one but its magic number is wrong".into()));
         }

@@ -89,13 +89,6 @@ pub struct StateDict {
     pub sb3: Option<Sb3Info>,
 }
 
-fn err(path: &Path, reason: impl Into<String>) -> Error {
-    Error::Convert {
-        path: path.to_path_buf(),
-        reason: reason.into(),
-    }
-}
-
 /// Read the state dict of `path`: under the dotted `key`, or found as
 /// [`select::select`] describes, tensors copied out contiguous; for an SB3
 /// archive, its online network's tensors (names kept: `q_net.q_net.0.weight`)
@@ -116,7 +109,7 @@ pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
         let archive = Archive::from_bytes(&inner, policy)?;
         let mut sd = state_dict_of(archive, path, None)?;
         let prefix = info.algorithm.online_prefix();
-        sd.tensors = filter_prefix(sd.tensors, prefix, false).map_err(|e| err(path, e))?;
+        sd.tensors = filter_prefix(sd.tensors, prefix, false).map_err(|e| Error::convert(path, e))?;
         sd.notes.push(format!(
             "an SB3 {} archive: its online network ({prefix}.*), the target network left out",
             info.algorithm.name()
@@ -160,10 +153,10 @@ fn open_sb3(path: &Path) -> Result<Option<(Sb3Info, Vec<u8>)>> {
 
 /// [`read_state_dict`] on an opened archive; `path` names the file.
 fn state_dict_of(mut archive: Archive, path: &Path, key: Option<&str>) -> Result<StateDict> {
-    let (key, value, note) = select::select(&archive.root, key).map_err(|e| err(path, e))?;
+    let (key, value, note) = select::select(&archive.root, key).map_err(|e| Error::convert(path, e))?;
     let mut refs = Vec::new();
     let mut skipped = Vec::new();
-    select::flatten(value, "", &mut refs, &mut skipped).map_err(|e| err(path, e))?;
+    select::flatten(value, "", &mut refs, &mut skipped).map_err(|e| Error::convert(path, e))?;
     if refs.is_empty() {
         let under = key
             .as_deref()
@@ -172,12 +165,15 @@ fn state_dict_of(mut archive: Archive, path: &Path, key: Option<&str>) -> Result
             value::Value::Dict(d) => select::list_keys(d),
             _ => "none".into(),
         };
-        return Err(err(path, format!("no tensors {under}; keys found: {keys}")));
+        return Err(Error::convert(
+            path,
+            format!("no tensors {under}; keys found: {keys}"),
+        ));
     }
     let mut refs: Vec<(String, value::TensorRef)> = refs.into_iter().map(|(n, t)| (n, t.clone())).collect();
     refs.sort_by(|a, b| a.0.cmp(&b.0));
     if let Some(w) = refs.windows(2).find(|w| w[0].0 == w[1].0) {
-        return Err(err(
+        return Err(Error::convert(
             path,
             format!(
                 "two tensors are named '{}' once nested dicts are flattened",
@@ -205,7 +201,7 @@ fn state_dict_of(mut archive: Archive, path: &Path, key: Option<&str>) -> Result
     }
     let mut tensors = Vec::with_capacity(refs.len());
     for (name, t) in refs {
-        let bad = |reason: String| err(path, format!("tensor '{name}': {reason}"));
+        let bad = |reason: String| Error::convert(path, format!("tensor '{name}': {reason}"));
         let extent = tensor::extent(&t).ok_or_else(|| bad("its size and strides overflow".into()))?;
         if extent > t.storage_numel {
             return Err(bad(format!(
@@ -321,11 +317,11 @@ pub(crate) fn write_safetensors(
         .map(|t| {
             safetensors::tensor::TensorView::new(t.dtype, t.shape.clone(), &t.data)
                 .map(|v| (t.name.as_str(), v))
-                .map_err(|e| err(out, format!("tensor '{}': {e}", t.name)))
+                .map_err(|e| Error::convert(out, format!("tensor '{}': {e}", t.name)))
         })
         .collect::<Result<Vec<_>>>()?;
     let bytes = safetensors::tensor::serialize(views, Some(metadata.into_iter().collect()))
-        .map_err(|e| err(out, format!("cannot serialize: {e}")))?;
+        .map_err(|e| Error::convert(out, format!("cannot serialize: {e}")))?;
     std::fs::write(out, bytes).map_err(|source| Error::Io {
         path: out.to_path_buf(),
         source,

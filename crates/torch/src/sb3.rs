@@ -70,13 +70,6 @@ pub struct Sb3Info {
     pub quantiles: Option<usize>,
 }
 
-fn bad(path: &Path, reason: impl Into<String>) -> Error {
-    Error::Convert {
-        path: path.to_path_buf(),
-        reason: reason.into(),
-    }
-}
-
 /// Whether a zip's entries are an SB3 model archive's.
 pub(crate) fn is_sb3(names: &[String]) -> bool {
     names.iter().any(|n| n == "data") && names.iter().any(|n| n == "policy.pth")
@@ -128,22 +121,22 @@ fn all_equal(v: &Json, want: f64) -> bool {
 
 /// Parse `data` of the archive at `path`.
 pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
-    let data: Json =
-        serde_json::from_slice(text).map_err(|e| bad(path, format!("its `data` entry is not JSON: {e}")))?;
+    let data: Json = serde_json::from_slice(text)
+        .map_err(|e| Error::convert(path, format!("its `data` entry is not JSON: {e}")))?;
     let field = |v: &Json, k: &str| v.get(k).cloned().unwrap_or(Json::Null);
     let module = field(&field(&data, "policy_class"), "__module__");
     let module = module.as_str().ok_or_else(|| {
-        bad(
+        Error::convert(
             path,
             "its `data` has no policy_class.__module__: which algorithm saved it?",
         )
     })?;
-    let algorithm = algorithm(module).map_err(|e| bad(path, e))?;
+    let algorithm = algorithm(module).map_err(|e| Error::convert(path, e))?;
     let obs = field(&data, "observation_space");
     let obs_type = field(&obs, ":type:");
     let obs_type = obs_type.as_str().unwrap_or("an unknown space");
     if !obs_type.contains("spaces.box.Box") {
-        return Err(bad(
+        return Err(Error::convert(
             path,
             format!(
                 "its observation space is {obs_type}: legible reads Box observations (arrays), \
@@ -154,7 +147,7 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
     let observation_shape: Vec<usize> = field(&obs, "_shape")
         .as_array()
         .and_then(|a| a.iter().map(|d| d.as_u64().map(|d| d as usize)).collect())
-        .ok_or_else(|| bad(path, "its observation space has no readable _shape"))?;
+        .ok_or_else(|| Error::convert(path, "its observation space has no readable _shape"))?;
     let observation_dtype = field(&obs, "dtype").as_str().unwrap_or("float32").to_string();
     let act = field(&data, "action_space");
     let act_type = field(&act, ":type:");
@@ -163,7 +156,7 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
         .filter(|_| act_type.contains("spaces.discrete.Discrete"))
         .filter(|&n| n >= 1.0 && n.fract() == 0.0)
         .ok_or_else(|| {
-            bad(
+            Error::convert(
                 path,
                 format!("its action space is {act_type}, not a Discrete space with n actions"),
             )
@@ -174,11 +167,13 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
             a.iter()
                 .map(|d| d.as_u64().map(|d| d as usize))
                 .collect::<Option<Vec<usize>>>()
-                .ok_or_else(|| bad(path, "policy_kwargs.net_arch is not a list of layer widths"))?,
+                .ok_or_else(|| {
+                    Error::convert(path, "policy_kwargs.net_arch is not a list of layer widths")
+                })?,
         ),
         Json::Null => None,
         other => {
-            return Err(bad(
+            return Err(Error::convert(
                 path,
                 format!("policy_kwargs.net_arch is {other}, not a list of widths"),
             ))
@@ -227,17 +222,17 @@ pub(crate) fn read<R: Read + std::io::Seek>(
     let mut entry = |name: &str| -> Result<Vec<u8>> {
         let mut e = zip
             .by_name(name)
-            .map_err(|e| bad(path, format!("SB3 archive entry {name}: {e}")))?;
+            .map_err(|e| Error::convert(path, format!("SB3 archive entry {name}: {e}")))?;
         // A compressed entry may be larger than the file, not absurdly so.
         if e.size() > file_len.saturating_mul(1024) {
-            return Err(bad(
+            return Err(Error::convert(
                 path,
                 format!("SB3 archive entry {name} claims {} bytes", e.size()),
             ));
         }
         let mut buf = Vec::new();
         e.read_to_end(&mut buf).map_err(|err| {
-            bad(
+            Error::convert(
                 path,
                 format!("SB3 archive entry {name}: {err} (truncated or corrupt?)"),
             )

@@ -71,18 +71,6 @@ fn parse_cpu_list(list: &str) -> Option<Vec<usize>> {
     Some(cpus)
 }
 
-/// `simd avx512 (detected avx512), 2 threads, Intel(R) Xeon(R) ...`: what
-/// the CLI prints and the server reports.
-pub fn summary() -> String {
-    format!(
-        "simd {} (detected {}), {} threads, {}",
-        super::simd::level(),
-        super::simd::SimdLevel::detect(),
-        super::threads::max_threads(),
-        cpu_model().unwrap_or_else(|| "unknown CPU".into())
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

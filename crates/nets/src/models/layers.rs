@@ -19,7 +19,7 @@ use candle_core::{DType, Module, Tensor};
 use candle_nn::{Conv2d, Linear};
 
 use legible_core::engine::conv::HostConv2d;
-use legible_core::engine::dense::PackedDense;
+use legible_core::engine::dense::{Input, Output, PackedDense};
 use legible_core::engine::host;
 use legible_onnx::ops::activation::Activation;
 
@@ -159,11 +159,11 @@ impl DenseStack {
         let (rows, _) = xs.dims2().ok()?;
         let xs = xs.contiguous().ok()?;
         let out = host::with_f32(&xs, |x| {
-            let mut cur: Vec<f32> = Vec::new();
+            let (mut cur, mut next) = (Vec::new(), Vec::new());
             for (i, layer) in packed.iter().enumerate() {
                 let input = if i == 0 { x } else { cur.as_slice() };
-                let next = layer.run_new(input, rows);
-                cur = next;
+                layer.run(Input::strided(input, layer.k(), rows), Output::vec(&mut next));
+                std::mem::swap(&mut cur, &mut next);
             }
             cur
         })?;
@@ -202,7 +202,8 @@ mod tests {
     use candle_nn::Conv2dConfig;
 
     // Deterministic values in [-1, 1), and the largest |a - b|.
-    use legible_onnx::ops::conv::test_util::{max_abs_diff as max_diff, random as randn};
+    use legible_onnx::ops::conv::test_util::random as randn;
+    use legible_testing::max_abs_diff as max_diff;
 
     #[test]
     fn frozen_conv_matches_candle() {

@@ -463,5 +463,4 @@ impl Architecture for PaperTunnelConfig {
 }
 
 #[cfg(test)]
-#[path = "paper_tunnel_tests.rs"]
 mod tests;

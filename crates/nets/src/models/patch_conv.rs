@@ -125,7 +125,7 @@ mod tests {
     use candle_core::{DType, Var};
     use candle_nn::Conv2dConfig;
 
-    use legible_onnx::ops::conv::test_util::max_abs_diff as max_diff;
+    use legible_testing::max_abs_diff as max_diff;
 
     /// Outputs and both gradients match candle's `conv2d` (NCHW), across
     /// strides, paddings and kernels that do and do not tile the input.

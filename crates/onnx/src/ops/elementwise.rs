@@ -6,6 +6,7 @@
 //! evaluated symbolically at plan time (`dims.rs`), so PyTorch's shape
 //! arithmetic (`x.size(0) * 64`, `size // 2`) folds away at load time.
 
+mod bin;
 mod binary;
 mod dims;
 #[cfg(test)]

@@ -10,7 +10,7 @@ use candle_core::{DType, Tensor};
 use super::activation::Activation;
 use super::{broadcast_shapes, Absorb, BuildCtx, Built, Kernel, KernelInfo, Registry, RunCtx};
 use crate::fact::{Dim, Fact};
-use legible_core::engine::dense::{self, DenseLayer, PackedDense};
+use legible_core::engine::dense::{self, DenseLayer, Input, Output, PackedDense};
 use legible_core::engine::gemv::gemv_row;
 use legible_core::engine::host;
 use legible_core::error::Result;
@@ -102,7 +102,9 @@ impl Linear {
                     self.packed.get_or_init(|| packed)
                 }
             };
-            return Ok(packed.run_split_k_new(x, rows));
+            let mut out = Vec::new();
+            packed.run(Input::strided(x, k, rows), Output::vec(&mut out).split_k());
+            return Ok(out);
         }
         // One row of a small layer: start from the bias (or zeros), then
         // the GEMV accumulates into it.

@@ -24,7 +24,7 @@ use candle_core::{DType, Tensor, D};
 
 use crate::fact::{Dim, Fact};
 use crate::ops::{BuildCtx, Built, Kernel, KernelInfo, Registry, RunCtx};
-use legible_core::engine::dense::PackedDense;
+use legible_core::engine::dense::{Input, Output, PackedDense};
 use legible_core::engine::vmath;
 use legible_core::error::Result;
 
@@ -261,7 +261,7 @@ impl Recurrent {
         for t in time_steps(t_len, d.reverse) {
             match b {
                 // Batches through the packed kernel; one row is a GEMV.
-                2.. => w.dense.run(h, hs, b, &mut hr, g),
+                2.. => w.dense.run(Input::strided(h, hs, b), Output::to(&mut hr, g)),
                 _ => {
                     for bi in 0..b {
                         let hrow = &h[bi * hs..(bi + 1) * hs];
@@ -721,5 +721,4 @@ pub(crate) fn register(r: &mut Registry) {
 }
 
 #[cfg(test)]
-#[path = "recurrent_tests.rs"]
 mod tests;

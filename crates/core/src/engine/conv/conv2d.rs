@@ -2,10 +2,11 @@
 //! `Conv2dConfig`, what the safetensors convolutional architectures'
 //! frozen layers (`legible_nets::models::layers`) run.
 
+use crate::kernel_bail;
 use candle_core::{DType, Device, Tensor};
 
 use super::geometry::{AutoPad, Window};
-use super::host::{msg, HostConv};
+use super::host::HostConv;
 use crate::activation::Activation;
 use crate::engine::host::{is_cpu_f32, to_f32_vec};
 
@@ -33,7 +34,7 @@ impl HostConv2d {
             Some(b) => {
                 let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?.flatten_all()?;
                 if b.elem_count() != m {
-                    return Err(msg(format!("bias {:?} for {m} output channels", b.dims())));
+                    kernel_bail!("bias {:?} for {m} output channels", b.dims());
                 }
                 Some(to_f32_vec(&b)?)
             }
@@ -70,12 +71,12 @@ impl HostConv2d {
     /// `x` `[N, C, H, W]` f32 on the CPU (any layout) to `[N, M, OH, OW]`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         if x.rank() != 4 || !is_cpu_f32(x) {
-            return Err(msg(format!(
+            kernel_bail!(
                 "HostConv2d takes a 4-D f32 CPU tensor, got {:?} {:?} on {:?}",
                 x.dtype(),
                 x.dims(),
                 x.device()
-            )));
+            );
         }
         self.0.run(x)
     }

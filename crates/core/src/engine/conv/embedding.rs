@@ -20,6 +20,8 @@
 //! `taps x D x M` multiply-adds, and the embedded grid is never
 //! materialised.
 
+use crate::error::kernel_error;
+use crate::kernel_bail;
 use candle_core::{Device, Tensor};
 
 use super::geometry::Axis;
@@ -43,10 +45,6 @@ pub struct HostEmbeddingConv {
     base: Vec<f32>,
     act: Option<Activation>,
     channels_last_out: bool,
-}
-
-fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
 }
 
 impl HostEmbeddingConv {
@@ -172,7 +170,7 @@ impl HostEmbeddingConv {
                     .find(|&&v| !(-(vocab as i64)..vocab as i64).contains(&v))
                     .copied()
                     .unwrap_or_default();
-                Err(msg(format!(
+                Err(kernel_error(format!(
                     "Gather index {v} is out of range for an axis of size {vocab}"
                 )))
             }
@@ -188,7 +186,7 @@ impl HostEmbeddingConv {
         let (h, w) = (self.ah.input, self.aw.input);
         let (oh, ow, m) = (self.ah.out, self.aw.out, self.m);
         if cells.len() != n * h * w {
-            return Err(msg(format!("cells {:?} hold {} values", [n, h, w], cells.len())));
+            kernel_bail!("cells {:?} hold {} values", [n, h, w], cells.len());
         }
         let per_out = oh * ow * m;
         let mut nhwc = vec![0f32; n * per_out];

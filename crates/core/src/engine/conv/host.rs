@@ -28,13 +28,16 @@
 //! `HostConv2d` (`conv2d.rs`) is the same kernel behind candle-nn's
 //! `Conv2dConfig`, for the safetensors architectures.
 
+use crate::error::kernel_error;
+use crate::kernel_bail;
 use std::sync::{Mutex, OnceLock};
 
 use candle_core::{Device, Tensor};
 
 use super::geometry::Window;
 use super::im2col::im2col;
-use super::rows::{ConvWeights, Order, RowsConv};
+use super::layout::Order;
+use super::rows::{ConvWeights, RowsConv};
 use crate::activation::Activation;
 use crate::engine::host::with_contiguous_f32;
 
@@ -122,10 +125,6 @@ impl std::fmt::Debug for HostConv {
         }
         Ok(())
     }
-}
-
-pub(super) fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
 }
 
 impl HostConv {
@@ -271,13 +270,10 @@ impl HostConv {
     fn run_rows(&self, x: &Tensor, rows: &RowsConv, channels_last: bool) -> candle_core::Result<Tensor> {
         let x = if channels_last { x.clone() } else { x.contiguous()? };
         let (n, c, h, w) = self.nchw(&x);
-        let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
+        let [ah, aw] = self.window.axes(h, w).map_err(kernel_error)?;
         let (m, cg) = (self.c_out, self.c_in_group);
         if c != cg {
-            return Err(msg(format!(
-                "input {:?} has {c} channels; the weights expect {cg}",
-                x.dims()
-            )));
+            kernel_bail!("input {:?} has {c} channels; the weights expect {cg}", x.dims());
         }
         let order = if channels_last { Order::Nhwc } else { Order::Nchw };
         let p = ah.out * aw.out;
@@ -285,7 +281,7 @@ impl HostConv {
         let scratch: &mut Scratch = &mut buffers;
         let (storage, layout) = x.storage_and_layout();
         let candle_core::Storage::Cpu(cpu) = &*storage else {
-            return Err(msg("host fast path needs a CPU tensor"));
+            kernel_bail!("host fast path needs a CPU tensor");
         };
         let data = &cpu.as_slice::<f32>()?[layout.start_offset()..][..n * c * h * w];
         let spatial = if self.window.rank == 1 {
@@ -339,11 +335,11 @@ impl HostConv {
     /// NCHW output, or a channels-last view of NHWC memory when asked.
     pub fn run(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         if x.rank() != self.window.rank + 2 {
-            return Err(msg(format!(
+            kernel_bail!(
                 "Conv expects a rank-{} input, got {:?}",
                 self.window.rank + 2,
                 x.dims()
-            )));
+            );
         }
         let weight = self.weight.as_slice();
         let channels_last = is_channels_last(x);
@@ -352,22 +348,19 @@ impl HostConv {
         }
         let x = x.contiguous()?;
         let (n, c, h, w) = self.nchw(&x);
-        let [ah, aw] = self.window.axes(h, w).map_err(msg)?;
+        let [ah, aw] = self.window.axes(h, w).map_err(kernel_error)?;
         let g = self.group;
         let (m, cg) = (self.c_out, self.c_in_group);
         if c != cg * g {
-            return Err(msg(format!(
+            kernel_bail!(
                 "input {:?} has {c} channels; the weights expect {} (group {g})",
                 x.dims(),
                 cg * g
-            )));
+            );
         }
         let kk = cg * ah.kernel * aw.kernel;
         if weight.len() != m * kk {
-            return Err(msg(format!(
-                "Conv weights hold {} values, expected {m}x{kk}",
-                weight.len()
-            )));
+            kernel_bail!("Conv weights hold {} values, expected {m}x{kk}", weight.len());
         }
         let mg = m / g;
         let p = ah.out * aw.out;

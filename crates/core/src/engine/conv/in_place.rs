@@ -15,8 +15,8 @@ use std::mem::MaybeUninit;
 use std::ops::Range;
 
 use super::geometry::Axis;
-use super::rows::{panel_width, Order};
-use crate::engine::dense::{Gather, PackedDense};
+use super::layout::{panel_width, Order};
+use crate::engine::dense::{Gather, Input, Output, PackedDense};
 
 /// Where a conv's positions and taps are in one (padded) image.
 #[derive(Debug)]
@@ -132,11 +132,9 @@ impl InPlace {
                 segments: &self.segments,
                 run: self.run,
             };
-            dense.run_gathered_uninit(
-                &gather,
-                &mut out[img * p * width..][..p * width],
-                width,
-                ps.clone(),
+            dense.run(
+                Input::gathered(gather),
+                Output::uninit(&mut out[img * p * width..][..p * width], width).panels(ps.clone()),
             );
         }
     }

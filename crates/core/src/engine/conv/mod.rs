@@ -18,6 +18,7 @@ mod geometry;
 mod host;
 mod im2col;
 mod in_place;
+mod layout;
 mod rows;
 
 pub use conv2d::HostConv2d;

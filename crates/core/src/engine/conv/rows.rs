@@ -27,6 +27,8 @@ use std::sync::{Arc, Mutex};
 
 use super::geometry::Axis;
 use super::in_place::InPlace;
+use super::layout::panel_width;
+use super::layout::Order;
 use crate::activation::Activation;
 use crate::engine::dense::PackedDense;
 use crate::engine::threads;
@@ -34,15 +36,6 @@ use crate::error::Error;
 
 /// Input shapes whose geometry a conv keeps.
 const GEOMETRIES: usize = 8;
-
-/// The input's memory order.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(super) enum Order {
-    /// `[N, C, H, W]`, contiguous.
-    Nchw,
-    /// `[N, H, W, C]`, contiguous (an NCHW tensor with channels-last strides).
-    Nhwc,
-}
 
 /// The transposed weights, packed for both patch orders.
 #[derive(Debug)]
@@ -235,9 +228,4 @@ impl RowsConv {
         self.geometry(order, cg, (ah, aw))
             .run(dense, x, (order, cg), n, (ah, aw), out, scratch, ps)
     }
-}
-
-/// Output channels of panels `ps` (16 each) of an `m`-channel layer.
-pub(super) fn panel_width(m: usize, ps: &Range<usize>) -> usize {
-    m.min(ps.end * 16).saturating_sub(ps.start * 16)
 }

@@ -106,12 +106,13 @@ impl Gather<'_> {
         }
     }
 }
-/// Weights from which [`PackedDense::run_split_k`] splits K, and from which
+/// Weights from which [`Output::split_k`] splits K, and from which
 /// `Linear` runs one row through the packed kernel: 1 MiB, past what stays
 /// in cache between calls.
 pub const SPLIT_K_FLOATS: usize = 1 << 18;
 
-/// A dense layer with host weights, ready for [`PackedDense::run`].
+/// A dense layer with host weights, ready for [`PackedDense::run`], the
+/// one entry ([`Input`] rows, an [`Output`]).
 #[derive(Debug, Clone)]
 pub struct PackedDense {
     k: usize,
@@ -181,10 +182,77 @@ impl PackedDense {
         self.m
     }
 
-    /// `out[r * out_stride + j] = act(sum_i x[r * x_stride + i] W[i, j] + b[j])`
-    /// for `r < rows`, `j < m`. The rest of `out` is left alone.
-    pub fn run(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32], out_stride: usize) {
-        self.run_panels(x, x_stride, rows, out, out_stride, false, 0..self.n_panels())
+    /// The one entry: `out[r * stride + j] = act(sum_i x_r[i] W[i, j] + b[j])`
+    /// for each row `x_r` of `input` and every column `j` the call covers
+    /// (every column, or the panels [`Output::panels`] names, written from
+    /// column 0); the rest of the output is left alone. [`Output`] says
+    /// where and how: an initialised slice, memory that need not be
+    /// initialised, or a `Vec` the call sizes to `[rows, M]`; accumulating
+    /// into what the output holds instead of starting from the bias; K
+    /// split across threads for a few rows of a large layer.
+    ///
+    /// Panics when the input's rows are not K long inside its buffer or the
+    /// output is too short for them (a caller's bug, not a user's input).
+    pub fn run(&self, input: Input<'_>, output: Output<'_>) {
+        let Output {
+            target,
+            stride,
+            accumulate,
+            panels,
+            split_k,
+        } = output;
+        let rows = input.rows;
+        let contiguous = matches!(input.lhs, Rows::Strided { stride, .. } if stride == self.k);
+        match target {
+            Target::Vec(v) => {
+                assert!(
+                    !accumulate && panels.is_none(),
+                    "a Vec output is a fresh [rows, M] buffer"
+                );
+                let n = rows * self.m;
+                v.clear();
+                if let (true, true, Rows::Strided { x, .. }) = (split_k, contiguous, input.lhs) {
+                    if self.split_k_block(rows).is_some() {
+                        v.resize(n, 0.0);
+                        return self.run_split_k(x, rows, v);
+                    }
+                }
+                v.reserve(n);
+                // The kernel writes every float of the first `n` before
+                // anything reads one (no `accumulate`), so the buffer is not
+                // zero-filled first (at batch 256 that fill was 6-8% of a
+                // CartPole MLP's call).
+                self.run_rows(
+                    &input.lhs,
+                    rows,
+                    OutBuf::from(&mut v.spare_capacity_mut()[..n]),
+                    self.m,
+                    false,
+                    0..self.n_panels(),
+                );
+                // SAFETY: `run_rows` wrote columns `0..m` of rows `0..rows`
+                // at stride `m`: the first `n` floats.
+                unsafe { v.set_len(n) };
+            }
+            Target::Slice { buf, init } => {
+                assert!(init || !accumulate, "accumulating into uninitialised memory");
+                if let (true, true, true, Rows::Strided { x, .. }) = (
+                    split_k && init && !accumulate && panels.is_none(),
+                    contiguous,
+                    stride == self.m,
+                    input.lhs,
+                ) {
+                    if self.split_k_block(rows).is_some() {
+                        // SAFETY: an initialised `&mut [f32]` made the buffer
+                        // (`init`), borrowed for this call.
+                        let out = unsafe { std::slice::from_raw_parts_mut(buf.ptr, buf.len) };
+                        return self.run_split_k(x, rows, out);
+                    }
+                }
+                let ps = panels.unwrap_or(0..self.n_panels());
+                self.run_rows(&input.lhs, rows, buf, stride, accumulate, ps)
+            }
+        }
     }
 
     /// The rows of W in `ks` and the column panels in `ps` only (output
@@ -195,7 +263,7 @@ impl PackedDense {
     ///
     /// # Safety
     /// `lhs`, `rows`, `out` and `out_stride` have been checked against the
-    /// layer's `k` and `m` (as `run_panels` does): every row of `lhs` holds
+    /// layer's `k` and `m` (as `run_rows` does): every row of `lhs` holds
     /// `k` values and `out` holds `rows` rows of `out_stride >= m` floats,
     /// initialised where the call reads them (with `accumulate`).
     #[inline(always)]
@@ -211,7 +279,7 @@ impl PackedDense {
         (ks, ps): (std::ops::Range<usize>, std::ops::Range<usize>),
         finish: bool,
     ) {
-        // SAFETY: the pointer arithmetic below stays inside `lhs`, the packed panels and `out`, whose sizes `run_panels` checked against `rows`, `k` and `out_stride`.
+        // SAFETY: the pointer arithmetic below stays inside `lhs`, the packed panels and `out`, whose sizes `run_rows` checked against `rows`, `k` and `out_stride`.
         unsafe {
             let n_panels = ps.end;
             let width = self.m.min(ps.end * LANES) - ps.start * LANES;
@@ -299,74 +367,6 @@ impl PackedDense {
         self.m.div_ceil(LANES)
     }
 
-    /// [`PackedDense::run`] for the output columns of panels `ps` only,
-    /// written from column 0 of `out` (`out_stride` at least their width),
-    /// or with `accumulate` adding `x W` to what `out` holds instead of to
-    /// the bias (the activation is applied to the sum).
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn run_panels(
-        &self,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        out: &mut [f32],
-        out_stride: usize,
-        accumulate: bool,
-        ps: std::ops::Range<usize>,
-    ) {
-        self.run_rows(
-            &Rows::Strided { x, stride: x_stride },
-            rows,
-            OutBuf::from(out),
-            out_stride,
-            accumulate,
-            ps,
-        )
-    }
-
-    /// [`PackedDense::run_panels`] for `g.starts.len()` rows read in place
-    /// from `g.x` (see [`Gather`]), accumulating or not: the in-place conv
-    /// runs [`PackedDense::run_gathered_uninit`]; the tests check both
-    /// against strided rows.
-    #[cfg(test)]
-    pub(crate) fn run_gathered(
-        &self,
-        g: &Gather,
-        out: &mut [f32],
-        out_stride: usize,
-        accumulate: bool,
-        ps: std::ops::Range<usize>,
-    ) {
-        self.run_rows(
-            &Rows::Gathered(*g),
-            g.starts.len(),
-            OutBuf::from(out),
-            out_stride,
-            accumulate,
-            ps,
-        )
-    }
-
-    /// [`PackedDense::run_gathered`] without `accumulate`, into memory that
-    /// need not be initialised: when it returns, the panels' columns of
-    /// every row are written (as for [`PackedDense::run_uninit`]).
-    pub(crate) fn run_gathered_uninit(
-        &self,
-        g: &Gather,
-        out: &mut [std::mem::MaybeUninit<f32>],
-        out_stride: usize,
-        ps: std::ops::Range<usize>,
-    ) {
-        self.run_rows(
-            &Rows::Gathered(*g),
-            g.starts.len(),
-            OutBuf::from(out),
-            out_stride,
-            false,
-            ps,
-        )
-    }
-
     /// The checks and dispatch of every call but `run_split_k`'s parts:
     /// that each of `lhs`'s `rows` rows holds `k` values inside its buffer
     /// and that `out` holds `rows` rows of the panels' width. `out` may be
@@ -425,63 +425,13 @@ impl PackedDense {
         (threads > 1 && block >= 256 && block < k).then_some(block)
     }
 
-    /// [`PackedDense::run`] of `x`'s `rows` rows (`k` apart) into a new
-    /// `[rows, m]` buffer. The kernel writes every float of it before
-    /// anything reads one, so the buffer is not zero-filled first (at batch
-    /// 256 that fill was 6-8% of a CartPole MLP's call).
-    pub fn run_new(&self, x: &[f32], rows: usize) -> Vec<f32> {
-        let n = rows * self.m;
-        let mut out = Vec::with_capacity(n);
-        self.run_uninit(x, self.k, rows, &mut out.spare_capacity_mut()[..n], self.m);
-        // SAFETY: `run_uninit` wrote columns `0..m` of rows `0..rows` at
-        // stride `m`: the first `n` floats.
-        unsafe { out.set_len(n) };
-        out
-    }
-
-    /// [`PackedDense::run_split_k`] into a new `[rows, m]` buffer: as
-    /// [`PackedDense::run_new`] when K is not split.
-    pub fn run_split_k_new(&self, x: &[f32], rows: usize) -> Vec<f32> {
-        if self.split_k_block(rows).is_none() {
-            return self.run_new(x, rows);
-        }
-        let mut out = vec![0f32; rows * self.m];
-        self.run_split_k(x, rows, &mut out);
-        out
-    }
-
-    /// [`PackedDense::run`] into memory that need not be initialised: when
-    /// it returns, `out[r * out_stride + j]` holds its value for every
-    /// `r < rows`, `j < m` (and nothing else was written), so a caller that
-    /// covers a buffer's every float with such calls (a policy set's
-    /// column blocks) may then take it as initialised without a zero fill.
-    pub fn run_uninit(
-        &self,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        out: &mut [std::mem::MaybeUninit<f32>],
-        out_stride: usize,
-    ) {
-        // Without `accumulate` nothing of `out` is read before the first K
-        // block has written it (`run_range`).
-        self.run_rows(
-            &Rows::Strided { x, stride: x_stride },
-            rows,
-            OutBuf::from(out),
-            out_stride,
-            false,
-            0..self.n_panels(),
-        )
-    }
-
     /// [`PackedDense::run`] for a few rows of a layer too large for the
     /// cache (the Nature CNN's 3136 x 512 at batch 8), with K split across
     /// up to `parts` threads: each streams a contiguous block of every
     /// panel into a partial sum, the partials are added and the activation
     /// applied after. Memory bound, so each core brings its own bandwidth;
     /// the batch split (`engine::chunks`) does not cover so few rows.
-    pub fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+    fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
         let (k, m) = (self.k, self.m);
         if let Some(block) = self.split_k_block(rows) {
             assert!(
@@ -532,7 +482,127 @@ impl PackedDense {
             }
             return;
         }
-        self.run(x, k, rows, out, m);
+        self.run_rows(
+            &Rows::Strided { x, stride: k },
+            rows,
+            OutBuf::from(out),
+            m,
+            false,
+            0..self.n_panels(),
+        );
+    }
+}
+
+/// The rows a [`PackedDense::run`] call multiplies.
+#[derive(Clone, Copy)]
+pub struct Input<'a> {
+    lhs: Rows<'a>,
+    rows: usize,
+}
+
+impl<'a> Input<'a> {
+    /// `rows` rows of `x`, row `r` at `x[r * stride..][..K]` (a policy
+    /// set's block of columns of a shared buffer has `stride > K`).
+    pub fn strided(x: &'a [f32], stride: usize, rows: usize) -> Self {
+        Input {
+            lhs: Rows::Strided { x, stride },
+            rows,
+        }
+    }
+
+    /// One row per `g.starts` entry, read in place as runs of `g.x` (see
+    /// [`Gather`]: how a conv reads its receptive fields).
+    pub(crate) fn gathered(g: Gather<'a>) -> Self {
+        Input {
+            lhs: Rows::Gathered(g),
+            rows: g.starts.len(),
+        }
+    }
+}
+
+/// Where and how a [`PackedDense::run`] call writes.
+pub struct Output<'a> {
+    target: Target<'a>,
+    stride: usize,
+    accumulate: bool,
+    panels: Option<std::ops::Range<usize>>,
+    split_k: bool,
+}
+
+enum Target<'a> {
+    Slice { buf: OutBuf<'a>, init: bool },
+    Vec(&'a mut Vec<f32>),
+}
+
+impl<'a> Output<'a> {
+    /// Row `r` of the output at `out[r * stride..]` (`stride >= M`, or the
+    /// panels' width with [`Output::panels`]).
+    pub fn to(out: &'a mut [f32], stride: usize) -> Self {
+        Self::with(
+            Target::Slice {
+                buf: OutBuf::from(out),
+                init: true,
+            },
+            stride,
+        )
+    }
+
+    /// [`Output::to`] into memory that need not be initialised: when the
+    /// call returns, every float it covers is written (and nothing else),
+    /// so a caller that covers a buffer's every float with such calls (a
+    /// policy set's column blocks, threads' panels of one conv image) may
+    /// take it as initialised without a zero fill. Not with
+    /// [`Output::accumulate`].
+    pub fn uninit(out: &'a mut [std::mem::MaybeUninit<f32>], stride: usize) -> Self {
+        Self::with(
+            Target::Slice {
+                buf: OutBuf::from(out),
+                init: false,
+            },
+            stride,
+        )
+    }
+
+    /// A fresh `[rows, M]` buffer in `out` (cleared, grown as needed, not
+    /// zero-filled first): a caller that keeps the `Vec` allocates once.
+    pub fn vec(out: &'a mut Vec<f32>) -> Self {
+        Self::with(Target::Vec(out), 0)
+    }
+
+    fn with(target: Target<'a>, stride: usize) -> Self {
+        Output {
+            target,
+            stride,
+            accumulate: false,
+            panels: None,
+            split_k: false,
+        }
+    }
+
+    /// Add `x W` to what the output holds instead of to the bias (the
+    /// activation is applied to the sum).
+    pub fn accumulate(mut self, yes: bool) -> Self {
+        self.accumulate = yes;
+        self
+    }
+
+    /// Only the output columns of 16-column panels `ps`, written from
+    /// column 0 of the output (how threads share one image's conv).
+    pub fn panels(mut self, ps: std::ops::Range<usize>) -> Self {
+        self.panels = Some(ps);
+        self
+    }
+
+    /// Let a few rows of a layer too large for the cache (the Nature
+    /// CNN's 3136 x 512 at batch 8) split K across threads: each streams a
+    /// contiguous block of every panel into a partial sum, the partials
+    /// are added and the activation applied after. Only for contiguous
+    /// rows into a whole initialised `[rows, M]` output; otherwise (and
+    /// when the layer or the call is too small to gain) the call runs on
+    /// this thread.
+    pub fn split_k(mut self) -> Self {
+        self.split_k = true;
+        self
     }
 }
 
@@ -573,9 +643,9 @@ impl WithSimd for RangeCall<'_, '_> {
 }
 
 /// Where a call writes: `len` floats at `ptr`, borrowed mutably for `'a`,
-/// from an initialised slice or from a buffer's spare capacity (which a
-/// call that does not accumulate writes whole before anything reads it:
-/// see [`PackedDense::run_new`]).
+/// from an initialised slice or from memory that need not be initialised
+/// (which a call that does not accumulate writes whole before anything
+/// reads it).
 #[derive(Clone, Copy)]
 struct OutBuf<'a> {
     ptr: *mut f32,

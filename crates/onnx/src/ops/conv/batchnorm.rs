@@ -14,6 +14,7 @@
 //! variance outputs of older opsets) is refused.
 
 use candle_core::{DType, Device, Tensor};
+use legible_core::kernel_bail;
 
 use super::super::activation::Activation;
 use super::super::{Absorb, BuildCtx, Built, Kernel, RunCtx};
@@ -21,10 +22,6 @@ use super::{is_float, to_host_f64};
 use crate::fact::{Dim, Fact};
 use legible_core::engine::host::{is_cpu_f32, with_contiguous_f32};
 use legible_core::error::Result;
-
-fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
-}
 
 pub(super) struct BatchNormKernel {
     /// `y = a * x + b`, `a`/`b` shaped `[1, C, 1, ...]` (or `[1, C, D...]`
@@ -172,9 +169,7 @@ impl BatchNormKernel {
     fn shaped(&self, t: &Tensor, rank: usize) -> candle_core::Result<Tensor> {
         let mut dims = t.dims().to_vec();
         if dims.len() > rank {
-            return Err(msg(format!(
-                "input rank {rank} is too small for parameters {dims:?}"
-            )));
+            kernel_bail!("input rank {rank} is too small for parameters {dims:?}");
         }
         dims.resize(rank, 1);
         t.reshape(dims)
@@ -185,10 +180,7 @@ impl BatchNormKernel {
         let dims = x.dims().to_vec();
         let c = dims[1];
         if c != a.len() {
-            return Err(msg(format!(
-                "input {dims:?} has {c} channels, the parameters {}",
-                a.len()
-            )));
+            kernel_bail!("input {dims:?} has {c} channels, the parameters {}", a.len());
         }
         let plane: usize = dims[2..].iter().product();
         let mut out = vec![0f32; x.elem_count()];
@@ -215,10 +207,7 @@ impl Kernel for BatchNormKernel {
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = &inputs[0];
         if x.rank() < 2 {
-            return Err(msg(format!(
-                "expects an input of rank 2 or more, got {:?}",
-                x.dims()
-            )));
+            kernel_bail!("expects an input of rank 2 or more, got {:?}", x.dims());
         }
         if let (Some((a, b)), false, true) = (&self.host, self.force_candle, is_cpu_f32(x)) {
             if x.dim(1)? == a.len() {
@@ -319,11 +308,7 @@ impl Kernel for DynamicBatchNorm {
             let mut dims = vec![1];
             dims.extend_from_slice(t.dims());
             if dims.len() > rank {
-                return Err(msg(format!(
-                    "parameters {:?} do not fit input {:?}",
-                    t.dims(),
-                    x.dims()
-                )));
+                kernel_bail!("parameters {:?} do not fit input {:?}", t.dims(), x.dims());
             }
             dims.resize(rank, 1);
             t.to_dtype(x.dtype())?.reshape(dims)

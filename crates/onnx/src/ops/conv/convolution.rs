@@ -19,6 +19,8 @@
 //! dilations by dilating the kernel with zeros.
 
 use candle_core::{DType, Tensor};
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
 use super::super::activation::Activation;
 use super::super::{Absorb, BuildCtx, Built, Kernel, KernelInfo, Rewrite, RunCtx};
@@ -245,10 +247,6 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(ConvKernel, Vec<usize>, Ve
     Ok((kernel, inputs, vec![Fact::new(x.dtype, out_shape)]))
 }
 
-fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
-}
-
 impl Kernel for ConvKernel {
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = &inputs[0];
@@ -265,11 +263,11 @@ impl Kernel for ConvKernel {
             None
         };
         if x.rank() != self.window.rank + 2 {
-            return Err(msg(format!(
+            kernel_bail!(
                 "Conv expects a rank-{} input, got {:?}",
                 self.window.rank + 2,
                 x.dims()
-            )));
+            );
         }
         let y = match (&self.host, b_rt) {
             (Some(host), None) if !self.force_candle && is_cpu_f32(x) => host.run(x)?,
@@ -443,28 +441,24 @@ impl ConvKernel {
             (Some(w), _) if one_d => w.unsqueeze(2)?,
             (Some(w), _) => w.clone(),
             (None, Some(w)) => w.clone(),
-            (None, None) => return Err(msg("Conv has no weights")),
+            (None, None) => return Err(kernel_error("Conv has no weights")),
         };
         if w.rank() != 4 {
-            return Err(msg(format!(
-                "W {:?} has the wrong rank for input {:?}",
-                w.dims(),
-                x.dims()
-            )));
+            kernel_bail!("W {:?} has the wrong rank for input {:?}", w.dims(), x.dims());
         }
         w = w.to_device(x.device())?.to_dtype(x.dtype())?;
         let (_, c, h, wd) = x4.dims4()?;
         let (m, cg, _, _) = w.dims4()?;
         if c != cg * self.group {
-            return Err(msg(format!(
+            kernel_bail!(
                 "input {:?} has {c} channels; W {:?} with group {} expects {}",
                 x.dims(),
                 w.dims(),
                 self.group,
                 cg * self.group
-            )));
+            );
         }
-        let [ah, aw] = self.window.axes(h, wd).map_err(msg)?;
+        let [ah, aw] = self.window.axes(h, wd).map_err(kernel_error)?;
         let symmetric =
             ah.pad_begin == ah.pad_end && aw.pad_begin == aw.pad_end && ah.pad_begin == aw.pad_begin;
         let (xp, pad) = if symmetric {
@@ -541,5 +535,4 @@ fn dilate_kernel(w: &Tensor, dh: usize, dw: usize) -> candle_core::Result<Tensor
 }
 
 #[cfg(test)]
-#[path = "convolution_tests.rs"]
 mod tests;

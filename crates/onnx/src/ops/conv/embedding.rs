@@ -25,6 +25,8 @@
 //! table and offset and reads the cells.
 
 use candle_core::Tensor;
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
 use super::super::activation::Activation;
 use super::super::shape::with_host_indices;
@@ -46,10 +48,6 @@ pub struct EmbeddingLookup<'a> {
 /// The fused kernel: integer cells `[N, H, W]` in, the conv's output out.
 #[derive(Debug)]
 pub(super) struct EmbeddingConv(HostEmbeddingConv);
-
-fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
-}
 
 impl EmbeddingConv {
     /// For a conv with host weights `[M, D, kh, kw]` (row-major), bias
@@ -92,10 +90,10 @@ impl EmbeddingConv {
         let (ah, aw) = self.0.axes();
         let (h, w) = (ah.input, aw.input);
         let &[n, ih, iw] = idx.dims() else {
-            return Err(msg(format!("expects cells [N, {h}, {w}], got {:?}", idx.dims())));
+            kernel_bail!("expects cells [N, {h}, {w}], got {:?}", idx.dims());
         };
         if (ih, iw) != (h, w) {
-            return Err(msg(format!("expects cells [N, {h}, {w}], got {:?}", idx.dims())));
+            kernel_bail!("expects cells [N, {h}, {w}], got {:?}", idx.dims());
         }
         // The cells are checked and turned into table rows by the engine.
         with_host_indices(idx, |blocks| self.0.run(n, blocks))?
@@ -136,9 +134,9 @@ impl Kernel for EmbeddingConv {
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let idx = inputs
             .first()
-            .ok_or_else(|| msg("embedding conv without its cells"))?;
+            .ok_or_else(|| kernel_error("embedding conv without its cells"))?;
         if !idx.device().is_cpu() {
-            return Err(msg("the embedding conv runs on the CPU"));
+            kernel_bail!("the embedding conv runs on the CPU");
         }
         Ok(vec![self.run_host(idx)?])
     }

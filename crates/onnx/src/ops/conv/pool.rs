@@ -12,6 +12,8 @@
 //! create, never count), as onnxruntime and PyTorch do.
 
 use candle_core::{DType, Device, Tensor};
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
 use super::geometry::{out_dims, parse_window};
@@ -109,24 +111,20 @@ pub(super) fn build_kernel(ctx: &BuildCtx) -> Result<(PoolKernel, Vec<Fact>)> {
     ))
 }
 
-fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
-}
-
 impl Kernel for PoolKernel {
     fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = &inputs[0];
         if x.rank() != self.window.rank + 2 {
-            return Err(msg(format!(
+            kernel_bail!(
                 "expects a rank-{} input, got {:?}",
                 self.window.rank + 2,
                 x.dims()
-            )));
+            );
         }
         let one_d = self.window.rank == 1;
         let x4 = if one_d { x.unsqueeze(2)? } else { x.clone() };
         let (_, _, h, w) = x4.dims4()?;
-        let axes = self.window.axes(h, w).map_err(msg)?;
+        let axes = self.window.axes(h, w).map_err(kernel_error)?;
         let dilated = axes.iter().any(|a| a.dilation != 1);
         let y = if !self.force_candle && is_cpu_f32(&x4) {
             self.run_host(&x4, &axes)?
@@ -279,7 +277,7 @@ impl Kernel for GlobalPool {
         let x = &inputs[0];
         let dims = x.dims();
         if dims.len() < 3 {
-            return Err(msg(format!("expects an input of rank 3 or more, got {dims:?}")));
+            kernel_bail!("expects an input of rank 3 or more, got {dims:?}");
         }
         let flat = x.flatten_from(2)?;
         let y = if self.max {
@@ -326,5 +324,4 @@ pub(super) fn build_global(ctx: &BuildCtx) -> Result<Built> {
 }
 
 #[cfg(test)]
-#[path = "pool_tests.rs"]
 mod tests;

@@ -2,67 +2,13 @@
 
 use candle_core::{DType, Tensor};
 
+use super::bin::Bin;
 use super::{broadcast_dims, broadcast_fact, dims, is_float, same_dtype, with_host_f32};
 use crate::fact::{Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(super) enum Bin {
-    Add,
-    Sub,
-    Mul,
-    Div,
-    Pow,
-    Max,
-    Min,
-    Equal,
-    Less,
-    Greater,
-    LessOrEqual,
-    GreaterOrEqual,
-    And,
-    Or,
-    Xor,
-    PRelu,
-}
-
 impl Bin {
-    fn of_op(op: &str) -> Option<Bin> {
-        Some(match op {
-            "Add" => Bin::Add,
-            "Sub" => Bin::Sub,
-            "Mul" => Bin::Mul,
-            "Div" => Bin::Div,
-            "Pow" => Bin::Pow,
-            "Equal" => Bin::Equal,
-            "Less" => Bin::Less,
-            "Greater" => Bin::Greater,
-            "LessOrEqual" => Bin::LessOrEqual,
-            "GreaterOrEqual" => Bin::GreaterOrEqual,
-            "And" => Bin::And,
-            "Or" => Bin::Or,
-            "Xor" => Bin::Xor,
-            "PRelu" => Bin::PRelu,
-            _ => return None,
-        })
-    }
-
-    pub(super) fn is_comparison(self) -> bool {
-        matches!(
-            self,
-            Bin::Equal | Bin::Less | Bin::Greater | Bin::LessOrEqual | Bin::GreaterOrEqual
-        )
-    }
-
-    fn is_logic(self) -> bool {
-        matches!(self, Bin::And | Bin::Or | Bin::Xor)
-    }
-
-    fn is_arith(self) -> bool {
-        matches!(self, Bin::Add | Bin::Sub | Bin::Mul | Bin::Div | Bin::Pow)
-    }
-
     /// `a op b` with numpy broadcasting.
     fn apply(self, a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
         if a.dtype() == DType::U8 && self.is_arith() {
@@ -507,5 +453,4 @@ pub(super) fn register(r: &mut Registry) {
 }
 
 #[cfg(test)]
-#[path = "binary_tests.rs"]
 mod tests;

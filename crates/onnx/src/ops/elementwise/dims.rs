@@ -5,7 +5,7 @@
 
 use candle_core::{Device, Tensor};
 
-use super::binary::Bin;
+use super::bin::Bin;
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::BuildCtx;
 use legible_core::error::Result;

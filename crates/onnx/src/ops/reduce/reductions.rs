@@ -380,5 +380,4 @@ pub(super) fn register(r: &mut Registry) {
 }
 
 #[cfg(test)]
-#[path = "reductions_tests.rs"]
 mod tests;

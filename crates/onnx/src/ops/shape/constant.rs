@@ -1,10 +1,12 @@
 //! Ops that make values: Constant, ConstantOfShape, Range.
 
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 
-use super::{is_int, msg, out_fact, Ints, Operands, Src};
+use super::{is_int, out_fact, Ints, Operands, Src};
 use crate::fact::{Dim, Fact};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use crate::tensor_proto::{to_tensor, ExternalData};
@@ -56,7 +58,9 @@ fn fill(value: &Tensor, shape: &[usize]) -> candle_core::Result<Tensor> {
 
 fn to_sizes(v: &[i64]) -> candle_core::Result<Vec<usize>> {
     v.iter()
-        .map(|&d| usize::try_from(d).map_err(|_| msg(format!("negative dimension {d} in shape {v:?}"))))
+        .map(|&d| {
+            usize::try_from(d).map_err(|_| kernel_error(format!("negative dimension {d} in shape {v:?}")))
+        })
         .collect()
 }
 
@@ -138,10 +142,7 @@ fn range_len_i(start: i64, limit: i64, delta: i64) -> usize {
 fn range_tensor(dtype: DType, s: &[Tensor; 3], device: &Device) -> candle_core::Result<Tensor> {
     let scalar = |t: &Tensor| -> candle_core::Result<Tensor> {
         if t.elem_count() != 1 {
-            return Err(msg(format!(
-                "Range inputs must be scalars, got shape {:?}",
-                t.dims()
-            )));
+            kernel_bail!("Range inputs must be scalars, got shape {:?}", t.dims());
         }
         t.flatten_all()?.get(0)
     };
@@ -153,7 +154,7 @@ fn range_tensor(dtype: DType, s: &[Tensor; 3], device: &Device) -> candle_core::
             c.to_dtype(DType::I64)?.to_scalar::<i64>()?,
         );
         if c == 0 {
-            return Err(msg("Range delta is 0"));
+            kernel_bail!("Range delta is 0");
         }
         let n = range_len_i(a, b, c);
         crate::ops::check_alloc("Range", &[n], DType::I64)?;
@@ -166,12 +167,10 @@ fn range_tensor(dtype: DType, s: &[Tensor; 3], device: &Device) -> candle_core::
             c.to_dtype(DType::F64)?.to_scalar::<f64>()?,
         );
         if c == 0.0 {
-            return Err(msg("Range delta is 0"));
+            kernel_bail!("Range delta is 0");
         }
         if !(a.is_finite() && b.is_finite() && c.is_finite()) {
-            return Err(msg(format!(
-                "Range start {a}, limit {b} and delta {c} must be finite"
-            )));
+            kernel_bail!("Range start {a}, limit {b} and delta {c} must be finite");
         }
         let n = range_len_f(a, b, c);
         crate::ops::check_alloc("Range", &[n], DType::F64)?;

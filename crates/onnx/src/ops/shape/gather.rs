@@ -9,8 +9,9 @@
 
 use crate::ops::KernelInfo;
 use candle_core::{CpuStorage, DType, Device, Storage, StridedBlocks, Tensor, WithDType};
+use legible_core::error::kernel_error;
 
-use super::{msg, out_fact, Operands, Src};
+use super::{out_fact, Operands, Src};
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::{const_to_i64, normalize_axis, BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -50,7 +51,7 @@ fn normalize_index(i: i64, n: usize) -> candle_core::Result<i64> {
     if (0..n as i64).contains(&j) {
         Ok(j)
     } else {
-        Err(msg(format!(
+        Err(kernel_error(format!(
             "Gather index {i} is out of range for an axis of size {n}"
         )))
     }
@@ -151,7 +152,7 @@ impl Kernel for GatherKernel {
     fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let data = self.data.get(inputs, rc)?;
         let axis = normalize_axis(self.axis, data.rank()).ok_or_else(|| {
-            msg(format!(
+            kernel_error(format!(
                 "Gather axis {} is out of range for shape {:?}",
                 self.axis,
                 data.dims()

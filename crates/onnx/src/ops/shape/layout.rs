@@ -2,8 +2,10 @@
 
 use crate::ops::{Absorb, KernelInfo};
 use candle_core::Tensor;
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
-use super::{msg, out_fact, Ints, Operands, Src};
+use super::{out_fact, Ints, Operands, Src};
 use crate::fact::{shape_string, Dim, Known};
 use crate::ops::{broadcast_shapes, BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -69,10 +71,7 @@ impl Kernel for TransposeKernel {
             None => (0..x.rank()).rev().collect(),
         };
         if perm.len() != x.rank() {
-            return Err(msg(format!(
-                "perm {perm:?} does not match input shape {:?}",
-                x.dims()
-            )));
+            kernel_bail!("perm {perm:?} does not match input shape {:?}", x.dims());
         }
         if perm.iter().enumerate().all(|(i, &p)| i == p) {
             return Ok(vec![x]);
@@ -195,7 +194,7 @@ fn broadcast_sizes(a: &[usize], b: &[usize]) -> candle_core::Result<Vec<usize>> 
                 (x, y) if x == y => Ok(x),
                 (1, y) => Ok(y),
                 (x, 1) => Ok(x),
-                _ => Err(msg(format!("cannot expand shape {a:?} to {b:?}"))),
+                _ => Err(kernel_error(format!("cannot expand shape {a:?} to {b:?}"))),
             }
         })
         .collect()
@@ -214,7 +213,8 @@ impl Kernel for ExpandKernel {
         let spec: Vec<usize> = spec
             .iter()
             .map(|&d| {
-                usize::try_from(d).map_err(|_| msg(format!("Expand shape {spec:?} has a negative dim")))
+                usize::try_from(d)
+                    .map_err(|_| kernel_error(format!("Expand shape {spec:?} has a negative dim")))
             })
             .collect::<candle_core::Result<_>>()?;
         let out = broadcast_sizes(x.dims(), &spec)?;
@@ -271,11 +271,11 @@ impl Kernel for TileKernel {
     fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = self.x.get(inputs, rc)?;
         if self.repeats.len() != x.rank() {
-            return Err(msg(format!(
+            kernel_bail!(
                 "Tile repeats {:?} do not match input shape {:?}",
                 self.repeats,
                 x.dims()
-            )));
+            );
         }
         if self.repeats.iter().all(|&r| r == 1) {
             return Ok(vec![x]);
@@ -286,8 +286,8 @@ impl Kernel for TileKernel {
             .zip(&self.repeats)
             .map(|(&d, &r)| d.checked_mul(r))
             .collect();
-        let out =
-            out.ok_or_else(|| msg(format!("Tile of {:?} by {:?} overflows", x.dims(), self.repeats)))?;
+        let out = out
+            .ok_or_else(|| kernel_error(format!("Tile of {:?} by {:?} overflows", x.dims(), self.repeats)))?;
         crate::ops::check_alloc("Tile", &out, x.dtype())?;
         Ok(vec![x.repeat(self.repeats.as_slice())?])
     }
@@ -328,7 +328,7 @@ fn build_tile(ctx: &BuildCtx) -> Result<Built> {
 }
 
 #[cfg(test)]
-mod host_transpose_tests {
+mod tests {
     use super::*;
     use candle_core::Device;
 

@@ -167,10 +167,6 @@ pub(crate) fn is_int(dt: DType) -> bool {
     matches!(dt, DType::I64 | DType::U8 | DType::U32 | DType::I16 | DType::I32)
 }
 
-pub(crate) fn msg(s: impl Into<String>) -> candle_core::Error {
-    candle_core::Error::Msg(s.into())
-}
-
 /// Symbolic product of dims (`Unknown` as soon as two symbolic dims meet).
 pub(crate) fn product(dims: &[Dim]) -> Dim {
     dims.iter().fold(Dim::known(1), |acc, &d| acc.mul(d))

@@ -3,8 +3,10 @@
 //! `constant_value` input, and an `axes` input from 18). Negative pads crop.
 
 use candle_core::{DType, Tensor};
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
-use super::{msg, out_fact, Operands, Src};
+use super::{out_fact, Operands, Src};
 use crate::fact::{shape_string, Dim};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -61,10 +63,7 @@ impl PadKernel {
             Some(src) => {
                 let t = src.get(inputs, rc)?;
                 if t.elem_count() != 1 {
-                    return Err(msg(format!(
-                        "Pad constant_value must be a scalar, got shape {:?}",
-                        t.dims()
-                    )));
+                    kernel_bail!("Pad constant_value must be a scalar, got shape {:?}", t.dims());
                 }
                 t.flatten_all()?.to_dtype(DType::F64)?.get(0)?.to_scalar::<f64>()
             }
@@ -81,17 +80,15 @@ impl Kernel for PadKernel {
             0.0
         };
         for &(a, before, after) in &self.pads {
-            let axis = crate::ops::normalize_axis(a, x.rank())
-                .ok_or_else(|| msg(format!("Pad axis {a} is out of range for shape {:?}", x.dims())))?;
+            let axis = crate::ops::normalize_axis(a, x.rank()).ok_or_else(|| {
+                kernel_error(format!("Pad axis {a} is out of range for shape {:?}", x.dims()))
+            })?;
             // Crop first (negative pads), then pad.
             let n = x.dims()[axis] as i64;
             let cut_lo = (-before).max(0);
             let cut_hi = (-after).max(0);
             if cut_lo + cut_hi > n {
-                return Err(msg(format!(
-                    "Pad crops {} from an axis of size {n}",
-                    cut_lo + cut_hi
-                )));
+                kernel_bail!("Pad crops {} from an axis of size {n}", cut_lo + cut_hi);
             }
             if cut_lo + cut_hi > 0 {
                 x = x.narrow(axis, cut_lo as usize, (n - cut_lo - cut_hi) as usize)?;
@@ -124,16 +121,16 @@ impl Kernel for PadKernel {
                 Mode::Edge if n > 0 => x.pad_with_same(axis, lo, hi)?,
                 mode => {
                     if n == 0 {
-                        return Err(msg(format!(
+                        kernel_bail!(
                             "Pad mode {mode:?} cannot pad an empty axis (shape {:?})",
                             x.dims()
-                        )));
+                        );
                     }
                     if mode == Mode::Reflect && (lo >= n || hi >= n) && n > 1 {
-                        return Err(msg(format!(
+                        kernel_bail!(
                             "Pad reflect pads ({lo}, {hi}) must be smaller than the axis size {n} (shape {:?})",
                             x.dims()
-                        )));
+                        );
                     }
                     let idx: Vec<i64> = (-(lo as i64)..(n + hi) as i64)
                         .map(|i| source_index(mode, i, n as i64))

@@ -2,8 +2,10 @@
 //! Flatten, Squeeze, Unsqueeze.
 
 use candle_core::Tensor;
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
-use super::{infer_dim, msg, out_fact, product, Ints, Operands, Src};
+use super::{infer_dim, out_fact, product, Ints, Operands, Src};
 use crate::fact::{shape_string, Dim, Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -31,7 +33,7 @@ pub(super) fn reshape_target(
             0 if !allowzero => match input.get(i) {
                 Some(&d) => out.push(d),
                 None => {
-                    return Err(msg(format!(
+                    return Err(kernel_error(format!(
                         "shape {spec:?} copies dim {i} (0) but the input {input:?} has rank {}",
                         input.len()
                     )))
@@ -42,7 +44,7 @@ pub(super) fn reshape_target(
                 out.push(1);
             }
             v if v < 0 => {
-                return Err(msg(format!(
+                return Err(kernel_error(format!(
                     "invalid shape {spec:?}: only one -1 is allowed, no other negative value"
                 )))
             }
@@ -53,15 +55,11 @@ pub(super) fn reshape_target(
     let known: usize = out.iter().product();
     if let Some(h) = hole {
         if known == 0 || !total.is_multiple_of(known) {
-            return Err(msg(format!(
-                "cannot reshape {input:?} to {spec:?}: {total} elements do not divide into {known}"
-            )));
+            kernel_bail!("cannot reshape {input:?} to {spec:?}: {total} elements do not divide into {known}");
         }
         out[h] = total / known;
     } else if known != total {
-        return Err(msg(format!(
-            "cannot reshape {input:?} ({total} elements) to {spec:?} ({known} elements)"
-        )));
+        kernel_bail!("cannot reshape {input:?} ({total} elements) to {spec:?} ({known} elements)");
     }
     Ok(out)
 }
@@ -224,10 +222,7 @@ impl Kernel for FlattenKernel {
         let r = x.rank() as i64;
         let a = if self.axis < 0 { self.axis + r } else { self.axis };
         if !(0..=r).contains(&a) {
-            return Err(msg(format!(
-                "Flatten axis {} is out of range for rank {r}",
-                self.axis
-            )));
+            kernel_bail!("Flatten axis {} is out of range for rank {r}", self.axis);
         }
         let (lo, hi) = x.dims().split_at(a as usize);
         let shape = (lo.iter().product::<usize>(), hi.iter().product::<usize>());
@@ -299,13 +294,11 @@ impl Kernel for SqueezeKernel {
             Some(axes) => {
                 let mut drop = vec![false; dims.len()];
                 for &a in axes {
-                    let i = super::super::normalize_axis(a, dims.len())
-                        .ok_or_else(|| msg(format!("Squeeze axis {a} is out of range for shape {dims:?}")))?;
+                    let i = super::super::normalize_axis(a, dims.len()).ok_or_else(|| {
+                        kernel_error(format!("Squeeze axis {a} is out of range for shape {dims:?}"))
+                    })?;
                     if dims[i] != 1 {
-                        return Err(msg(format!(
-                            "Squeeze axis {a} has size {} in shape {dims:?}, not 1",
-                            dims[i]
-                        )));
+                        kernel_bail!("Squeeze axis {a} has size {} in shape {dims:?}, not 1", dims[i]);
                     }
                     drop[i] = true;
                 }
@@ -415,7 +408,7 @@ struct UnsqueezeKernel {
 impl Kernel for UnsqueezeKernel {
     fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = self.x.get(inputs, rc)?;
-        let out = unsqueeze_dims(x.dims(), &self.axes, 1).map_err(msg)?;
+        let out = unsqueeze_dims(x.dims(), &self.axes, 1).map_err(kernel_error)?;
         Ok(vec![x.reshape(out)?])
     }
 

@@ -4,8 +4,10 @@
 //! end") clamp, negative steps walk backwards.
 
 use candle_core::Tensor;
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
-use super::{msg, out_fact, Ints, Operands, Src};
+use super::{out_fact, Ints, Operands, Src};
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::{normalize_axis, BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -77,14 +79,15 @@ impl Kernel for SliceKernel {
         let starts = self.starts.eval(inputs, rc)?;
         let ends = self.ends.eval(inputs, rc)?;
         if starts.len() != self.axes.len() || ends.len() != self.axes.len() {
-            return Err(msg(format!(
+            kernel_bail!(
                 "Slice starts {starts:?} and ends {ends:?} must have one value per axis {:?}",
                 self.axes
-            )));
+            );
         }
         for (k, &a) in self.axes.iter().enumerate() {
-            let axis = normalize_axis(a, x.rank())
-                .ok_or_else(|| msg(format!("Slice axis {a} is out of range for shape {:?}", x.dims())))?;
+            let axis = normalize_axis(a, x.rank()).ok_or_else(|| {
+                kernel_error(format!("Slice axis {a} is out of range for shape {:?}", x.dims()))
+            })?;
             let step = self.steps[k];
             let (first, len) = slice_range(x.dims()[axis], starts[k], ends[k], step);
             x = if step == 1 || len <= 1 {

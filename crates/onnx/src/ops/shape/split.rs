@@ -1,8 +1,10 @@
 //! Concat and Split.
 
 use candle_core::Tensor;
+use legible_core::error::kernel_error;
+use legible_core::kernel_bail;
 
-use super::{msg, out_fact, Operands, Src};
+use super::{out_fact, Operands, Src};
 use crate::fact::{shape_string, Dim, Fact, Known};
 use crate::ops::{normalize_axis, BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -27,9 +29,11 @@ impl Kernel for ConcatKernel {
             .iter()
             .map(|p| p.get(inputs, rc))
             .collect::<candle_core::Result<_>>()?;
-        let first = parts.first().ok_or_else(|| msg("Concat has no inputs"))?;
+        let first = parts
+            .first()
+            .ok_or_else(|| kernel_error("Concat has no inputs"))?;
         let axis = normalize_axis(self.axis, first.rank()).ok_or_else(|| {
-            msg(format!(
+            kernel_error(format!(
                 "Concat axis {} is out of range for shape {:?}",
                 self.axis,
                 first.dims()
@@ -155,7 +159,7 @@ impl Kernel for SplitKernel {
     fn run(&self, inputs: &[Tensor], rc: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
         let x = self.x.get(inputs, rc)?;
         let axis = normalize_axis(self.axis, x.rank()).ok_or_else(|| {
-            msg(format!(
+            kernel_error(format!(
                 "Split axis {} is out of range for shape {:?}",
                 self.axis,
                 x.dims()
@@ -167,10 +171,10 @@ impl Kernel for SplitKernel {
             None => even_split(n, self.parts),
         };
         if sizes.iter().sum::<usize>() != n {
-            return Err(msg(format!(
+            kernel_bail!(
                 "Split sizes {sizes:?} do not add up to {n} (shape {:?})",
                 x.dims()
-            )));
+            );
         }
         let mut at = 0;
         let mut out = Vec::with_capacity(sizes.len());
