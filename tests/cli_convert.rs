@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use safetensors::SafeTensors;
+use legible_testing::assert_same_safetensors;
 
 const PWNED: &str = "/tmp/pwned_legible";
 
@@ -18,25 +18,6 @@ fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("legible-convert-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir.join(name)
-}
-
-/// Same names, and per tensor the same dtype, shape and bytes.
-fn assert_same(out: &Path, reference: &Path) {
-    let (a, b) = (std::fs::read(out).unwrap(), std::fs::read(reference).unwrap());
-    let (a, b) = (
-        SafeTensors::deserialize(&a).unwrap(),
-        SafeTensors::deserialize(&b).unwrap(),
-    );
-    let (mut na, mut nb) = (a.names(), b.names());
-    na.sort();
-    nb.sort();
-    assert_eq!(na, nb, "{} against {}", out.display(), reference.display());
-    for n in nb {
-        let (x, y) = (a.tensor(n).unwrap(), b.tensor(n).unwrap());
-        assert_eq!(x.dtype(), y.dtype(), "{n}");
-        assert_eq!(x.shape(), y.shape(), "{n}");
-        assert_eq!(x.data(), y.data(), "{n}: data differs");
-    }
 }
 
 fn legible(args: &[&str]) -> Output {
@@ -72,7 +53,7 @@ fn cli_exit_status_is_0_on_success_and_2_on_refusal() {
         stderr.contains("note: using the state dict under 'model'"),
         "{stderr}"
     );
-    assert_same(&out, &pt("qnet.safetensors"));
+    assert_same_safetensors(&out, &pt("qnet.safetensors"));
 
     let _ = std::fs::remove_file(PWNED);
     for (args, want) in [
@@ -109,7 +90,7 @@ fn cli_exit_status_is_0_on_success_and_2_on_refusal() {
         legible(&["convert", copy.to_str().unwrap()]).status.code(),
         Some(0)
     );
-    assert_same(&copy.with_extension("safetensors"), &pt("qnet.safetensors"));
+    assert_same_safetensors(&copy.with_extension("safetensors"), &pt("qnet.safetensors"));
     let o = legible(&["convert", copy.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("exists: name it with --out"));

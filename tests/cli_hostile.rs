@@ -16,20 +16,6 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// A `.npy` of dtype `descr` whose header declares `shape` over `data`.
-fn npy_typed(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
-    let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
-    while !(10 + h.len() + 1).is_multiple_of(64) {
-        h.push(' ');
-    }
-    h.push('\n');
-    let mut v = b"\x93NUMPY\x01\x00".to_vec();
-    v.extend((h.len() as u16).to_le_bytes());
-    v.extend(h.as_bytes());
-    v.extend(data);
-    v
-}
-
 /// `legible act` on the CartPole set with `states` (`[2, 4]`, as `.npy`
 /// bytes) and `flags`: (exit code, stderr).
 fn act(name: &str, states: &[u8], flags: &[&str]) -> (Option<i32>, String) {
@@ -58,7 +44,7 @@ fn act(name: &str, states: &[u8], flags: &[&str]) -> (Option<i32>, String) {
 }
 
 fn npy_of(descr: &str, data: &[u8]) -> Vec<u8> {
-    npy_typed(descr, "(2, 4)", data)
+    legible_testing::npy_bytes(descr, "(2, 4)", data)
 }
 
 #[test]

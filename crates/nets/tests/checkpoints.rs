@@ -10,7 +10,7 @@
 //! untrained, |q| < 1, and a wrong layer, scale or quantile fold is off by
 //! 1e-2 or more).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use legible_nets::checkpoint::{load_network, ModelFile, Weights};
@@ -18,23 +18,7 @@ use legible_nets::models::ArchSpec;
 
 const TOL: f64 = 1e-5;
 
-const FILES: &[&str] = &[
-    "sb3_dqn_cartpole.zip",
-    "sb3_dqn_deep_tanh.zip",
-    "sb3_qrdqn_acrobot.zip",
-    "sb3_dqn_cnn.zip",
-    "sb3_qrdqn_cnn.zip",
-    "cleanrl_dqn_cartpole.cleanrl_model",
-    "cleanrl_dqn_atari.cleanrl_model",
-];
-
-fn dir() -> PathBuf {
-    legible_testing::fixtures().join("checkpoints")
-}
-
-fn stem(file: &str) -> &str {
-    file.split('.').next().unwrap()
-}
+use legible_testing::{checkpoint_stem as stem, checkpoints as dir, CHECKPOINTS as FILES};
 
 fn npy(path: &Path) -> Tensor {
     legible_core::arrays::read(path).unwrap().remove(0).1

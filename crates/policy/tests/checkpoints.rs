@@ -16,23 +16,7 @@ use legible_policy::PolicySet;
 
 const TOL: f64 = 1e-5;
 
-const FILES: &[&str] = &[
-    "sb3_dqn_cartpole.zip",
-    "sb3_dqn_deep_tanh.zip",
-    "sb3_qrdqn_acrobot.zip",
-    "sb3_dqn_cnn.zip",
-    "sb3_qrdqn_cnn.zip",
-    "cleanrl_dqn_cartpole.cleanrl_model",
-    "cleanrl_dqn_atari.cleanrl_model",
-];
-
-fn dir() -> PathBuf {
-    legible_testing::fixtures().join("checkpoints")
-}
-
-fn stem(file: &str) -> &str {
-    file.split('.').next().unwrap()
-}
+use legible_testing::{checkpoint_stem as stem, checkpoints as dir, CHECKPOINTS as FILES};
 
 fn npy(path: &Path) -> Tensor {
     legible_core::arrays::read(path).unwrap().remove(0).1

@@ -129,21 +129,7 @@ fn only_the_declared_range_of_external_data_is_read() {
 
 /// A float32 `.npy` whose header declares `shape` over `data`.
 fn npy(shape: &str, data: &[u8]) -> Vec<u8> {
-    npy_typed("<f4", shape, data)
-}
-
-/// A `.npy` of dtype `descr` whose header declares `shape` over `data`.
-fn npy_typed(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
-    let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
-    while !(10 + h.len() + 1).is_multiple_of(64) {
-        h.push(' ');
-    }
-    h.push('\n');
-    let mut v = b"\x93NUMPY\x01\x00".to_vec();
-    v.extend((h.len() as u16).to_le_bytes());
-    v.extend(h.as_bytes());
-    v.extend(data);
-    v
+    legible_testing::npy_bytes("<f4", shape, data)
 }
 
 #[test]

@@ -67,6 +67,65 @@ pub fn manifest() -> Vec<serde_json::Value> {
     serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap()
 }
 
+/// The trained checkpoints under `tests/fixtures/checkpoints`, each with
+/// its `<stem>.states.npy` and the Q-values its own library computed.
+pub const CHECKPOINTS: &[&str] = &[
+    "sb3_dqn_cartpole.zip",
+    "sb3_dqn_deep_tanh.zip",
+    "sb3_qrdqn_acrobot.zip",
+    "sb3_dqn_cnn.zip",
+    "sb3_qrdqn_cnn.zip",
+    "cleanrl_dqn_cartpole.cleanrl_model",
+    "cleanrl_dqn_atari.cleanrl_model",
+];
+
+/// `tests/fixtures/checkpoints`.
+pub fn checkpoints() -> PathBuf {
+    fixtures().join("checkpoints")
+}
+
+/// A checkpoint file's stem (`sb3_dqn_cartpole` of `sb3_dqn_cartpole.zip`).
+pub fn checkpoint_stem(file: &str) -> &str {
+    file.split('.').next().unwrap()
+}
+
+/// The bytes of a `.npy` file of dtype `descr` (`<f4`, `<i8`) whose header
+/// declares `shape` (a Python tuple, `(2, 4)`) over `data`, which need not
+/// match it: hostile-file tests write headers that lie.
+pub fn npy_bytes(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
+    let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    while !(10 + h.len() + 1).is_multiple_of(64) {
+        h.push(' ');
+    }
+    h.push('\n');
+    let mut v = b"\x93NUMPY\x01\x00".to_vec();
+    v.extend((h.len() as u16).to_le_bytes());
+    v.extend(h.as_bytes());
+    v.extend(data);
+    v
+}
+
+/// Two safetensors files hold the same names, and per tensor the same
+/// dtype, shape and bytes.
+pub fn assert_same_safetensors(out: &Path, reference: &Path) {
+    use safetensors::SafeTensors;
+    let (a, b) = (std::fs::read(out).unwrap(), std::fs::read(reference).unwrap());
+    let (a, b) = (
+        SafeTensors::deserialize(&a).unwrap(),
+        SafeTensors::deserialize(&b).unwrap(),
+    );
+    let (mut na, mut nb) = (a.names(), b.names());
+    na.sort();
+    nb.sort();
+    assert_eq!(na, nb, "{} against {}", out.display(), reference.display());
+    for n in nb {
+        let (x, y) = (a.tensor(n).unwrap(), b.tensor(n).unwrap());
+        assert_eq!(x.dtype(), y.dtype(), "{n}");
+        assert_eq!(x.shape(), y.shape(), "{n}");
+        assert_eq!(x.data(), y.data(), "{n}: data differs");
+    }
+}
+
 /// Every element of `t`, in row-major order, as f64.
 pub fn values(t: &Tensor) -> Vec<f64> {
     t.to_dtype(DType::F64)

@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
+use legible_testing::assert_same_safetensors;
 use legible_torch::{self as convert, Options};
 use safetensors::{Dtype, SafeTensors};
 
@@ -29,25 +30,6 @@ fn opts(key: Option<&str>) -> Options {
     }
 }
 
-/// Same names, and per tensor the same dtype, shape and bytes.
-fn assert_same(out: &Path, reference: &Path) {
-    let (a, b) = (std::fs::read(out).unwrap(), std::fs::read(reference).unwrap());
-    let (a, b) = (
-        SafeTensors::deserialize(&a).unwrap(),
-        SafeTensors::deserialize(&b).unwrap(),
-    );
-    let (mut na, mut nb) = (a.names(), b.names());
-    na.sort();
-    nb.sort();
-    assert_eq!(na, nb, "{} against {}", out.display(), reference.display());
-    for n in nb {
-        let (x, y) = (a.tensor(n).unwrap(), b.tensor(n).unwrap());
-        assert_eq!(x.dtype(), y.dtype(), "{n}");
-        assert_eq!(x.shape(), y.shape(), "{n}");
-        assert_eq!(x.data(), y.data(), "{n}: data differs");
-    }
-}
-
 /// Convert `input` with `o` and compare with the reference `.safetensors`.
 fn converts_to(input: &Path, o: &Options, reference: &Path) -> convert::Summary {
     let out = tmp(&format!(
@@ -56,7 +38,7 @@ fn converts_to(input: &Path, o: &Options, reference: &Path) -> convert::Summary 
         rand_suffix()
     ));
     let s = convert::convert(input, &out, o).unwrap_or_else(|e| panic!("{}: {e}", input.display()));
-    assert_same(&out, reference);
+    assert_same_safetensors(&out, reference);
     s
 }
 
