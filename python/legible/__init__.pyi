@@ -15,3 +15,19 @@ from ._legible import (
     get_threads as get_threads,
     set_threads as set_threads,
 )
+
+__all__ = [
+    "ActResult",
+    "Agent",
+    "Episode",
+    "LegibleError",
+    "LegibleFileNotFoundError",
+    "LegibleOSError",
+    "LegibleTypeError",
+    "LegibleValueError",
+    "Model",
+    "PolicySet",
+    "__version__",
+    "get_threads",
+    "set_threads",
+]

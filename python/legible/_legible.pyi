@@ -1,10 +1,12 @@
 """Type stubs of the extension module (see the docstrings for details)."""
 
 from os import PathLike
-from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple, Union, final
 
 import numpy as np
 import numpy.typing as npt
+
+__all__ = ["PolicySet", "ActResult", "Episode", "Agent", "Model", "set_threads", "get_threads", "__version__"]
 
 __version__: str
 
@@ -20,6 +22,7 @@ def set_threads(n: int) -> None:
 def get_threads() -> int:
     """How many threads the engine may use for one call."""
 
+@final
 class ActResult:
     """Legible actions and the observer's inference for B states (or one)."""
 
@@ -44,8 +47,12 @@ class ActResult:
     @property
     def q_legible(self) -> npt.NDArray[np.float32]:
         """``Q_R(pi_R, s, a) + alpha log P^H(pi_R | s, a)``, ``[B, A]``."""
+    @property
+    def posteriors(self) -> npt.NDArray[np.float32]:
+        """``P^H(pi | s, a)`` for every candidate action, ``[B, C, A]``."""
     def __len__(self) -> int: ...
 
+@final
 class PolicySet:
     """C pretrained policies answering Q-values and legible actions."""
 
@@ -71,19 +78,38 @@ class PolicySet:
     def alpha(self) -> float: ...
     @property
     def observer(self) -> Dict[str, Union[str, float]]: ...
+    @property
+    def forgetting(self) -> float:
+        """The sequential observer's forgetting factor lambda (1: none)."""
+    @property
+    def log_prior(self) -> npt.NDArray[np.float64]:
+        """The observer's prior as natural-log probabilities, ``[C]``."""
+    @property
+    def form(self) -> str:
+        """How the set runs its policies, as ``legible serve``'s metadata says."""
     def q_values(self, states: npt.NDArray[Any], allow_non_finite: bool = False) -> npt.NDArray[np.float32]:
         """Every policy's Q-values, ``[C, B, A]`` (``[C, A]`` for one state); NaN or infinite states raise unless allowed."""
     def act(
         self,
         states: npt.NDArray[Any],
-        policy: _Policy,
+        policy: Union[_Policy, Sequence[_Policy], npt.NDArray[Any]],
         alpha: Optional[float] = None,
         observer: Optional[_Observer] = None,
         sample: Optional[float] = None,
         seed: Optional[int] = None,
         allow_non_finite: bool = False,
+        log_prior: Optional[npt.NDArray[np.float64]] = None,
     ) -> ActResult:
-        """The legible actions when the agent pursues ``policy``; NaN or infinite states raise unless allowed."""
+        """The legible actions when the agent pursues ``policy`` (one, or one per state), against the set's prior or ``log_prior`` (``[C]`` or ``[B, C]`` log-probabilities); NaN or infinite states raise unless allowed."""
+    def observe(
+        self,
+        log_belief: npt.NDArray[np.float64],
+        q_values: npt.NDArray[np.float32],
+        actions: Union[int, npt.NDArray[np.int64]],
+        observer: Optional[_Observer] = None,
+        forgetting: Optional[float] = None,
+    ) -> npt.NDArray[np.float64]:
+        """The sequential observer's update of caller-held beliefs (``[C]`` or ``[B, C]`` log-probabilities) after ``actions`` in states with ``q_values`` (``[C, A]`` or ``[C, B, A]``)."""
     def episode(
         self,
         policy: _Policy,
@@ -104,6 +130,7 @@ class PolicySet:
         """An SB3-style agent: ``predict(obs, deterministic=True)``."""
     def __len__(self) -> int: ...
 
+@final
 class Episode:
     """The sequential observer: one belief per episode, updated each step."""
 
@@ -121,6 +148,7 @@ class Episode:
     @property
     def alpha(self) -> float: ...
 
+@final
 class Agent:
     """A legible agent with stable-baselines3's ``predict`` call."""
 
@@ -135,6 +163,7 @@ class Agent:
     @property
     def policy(self) -> str: ...
 
+@final
 class Model:
     """An ONNX model compiled once and run on numpy arrays."""
 

@@ -18,7 +18,8 @@ use crate::arrays::array;
 /// - ``posterior_greedy``: the same for the greedy action, float32 ``[B, C]``;
 /// - ``legibility``: ``P^H(pi_R | s, a)`` for the action taken, float32 ``[B]``;
 /// - ``q_values``: every policy's Q-values, float32 ``[C, B, A]``;
-/// - ``q_legible``: ``Q_R(pi_R) + alpha log P^H(pi_R | s, a)``, float32 ``[B, A]``.
+/// - ``q_legible``: ``Q_R(pi_R) + alpha log P^H(pi_R | s, a)``, float32 ``[B, A]``;
+/// - ``posteriors``: ``P^H(pi | s, a)`` for every candidate action, float32 ``[B, C, A]``.
 #[pyclass(module = "legible", name = "ActResult", frozen)]
 pub struct ActResult {
     single: bool,
@@ -33,6 +34,8 @@ pub struct ActResult {
     /// `[B, C, A]`, the engine's order.
     q: Vec<f32>,
     q_leg: Vec<f32>,
+    /// `P^H(pi | s, a)` for every action, `[B, C, A]` (the head's order).
+    posteriors: Vec<f32>,
 }
 
 impl ActResult {
@@ -79,6 +82,7 @@ impl ActResult {
             legibility,
             q,
             q_leg,
+            posteriors: post,
         })
     }
 
@@ -149,6 +153,14 @@ impl ActResult {
     #[getter]
     fn q_legible<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         array(py, self.q_leg.clone(), &self.batch_dims(&[self.a]))
+    }
+
+    /// ``P^H(pi | s, a)`` for every candidate action ``a``, ``[B, C, A]``
+    /// (each ``[b, :, a]`` sums to 1): what an observer would infer from
+    /// any action, not only the one taken.
+    #[getter]
+    fn posteriors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        array(py, self.posteriors.clone(), &self.batch_dims(&[self.c, self.a]))
     }
 
     fn __len__(&self) -> usize {

@@ -8,7 +8,7 @@ use pyo3::prelude::*;
 
 use crate::arrays;
 use crate::errors::{engine, LegibleValueError};
-use crate::policy_set::PyPolicySet;
+use crate::set::PyPolicySet;
 
 /// A legible agent pursuing one policy of a set, with SB3's
 /// ``predict(observation, state=None, episode_start=None,

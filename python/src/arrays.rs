@@ -50,6 +50,22 @@ impl Borrowed<'_> {
 /// Borrow `obj` as an array of `dtype` (f32 or i64), C-contiguous, without
 /// a copy. `what` names the argument in errors.
 pub fn borrow<'py>(obj: &Bound<'py, PyAny>, dtype: DType, what: &str) -> PyResult<Borrowed<'py>> {
+    match dtype {
+        DType::F32 => Ok(Borrowed::F32(borrow_as(obj, dtype, what)?)),
+        DType::I64 => Ok(Borrowed::I64(borrow_as(obj, dtype, what)?)),
+        other => Err(LegibleTypeError::new_err(format!(
+            "the model takes {other:?} inputs, which the Python package cannot pass yet"
+        ))),
+    }
+}
+
+/// Borrow `obj` as a C-contiguous numpy array of element type `T` (numpy's
+/// `dtype`), without a copy or a cast. `what` names the argument in errors.
+pub fn borrow_as<'py, T: Element>(
+    obj: &Bound<'py, PyAny>,
+    dtype: DType,
+    what: &str,
+) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
     let Ok(arr) = obj.cast::<PyUntypedArray>() else {
         let ty = obj
             .get_type()
@@ -78,17 +94,7 @@ pub fn borrow<'py>(obj: &Bound<'py, PyAny>, dtype: DType, what: &str) -> PyResul
             dtype_name(dtype)
         ))
     };
-    match dtype {
-        DType::F32 => Ok(Borrowed::F32(
-            obj.cast::<PyArrayDyn<f32>>().map_err(|_| wrong())?.readonly(),
-        )),
-        DType::I64 => Ok(Borrowed::I64(
-            obj.cast::<PyArrayDyn<i64>>().map_err(|_| wrong())?.readonly(),
-        )),
-        other => Err(LegibleTypeError::new_err(format!(
-            "the model takes {other:?} inputs, which the Python package cannot pass yet"
-        ))),
-    }
+    Ok(obj.cast::<PyArrayDyn<T>>().map_err(|_| wrong())?.readonly())
 }
 
 /// The values of a [`Borrowed`] array, which can cross into an engine call

@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 use crate::act::ActResult;
 use crate::arrays;
 use crate::errors::{engine, LegibleValueError};
-use crate::policy_set::PyPolicySet;
+use crate::set::PyPolicySet;
 
 /// The sequential observer for ``n`` episodes at once: each step's legible
 /// action is computed against that episode's current belief over the

@@ -17,6 +17,7 @@ mod episode;
 mod errors;
 mod model;
 mod policy_set;
+mod set;
 
 use pyo3::prelude::*;
 
@@ -69,7 +70,7 @@ fn _legible(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // `LegibleValueError` from `import legible` naming the variable, not a
     // silent fall-back to the detected level at the first call.
     legible_core::engine::simd::init().map_err(errors::to_py)?;
-    m.add_class::<policy_set::PyPolicySet>()?;
+    m.add_class::<set::PyPolicySet>()?;
     m.add_class::<act::ActResult>()?;
     m.add_class::<episode::Episode>()?;
     m.add_class::<agent::Agent>()?;

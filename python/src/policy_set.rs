@@ -4,186 +4,17 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use candle_core::{Device, Tensor};
-use legible_head::{Belief, LegibilityHead, ObserverModel, SequentialObserver};
-use legible_policy::{PolicySet, SetForm};
+use candle_core::Device;
+use legible_head::{LegibilityInputs, ObserverModel, Prior};
+use legible_policy::PolicySet;
+use numpy::PyUntypedArrayMethods;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
 use crate::act::ActResult;
-use crate::arrays::{self, Borrowed, HostView};
-use crate::errors::{engine, to_py, LegibleTypeError, LegibleValueError};
-
-/// A set of C pretrained policies (Q-networks or Q-tables) answering, for a
-/// batch of states, every policy's Q-values in one call, and the legible
-/// action of a pursued policy with what an observer infers from it.
-///
-/// Load with :meth:`PolicySet.load`. Every method releases the GIL while the
-/// engine runs, so several Python threads may share one set.
-#[pyclass(module = "legible", name = "PolicySet", frozen)]
-pub struct PyPolicySet {
-    pub(crate) set: Arc<PolicySet>,
-}
-
-/// The states argument, borrowed, with its batch shape.
-pub(crate) struct States<'py> {
-    pub data: Borrowed<'py>,
-    /// `[B, ...state]`, `B = 1` for a single state.
-    pub dims: Vec<usize>,
-    /// Given without a batch axis.
-    pub single: bool,
-}
-
-impl PyPolicySet {
-    /// Borrow `obj` as states of this set: `[B, ...state]` or one `[...state]`.
-    pub(crate) fn states<'py>(&self, obj: &Bound<'py, PyAny>) -> PyResult<States<'py>> {
-        let spec = self.set.state();
-        let data = arrays::borrow(obj, spec.dtype, "states")?;
-        let given = data.dims();
-        let tabular = matches!(self.set.form(), SetForm::Tabular(_));
-        // The spec decides the layouts it takes (channel-last frames too);
-        // the set transposes them.
-        let (dims, single) = if spec.layout_of(&given).is_some() && given.len() == spec.dims.len() {
-            let mut d = vec![1];
-            d.extend(&given);
-            (d, true)
-        } else if given
-            .split_first()
-            .is_some_and(|(_, row)| spec.layout_of(row).is_some())
-        {
-            (given, false)
-        } else if tabular && matches!(given.as_slice(), [_, 1]) {
-            (vec![given[0]], false)
-        } else {
-            return Err(LegibleValueError::new_err(format!(
-                "states must have shape {} (a batch) or {} (one state) for set '{}', got {:?}",
-                arrays::shape_text(Some("B"), &spec.dims),
-                arrays::shape_text(None, &spec.dims),
-                self.set.name(),
-                given
-            )));
-        };
-        if dims[0] == 0 {
-            return Err(LegibleValueError::new_err("states: the batch is empty"));
-        }
-        Ok(States { data, dims, single })
-    }
-
-    /// Q-values `[B, C, A]` of borrowed states `[B, ...]` (read in place
-    /// where the set can), as a tensor.
-    /// NaN and infinite states are refused unless `allow_non_finite` (or
-    /// the set file's `[checks]`) lets them through.
-    pub(crate) fn q_tensor(
-        &self,
-        states: HostView<'_>,
-        dims: &[usize],
-        allow_non_finite: bool,
-    ) -> legible_core::Result<Tensor> {
-        let check = self.set.state_check().or(legible_policy::StateCheck {
-            allow_non_finite,
-            allow_inexact: false,
-        });
-        match states {
-            HostView::F32(x) => self.set.q_values_f32_with(x, dims, check),
-            HostView::I64(x) => self.set.q_values_i64(x, dims),
-        }
-    }
-
-    /// The pursued policy, by name or index.
-    pub(crate) fn policy_index(&self, policy: &Bound<'_, PyAny>) -> PyResult<usize> {
-        if let Ok(name) = policy.extract::<String>() {
-            return self.set.policy_index(&name).map_err(to_py);
-        }
-        if let Ok(i) = policy.extract::<i64>() {
-            let c = self.set.n_policies();
-            return usize::try_from(i).ok().filter(|&i| i < c).ok_or_else(|| {
-                LegibleValueError::new_err(format!("policy index {i} is out of range for {c} policies"))
-            });
-        }
-        Err(LegibleTypeError::new_err(
-            "policy must be a policy name (str) or an index (int)",
-        ))
-    }
-
-    /// A sequential observer over `head` (forgetting from the set file unless
-    /// given) and the belief every episode starts from: the set's prior, or
-    /// uniform.
-    pub(crate) fn sequential(
-        &self,
-        head: LegibilityHead,
-        forgetting: Option<f64>,
-    ) -> PyResult<(SequentialObserver, Belief)> {
-        let settings = self.set.settings();
-        let observer =
-            SequentialObserver::new(head, forgetting.unwrap_or(settings.forgetting)).map_err(to_py)?;
-        let prior = match &settings.prior {
-            Some(p) => Belief::from_probs(p).map_err(to_py)?,
-            None => Belief::uniform(self.set.n_policies()),
-        };
-        Ok((observer, prior))
-    }
-
-    /// The set's head, with `alpha` and the observer overridden when given.
-    pub(crate) fn head(
-        &self,
-        alpha: Option<f64>,
-        observer: Option<&Bound<'_, PyAny>>,
-    ) -> PyResult<LegibilityHead> {
-        let base = self.set.settings().head;
-        let model = match observer {
-            None => base.observer(),
-            Some(o) => observer_model(o)?,
-        };
-        LegibilityHead::new(model, alpha.unwrap_or(base.alpha())).map_err(to_py)
-    }
-}
-
-/// An observer from `"greedy"`, `{"kind": "boltzmann", "tau": 1.0}` or
-/// `{"kind": "epsilon_greedy", "eps": 0.1}`.
-fn observer_model(o: &Bound<'_, PyAny>) -> PyResult<ObserverModel> {
-    let (kind, param) = if let Ok(kind) = o.extract::<String>() {
-        (kind, None)
-    } else if let Ok(d) = o.cast::<PyDict>() {
-        let kind: String = d
-            .get_item("kind")?
-            .ok_or_else(|| LegibleValueError::new_err("observer: the dict needs a 'kind'"))?
-            .extract()?;
-        for key in d.keys() {
-            let key: String = key.extract()?;
-            if !matches!(key.as_str(), "kind" | "tau" | "eps") {
-                return Err(LegibleValueError::new_err(format!(
-                    "observer: unknown key '{key}' (expected kind, tau or eps)"
-                )));
-            }
-        }
-        let param = match kind.as_str() {
-            "boltzmann" => d.get_item("tau")?,
-            "epsilon_greedy" => d.get_item("eps")?,
-            _ => None,
-        };
-        (kind, param.map(|p| p.extract::<f64>()).transpose()?)
-    } else {
-        return Err(LegibleTypeError::new_err(
-            "observer must be 'greedy', 'boltzmann', 'epsilon_greedy' or a dict such as {'kind': 'boltzmann', 'tau': 1.0}",
-        ));
-    };
-    let model = match kind.as_str() {
-        "boltzmann" => ObserverModel::Boltzmann {
-            tau: param.unwrap_or(1.0),
-        },
-        "epsilon_greedy" => ObserverModel::EpsilonGreedy {
-            eps: param.unwrap_or(0.1),
-        },
-        "greedy" => ObserverModel::Greedy,
-        other => {
-            return Err(LegibleValueError::new_err(format!(
-                "observer kind '{other}' is not one of boltzmann, epsilon_greedy, greedy"
-            )))
-        }
-    };
-    model.validate().map_err(to_py)?;
-    Ok(model)
-}
+use crate::arrays;
+use crate::errors::{engine, LegibleTypeError, LegibleValueError};
+use crate::set::PyPolicySet;
 
 /// Paths from a str, a path-like or a list of either.
 fn paths(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PathBuf>> {
@@ -282,6 +113,29 @@ impl PyPolicySet {
         Ok(d)
     }
 
+    /// The set file's forgetting factor lambda of the sequential observer
+    /// (1: none).
+    #[getter]
+    fn forgetting(&self) -> f64 {
+        self.set.settings().forgetting
+    }
+
+    /// The observer's prior over the policies as natural-log probabilities,
+    /// float64 ``[C]`` (``-inf`` for zero): the set file's ``prior``, or
+    /// uniform. Every episode starts from it.
+    #[getter]
+    fn log_prior<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let c = self.set.n_policies();
+        arrays::array(py, self.prior_belief()?.log_p, &[c])
+    }
+
+    /// How the set runs its policies (``"separate networks, stacked into
+    /// one pass"``, ``"Q-tables"``, ...), as ``legible serve``'s metadata says.
+    #[getter]
+    fn form(&self) -> &'static str {
+        self.set.form().describe()
+    }
+
     /// Every policy's Q-values for ``states`` (``[B, *state_shape]``, or one
     /// state ``state_shape``), float32 ``[C, B, A]`` (``[C, A]`` for one
     /// state). A C-contiguous array of the set's dtype is read in place.
@@ -313,9 +167,13 @@ impl PyPolicySet {
     /// ``"greedy"``, ``"boltzmann"``, ``"epsilon_greedy"`` or a dict such as
     /// ``{"kind": "boltzmann", "tau": 0.5}``). ``sample=tau`` draws each
     /// action from ``softmax(Q_leg / tau)`` instead (seeded by ``seed``).
-    /// The observer's prior is the set file's (uniform by default). NaN or
-    /// infinite states raise ``ValueError`` unless ``allow_non_finite=True``.
-    #[pyo3(signature = (states, policy, alpha=None, observer=None, sample=None, seed=None, allow_non_finite=false))]
+    /// The observer's prior is the set file's (uniform by default), or
+    /// ``log_prior``: natural-log probabilities, float64 ``[C]`` for every
+    /// state or ``[B, C]`` one per state (a sequential observer's beliefs,
+    /// as :meth:`observe` updates them). ``policy`` may also be a sequence
+    /// of one name or index per state. NaN or infinite states raise
+    /// ``ValueError`` unless ``allow_non_finite=True``.
+    #[pyo3(signature = (states, policy, alpha=None, observer=None, sample=None, seed=None, allow_non_finite=false, log_prior=None))]
     // The keyword arguments are the Python API.
     #[allow(clippy::too_many_arguments)]
     fn act(
@@ -328,21 +186,101 @@ impl PyPolicySet {
         sample: Option<f64>,
         seed: Option<u64>,
         allow_non_finite: bool,
+        log_prior: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<ActResult> {
         let s = self.states(states)?;
-        let pi = self.policy_index(policy)?;
+        let pursued = self.pursued_rows(policy, s.dims[0])?;
         let head = self.head(alpha, observer)?;
+        let priors = log_prior
+            .map(|p| self.beliefs(p, s.dims[0], "log_prior"))
+            .transpose()?;
         let (single, view, dims) = (s.single, s.data.view()?, &s.dims);
         engine(py, "PolicySet.act", || {
             let q = self.q_tensor(view, dims, allow_non_finite)?;
-            let pursued = vec![pi; dims[0]];
-            let out = self.set.legibility(&q, &pursued, &head)?;
+            let out = match &priors {
+                None => self.set.legibility(&q, &pursued, &head)?,
+                Some(b) => head.compute(&LegibilityInputs::new(&q, &pursued).prior(Prior::Beliefs(b)))?,
+            };
             let actions = match sample {
                 None => out.legible_action.clone(),
                 Some(tau) => crate::sample(&out, tau, seed)?,
             };
             ActResult::new(single, arrays::tensor_f32(&q)?, &out, actions)
         })
+    }
+
+    /// The sequential observer's belief update, for beliefs the caller
+    /// keeps (a server's episodes): each row's ``log_belief`` (natural-log
+    /// probabilities, float64 ``[C]`` or ``[B, C]``) after observing
+    /// ``actions`` (an int or int64 ``[B]``) taken in states whose Q-values
+    /// are ``q_values`` (float32 ``[C, A]`` or ``[C, B, A]``, as
+    /// :meth:`q_values` and :attr:`ActResult.q_values` give them):
+    /// ``log P_t = lambda log P_{t-1} + log P^H(a_t | pi, s_t)``,
+    /// renormalised. ``observer`` and ``forgetting`` (lambda) override the
+    /// set file's. Returns the new log-beliefs, same shape; the inputs are
+    /// not changed. :class:`Episode` does the same to the beliefs it holds.
+    #[pyo3(signature = (log_belief, q_values, actions, observer=None, forgetting=None))]
+    fn observe<'py>(
+        &self,
+        py: Python<'py>,
+        log_belief: &Bound<'py, PyAny>,
+        q_values: &Bound<'py, PyAny>,
+        actions: &Bound<'py, PyAny>,
+        observer: Option<&Bound<'py, PyAny>>,
+        forgetting: Option<f64>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (c, a) = (self.set.n_policies(), self.set.n_actions());
+        let q = arrays::borrow_as::<f32>(q_values, candle_core::DType::F32, "q_values")?;
+        let q_dims = q.shape().to_vec();
+        let (b, single) = match q_dims.as_slice() {
+            [k, n] if *k == c && *n == a => (1, true),
+            [k, rows, n] if *k == c && *n == a && *rows > 0 => (*rows, false),
+            _ => {
+                return Err(LegibleValueError::new_err(format!(
+                    "q_values must have shape [{c}, {a}] (one state) or [{c}, B, {a}] for {c} policies \
+                     and {a} actions, got {q_dims:?}"
+                )))
+            }
+        };
+        let taken: Vec<i64> = if let Ok(x) = actions.extract::<i64>() {
+            vec![x; b]
+        } else {
+            let arr = arrays::borrow_as::<i64>(actions, candle_core::DType::I64, "actions")?;
+            if arr.shape() != [b] {
+                return Err(LegibleValueError::new_err(format!(
+                    "actions must have shape [{b}] (one per state), got {:?}",
+                    arr.shape()
+                )));
+            }
+            arrays::slice(&arr)?.to_vec()
+        };
+        let belief_single =
+            arrays::borrow_as::<f64>(log_belief, candle_core::DType::F64, "log_belief")?.ndim() == 1;
+        let mut beliefs = self.beliefs(log_belief, b, "log_belief")?;
+        let (seq, _) = self.sequential(self.head(None, observer)?, forgetting)?;
+        let q = arrays::slice(&q)?;
+        for (row, (belief, &act)) in beliefs.iter_mut().zip(&taken).enumerate() {
+            let Some(act) = usize::try_from(act).ok().filter(|&x| x < a) else {
+                return Err(LegibleValueError::new_err(format!(
+                    "actions: row {row}: action {act} out of range for {a} actions"
+                )));
+            };
+            // Policy-major [C, B, A] -> this row's [C, A].
+            let mut row_q = Vec::with_capacity(c * a);
+            for pi in 0..c {
+                row_q.extend_from_slice(&q[(pi * b + row) * a..][..a]);
+            }
+            seq.observe(belief, &row_q, a, act).map_err(|e| {
+                LegibleValueError::new_err(format!("row {row}: {}", legible_core::error::chain(&e)))
+            })?;
+        }
+        let out: Vec<f64> = beliefs.into_iter().flat_map(|bl| bl.log_p).collect();
+        let dims = if single && belief_single {
+            vec![c]
+        } else {
+            vec![b, c]
+        };
+        arrays::array(py, out, &dims)
     }
 
     /// A sequential observer for ``n`` episodes at once (one belief each,
