@@ -10,23 +10,18 @@
 //! untrained, |q| < 1, and a wrong layer, scale or quantile fold is off by
 //! 1e-2 or more).
 
-use std::path::Path;
-
 use candle_core::{Device, Tensor};
 use legible_nets::checkpoint::{load_network, ModelFile, Weights};
 use legible_nets::models::ArchSpec;
 
 const TOL: f64 = 1e-5;
 
-use legible_testing::{checkpoint_stem as stem, checkpoints as dir, CHECKPOINTS as FILES};
-
-fn npy(path: &Path) -> Tensor {
-    legible_core::arrays::read(path).unwrap().remove(0).1
-}
+use legible_testing::{
+    checkpoint_states, checkpoint_stem as stem, checkpoints as dir, npy, CHECKPOINTS as FILES,
+};
 
 fn states(file: &str, dtype: candle_core::DType) -> Tensor {
-    let t = npy(&dir().join(format!("{}.states.npy", stem(file))));
-    legible_core::arrays::coerce("states", t, dtype).unwrap()
+    legible_core::arrays::coerce("states", checkpoint_states(file), dtype).unwrap()
 }
 
 #[test]

@@ -7,25 +7,16 @@
 //! untrained, |q| < 1, and a wrong layer, scale or quantile fold is off by
 //! 1e-2 or more).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use legible_nets::checkpoint::load_network;
 use legible_nets::models::ArchSpec;
 use legible_policy::PolicySet;
 
 const TOL: f64 = 1e-5;
 
-use legible_testing::{checkpoint_stem as stem, checkpoints as dir, CHECKPOINTS as FILES};
-
-fn npy(path: &Path) -> Tensor {
-    legible_core::arrays::read(path).unwrap().remove(0).1
-}
-
-fn states(file: &str, dtype: candle_core::DType) -> Tensor {
-    let t = npy(&dir().join(format!("{}.states.npy", stem(file))));
-    legible_core::arrays::coerce("states", t, dtype).unwrap()
-}
+use legible_testing::{checkpoint_states, checkpoints as dir, npy, CHECKPOINTS as FILES};
 
 #[test]
 fn a_set_of_checkpoints_stacks_and_a_spec_still_overrides() {
@@ -36,7 +27,7 @@ fn a_set_of_checkpoints_stacks_and_a_spec_still_overrides() {
     // 64-64 and 120-84: run one after the other.
     let set = PolicySet::load_models(&files, &Device::Cpu).unwrap();
     assert!(matches!(set.form(), legible_policy::SetForm::Separate(_)));
-    let q = set.q_values(&states(FILES[0], candle_core::DType::F32)).unwrap();
+    let q = set.q_values(&checkpoint_states(FILES[0])).unwrap();
     assert_eq!(q.dims(), [16, 2, 2]);
     let sb3 = q.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
     assert!(legible_testing::max_abs_diff(&sb3, &npy(&dir().join("sb3_dqn_cartpole.q.npy"))) < TOL);
@@ -45,7 +36,7 @@ fn a_set_of_checkpoints_stacks_and_a_spec_still_overrides() {
     let set = PolicySet::load_models(&same, &Device::Cpu).unwrap();
     assert!(matches!(set.form(), legible_policy::SetForm::Stacked { .. }));
     assert_eq!(set.policies(), ["sb3_dqn_cartpole", "sb3_dqn_cartpole-2"]);
-    let q = set.q_values(&states(FILES[0], candle_core::DType::F32)).unwrap();
+    let q = set.q_values(&checkpoint_states(FILES[0])).unwrap();
     let second = q.narrow(1, 1, 1).unwrap().squeeze(1).unwrap();
     assert!(legible_testing::max_abs_diff(&second, &npy(&dir().join("sb3_dqn_cartpole.q.npy"))) < TOL);
 

@@ -89,6 +89,11 @@ pub fn checkpoint_stem(file: &str) -> &str {
     file.split('.').next().unwrap()
 }
 
+/// A checkpoint fixture's states (`<stem>.states.npy`), as stored.
+pub fn checkpoint_states(file: &str) -> Tensor {
+    npy(&checkpoints().join(format!("{}.states.npy", checkpoint_stem(file))))
+}
+
 /// The bytes of a `.npy` file of dtype `descr` (`<f4`, `<i8`) whose header
 /// declares `shape` (a Python tuple, `(2, 4)`) over `data`, which need not
 /// match it: hostile-file tests write headers that lie.

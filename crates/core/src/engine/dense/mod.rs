@@ -212,9 +212,9 @@ impl PackedDense {
                 let n = rows * self.m;
                 v.clear();
                 if let (true, true, Rows::Strided { x, .. }) = (split_k, contiguous, input.lhs) {
-                    if self.split_k_block(rows).is_some() {
+                    if let Some(block) = self.split_k_block(rows) {
                         v.resize(n, 0.0);
-                        return self.run_split_k(x, rows, v);
+                        return self.run_split_k(x, rows, v, block);
                     }
                 }
                 v.reserve(n);
@@ -242,11 +242,11 @@ impl PackedDense {
                     stride == self.m,
                     input.lhs,
                 ) {
-                    if self.split_k_block(rows).is_some() {
+                    if let Some(block) = self.split_k_block(rows) {
                         // SAFETY: an initialised `&mut [f32]` made the buffer
                         // (`init`), borrowed for this call.
                         let out = unsafe { std::slice::from_raw_parts_mut(buf.ptr, buf.len) };
-                        return self.run_split_k(x, rows, out);
+                        return self.run_split_k(x, rows, out, block);
                     }
                 }
                 let ps = panels.unwrap_or(0..self.n_panels());
@@ -431,65 +431,55 @@ impl PackedDense {
     /// panel into a partial sum, the partials are added and the activation
     /// applied after. Memory bound, so each core brings its own bandwidth;
     /// the batch split (`engine::chunks`) does not cover so few rows.
-    fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+    /// `block` is [`Self::split_k_block`]'s answer for `rows`.
+    fn run_split_k(&self, x: &[f32], rows: usize, out: &mut [f32], block: usize) {
         let (k, m) = (self.k, self.m);
-        if let Some(block) = self.split_k_block(rows) {
-            assert!(
-                x.len() >= rows * k && out.len() >= rows * m,
-                "x or out is too short"
-            );
-            let parts = k.div_ceil(block);
-            let partials: Vec<std::sync::Mutex<Vec<f32>>> = (1..parts)
-                .map(|_| std::sync::Mutex::new(vec![0f32; rows * m]))
-                .collect();
-            let first = std::sync::Mutex::new(&mut *out);
-            crate::engine::threads::for_each_part(parts, rows * k * m, |i| {
-                let ks = i * block..((i + 1) * block).min(k);
-                let lhs = Rows::Strided { x, stride: k };
-                // x holds rows x k and each output rows x m (asserted
-                // above / allocated so), as `RangeCall` requires.
-                let run = |out: &mut [f32], accumulate| {
-                    simd::dispatch(RangeCall {
-                        layer: self,
-                        lhs: &lhs,
-                        rows,
-                        out: OutBuf::from(out),
-                        out_stride: m,
-                        accumulate,
-                        ranges: (ks.clone(), 0..self.n_panels()),
-                        finish: false,
-                    })
-                };
-                // The first part starts from the bias in `out`; the others
-                // accumulate into their zeroed partial sums.
-                match i {
-                    0 => run(&mut first.lock().unwrap_or_else(|e| e.into_inner())[..], false),
-                    _ => run(
-                        &mut partials[i - 1].lock().unwrap_or_else(|e| e.into_inner())[..],
-                        true,
-                    ),
-                }
-            });
-            let out = &mut out[..rows * m];
-            for part in partials {
-                let part = part.into_inner().unwrap_or_else(|e| e.into_inner());
-                for (o, p) in out.iter_mut().zip(&part) {
-                    *o += p;
-                }
-            }
-            if let Some(act) = self.act {
-                act.apply_slice(out);
-            }
-            return;
-        }
-        self.run_rows(
-            &Rows::Strided { x, stride: k },
-            rows,
-            OutBuf::from(out),
-            m,
-            false,
-            0..self.n_panels(),
+        assert!(
+            x.len() >= rows * k && out.len() >= rows * m,
+            "x or out is too short"
         );
+        let parts = k.div_ceil(block);
+        let partials: Vec<std::sync::Mutex<Vec<f32>>> = (1..parts)
+            .map(|_| std::sync::Mutex::new(vec![0f32; rows * m]))
+            .collect();
+        let first = std::sync::Mutex::new(&mut *out);
+        crate::engine::threads::for_each_part(parts, rows * k * m, |i| {
+            let ks = i * block..((i + 1) * block).min(k);
+            let lhs = Rows::Strided { x, stride: k };
+            // x holds rows x k and each output rows x m (asserted
+            // above / allocated so), as `RangeCall` requires.
+            let run = |out: &mut [f32], accumulate| {
+                simd::dispatch(RangeCall {
+                    layer: self,
+                    lhs: &lhs,
+                    rows,
+                    out: OutBuf::from(out),
+                    out_stride: m,
+                    accumulate,
+                    ranges: (ks.clone(), 0..self.n_panels()),
+                    finish: false,
+                })
+            };
+            // The first part starts from the bias in `out`; the others
+            // accumulate into their zeroed partial sums.
+            match i {
+                0 => run(&mut first.lock().unwrap_or_else(|e| e.into_inner())[..], false),
+                _ => run(
+                    &mut partials[i - 1].lock().unwrap_or_else(|e| e.into_inner())[..],
+                    true,
+                ),
+            }
+        });
+        let out = &mut out[..rows * m];
+        for part in partials {
+            let part = part.into_inner().unwrap_or_else(|e| e.into_inner());
+            for (o, p) in out.iter_mut().zip(&part) {
+                *o += p;
+            }
+        }
+        if let Some(act) = self.act {
+            act.apply_slice(out);
+        }
     }
 }
 
