@@ -10,7 +10,8 @@
 //!
 //! | module | crate | stage |
 //! |---|---|---|
-//! | [`error`], [`engine`], [`arrays`] | `legible-core` | typed error, host kernels, threads, npy |
+//! | [`error`] | every crate | one error over the layers' own |
+//! | [`engine`], [`arrays`] | `legible-core` | host kernels, threads, npy |
 //! | [`onnx`] | `legible-onnx` | ONNX load -> graph -> plan |
 //! | [`torch`] | `legible-torch` | PyTorch checkpoints without Python |
 //! | [`nets`] | `legible-nets` | Q-networks (QNetwork, safetensors architectures, checkpoints) |
@@ -49,7 +50,10 @@
 pub mod bench;
 pub mod build_info;
 
-pub use legible_core::{activation, arrays, engine, error, files, limits, Error, Result};
+pub mod error;
+
+pub use error::{Error, Result};
+pub use legible_core::{activation, arrays, engine, files, limits};
 pub use legible_experiments as experiments;
 pub use legible_head as head;
 pub use legible_nets as nets;

@@ -15,11 +15,17 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("error: {}", legible::error::chain(err.as_ref()));
-            if err.downcast_ref::<legible::Error>().is_some() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::from(1)
-            }
+            exit_code(&err)
         }
+    }
+}
+
+/// The one place errors become exit codes: 2 for any of the library's
+/// errors (its [`legible::error::ErrorKind`], whichever crate raised it),
+/// 1 for anything else.
+fn exit_code(err: &anyhow::Error) -> ExitCode {
+    match err.chain().find_map(legible::error::kind_of) {
+        Some(_) => ExitCode::from(2),
+        None => ExitCode::from(1),
     }
 }

@@ -46,13 +46,13 @@ impl ActResult {
         q: Vec<f32>,
         out: &LegibilityOutput,
         actions: Vec<u32>,
-    ) -> legible_core::Result<ActResult> {
+    ) -> legible_policy::Result<ActResult> {
         let post = crate::arrays::tensor_f32(&out.posterior)?;
         let q_leg = crate::arrays::tensor_f32(&out.q_leg)?;
         let (b, c, a) = out
             .posterior
             .dims3()
-            .map_err(|e| legible_core::Error::tensor("posterior", e))?;
+            .map_err(|e| legible_policy::Error::tensor("posterior", e))?;
         let pick = |acts: &[u32]| -> Vec<f32> {
             let mut v = Vec::with_capacity(b * c);
             for (row, &act) in acts.iter().enumerate() {

@@ -128,7 +128,7 @@ impl Agent {
                 let taken: Vec<usize> = actions.iter().map(|&a| a as usize).collect();
                 obs.observe_batch(&mut beliefs, &q, &taken)?;
             }
-            Ok(actions)
+            Ok::<_, legible_policy::Error>(actions)
         })?;
         let v: Vec<i64> = actions.iter().map(|&a| a as i64).collect();
         let dims: &[usize] = if s.single { &[] } else { &[b] };

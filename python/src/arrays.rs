@@ -149,8 +149,8 @@ pub fn policy_major(q: &[f32], (b, c, a): (usize, usize, usize)) -> Vec<f32> {
 }
 
 /// A tensor's values on the host, converted to f32.
-pub fn tensor_f32(t: &Tensor) -> legible_core::Result<Vec<f32>> {
-    legible_core::engine::host::to_f32_vec(t).map_err(|e| legible_core::Error::tensor("output", e))
+pub fn tensor_f32(t: &Tensor) -> legible_policy::Result<Vec<f32>> {
+    legible_core::engine::host::to_f32_vec(t).map_err(|e| legible_policy::Error::tensor("output", e))
 }
 
 /// A tensor as a numpy array of its own dtype (f32 or i64; others as f32).

@@ -2,7 +2,7 @@
 //! the message is the CLI's (`{:#}`: the error and its causes), the class
 //! a `LegibleError` that is also the built-in a user would catch.
 
-use legible_core::Error;
+use legible_core::{ErrorKind, HasKind};
 use pyo3::prelude::*;
 
 pyo3::import_exception!(legible._errors, LegibleError);
@@ -11,16 +11,15 @@ pyo3::import_exception!(legible._errors, LegibleOSError);
 pyo3::import_exception!(legible._errors, LegibleValueError);
 pyo3::import_exception!(legible._errors, LegibleTypeError);
 
-/// `err` as the Python exception of its kind.
-pub fn to_py(err: Error) -> PyErr {
+/// `err`, any layer crate's error, as the Python exception of its kind
+/// ([`ErrorKind`]): the one place the kinds become exception classes.
+pub fn to_py<E: HasKind + std::error::Error + 'static>(err: E) -> PyErr {
     let msg = legible_core::error::chain(&err);
-    match &err {
-        Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
-            LegibleFileNotFoundError::new_err(msg)
-        }
-        Error::Io { .. } => LegibleOSError::new_err(msg),
-        Error::Kernel { .. } | Error::Tensor { .. } => LegibleError::new_err(msg),
-        _ => LegibleValueError::new_err(msg),
+    match err.kind() {
+        ErrorKind::NotFound => LegibleFileNotFoundError::new_err(msg),
+        ErrorKind::Io => LegibleOSError::new_err(msg),
+        ErrorKind::Engine => LegibleError::new_err(msg),
+        ErrorKind::Model | ErrorKind::Request => LegibleValueError::new_err(msg),
     }
 }
 
@@ -35,10 +34,11 @@ pub fn internal(what: &str) -> PyErr {
 /// Runs the engine call `f` with the GIL released (other Python threads run
 /// meanwhile), a panic turned into a `LegibleError` instead of unwinding
 /// into the interpreter.
-pub fn engine<T, F>(py: Python<'_>, what: &str, f: F) -> PyResult<T>
+pub fn engine<T, E, F>(py: Python<'_>, what: &str, f: F) -> PyResult<T>
 where
     T: Send,
-    F: FnOnce() -> legible_core::Result<T> + Send,
+    E: HasKind + std::error::Error + Send + 'static,
+    F: FnOnce() -> Result<T, E> + Send,
 {
     match py.detach(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(f))) {
         Ok(Ok(v)) => Ok(v),

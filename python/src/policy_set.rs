@@ -153,7 +153,7 @@ impl PyPolicySet {
         let (view, dims) = (s.data.view()?, &s.dims);
         let q = engine(py, "PolicySet.q_values", || {
             let q = self.q_tensor(view, dims, allow_non_finite)?;
-            Ok(arrays::policy_major(&arrays::tensor_f32(&q)?, (b, c, a)))
+            Ok::<_, legible_policy::Error>(arrays::policy_major(&arrays::tensor_f32(&q)?, (b, c, a)))
         })?;
         let dims = if s.single { vec![c, a] } else { vec![c, b, a] };
         arrays::array(py, q, &dims)

@@ -80,7 +80,7 @@ impl PyPolicySet {
         states: HostView<'_>,
         dims: &[usize],
         allow_non_finite: bool,
-    ) -> legible_core::Result<Tensor> {
+    ) -> legible_policy::Result<Tensor> {
         let check = self.set.state_check().or(legible_policy::StateCheck {
             allow_non_finite,
             allow_inexact: false,

@@ -174,7 +174,7 @@ pub fn read_states(set: &PolicySet, path: &std::path::Path) -> Result<Tensor, Er
         ));
     }
     let (_, t) = arrays.remove(0);
-    set.states_from(t, set.state_check())
+    Ok(set.states_from(t, set.state_check())?)
 }
 
 /// `P^H(pi | s, a)` over policies, for the greedy and the chosen action.

@@ -199,9 +199,13 @@ fn profile(
     let call = |times: &mut [StepTime]| -> Result<(), Error> {
         match inputs {
             [x] if model.plan.inputs.len() == 1 && model.plan.outputs.len() == 1 => {
-                model.forward_rows_profiled(x, times).map(|_| ())
+                model.forward_rows_profiled(x, times)?;
+                Ok(())
             }
-            _ => model.plan.run_profiled(inputs, times).map(|_| ()),
+            _ => {
+                model.plan.run_profiled(inputs, times)?;
+                Ok(())
+            }
         }
     };
     // Warm-up calls are timed into a scratch copy and dropped.

@@ -54,10 +54,7 @@ pub fn run(e: Experiment, device: &Device, quiet: bool) -> Result<()> {
             let eval = gridworld::evaluate(&set, &head)?;
             print!("{}", eval.text(&a.start)?);
             if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(|source| legible::Error::Io {
-                    path: dir.to_path_buf(),
-                    source,
-                })?;
+                std::fs::create_dir_all(dir).map_err(|source| legible::Error::io(dir, source))?;
             }
             figure::render(&eval, &a.start)?.write_png(&a.out)?;
             println!("\nwrote {}", a.out.display());

@@ -49,24 +49,18 @@ pub fn write(path: &Path, named: &[(String, Tensor)], first_for_npy: bool) -> Re
     let format = Format::of(path)?;
     // `--output runs/q.csv` in a fresh clone: make the folder, as `train` does.
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-            path: dir.to_path_buf(),
-            source,
-        })?;
+        std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
     }
     match format {
-        Format::Npy if first_for_npy => arrays::write(path, &named[..1.min(named.len())]),
-        Format::Npy | Format::Npz => arrays::write(path, named),
+        Format::Npy if first_for_npy => Ok(arrays::write(path, &named[..1.min(named.len())])?),
+        Format::Npy | Format::Npz => Ok(arrays::write(path, named)?),
         Format::Csv => save(path, &csv(named)?),
         Format::Json => save(path, &json(named)?),
     }
 }
 
 fn save(path: &Path, text: &str) -> Result<(), Error> {
-    std::fs::write(path, text).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    std::fs::write(path, text).map_err(|source| Error::io(path, source))
 }
 
 /// How a column's values print.

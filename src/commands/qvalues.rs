@@ -93,7 +93,7 @@ fn network_states(net: &dyn QNetwork, path: &std::path::Path, check: StateCheck)
             ),
         ));
     }
-    check.coerce_input("states", given.remove(0).1, net.input().dtype)
+    Ok(check.coerce_input("states", given.remove(0).1, net.input().dtype)?)
 }
 
 /// Pair the arrays of an .npy/.npz file with the model's inputs: by name,

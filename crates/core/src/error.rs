@@ -1,44 +1,27 @@
-//! The library's error type. Every variant names what was wrong (the file,
-//! the node and op, the argument, the shapes involved) so that the binary can
-//! print it as is and the server can return it in a 4xx body.
+//! The bottom layer's error type and the idiom every crate's error follows.
+//!
+//! Each library crate owns one `thiserror` enum for the failures it
+//! produces (`legible_onnx::Error` for a node or op, `legible_torch::Error`
+//! for a checkpoint, `legible_policy::Error` for a set file), with one
+//! transparent variant per crate below it, so `?` lifts a lower error
+//! unchanged; a crate with no failures of its own (the head, the
+//! experiments, the server's engine) returns the error of the crate below.
+//! Every variant names what was wrong (the file, the node and op, the
+//! argument, the shapes involved) so that the binary can print it as is and
+//! the server can return it in a 4xx body; every error answers
+//! [`HasKind::kind`], the one classification the CLI's exit codes, the
+//! server's status codes and the Python exception classes are mapped from.
 
 use std::path::PathBuf;
 
-/// One op the importer cannot run, as reported at load time.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct UnsupportedOp {
-    /// The node's ONNX operator name (`Conv`, `Einsum`).
-    pub op_type: String,
-    /// The operator's domain; empty for the default `ai.onnx` domain.
-    pub domain: String,
-    /// The node's name in the graph (may be empty in files that leave it so).
-    pub node: String,
-    /// The model's opset for that domain; 0 when the model imports none.
-    pub opset: i64,
-}
-
-impl std::fmt::Display for UnsupportedOp {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let domain = if self.domain.is_empty() {
-            "ai.onnx"
-        } else {
-            &self.domain
-        };
-        write!(
-            f,
-            "{} (node '{}', {domain} opset {})",
-            self.op_type, self.node, self.opset
-        )
-    }
-}
-
-/// Every error of the engine crates, from reading a file to running a
-/// kernel. Its `Display` is one self-contained line naming the file, node,
-/// input or argument at fault; [`chain`] appends the causes.
+/// The errors every layer can meet: a file, a state array, an argument, a
+/// memory limit, a candle tensor call. Its `Display` is one self-contained
+/// line naming the file, input or argument at fault; [`chain`] appends the
+/// causes.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A file could not be read or written: the only variant that is not
-    /// the caller's fault ([`Error::is_user_error`]).
+    /// the caller's fault ([`ErrorKind::Io`]).
     #[error("cannot read {path}: {source}")]
     Io {
         /// The file.
@@ -46,15 +29,6 @@ pub enum Error {
         /// The OS error.
         #[source]
         source: std::io::Error,
-    },
-
-    /// An ONNX file whose protobuf does not decode.
-    #[error("{path} is not a valid ONNX model (truncated or corrupt protobuf): {reason}")]
-    Decode {
-        /// The model file.
-        path: PathBuf,
-        /// The decoder's message.
-        reason: String,
     },
 
     /// A model file that decodes but is inconsistent (ONNX or safetensors):
@@ -65,49 +39,6 @@ pub enum Error {
         path: PathBuf,
         /// What is wrong with it.
         reason: String,
-    },
-
-    /// An ONNX initializer (a stored weight) that cannot become a tensor.
-    #[error("initializer '{name}': {reason}")]
-    Initializer {
-        /// The initializer's name in the graph.
-        name: String,
-        /// Why it cannot be read (dtype, size, external data).
-        reason: String,
-    },
-
-    /// Ops of an ONNX model no kernel is registered for, all of them at
-    /// once, reported at load time before anything runs.
-    #[error("{} unsupported op(s): {}", .ops.len(), list_ops(.ops))]
-    Unsupported {
-        /// One entry per distinct (domain, op, node).
-        ops: Vec<UnsupportedOp>,
-    },
-
-    /// An ONNX node whose attributes or input facts its builder refuses, at
-    /// load time ([`Error::node`]).
-    #[error("node '{node}' ({op}): {reason}")]
-    Node {
-        /// The node's name.
-        node: String,
-        /// Its op type.
-        op: String,
-        /// What the builder refused.
-        reason: String,
-    },
-
-    /// A kernel that failed at run time, with the shapes it was given.
-    #[error("node '{node}' ({op}) failed on input shapes {shapes}: {source}")]
-    Kernel {
-        /// The node's name.
-        node: String,
-        /// The kernel's label (its op type, or the fused ops).
-        op: String,
-        /// The input dims, space separated (`[64, 4] [4, 120]`).
-        shapes: String,
-        /// candle's error.
-        #[source]
-        source: Box<candle_core::Error>,
     },
 
     /// A model input (a state array) of the wrong shape, dtype or values
@@ -127,39 +58,6 @@ pub enum Error {
         /// The argument, as the caller spelled it (`--threads`, `alpha`).
         arg: String,
         /// Why it is refused.
-        reason: String,
-    },
-
-    /// A policy-set TOML file that does not parse or is inconsistent
-    /// ([`Error::config`]).
-    #[error("policy set {file}: {reason}")]
-    Config {
-        /// The set file.
-        file: PathBuf,
-        /// What is wrong with it.
-        reason: String,
-    },
-
-    /// One policy of a set that does not load or does not fit the others
-    /// ([`Error::policy`]).
-    #[error("policy '{policy}' ({file}): {reason}")]
-    Policy {
-        /// The policy's name in the set.
-        policy: String,
-        /// Its model file.
-        file: PathBuf,
-        /// Why it was refused.
-        reason: String,
-    },
-
-    /// A `torch.save` checkpoint (or SB3 / CleanRL file) that `legible-torch`
-    /// cannot read, whichever command reads it (`convert`, `qvalues`, `act`, a
-    /// set), or a converted file that cannot be written.
-    #[error("checkpoint {path}: {reason}")]
-    Convert {
-        /// The checkpoint (or the output file, for a write failure).
-        path: PathBuf,
-        /// Why, in the user's terms.
         reason: String,
     },
 
@@ -228,12 +126,8 @@ fn size_text(size: &str, bytes: &Option<u64>) -> String {
     }
 }
 
-fn list_ops(ops: &[UnsupportedOp]) -> String {
-    ops.iter().map(|o| o.to_string()).collect::<Vec<_>>().join(", ")
-}
-
 /// A kernel's error: candle's message error, which the ONNX plan wraps in
-/// [`Error::Kernel`] with the node and its input shapes. Kernels run inside
+/// `legible_onnx::Error::Kernel` with the node and its input shapes. Kernels run inside
 /// candle's tensor code and return its `Result`; they build their own
 /// failures with this, [`kernel_bail!`](crate::kernel_bail) or
 /// [`kernel_ensure!`](crate::kernel_ensure).
@@ -285,15 +179,6 @@ pub fn chain(err: &(dyn std::error::Error + 'static)) -> String {
 const _: () = assert!(std::mem::size_of::<Error>() <= 96);
 
 impl Error {
-    /// [`Error::Node`] for the node named `node` of op type `op`.
-    pub fn node(node: &str, op: &str, reason: impl Into<String>) -> Self {
-        Error::Node {
-            node: node.to_string(),
-            op: op.to_string(),
-            reason: reason.into(),
-        }
-    }
-
     /// [`Error::Input`] for the model input `name`.
     pub fn input(name: &str, reason: impl Into<String>) -> Self {
         Error::Input {
@@ -310,19 +195,10 @@ impl Error {
         }
     }
 
-    /// [`Error::Config`] for the policy-set file `file`.
-    pub fn config(file: &std::path::Path, reason: impl Into<String>) -> Self {
-        Error::Config {
-            file: file.to_path_buf(),
-            reason: reason.into(),
-        }
-    }
-
-    /// [`Error::Policy`] for the set's policy `policy`, loaded from `file`.
-    pub fn policy(policy: &str, file: &std::path::Path, reason: impl Into<String>) -> Self {
-        Error::Policy {
-            policy: policy.to_string(),
-            file: file.to_path_buf(),
+    /// [`Error::InvalidModel`] for the model file `path`.
+    pub fn invalid_model(path: &std::path::Path, reason: impl Into<String>) -> Self {
+        Error::InvalidModel {
+            path: path.to_path_buf(),
             reason: reason.into(),
         }
     }
@@ -335,22 +211,6 @@ impl Error {
         }
     }
 
-    /// [`Error::Initializer`] for the ONNX initializer `name`.
-    pub fn initializer(name: &str, reason: impl Into<String>) -> Self {
-        Error::Initializer {
-            name: name.to_string(),
-            reason: reason.into(),
-        }
-    }
-
-    /// [`Error::Convert`] for the checkpoint (or converted file) `path`.
-    pub fn convert(path: &std::path::Path, reason: impl Into<String>) -> Self {
-        Error::Convert {
-            path: path.to_path_buf(),
-            reason: reason.into(),
-        }
-    }
-
     /// [`Error::Tensor`]: candle's `source` error, boxed, under `context`.
     pub fn tensor(context: impl Into<String>, source: candle_core::Error) -> Self {
         Error::Tensor {
@@ -360,8 +220,90 @@ impl Error {
     }
 
     /// Whether the error is the caller's fault (bad model, bad input, bad
-    /// argument): every variant but [`Error::Io`].
+    /// argument): every kind but [`ErrorKind::Io`].
     pub fn is_user_error(&self) -> bool {
-        !matches!(self, Error::Io { .. })
+        self.kind().is_user_error()
     }
+}
+
+impl HasKind for Error {
+    fn kind(&self) -> ErrorKind {
+        match self {
+            Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => ErrorKind::NotFound,
+            Error::Io { .. } => ErrorKind::Io,
+            Error::InvalidModel { .. } | Error::NotRegularFile { .. } => ErrorKind::Model,
+            Error::Input { .. }
+            | Error::Argument { .. }
+            | Error::TooLarge { .. }
+            | Error::StateValue { .. } => ErrorKind::Request,
+            Error::Tensor { .. } => ErrorKind::Engine,
+        }
+    }
+}
+
+/// What kind of failure an error is, whichever crate raised it: the one
+/// classification that the CLI's exit code, the server's HTTP and gRPC
+/// status and the Python exception class are each mapped from, in one
+/// place each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ErrorKind {
+    /// A file that does not exist (Python's `FileNotFoundError`).
+    NotFound,
+    /// Any other I/O failure of the OS (Python's `OSError`).
+    Io,
+    /// A model, checkpoint or policy-set file that cannot be used: corrupt,
+    /// inconsistent, an unsupported op, a policy that does not fit its set.
+    Model,
+    /// A bad request: a state array, an argument, a flag or a field, or a
+    /// size over the memory limit (the server's 400).
+    Request,
+    /// A computation that failed on inputs that were accepted (a kernel or a
+    /// tensor call): the engine's fault, not the caller's.
+    Engine,
+}
+
+impl ErrorKind {
+    /// Whether the caller can fix it (every kind but [`ErrorKind::Io`]).
+    pub fn is_user_error(self) -> bool {
+        !matches!(self, ErrorKind::Io)
+    }
+}
+
+/// The [`ErrorKind`] of a crate's error; every library crate's error type
+/// implements it, delegating for the lower errors it wraps.
+pub trait HasKind {
+    /// The failure's kind.
+    fn kind(&self) -> ErrorKind;
+}
+
+/// The constructors of [`Error`]'s variants on a crate's own error type
+/// that wraps it as `Core(legible_core::Error)`, so that every crate builds
+/// a bad input, argument or file failure the same way
+/// (`Error::argument("alpha", "must be finite")`) whatever its error type.
+#[macro_export]
+macro_rules! core_constructors {
+    ($ty:ty) => {
+        impl $ty {
+            /// `legible_core::Error::Input` for the model input `name`.
+            pub fn input(name: &str, reason: impl Into<String>) -> Self {
+                $crate::Error::input(name, reason).into()
+            }
+            /// `legible_core::Error::Argument` for the argument `arg`.
+            pub fn argument(arg: &str, reason: impl Into<String>) -> Self {
+                $crate::Error::argument(arg, reason).into()
+            }
+            /// `legible_core::Error::InvalidModel` for the model file `path`.
+            pub fn invalid_model(path: &::std::path::Path, reason: impl Into<String>) -> Self {
+                $crate::Error::invalid_model(path, reason).into()
+            }
+            /// `legible_core::Error::Io` for `path`.
+            pub fn io(path: &::std::path::Path, source: ::std::io::Error) -> Self {
+                $crate::Error::io(path, source).into()
+            }
+            /// `legible_core::Error::Tensor`: candle's `source` under `context`.
+            pub fn tensor(context: impl Into<String>, source: $crate::candle_core::Error) -> Self {
+                $crate::Error::tensor(context, source).into()
+            }
+        }
+    };
 }

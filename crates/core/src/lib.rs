@@ -53,5 +53,7 @@ pub mod files;
 pub mod limits;
 
 pub use activation::Activation;
+#[doc(hidden)]
+pub use candle_core;
 pub use engine::dense::{DenseLayer, PackedDense};
-pub use error::{Error, Result, UnsupportedOp};
+pub use error::{Error, ErrorKind, HasKind, Result}; // for `core_constructors!`

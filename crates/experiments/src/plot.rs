@@ -10,7 +10,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
-use legible_core::error::{Error, Result};
+use legible_policy::{Error, Result};
 
 /// The font family every figure names; registered on first use.
 pub const FONT: &str = "sans-serif";
@@ -92,10 +92,7 @@ impl Image {
     /// Write the image as a PNG file.
     pub fn write_png(&self, path: &Path) -> Result<()> {
         let bytes = self.to_png()?;
-        std::fs::write(path, bytes).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })
+        std::fs::write(path, bytes).map_err(|source| Error::io(path, source))
     }
 }
 

@@ -9,8 +9,8 @@ use std::collections::HashMap;
 use std::io::Read;
 use std::path::Path;
 
+use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};
-use legible_core::error::{Error, Result};
 use legible_torch::Sb3Info;
 
 use crate::infer::{infer, Inferred};
@@ -34,10 +34,7 @@ impl ModelFile {
     /// recognised by content, anything else by extension (`.onnx`) or
     /// refused naming the kinds legible reads.
     pub fn of(path: &Path) -> Result<ModelFile> {
-        let io = |source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        };
+        let io = |source| Error::io(path, source);
         let mut head = Vec::with_capacity(16);
         std::fs::File::open(path)
             .map_err(io)?
@@ -61,12 +58,11 @@ impl ModelFile {
             "pt" | "pth" | "bin" | "ckpt" | "zip" | "cleanrl_model" => Ok(ModelFile::Torch),
             // An ONNX file is a protobuf: no magic number to tell it by.
             _ if head.first() == Some(&0x08) => Ok(ModelFile::Onnx),
-            _ => Err(Error::InvalidModel {
-                path: path.to_path_buf(),
-                reason: "not a model legible reads: expected ONNX, safetensors, a torch.save state dict \
-                         (.pt, .pth, .cleanrl_model) or a stable-baselines3 .zip"
-                    .into(),
-            }),
+            _ => Err(Error::invalid_model(
+                path,
+                "not a model legible reads: expected ONNX, safetensors, a torch.save state dict \
+                         (.pt, .pth, .cleanrl_model) or a stable-baselines3 .zip",
+            )),
         }
     }
 }
@@ -126,10 +122,10 @@ impl Weights {
     /// archive: its online network). Errors name the file and what is wrong.
     pub fn read(path: &Path, kind: ModelFile) -> Result<Weights> {
         match kind {
-            ModelFile::Onnx => Err(Error::InvalidModel {
-                path: path.to_path_buf(),
-                reason: "an ONNX graph has no weights to infer an architecture from".into(),
-            }),
+            ModelFile::Onnx => Err(Error::invalid_model(
+                path,
+                "an ONNX graph has no weights to infer an architecture from",
+            )),
             ModelFile::Safetensors => {
                 let meta = safetensors_metadata(path);
                 let sb3 = Sb3Info::from_metadata(|k| meta.get(k).cloned());
@@ -189,10 +185,7 @@ impl Weights {
 
     /// The architecture inferred from the tensors (and the SB3 facts).
     pub fn infer(&self, path: &Path) -> Result<Inferred> {
-        infer(&self.shapes(), self.sb3.as_ref()).map_err(|reason| Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason,
-        })
+        infer(&self.shapes(), self.sb3.as_ref()).map_err(|reason| Error::invalid_model(path, reason))
     }
 
     /// The network: `spec` when given (a set file's `arch`), else inferred.
@@ -210,10 +203,10 @@ impl Weights {
 /// inferred from them when `arch` is None.
 pub fn load_network(path: &Path, arch: Option<&ArchSpec>, device: &Device) -> Result<Box<dyn QNetwork>> {
     match ModelFile::of(path)? {
-        ModelFile::Onnx if arch.is_some() => Err(Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason: "an ONNX model carries its own architecture: remove `arch`".into(),
-        }),
+        ModelFile::Onnx if arch.is_some() => Err(Error::invalid_model(
+            path,
+            "an ONNX model carries its own architecture: remove `arch`",
+        )),
         ModelFile::Onnx => Ok(Box::new(OnnxNetwork::load(path, device)?)),
         kind => Ok(Box::new(Weights::read(path, kind)?.build(path, arch, device)?)),
     }

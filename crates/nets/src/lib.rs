@@ -46,11 +46,13 @@
 #![warn(missing_docs)]
 
 pub mod checkpoint;
+pub mod error;
 pub mod infer;
 pub mod models;
 pub mod network;
 
 pub use checkpoint::{load_network, ModelFile, Weights};
+pub use error::{Error, Result};
 pub use infer::{infer, inline_toml, Inferred};
 pub use models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 pub use models::{ArchSpec, SafetensorsNetwork};

@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
+use crate::error::{Error, Result};
 use legible_core::engine::chunks::chunk_rows;
 use legible_core::engine::dense::DenseLayer;
-use legible_core::error::{Error, Result};
 use legible_onnx::fact::Dim;
 use legible_onnx::OnnxModel;
 
@@ -82,7 +82,7 @@ impl StateSpec {
 
     /// A batch `[B, ..row]` this spec takes, in its own layout: as given,
     /// or channel-last frames transposed to `[B, C, H, W]`. Errors
-    /// ([`Error::Input`]) on another dtype or shape.
+    /// ([`legible_core::Error::Input`]) on another dtype or shape.
     pub fn adapt(&self, states: &Tensor) -> Result<Tensor> {
         let layout = match states.dims().split_first() {
             Some((_, row)) if states.dtype() == self.dtype => self.layout_of(row),
@@ -153,15 +153,12 @@ pub struct OnnxNetwork {
 
 impl OnnxNetwork {
     /// Loads and plans an ONNX file for `device`. Errors
-    /// ([`Error::InvalidModel`]) unless the graph has exactly one input and
+    /// ([`legible_core::Error::InvalidModel`]) unless the graph has exactly one input and
     /// one output and the input's first axis is the batch (symbolic, or
     /// fixed at some k, run in chunks of k rows) with every other axis fixed.
     pub fn load(path: &Path, device: &Device) -> Result<OnnxNetwork> {
         let model = OnnxModel::load(path, device)?;
-        let invalid = |reason: String| Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let invalid = |reason: String| Error::invalid_model(path, reason);
         if model.info.inputs.len() != 1 || model.info.outputs.len() != 1 {
             return Err(invalid(format!(
                 "a Q-network takes one input and gives one output; this model has {} and {}",
@@ -241,7 +238,7 @@ impl QNetwork for OnnxNetwork {
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
-        self.model.forward_rows(states)
+        Ok(self.model.forward_rows(states)?)
     }
 
     fn chunk_rows(&self) -> usize {

@@ -63,7 +63,7 @@ fn read1(path: &Path) -> Tensor {
     arrays.remove(0).1
 }
 
-fn load(file: &Path, arch: &str) -> legible_core::error::Result<SafetensorsNetwork> {
+fn load(file: &Path, arch: &str) -> legible_nets::Result<SafetensorsNetwork> {
     SafetensorsNetwork::load(file, &spec(arch), &Device::Cpu)
 }
 

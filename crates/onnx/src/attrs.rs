@@ -2,7 +2,7 @@
 
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto, TensorProto};
 
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// A node's attributes as the file gives them, looked up by name. The
 /// typed getters return `Ok(None)` for an attribute the node omits and

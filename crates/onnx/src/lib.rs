@@ -33,6 +33,7 @@
 #![warn(missing_docs)]
 
 pub mod attrs;
+pub mod error;
 pub mod fact;
 pub mod model;
 pub mod ops;
@@ -40,6 +41,7 @@ pub mod plan;
 pub(crate) mod tensor_proto;
 pub(crate) mod widen;
 
+pub use error::{Error, Result, UnsupportedOp};
 pub use fact::Dim;
 pub use model::Graph;
 pub use ops::Registry;
@@ -50,7 +52,6 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 
 use fact::shape_string;
-use legible_core::error::{Result, UnsupportedOp};
 
 /// A loaded ONNX model: what `inspect` reports, and the plan that runs it.
 #[derive(Debug)]
@@ -268,14 +269,12 @@ impl OnnxModel {
             for start in (0..n).step_by(size) {
                 let part = x
                     .narrow(0, start, size.min(n - start))
-                    .map_err(|e| legible_core::Error::tensor("splitting the batch", e))?;
+                    .map_err(|e| Error::tensor("splitting the batch", e))?;
                 parts.push(self.plan.run_stage(&stage, &part, Some(&mut *times))?);
             }
             x = match parts.len() {
                 1 => parts.swap_remove(0),
-                _ => {
-                    Tensor::cat(&parts, 0).map_err(|e| legible_core::Error::tensor("joining the batch", e))?
-                }
+                _ => Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))?,
             };
         }
         Ok(x)
@@ -303,7 +302,7 @@ impl OnnxModel {
         if n == k {
             return Ok(self.plan.run(std::slice::from_ref(rows))?.swap_remove(0));
         }
-        let err = |e| legible_core::Error::tensor("splitting the batch into the graph's fixed batch", e);
+        let err = |e| Error::tensor("splitting the batch into the graph's fixed batch", e);
         let mut parts = Vec::with_capacity(n.div_ceil(k));
         for start in (0..n).step_by(k) {
             let take = k.min(n - start);
@@ -319,7 +318,7 @@ impl OnnxModel {
             parts.push(out.narrow(0, 0, take).map_err(err)?);
         }
         match parts.len() {
-            0 => Err(legible_core::Error::input("states", "an empty batch")),
+            0 => Err(Error::input("states", "an empty batch")),
             1 => Ok(parts.swap_remove(0)),
             _ => Tensor::cat(&parts, 0).map_err(err),
         }
@@ -345,7 +344,7 @@ impl OnnxModel {
     /// that the model has one input and one output.
     fn chunk_rows(&self, rows: &Tensor) -> Result<usize> {
         if self.plan.inputs.len() != 1 || self.plan.outputs.len() != 1 {
-            return Err(legible_core::Error::argument(
+            return Err(Error::argument(
                 "model",
                 format!(
                     "forward_rows needs one input and one output; this model has {} and {}",

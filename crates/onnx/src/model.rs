@@ -14,7 +14,7 @@ use super::attrs::Attrs;
 use super::fact::Dim;
 use super::tensor_proto::{self, candle_dtype, elem_type_name, ExternalData};
 use super::widen;
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// Index of a value (graph input, initializer or node output) in `Graph::values`.
 pub type ValueId = usize;
@@ -122,10 +122,7 @@ impl Graph {
     /// a cycle, an initializer cannot be converted, or an input is not a
     /// tensor with a declared shape whose only dynamic axis is the batch.
     pub fn from_proto(model: ModelProto, path: &Path, base_dir: &Path, device: &Device) -> Result<Graph> {
-        let invalid = |reason: String| Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let invalid = |reason: String| Error::invalid_model(path, reason);
         let graph = model
             .graph
             .ok_or_else(|| invalid("the file holds no graph (is it an ONNX model?)".into()))?;

@@ -15,8 +15,8 @@ use super::ops::{Kernel, Registry, RunCtx};
 mod build;
 mod fusion;
 mod stages;
+use crate::error::{Error, Result};
 pub(crate) use build::unsupported_ops;
-use legible_core::error::{Error, Result};
 pub use stages::Stage;
 
 /// An input of a plan, in the order [`Plan::run`] takes them.

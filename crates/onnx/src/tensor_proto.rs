@@ -8,7 +8,7 @@ use std::path::{Component, Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{tensor_proto::DataType, TensorProto};
 
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// Where external data is looked up: the model's folder, resolved once.
 /// Every location must resolve (symlinks followed) to a regular file inside
@@ -48,12 +48,14 @@ impl ExternalData {
         let path = self.resolve(name, &location)?;
         legible_core::files::read_range(&path, offset, length, &format!("initializer '{name}'")).map_err(
             |e| match e {
-                Error::Argument { reason, .. } => Error::initializer(name, format!("external data {reason}")),
-                Error::Io { source, .. } => Error::initializer(
+                legible_core::Error::Argument { reason, .. } => {
+                    Error::initializer(name, format!("external data {reason}"))
+                }
+                legible_core::Error::Io { source, .. } => Error::initializer(
                     name,
                     format!("cannot read external data file {}: {source}", path.display()),
                 ),
-                other => other,
+                other => other.into(),
             },
         )
     }

@@ -14,7 +14,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{tensor_proto::DataType, AttributeProto, TensorProto};
 
 use super::tensor_proto::{self, ExternalData};
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// Whether `dtype` is one of the half-precision types widened at load.
 pub fn is_half(dtype: DType) -> bool {

@@ -2,9 +2,9 @@
 
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{GraphProto, ModelProto, NodeProto, ValueInfoProto};
-use legible_core::Error;
 use legible_onnx::model::Graph;
 use legible_onnx::plan::Plan;
+use legible_onnx::Error;
 
 fn value(name: &str, dims: &[Option<i64>]) -> ValueInfoProto {
     legible_testing::value_info(name, 1, dims)
@@ -78,7 +78,7 @@ fn wrong_dtype_and_shape_are_input_errors() {
     let p = plan(m).unwrap();
     let ints = Tensor::zeros((2, 4), DType::I64, &Device::Cpu).unwrap();
     let e = p.run(&[ints]).unwrap_err();
-    assert!(matches!(e, Error::Input { .. }), "{e}");
+    assert!(matches!(e, Error::Core(legible_core::Error::Input { .. })), "{e}");
     assert!(e.to_string().contains("dtype"), "{e}");
     let wide = Tensor::zeros((2, 5), DType::F32, &Device::Cpu).unwrap();
     let e = p.run(&[wide]).unwrap_err().to_string();

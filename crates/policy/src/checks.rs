@@ -8,9 +8,9 @@
 
 use candle_core::{DType, Tensor};
 
+use crate::error::{Error, Result};
 use legible_core::arrays;
 use legible_core::engine::host;
-use legible_core::error::{Error, Result};
 
 /// The largest integer magnitude every f32 holds exactly: past it,
 /// neighbouring integers become one value.
@@ -75,21 +75,22 @@ impl StateCheck {
             .iter()
             .position(|v| v.unsigned_abs() > F32_EXACT_INT as u64)
         {
-            Some(i) => Err(Error::StateValue {
+            Some(i) => Err(legible_core::Error::StateValue {
                 input: input.into(),
                 index: i,
                 value: values[i].to_string(),
                 reason: "an integer beyond 2^24 in magnitude, which float32 cannot hold exactly \
                          (allow it with --allow-inexact, `allow_inexact = true` in the set's [checks], \
                          or allow_inexact=True in Python)",
-            }),
+            }
+            .into()),
             None => Ok(()),
         }
     }
 }
 
 fn non_finite(index: usize, value: f64) -> Error {
-    Error::StateValue {
+    legible_core::Error::StateValue {
         input: "states".into(),
         index,
         value: value.to_string(),
@@ -97,6 +98,7 @@ fn non_finite(index: usize, value: f64) -> Error {
                  (allow it with --allow-non-finite, `allow_non_finite = true` in the set's [checks], \
                  or allow_non_finite=True in Python)",
     }
+    .into()
 }
 
 impl StateCheck {
@@ -115,7 +117,7 @@ impl StateCheck {
                 .map_err(|e| Error::tensor(input, e))?;
             self.check_input_ints_for_f32(input, &v)?;
         }
-        arrays::coerce(input, values, want)
+        Ok(arrays::coerce(input, values, want)?)
     }
 
     /// [`Self::check_f32`] on a batch of f32 states about to run (other

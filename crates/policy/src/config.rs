@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 use legible_head::ObserverModel;
 use legible_nets::models::ArchSpec;
 
@@ -178,8 +178,8 @@ fn default_forgetting() -> f64 {
 
 impl PolicySetConfig {
     /// Reads and parses the file at `path` ([`Self::parse`]); an unreadable
-    /// file is [`Error::Io`], one that is not a regular file (a FIFO, a
-    /// device) [`Error::NotRegularFile`].
+    /// file is [`legible_core::Error::Io`], one that is not a regular file (a FIFO, a
+    /// device) [`legible_core::Error::NotRegularFile`].
     pub fn from_file(path: &Path) -> Result<PolicySetConfig> {
         let bytes = legible_core::files::read_regular(path)?;
         let text = String::from_utf8(bytes).map_err(|e| {
@@ -226,15 +226,9 @@ pub(crate) fn set_of_models(files: &[PathBuf]) -> Result<(PolicySetConfig, PathB
     let mut names: Vec<String> = Vec::new();
     for f in files {
         if !f.exists() {
-            return Err(Error::Io {
-                path: f.clone(),
-                source: std::io::Error::from(std::io::ErrorKind::NotFound),
-            });
+            return Err(Error::io(f, std::io::Error::from(std::io::ErrorKind::NotFound)));
         }
-        let abs = std::fs::canonicalize(f).map_err(|source| Error::Io {
-            path: f.clone(),
-            source,
-        })?;
+        let abs = std::fs::canonicalize(f).map_err(|source| Error::io(f, source))?;
         let stem = f
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())

@@ -35,13 +35,14 @@
 //! let out = set.legibility(&q, &pursued, &set.head(None)?)?;
 //! assert_eq!(out.legible_action.len(), 64);
 //! assert!(out.legible_action.iter().all(|&a| a < 2));
-//! # Ok::<(), legible_core::Error>(())
+//! # Ok::<(), legible_policy::Error>(())
 //! ```
 
 #![warn(missing_docs)]
 
 mod checks;
 pub mod config;
+pub mod error;
 mod load;
 mod set;
 mod stacked;
@@ -52,6 +53,7 @@ pub use checks::{StateCheck, F32_EXACT_INT};
 pub use config::{
     LegibilityConfig, NetworkConfig, ObserverConfig, PolicyConfig, PolicySetConfig, StateConfig, ViewConfig,
 };
+pub use error::{Error, Result};
 /// The network layer, re-exported: a policy set is built of [`QNetwork`]s.
 pub use legible_nets::network;
 pub use legible_nets::{Layout, QNetwork, StateSpec};

@@ -12,7 +12,7 @@ use super::set::{PolicySet, SetForm, SetSettings};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 use legible_head::{LegibilityHead, PRIOR_TOLERANCE};
 
 impl PolicySet {
@@ -80,7 +80,7 @@ pub(crate) fn is_set_file(p: &Path) -> bool {
 }
 
 fn settings(cfg: &PolicySetConfig, path: &Path) -> Result<SetSettings> {
-    let bad = |e: Error| Error::config(path, e.to_string());
+    let bad = |e: legible_core::Error| Error::config(path, e.to_string());
     let head = LegibilityHead::new(cfg.observer.0, cfg.legibility.alpha).map_err(bad)?;
     let c = cfg.policies.len();
     if let Some(p) = &cfg.legibility.prior {
@@ -146,10 +146,7 @@ pub(crate) fn load_network(
     arch: Option<&legible_nets::models::ArchSpec>,
     device: &Device,
 ) -> Result<Box<dyn QNetwork>> {
-    legible_nets::load_network(file, arch, device).map_err(|e| match e {
-        e @ Error::Policy { .. } => e,
-        e => Error::policy(policy, file, format!("{e:#}")),
-    })
+    legible_nets::load_network(file, arch, device).map_err(|e| Error::policy(policy, file, format!("{e:#}")))
 }
 
 type Loaded = (SetForm, StateSpec, usize);

@@ -11,9 +11,9 @@ use super::network::{QNetwork, StateSpec};
 use super::stacked::StackedMlp;
 use super::tabular::Tables;
 use super::view::View;
+use crate::error::{Error, Result};
 use legible_core::arrays;
 use legible_core::engine::chunks::forward_in_chunks;
-use legible_core::error::{Error, Result};
 use legible_head::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior};
 
 /// How the set computes its Q-values (the four forms of the set file).
@@ -304,7 +304,7 @@ impl PolicySet {
             SetForm::Shared { network, views } => {
                 let per = views
                     .iter()
-                    .map(|v| network.forward(&v.apply(&states)?))
+                    .map(|v| Ok(network.forward(&v.apply(&states)?)?))
                     .collect::<Result<Vec<_>>>()?;
                 Tensor::stack(&per, 1).map_err(|e| Error::tensor("stacking Q-values", e))
             }
@@ -315,7 +315,7 @@ impl PolicySet {
     /// The set's legibility head, with `alpha` overridden when given.
     pub fn head(&self, alpha: Option<f64>) -> Result<LegibilityHead> {
         match alpha {
-            Some(a) => LegibilityHead::new(self.settings.head.observer(), a),
+            Some(a) => Ok(LegibilityHead::new(self.settings.head.observer(), a)?),
             None => Ok(self.settings.head),
         }
     }
@@ -330,7 +330,7 @@ impl PolicySet {
     ) -> Result<LegibilityOutput> {
         let inputs = LegibilityInputs::new(q, pursued);
         match &self.settings.prior {
-            None => head.compute(&inputs),
+            None => Ok(head.compute(&inputs)?),
             Some(p) => {
                 let b = q.dims().first().copied().unwrap_or(0);
                 let prior = Tensor::new(
@@ -339,7 +339,7 @@ impl PolicySet {
                 )
                 .and_then(|t| t.unsqueeze(0)?.repeat((b, 1)))
                 .map_err(|e| Error::tensor("the set's prior", e))?;
-                head.compute(&inputs.prior(Prior::Probs(&prior)))
+                Ok(head.compute(&inputs.prior(Prior::Probs(&prior)))?)
             }
         }
     }
@@ -355,7 +355,7 @@ impl PolicySet {
             SetForm::Tabular(_) => Ok(states),
             // Channel-last frames become channel-first here, once for
             // every front end (CLI, server, Python).
-            _ => self.state.adapt(&states),
+            _ => Ok(self.state.adapt(&states)?),
         }
     }
 
@@ -392,7 +392,7 @@ const VIEW_CHUNK_STATES: usize = 16;
 fn run_each(nets: &[Box<dyn QNetwork>], states: &Tensor) -> Result<Tensor> {
     let qs = nets
         .iter()
-        .map(|n| n.forward(states))
+        .map(|n| Ok(n.forward(states)?))
         .collect::<Result<Vec<_>>>()?;
     Tensor::stack(&qs, 1).map_err(|e| Error::tensor("stacking Q-values", e))
 }
@@ -435,7 +435,7 @@ impl PolicySet {
                 check.check_ints_for_f32(&v)?;
             }
         }
-        arrays::coerce("states", states, want)
+        Ok(arrays::coerce("states", states, want)?)
     }
 }
 

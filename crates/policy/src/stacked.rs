@@ -11,9 +11,9 @@
 
 use candle_core::{DType, Device, Tensor};
 
+use crate::error::{Error, Result};
 use legible_core::engine::dense::{DenseLayer, Input, Output, PackedDense};
 use legible_core::engine::{host, threads};
-use legible_core::error::{Error, Result};
 use legible_onnx::ops::activation::Activation;
 
 /// The MLPs of a [`SetForm::Stacked`](crate::SetForm::Stacked) set: `C`

@@ -6,9 +6,9 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 
+use crate::error::{Error, Result};
 use legible_core::arrays;
 use legible_core::engine::host;
-use legible_core::error::{Error, Result};
 
 /// The Q-tables of a [`SetForm::Tabular`](crate::SetForm::Tabular) set,
 /// held as one `[S, C, A]` f32 tensor: a batch of integer states is one

@@ -7,8 +7,8 @@ use candle_core::{DType, Device, Tensor};
 
 use super::config::ViewConfig;
 use super::network::StateSpec;
+use crate::error::{Error, Result};
 use legible_core::engine::host;
-use legible_core::error::{Error, Result};
 
 /// One policy's view of the state in a
 /// [`SetForm::Shared`](crate::SetForm::Shared) set, from its `view` table,

@@ -49,13 +49,13 @@ fn close(a: &Tensor, b: &Tensor) -> bool {
 }
 
 /// Load a set written inline, as if it were a file in `dir`.
-fn load_text(dir: &Path, text: &str) -> legible_core::Result<PolicySet> {
+fn load_text(dir: &Path, text: &str) -> legible_policy::Result<PolicySet> {
     let path = dir.join("inline.toml");
     let cfg = PolicySetConfig::parse(text, &path)?;
     PolicySet::from_config(cfg, &path, &Device::Cpu)
 }
 
-fn err_text(r: legible_core::Result<PolicySet>) -> String {
+fn err_text(r: legible_policy::Result<PolicySet>) -> String {
     format!("{:#}", r.expect_err("expected a load error"))
 }
 

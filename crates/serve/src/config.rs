@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use legible_core::error::{Error, Result};
+use legible_policy::{Error, Result};
 
 /// The server's settings. Every flag has an environment variable
 /// (`LEGIBLE_` + the flag in upper snake case).

@@ -23,8 +23,8 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::metrics::StoreCounters;
-use legible_core::error::{Error, Result};
 use legible_head::{Belief, SequentialObserver};
+use legible_policy::{Error, Result};
 
 /// The longest episode id the server keeps, in bytes (UTF-8): ids are held
 /// for the episode's life, so one request cannot park megabytes in the store.

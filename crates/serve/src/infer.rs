@@ -36,7 +36,7 @@ pub struct ModelInfo {
 }
 
 impl ModelInfo {
-    pub fn of(set: &PolicySet) -> legible_core::Result<ModelInfo> {
+    pub fn of(set: &PolicySet) -> legible_policy::Result<ModelInfo> {
         let s = set.settings();
         let prior = match &s.prior {
             Some(p) => Belief::from_probs(p)?,

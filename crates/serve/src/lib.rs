@@ -111,8 +111,8 @@ pub use grpc::pb as grpc_proto;
 
 use episodes::EpisodeStore;
 use infer::{AppState, ModelInfo};
-use legible_core::error::{Error, Result};
 use legible_policy::PolicySet;
+use legible_policy::{Error, Result};
 use repository::{Served, Slot};
 
 /// A bound, not yet running server: the socket is listening and the engine
@@ -133,7 +133,7 @@ impl Server {
     /// tokio runtime). `config.policies` and `config.model_repository` are
     /// not read here: `set` is what gets served.
     ///
-    /// Errors: an [`Error::Argument`] when `config` fails
+    /// Errors: an [`legible_core::Error::Argument`] when `config` fails
     /// [`ServerConfig::validate`], the address cannot be bound (`--addr`)
     /// or the engine thread cannot start; an error naming the setting when
     /// the set's prior or forgetting factor does not make a valid
@@ -157,7 +157,7 @@ impl Server {
     /// source that did not load, or whose observer settings are invalid,
     /// is served as UNAVAILABLE with its reason; the others serve.
     ///
-    /// Errors: as [`Server::bind`], and an [`Error::Argument`] when
+    /// Errors: as [`Server::bind`], and an [`legible_core::Error::Argument`] when
     /// `models` is empty.
     pub async fn bind_models(config: ServerConfig, models: Vec<ModelSource>) -> Result<Server> {
         config.validate()?;

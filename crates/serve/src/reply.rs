@@ -5,7 +5,8 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
-use legible_core::error::Error;
+use legible_core::{ErrorKind, HasKind};
+use legible_policy::Error;
 
 /// A failed request: the status and the message naming the problem.
 #[derive(Debug, Clone)]
@@ -49,11 +50,8 @@ impl From<Error> for ApiError {
     /// The library's errors: the caller's input (400) or the server's own
     /// failure (500).
     fn from(e: Error) -> Self {
-        let status = match e {
-            Error::Argument { .. }
-            | Error::Input { .. }
-            | Error::StateValue { .. }
-            | Error::TooLarge { .. } => StatusCode::BAD_REQUEST,
+        let status = match e.kind() {
+            ErrorKind::Request => StatusCode::BAD_REQUEST,
             _ => StatusCode::INTERNAL_SERVER_ERROR,
         };
         ApiError::new(status, format!("{e:#}"))

@@ -19,8 +19,8 @@ use super::config::ServerConfig;
 use super::infer::AppState;
 use super::metrics::ServerMetrics;
 use super::reply::ApiError;
-use legible_core::error::{Error, Result};
 use legible_policy::PolicySet;
+use legible_policy::{Error, Result};
 
 /// One model version to serve: its name and version as the routes know
 /// them, and the loaded set or why it did not load.
@@ -39,7 +39,7 @@ pub struct ModelSource {
 /// too); a model folder with no version folder is listed with version 0
 /// and the reason.
 ///
-/// Errors (an [`Error::Argument`] naming `--model-repository` and the
+/// Errors (an [`legible_core::Error::Argument`] naming `--model-repository` and the
 /// path): DIR cannot be read, or holds no model folder.
 pub fn load(dir: &Path, device: &Device) -> Result<Vec<ModelSource>> {
     let flag = "--model-repository";

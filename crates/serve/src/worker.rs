@@ -24,9 +24,10 @@ use super::batcher::{Batcher, EngineError, Job, JobOutput, JobResult, StateData}
 use super::metrics::Metrics;
 use candle_core::{Device, Tensor};
 use legible_core::engine::host;
-use legible_core::error::{Error, Result};
+use legible_core::{ErrorKind, HasKind};
 use legible_head::{LegibilityHead, LegibilityInputs, Prior};
 use legible_policy::PolicySet;
+use legible_policy::{Error, Result};
 
 /// Lets tests and benches hold the engine, as if one call took a long time,
 /// to fill the queue or to have requests in flight at shutdown
@@ -167,7 +168,7 @@ fn internal(message: &str) -> EngineError {
 
 fn engine_error(e: Error) -> EngineError {
     EngineError {
-        user: matches!(e, Error::Argument { .. } | Error::Input { .. }),
+        user: e.kind() == ErrorKind::Request,
         message: format!("{e:#}"),
     }
 }

@@ -12,7 +12,7 @@ use candle_core::pickle::{Object, Stack};
 use safetensors::Dtype;
 
 use super::value::{from_object, Value};
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// The magic number pickle a legacy `torch.save` file starts with.
 const LEGACY_MAGIC: [u8; 15] = [
@@ -84,10 +84,7 @@ fn unpickle(data: &[u8], what: &str, globals: &mut Vec<String>) -> Result<(Objec
 }
 
 fn first_bytes(path: &Path) -> Result<(Vec<u8>, u64)> {
-    let io = |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| Error::io(path, source);
     let mut f = std::fs::File::open(path).map_err(io)?;
     let len = f.metadata().map_err(io)?.len();
     let mut head = Vec::with_capacity(16);
@@ -105,21 +102,15 @@ impl Archive {
     /// legacy file's storages are read too, a zip's wait for
     /// [`Archive::storage`]). [`Error::Convert`] with the reason for what is
     /// not a readable `torch.save` file (a TorchScript archive, a plain
-    /// pickle, a safetensors file, a truncated one), [`Error::Io`] when it
+    /// pickle, a safetensors file, a truncated one), [`legible_core::Error::Io`] when it
     /// cannot be read.
     pub fn open(path: &Path) -> Result<Archive> {
         let (head, len) = first_bytes(path)?;
         if is_zip(&head) {
-            let file = std::fs::File::open(path).map_err(|source| Error::Io {
-                path: path.to_path_buf(),
-                source,
-            })?;
+            let file = std::fs::File::open(path).map_err(|source| Error::io(path, source))?;
             Self::open_zip(path, Box::new(std::io::BufReader::new(file)), len)
         } else if head.starts_with(&LEGACY_MAGIC[..4]) {
-            let data = std::fs::read(path).map_err(|source| Error::Io {
-                path: path.to_path_buf(),
-                source,
-            })?;
+            let data = std::fs::read(path).map_err(|source| Error::io(path, source))?;
             Self::open_legacy(path, data)
         } else if head.is_empty() {
             Err(Error::convert(path, "the file is empty"))

@@ -49,12 +49,13 @@
 //! assert_eq!(summary.tensors, 6); // network.{0,2,4}.{weight,bias}
 //! assert_eq!(summary.dtypes["F32"], 6);
 //! std::fs::remove_file(&out).unwrap();
-//! # Ok::<(), legible_core::Error>(())
+//! # Ok::<(), legible_torch::Error>(())
 //! ```
 
 #![warn(missing_docs)]
 
 mod archive;
+pub mod error;
 pub mod sb3;
 mod scan;
 pub mod select;
@@ -66,11 +67,10 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 pub use archive::{Archive, Format};
+pub use error::{Error, Result};
 pub use sb3::{Sb3Algorithm, Sb3Info};
 pub use tensor::{parse_float_dtype, RawTensor};
 pub use value::{Key, TensorRef, Value};
-
-use legible_core::error::{Error, Result};
 
 /// A state dict read out of a checkpoint.
 #[derive(Debug)]
@@ -95,7 +95,7 @@ pub struct StateDict {
 /// and [`StateDict::sb3`]. An
 /// [`Error::Convert`] that says why for a file it refuses (see the crate
 /// docs), a key that is not there, an ambiguous choice, pickled code inside
-/// the state dict, or a view past its storage; [`Error::Io`] when the file
+/// the state dict, or a view past its storage; [`legible_core::Error::Io`] when the file
 /// cannot be read.
 pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
     if let Some((info, policy)) = open_sb3(path)? {
@@ -122,10 +122,7 @@ pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
 
 /// An SB3 archive's `data` and `policy.pth` bytes; None for any other file.
 fn open_sb3(path: &Path) -> Result<Option<(Sb3Info, Vec<u8>)>> {
-    let io = |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| Error::io(path, source);
     let mut file = std::fs::File::open(path).map_err(io)?;
     let len = file.metadata().map_err(io)?.len();
     let mut head = Vec::with_capacity(4);
@@ -322,16 +319,13 @@ pub(crate) fn write_safetensors(
         .collect::<Result<Vec<_>>>()?;
     let bytes = safetensors::tensor::serialize(views, Some(metadata.into_iter().collect()))
         .map_err(|e| Error::convert(out, format!("cannot serialize: {e}")))?;
-    std::fs::write(out, bytes).map_err(|source| Error::Io {
-        path: out.to_path_buf(),
-        source,
-    })
+    std::fs::write(out, bytes).map_err(|source| Error::io(out, source))
 }
 
 /// Read `input`'s state dict and write it to `out` as safetensors, with
 /// `{"format": "pt"}` (and `source_key`) in its metadata; `out` is
 /// overwritten. The errors of [`read_state_dict`], and
-/// [`Error::Argument`] for `strip_prefix` without `prefix`, an `out` that
+/// [`legible_core::Error::Argument`] for `strip_prefix` without `prefix`, an `out` that
 /// is the input file, or a `prefix` no tensor name has.
 pub fn convert(input: &Path, out: &Path, opts: &Options) -> Result<Summary> {
     if opts.strip_prefix && opts.prefix.is_none() {

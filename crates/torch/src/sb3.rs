@@ -16,7 +16,7 @@ use std::path::Path;
 
 use serde_json::Value as Json;
 
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// The Q-learning algorithms whose policies legible serves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

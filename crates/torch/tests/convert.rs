@@ -351,7 +351,7 @@ fn mutated_files_are_errors_not_panics() {
         std::fs::write(&path, &b).unwrap();
         match convert::read_state_dict(&path, None) {
             Ok(_) => ok += 1,
-            Err(legible_core::Error::Convert { .. }) => refused += 1,
+            Err(legible_torch::Error::Convert { .. }) => refused += 1,
             Err(e) => panic!("round {round} ({src}): not a Convert error: {e}"),
         }
         std::fs::remove_file(&path).unwrap();

@@ -54,12 +54,12 @@ pub fn chunk_rows(row_bytes: Option<usize>, device: &Device) -> usize {
 /// that fits one chunk is split across threads too when each thread gets
 /// at least `MIN_SPLIT_ROWS` rows and, if `macs_per_row` (the network's
 /// multiply-adds per row) is known, enough work to pay for the hand-over.
-pub fn forward_in_chunks(
+pub fn forward_in_chunks<E: From<Error> + Send>(
     states: &Tensor,
     chunk: usize,
     macs_per_row: Option<usize>,
-    run: impl Fn(Tensor) -> Result<Tensor> + Sync,
-) -> Result<Tensor> {
+    run: impl Fn(Tensor) -> Result<Tensor, E> + Sync,
+) -> Result<Tensor, E> {
     let rows = states.dims().first().copied().unwrap_or(0);
     let chunk = split_chunk(
         rows,
@@ -84,8 +84,8 @@ pub fn forward_in_chunks(
         run(part)
     })
     .into_iter()
-    .collect::<Result<Vec<_>>>()?;
-    Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))
+    .collect::<Result<Vec<_>, E>>()?;
+    Ok(Tensor::cat(&parts, 0).map_err(|e| Error::tensor("joining the batch", e))?)
 }
 
 /// The chunk [`forward_in_chunks`] runs `rows` rows in: `chunk`, or a

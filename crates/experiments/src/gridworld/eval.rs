@@ -7,8 +7,8 @@
 use candle_core::Tensor;
 
 use super::{arrows, cell_name, rollout, Trajectory, GOALS, N_ACTIONS, N_STATES};
-use legible_core::error::{Error, Result};
 use legible_head::{LegibilityAccumulator, LegibilityHead, ObserverModel};
+use legible_policy::{Error, Result};
 use legible_policy::{PolicySet, SetForm};
 
 /// One goal's two policies over every cell.

@@ -12,8 +12,8 @@ use plotters::prelude::*;
 use super::eval::{check_start, Evaluation};
 use super::{cell, cell_name, Action, GOALS, N_STATES, SIZE};
 use crate::plot::{centred, left, text, Area, DrawResult, Image};
-use legible_core::error::Result;
 use legible_head::ObserverModel;
+use legible_policy::Result;
 
 /// Pixels per cell.
 pub const CELL: u32 = 44;

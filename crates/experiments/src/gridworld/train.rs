@@ -31,7 +31,7 @@ use rand::{Rng, SeedableRng};
 
 use super::{optimal_q, step, Action, GOALS, GOAL_NAMES, N_ACTIONS, N_STATES};
 use legible_core::arrays;
-use legible_core::error::{Error, Result};
+use legible_policy::{Error, Result};
 
 /// The Boltzmann temperature of the observer written into `set.toml`.
 ///
@@ -207,10 +207,7 @@ fn greedy_random_ties(row: &[f64], rng: &mut StdRng) -> usize {
 /// `states.npy` (all 49 cells, int64) and `set.toml` (a tabular policy
 /// set, Boltzmann observer at `tau`, `alpha = 1`).
 pub fn write_set(dir: &Path, tables: &[QTable], cfg: &TrainConfig, tau: f64) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
+    std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
     let dev = Device::Cpu;
     for (name, t) in GOAL_NAMES.iter().zip(tables) {
         let tensor = Tensor::from_vec(t.values.clone(), (N_STATES, N_ACTIONS), &dev)
@@ -238,5 +235,5 @@ pub fn write_set(dir: &Path, tables: &[QTable], cfg: &TrainConfig, tau: f64) -> 
          [observer]\nkind = \"boltzmann\"\ntau = {tau:?}\n\n[legibility]\nalpha = 1.0\n"
     ));
     let path = dir.join("set.toml");
-    std::fs::write(&path, toml).map_err(|source| Error::Io { path, source })
+    std::fs::write(&path, toml).map_err(|source| Error::io(&path, source))
 }

@@ -24,10 +24,10 @@ use serde::Serialize;
 use super::crashes::{classify, Crashes};
 use super::env::{view_channels, Agent, Tunnel, TunnelParams};
 use crate::progress::Progress;
-use legible_core::{Error, Result};
 use legible_head::{LegibilityHead, ObserverModel};
 use legible_policy::config::{PolicyConfig, PolicySetConfig, StateConfig, ViewConfig};
 use legible_policy::PolicySet;
+use legible_policy::{Error, Result};
 
 /// The pursued policy (the paper's `C_0`).
 pub const PURSUED: usize = 0;
@@ -242,7 +242,7 @@ pub(crate) fn head_for(
     alpha: f64,
 ) -> Result<LegibilityHead> {
     match observer {
-        Some(o) => LegibilityHead::new(o, alpha),
+        Some(o) => Ok(LegibilityHead::new(o, alpha)?),
         None => set.head(Some(alpha)),
     }
 }

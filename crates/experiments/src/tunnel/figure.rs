@@ -17,9 +17,9 @@ use super::env::Tunnel;
 use super::eval::{head_for, observer, rollout, EvalConfig, PURSUED};
 use super::report::actions;
 use crate::plot::{centred, left, text, Area, DrawResult, Image};
-use legible_core::{Error, Result};
 use legible_head::ObserverModel;
 use legible_policy::PolicySet;
+use legible_policy::{Error, Result};
 
 /// Columns per strip.
 pub const STRIP: usize = 100;
@@ -259,10 +259,7 @@ pub fn figures(
     seed: u64,
     dir: &Path,
 ) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
+    std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
     let mut rng = StdRng::seed_from_u64(seed);
     let tunnel = Tunnel::generate(&cfg.params, &mut rng);
     let starts: Vec<usize> = (0..trials)

@@ -10,9 +10,9 @@ use sha2::{Digest, Sha256};
 
 use super::env::TunnelParams;
 use super::eval::{AlphaResult, EvalConfig};
-use legible_core::{Error, Result};
 use legible_head::ObserverModel;
 use legible_policy::config::PolicySetConfig;
+use legible_policy::{Error, Result};
 
 /// The paper's numbers for one `alpha` (its two tables).
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]
@@ -153,10 +153,7 @@ pub struct FileId {
 impl FileId {
     /// Read and hash `path`.
     pub fn of(path: &Path) -> Result<FileId> {
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
         let mut hex = String::with_capacity(64);
         for b in Sha256::digest(&bytes) {
             let _ = write!(hex, "{b:02x}");

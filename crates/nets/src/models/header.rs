@@ -10,7 +10,7 @@ use std::path::Path;
 
 use serde::de::{Deserializer, IgnoredAny, MapAccess, Visitor};
 
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 /// What the safetensors crate accepts at most (100 MB).
 const MAX_HEADER: u64 = 100_000_000;
@@ -19,10 +19,7 @@ const MAX_HEADER: u64 = 100_000_000;
 /// tensor name once.
 pub(crate) fn check(path: &Path) -> Result<()> {
     let (mut file, size) = legible_core::files::open_regular(path)?;
-    let invalid = |reason: String| Error::InvalidModel {
-        path: path.to_path_buf(),
-        reason,
-    };
+    let invalid = |reason: String| Error::invalid_model(path, reason);
     let mut len = [0u8; 8];
     file.read_exact(&mut len).map_err(|_| {
         invalid(format!(
@@ -38,10 +35,7 @@ pub(crate) fn check(path: &Path) -> Result<()> {
     let mut header = Vec::with_capacity(n as usize);
     file.take(n)
         .read_to_end(&mut header)
-        .map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        .map_err(|source| Error::io(path, source))?;
     let mut de = serde_json::Deserializer::from_slice(&header);
     match de.deserialize_map(UniqueKeys) {
         Ok(()) => Ok(()),

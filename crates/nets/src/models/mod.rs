@@ -35,9 +35,9 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use crate::error::{Error, Result};
 use crate::network::{conv_chunk_rows, forward_in_chunks, QNetwork, StateSpec};
 use legible_core::engine::dense::DenseLayer;
-use legible_core::error::{Error, Result};
 
 /// Which architecture a safetensors file holds, with its sizes: the
 /// `arch = { kind = "...", ... }` table of a policy set file (unknown kinds
@@ -289,17 +289,13 @@ impl SafetensorsNetwork {
 
     /// The safetensors file at `path`, mapped: its tensors and metadata.
     pub(crate) fn map(path: &Path) -> Result<Store> {
-        std::fs::metadata(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        std::fs::metadata(path).map_err(|source| Error::io(path, source))?;
         // A regular file whose header names each tensor once (`header`).
         header::check(path)?;
         // SAFETY: the file is mapped read-only; like every mmap it must not
         // be truncated while the network is alive, which the README says.
-        let file = unsafe { MmapedSafetensors::new(path) }.map_err(|e| Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason: format!("not a readable safetensors file: {}", message(e)),
+        let file = unsafe { MmapedSafetensors::new(path) }.map_err(|e| {
+            Error::invalid_model(path, format!("not a readable safetensors file: {}", message(e)))
         })?;
         Ok(Store::Mapped(file))
     }
@@ -311,10 +307,7 @@ impl SafetensorsNetwork {
         spec: &ArchSpec,
         device: &Device,
     ) -> Result<SafetensorsNetwork> {
-        let invalid = |reason: String| Error::InvalidModel {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let invalid = |reason: String| Error::invalid_model(path, reason);
         let keys: Vec<String> = store.shapes().into_iter().map(|(k, _)| k).collect();
         let vb = VarBuilder::from_backend(
             Box::new(Weights { file: store, keys }),

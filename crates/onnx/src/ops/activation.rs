@@ -4,8 +4,8 @@
 use candle_core::{DType, Tensor};
 
 use super::{BuildCtx, Built, Kernel, Registry, RunCtx};
+use crate::error::Result;
 use crate::fact::Fact;
-use legible_core::error::Result;
 
 pub use legible_core::activation::Activation;
 

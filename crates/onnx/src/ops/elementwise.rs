@@ -16,8 +16,8 @@ mod unary;
 use candle_core::{DType, Device, Tensor};
 
 use super::{broadcast_shapes, BuildCtx, Registry};
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
-use legible_core::error::Result;
 
 /// Register the binary, variadic and unary elementwise ops.
 pub(crate) fn register(r: &mut Registry) {

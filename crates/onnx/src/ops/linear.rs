@@ -9,11 +9,11 @@ use candle_core::{DType, Tensor};
 
 use super::activation::Activation;
 use super::{broadcast_shapes, Absorb, BuildCtx, Built, Kernel, KernelInfo, Registry, RunCtx};
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use legible_core::engine::dense::{self, DenseLayer, Input, Output, PackedDense};
 use legible_core::engine::gemv::gemv_row;
 use legible_core::engine::host;
-use legible_core::error::Result;
 
 /// `act(x · W + b)` over the last axis of `x`, W: [K, M].
 #[derive(Debug)]

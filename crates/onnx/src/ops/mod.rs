@@ -15,7 +15,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::attrs::NodeAttrs;
 use super::fact::{Dim, Fact};
-use legible_core::error::{Error, Result};
+use crate::error::{Error, Result};
 
 pub mod activation;
 pub mod conv;

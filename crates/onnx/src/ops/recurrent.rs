@@ -22,11 +22,11 @@
 
 use candle_core::{DType, Tensor, D};
 
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use crate::ops::{BuildCtx, Built, Kernel, KernelInfo, Registry, RunCtx};
 use legible_core::engine::dense::{Input, Output, PackedDense};
 use legible_core::engine::vmath;
-use legible_core::error::Result;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Cell {

@@ -18,10 +18,10 @@ use candle_core::{DType, Device, Tensor};
 use super::fusion::{fuse, fuse_embedding_convs, fuse_input_scales, prefer_channels_last};
 use super::{batch_row_bytes, stages, Draft, Plan, PlanInput, PlanOutput, Source, Step};
 use crate::attrs::NodeAttrs;
+use crate::error::{Error, Result, UnsupportedOp};
 use crate::fact::{Dim, Fact, Known};
 use crate::model::{Graph, ValueId};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::{Error, Result, UnsupportedOp};
 
 pub(super) fn build(graph: &Graph, device: &Device, registry: &Registry) -> Result<Plan> {
     check_supported(graph, registry)?;
@@ -377,7 +377,8 @@ fn check_fact_size(ctx: &BuildCtx, output: usize, fact: &Fact) -> Result<()> {
         .map(|d| d.eval(1).map_or(1, |v| usize::try_from(v).unwrap_or(0)))
         .collect();
     let what = format!("node '{}' ({}) output {output}", ctx.node, ctx.op);
-    legible_core::limits::check_elements(&what, &dims, fact.dtype.size_in_bytes()).map(|_| ())
+    legible_core::limits::check_elements(&what, &dims, fact.dtype.size_in_bytes())?;
+    Ok(())
 }
 
 /// Run a kernel at plan time when all it reads is constant and its output

@@ -23,7 +23,7 @@ pub struct TestServer {
     pub grpc: Option<String>,
     pub gate: Arc<EngineGate>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<legible_core::Result<()>>>,
+    thread: Option<std::thread::JoinHandle<legible_policy::Result<()>>>,
 }
 
 impl TestServer {
@@ -56,7 +56,7 @@ impl TestServer {
     fn start_models(
         set: PathBuf,
         tweak: impl FnOnce(&mut ServerConfig),
-        load: impl FnOnce(&ServerConfig) -> legible_core::Result<Vec<ModelSource>> + Send + 'static,
+        load: impl FnOnce(&ServerConfig) -> legible_policy::Result<Vec<ModelSource>> + Send + 'static,
     ) -> TestServer {
         let mut config = ServerConfig {
             policies: Some(set),
@@ -69,7 +69,7 @@ impl TestServer {
 
     fn spawn(
         config: ServerConfig,
-        load: impl FnOnce(&ServerConfig) -> legible_core::Result<Vec<ModelSource>> + Send + 'static,
+        load: impl FnOnce(&ServerConfig) -> legible_policy::Result<Vec<ModelSource>> + Send + 'static,
     ) -> TestServer {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -112,7 +112,7 @@ impl TestServer {
     }
 
     /// Shuts down and returns what `Server::run` returned.
-    pub fn stop(mut self) -> legible_core::Result<()> {
+    pub fn stop(mut self) -> legible_policy::Result<()> {
         self.signal_stop();
         self.thread
             .take()

@@ -19,9 +19,9 @@ use legible_core::kernel_bail;
 use super::super::activation::Activation;
 use super::super::{Absorb, BuildCtx, Built, Kernel, RunCtx};
 use super::{is_float, to_host_f64};
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use legible_core::engine::host::{is_cpu_f32, with_contiguous_f32};
-use legible_core::error::Result;
 
 pub(super) struct BatchNormKernel {
     /// `y = a * x + b`, `a`/`b` shaped `[1, C, 1, ...]` (or `[1, C, D...]`

@@ -27,10 +27,10 @@ use super::super::{Absorb, BuildCtx, Built, Kernel, KernelInfo, Rewrite, RunCtx}
 use super::embedding::{EmbeddingConv, EmbeddingLookup};
 use super::geometry::{out_dims, parse_window};
 use super::{is_float, to_host_f32};
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use legible_core::engine::conv::{Axis, HostConv, Window};
 use legible_core::engine::host::is_cpu_f32;
-use legible_core::error::Result;
 
 pub(super) struct ConvKernel {
     pub(super) window: Window,

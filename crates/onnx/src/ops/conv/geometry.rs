@@ -5,9 +5,9 @@
 //! kernels in `legible_core::engine::conv::geometry`.
 
 use super::super::BuildCtx;
+use crate::error::Result;
 use crate::fact::Dim;
 use legible_core::engine::conv::{AutoPad, Window};
-use legible_core::error::Result;
 
 /// The largest stride, dilation or pad accepted: far past any real model,
 /// small enough that window arithmetic on any accepted size cannot overflow.

@@ -18,10 +18,10 @@ use legible_core::kernel_bail;
 use super::super::{BuildCtx, Built, Kernel, RunCtx};
 use super::geometry::{out_dims, parse_window};
 use super::is_float;
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use legible_core::engine::conv::{Axis, Window};
 use legible_core::engine::host::{is_cpu_f32, with_contiguous_f32};
-use legible_core::error::Result;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) enum PoolKind {

@@ -4,9 +4,9 @@
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto};
 
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub fn ints(name: &str, v: &[i64]) -> AttributeProto {
     AttributeProto {

@@ -4,9 +4,9 @@ use candle_core::{DType, Tensor};
 
 use super::bin::Bin;
 use super::{broadcast_dims, broadcast_fact, dims, is_float, same_dtype, with_host_f32};
+use crate::error::Result;
 use crate::fact::{Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 impl Bin {
     /// `a op b` with numpy broadcasting.

@@ -6,9 +6,9 @@
 use candle_core::{Device, Tensor};
 
 use super::bin::Bin;
+use crate::error::Result;
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::BuildCtx;
-use legible_core::error::Result;
 
 /// A shape value: its elements and whether it is 0-D.
 struct DimsVal {
@@ -148,7 +148,7 @@ fn bool_fact(values: Vec<bool>, scalar: bool) -> Result<Fact> {
         _ => Tensor::new(v.as_slice(), &Device::Cpu),
     };
     t.map(Fact::constant)
-        .map_err(|e| legible_core::error::Error::tensor("shape comparison", e))
+        .map_err(|e| crate::Error::tensor("shape comparison", e))
 }
 
 enum Folded {

@@ -6,9 +6,9 @@
 use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{attribute_proto::AttributeType, AttributeProto};
 
+use crate::error::Result;
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::{Built, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub fn attr_i(name: &str, i: i64) -> AttributeProto {
     AttributeProto {
@@ -152,7 +152,7 @@ pub fn eval_full(
             let args: Vec<Tensor> = idx.iter().map(|&i| value_of(&inputs[i], batch)).collect();
             let outs = kernel
                 .run(&args, &RunCtx { batch })
-                .map_err(|e| legible_core::error::Error::tensor("kernel", e))?;
+                .map_err(|e| crate::Error::tensor("kernel", e))?;
             assert_eq!(
                 outs.len(),
                 outputs.len(),

@@ -5,9 +5,9 @@
 use candle_core::{DType, Tensor};
 
 use super::{dims, host_tensor, is_float, with_host_f32};
+use crate::error::Result;
 use crate::fact::{Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 const SELU_ALPHA: f32 = 1.673_263_2;
 const SELU_GAMMA: f32 = 1.050_701;

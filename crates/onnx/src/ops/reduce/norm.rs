@@ -3,10 +3,10 @@
 use candle_core::{DType, Tensor};
 
 use super::like;
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use crate::ops::elementwise::{broadcast_all, expect_float, host_tensor, same_dtype, with_host_f32};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 /// A parameter input (scale, bias): absent, captured, or given at run time.
 #[derive(Debug, Clone)]

@@ -3,10 +3,10 @@
 use candle_core::{DType, Tensor};
 
 use super::{like, reduced_dims, reduced_shape};
+use crate::error::Result;
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::elementwise::{host_tensor, is_float, with_host_f32};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Red {

@@ -6,9 +6,9 @@
 use candle_core::Tensor;
 
 use super::like;
+use crate::error::Result;
 use crate::ops::elementwise::{expect_float, host_tensor, with_host_f32};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kind {

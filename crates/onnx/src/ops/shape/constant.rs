@@ -7,10 +7,10 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 
 use super::{is_int, out_fact, Ints, Operands, Src};
+use crate::error::Result;
 use crate::fact::{Dim, Fact};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use crate::tensor_proto::{to_tensor, ExternalData};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Constant", build_constant);

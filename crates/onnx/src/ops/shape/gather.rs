@@ -12,9 +12,9 @@ use candle_core::{CpuStorage, DType, Device, Storage, StridedBlocks, Tensor, Wit
 use legible_core::error::kernel_error;
 
 use super::{out_fact, Operands, Src};
+use crate::error::Result;
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::{const_to_i64, normalize_axis, BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Gather", build_gather);

@@ -4,10 +4,10 @@
 use candle_core::{DType, Tensor};
 
 use super::{is_int, out_fact, product, Operands, Src};
+use crate::error::Result;
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use crate::tensor_proto::{candle_dtype, elem_type_name};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Shape", build_shape);

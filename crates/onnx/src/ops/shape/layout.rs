@@ -6,9 +6,9 @@ use legible_core::error::kernel_error;
 use legible_core::kernel_bail;
 
 use super::{out_fact, Ints, Operands, Src};
+use crate::error::Result;
 use crate::fact::{shape_string, Dim, Known};
 use crate::ops::{broadcast_shapes, BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Transpose", build_transpose);

@@ -15,8 +15,8 @@
 use candle_core::{DType, Tensor};
 
 use super::{BuildCtx, Registry, RunCtx};
+use crate::error::Result;
 use crate::fact::{Dim, Fact, Known};
-use legible_core::error::Result;
 
 mod constant;
 mod gather;

@@ -7,9 +7,9 @@ use legible_core::error::kernel_error;
 use legible_core::kernel_bail;
 
 use super::{out_fact, Operands, Src};
+use crate::error::Result;
 use crate::fact::{shape_string, Dim};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Pad", build_pad);

@@ -6,9 +6,9 @@ use legible_core::error::kernel_error;
 use legible_core::kernel_bail;
 
 use super::{infer_dim, out_fact, product, Ints, Operands, Src};
+use crate::error::Result;
 use crate::fact::{shape_string, Dim, Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Reshape", build_reshape);

@@ -5,9 +5,9 @@ use legible_core::error::kernel_error;
 use legible_core::kernel_bail;
 
 use super::{out_fact, Operands, Src};
+use crate::error::Result;
 use crate::fact::{shape_string, Dim, Fact, Known};
 use crate::ops::{normalize_axis, BuildCtx, Built, Kernel, Registry, RunCtx};
-use legible_core::error::Result;
 
 pub(super) fn register(r: &mut Registry) {
     r.add("Concat", build_concat);

@@ -131,13 +131,7 @@ fn fact_value(f: &Fact, batch: usize) -> Tensor {
     }
 }
 
-fn build(
-    op: &str,
-    opset: i64,
-    attrs: Vec<AttributeProto>,
-    ins: &[In],
-    n_out: usize,
-) -> legible_core::Result<Built> {
+fn build(op: &str, opset: i64, attrs: Vec<AttributeProto>, ins: &[In], n_out: usize) -> crate::Result<Built> {
     let reg = registry();
     let f = reg
         .get("", op)
