@@ -150,6 +150,10 @@ pub enum Absorb<'a> {
     /// Return output 0 as a channels-last view from now on, because every
     /// reader prefers it (see [`KernelInfo::reads_channels_last`]).
     ChannelsLastOutput,
+    /// Input 0 is `Exp(x)` and the only reader of the output is `Log`:
+    /// compute `Log(self(Exp(x)))` from `x` (a `ReduceSum` becomes a
+    /// `ReduceLogSumExp`, whose stable form keeps a tiny `ln(1 + s)`).
+    LogOfExpSum,
 }
 
 /// Another way to compute a kernel that the planner found

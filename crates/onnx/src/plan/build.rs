@@ -15,7 +15,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 
-use super::fusion::{fuse, fuse_embedding_convs, fuse_input_scales, prefer_channels_last};
+use super::fusion::{fuse, fuse_embedding_convs, fuse_input_scales, fuse_log_sum_exp, prefer_channels_last};
 use super::{batch_row_bytes, stages, Draft, Plan, PlanInput, PlanOutput, Source, Step};
 use crate::attrs::NodeAttrs;
 use crate::fact::{Dim, Fact, Known};
@@ -184,6 +184,7 @@ fn build_nodes(
 /// Pass 3: the rewrites of `fusion.rs`; the embedding and channels-last
 /// ones only where the host kernels run.
 fn fuse_steps(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>], device: &Device) {
+    fuse_log_sum_exp(drafts, graph_outputs, facts);
     fuse_input_scales(drafts, graph_outputs, facts);
     fuse(drafts, graph_outputs, facts);
     if legible_core::engine::host::is_host(device) {

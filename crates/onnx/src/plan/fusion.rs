@@ -154,6 +154,48 @@ pub(super) fn fuse(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[
     uses.sweep(drafts);
 }
 
+/// `Log(ReduceSum(Exp(x)))`, each the only reader of the one before, is
+/// one `ReduceLogSumExp(x)` (`Absorb::LogOfExpSum`): op by op, the sum
+/// `1 + 3e-8` of a LogSoftmax's function expansion rounds to 1 in f32 and
+/// its log to 0, a wrong log-probability; the fused form keeps it.
+pub(super) fn fuse_log_sum_exp(drafts: &mut Vec<Draft>, graph_outputs: &[ValueId], facts: &[Option<Fact>]) {
+    let mut uses = Uses::new(drafts, graph_outputs, n_values(drafts, facts));
+    let one_to_one = |d: &Draft, op: &str| d.op == op && d.inputs.len() == 1 && d.outputs.len() == 1;
+    for j in 0..drafts.len() {
+        if !one_to_one(&drafts[j], "ReduceSum") {
+            continue;
+        }
+        let e = drafts[j].inputs[0];
+        let Some(i) = uses.producer[e].filter(|&i| one_to_one(&drafts[i], "Exp") && !uses.gone[i]) else {
+            continue;
+        };
+        if uses.only_reader(e) != Some(j) {
+            continue;
+        }
+        let Some(k) = uses
+            .only_reader(drafts[j].outputs[0])
+            .filter(|&k| one_to_one(&drafts[k], "Log"))
+        else {
+            continue;
+        };
+        if !drafts[j].kernel.absorb(Absorb::LogOfExpSum) {
+            continue;
+        }
+        let x = drafts[i].inputs[0];
+        drafts[j].inputs[0] = x;
+        uses.move_read(x, i, j);
+        let outputs = std::mem::take(&mut drafts[k].outputs);
+        for &o in &outputs {
+            uses.producer[o] = Some(j);
+        }
+        drafts[j].outputs = outputs;
+        drafts[j].op = "Exp+ReduceSum+Log".to_string();
+        uses.gone[i] = true;
+        uses.gone[k] = true;
+    }
+    uses.sweep(drafts);
+}
+
 /// Let a producer hand its output on as a channels-last view when every
 /// reader is a kernel that reads such a view without a copy (a conv
 /// feeding convs, a Transpose from NHWC feeding a conv): the layout change

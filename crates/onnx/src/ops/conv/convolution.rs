@@ -298,6 +298,7 @@ impl Kernel for ConvKernel {
             Absorb::Activation(a) => self.fuse_activation(a),
             Absorb::InputScale(s) => self.fuse_input_scale(s),
             Absorb::ChannelsLastOutput => self.emit_channels_last(),
+            Absorb::LogOfExpSum => false,
         }
     }
 

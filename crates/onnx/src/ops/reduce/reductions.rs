@@ -2,10 +2,10 @@
 
 use candle_core::{DType, Tensor};
 
-use super::{like, reduced_dims, reduced_shape};
+use super::{like, log1p_rest, log_sum_exp_centred, reduced_dims, reduced_shape};
 use crate::fact::{Dim, Fact, Known};
 use crate::ops::elementwise::{host_tensor, is_float, with_host_f32};
-use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
+use crate::ops::{Absorb, BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -103,11 +103,12 @@ impl Reduce {
             Red::SumSquare => x.mul(x)?.sum_keepdim(axes),
             Red::LogSumExp => {
                 // max + ln(sum(exp(x - max))), with the max clamped finite so
-                // that all -inf (or +inf) slices give -inf (+inf), not NaN.
+                // that all -inf (or +inf) slices give -inf (+inf), not NaN;
+                // the sum's log as ln_1p of all but one maximum's share.
                 let m = self.max_over(x, false)?;
                 let lim = finite_max(x.dtype());
                 let m = m.clamp(-lim, lim)?;
-                x.broadcast_sub(&m)?.exp()?.sum_keepdim(axes)?.log()? + m
+                log_sum_exp_centred(&x.broadcast_sub(&m)?, axes)? + m
             }
         }
     }
@@ -135,7 +136,15 @@ fn reduce_line(kind: Red, n: usize, at: impl Fn(usize) -> f32) -> f32 {
                 .map(&at)
                 .fold(f32::NEG_INFINITY, f32::max)
                 .clamp(f32::MIN, f32::MAX);
-            m + sum(&|v| (v - m).exp()).ln()
+            // In f64, and ln_1p of all but one maximum's share: ln(1 + 3e-8)
+            // keeps its digits. No value at the maximum: an all -inf line
+            // (-inf) or an infinite maximum.
+            let l = log1p_rest((0..n).map(|k| f64::from(at(k) - m)));
+            if l.is_nan() {
+                m + sum(&|v| (v - m).exp()).ln()
+            } else {
+                (f64::from(m) + l) as f32
+            }
         }
     }
 }
@@ -197,6 +206,18 @@ impl Kernel for Reduce {
 
     fn label(&self) -> String {
         format!("Reduce{:?}{:?}", self.kind, self.axes)
+    }
+
+    /// `Log(ReduceSum(Exp(x)))` (a LogSoftmax's function expansion) is
+    /// `ReduceLogSumExp(x)`, in its stable form.
+    fn absorb(&mut self, what: Absorb) -> bool {
+        match what {
+            Absorb::LogOfExpSum if self.kind == Red::Sum => {
+                self.kind = Red::LogSumExp;
+                true
+            }
+            _ => false,
+        }
     }
 }
 

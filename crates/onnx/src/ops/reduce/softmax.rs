@@ -2,10 +2,17 @@
 //! 2-D at `axis` (default 1) and normalised over the whole trailing block;
 //! from 13 on over the single `axis` (default -1). All forms subtract the
 //! maximum first, so inputs 1e4 apart give no overflow or NaN.
+//!
+//! LogSoftmax is `(x - m) - ln_1p(s)`, with `m` the maximum and `s` the sum
+//! of `exp(x - m)` over every element but one maximum: the maximum's own
+//! log-probability `-ln_1p(s)` keeps its digits when `s` is far below the
+//! dtype's epsilon (`m + ln(1 + s)` rounds it to 0; the onnx backend tests
+//! `logsoftmax_small_log_probability_*` pin it). f32 lines are summed in
+//! f64, f64 lines in f64; other devices compute the same form in candle ops.
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 
-use super::like;
+use super::{like, log1p_rest, log_sum_exp_centred};
 use crate::ops::elementwise::{expect_float, host_tensor, with_host_f32};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
 use legible_core::error::Result;
@@ -56,10 +63,9 @@ impl SoftmaxKernel {
                         }
                     }
                     Kind::LogSoftmax => {
-                        let sum: f32 = (0..n).map(|k| (xs[at(k)] - m).exp()).sum();
-                        let lse = m + sum.ln();
+                        let l = log1p_rest((0..n).map(|k| f64::from(xs[at(k)] - m)));
                         for k in 0..n {
-                            out[at(k)] = xs[at(k)] - lse;
+                            out[at(k)] = (f64::from(xs[at(k)] - m) - l) as f32;
                         }
                     }
                     Kind::Hardmax => {
@@ -67,6 +73,22 @@ impl SoftmaxKernel {
                             out[at(k)] = 1.0;
                         }
                     }
+                }
+            }
+        }
+        out
+    }
+
+    /// LogSoftmax on f64 host values.
+    fn host_log_f64(xs: &[f64], (outer, n, inner): (usize, usize, usize)) -> Vec<f64> {
+        let mut out = vec![0f64; xs.len()];
+        for o in 0..outer {
+            for i in 0..inner {
+                let at = |k: usize| (o * n + k) * inner + i;
+                let m = (0..n).map(|k| xs[at(k)]).fold(f64::NEG_INFINITY, f64::max);
+                let l = log1p_rest((0..n).map(|k| xs[at(k)] - m));
+                for k in 0..n {
+                    out[at(k)] = (xs[at(k)] - m) - l;
                 }
             }
         }
@@ -82,7 +104,7 @@ impl SoftmaxKernel {
             }
             Kind::LogSoftmax => {
                 let c = x3.broadcast_sub(&x3.max_keepdim(1)?)?;
-                c.broadcast_sub(&c.exp()?.sum_keepdim(1)?.log()?)?
+                c.broadcast_sub(&log_sum_exp_centred(&c, &[1])?)?
             }
             Kind::Hardmax => {
                 let idx = x3.argmax_keepdim(1)?;
@@ -104,6 +126,11 @@ impl Kernel for SoftmaxKernel {
         }
         if let Some(v) = with_host_f32(x, |xs| self.host(xs, split)) {
             return Ok(vec![host_tensor(v, x.dims())?]);
+        }
+        if self.kind == Kind::LogSoftmax && x.device().is_cpu() && x.dtype() == DType::F64 {
+            let xs = x.flatten_all()?.to_vec1::<f64>()?;
+            let v = Self::host_log_f64(&xs, split);
+            return Ok(vec![Tensor::from_vec(v, x.dims(), x.device())?]);
         }
         Ok(vec![self.candle(x, split)?])
     }
@@ -208,6 +235,81 @@ mod tests {
         let x = In::Rt(tn(&[0., 1e4], &[1, 2]));
         let out = f32s(&eval("LogSoftmax", 13, vec![], &[x]));
         assert_close(&out, &[-1e4, 0.], 1e-6);
+    }
+
+    /// The onnx backend test `logsoftmax_small_log_probability`: the
+    /// maximum's log-probability is `-ln_1p(exp(-d))`, far below f32's
+    /// epsilon for d = 20 and below f64's for d = 40, and must keep its
+    /// digits (it rounded to 0), on the host and candle paths, in f32 and f64.
+    #[test]
+    fn log_softmax_keeps_tiny_log_probabilities() {
+        for d in [1.0f64, 17.0, 20.0, 40.0, 80.0, 700.0] {
+            let x = [0.0, -d, 0.0 - d / 2.0];
+            let l = ((-d).exp() + (-d / 2.0).exp()).ln_1p();
+            let want = [-l, -d - l, -d / 2.0 - l];
+            // Past f32's range the value underflows to 0, as it must.
+            let close = |got: f64, w: f64, rtol: f64| (got - w).abs() <= rtol * w.abs() + 1e-300;
+            let close32 = |got: f32, w: f64| close(got as f64, w, 1e-6) || (w as f32 == 0.0 && got == 0.0);
+            let k = SoftmaxKernel {
+                kind: Kind::LogSoftmax,
+                axis: 1,
+                coerce_2d: false,
+            };
+            let split = (1, 3, 1);
+            let f32_x: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            let host32 = k.host(&f32_x, split);
+            let host64 = SoftmaxKernel::host_log_f64(&x, split);
+            let t64 = Tensor::new(&x[..], &candle_core::Device::Cpu)
+                .unwrap()
+                .reshape((1, 3))
+                .unwrap();
+            let dev64: Vec<f64> = k
+                .candle(&t64, split)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            for j in 0..3 {
+                assert!(
+                    close32(host32[j], want[j]),
+                    "f32 d={d} j={j}: {} vs {}",
+                    host32[j],
+                    want[j]
+                );
+                assert!(
+                    close(host64[j], want[j], 1e-12),
+                    "f64 d={d} j={j}: {} vs {}",
+                    host64[j],
+                    want[j]
+                );
+                assert!(
+                    close(dev64[j], want[j], 1e-12),
+                    "candle d={d} j={j}: {} vs {}",
+                    dev64[j],
+                    want[j]
+                );
+            }
+        }
+        // Ties at the maximum: each is ln(1/k) exactly as far as f64 goes.
+        let k = SoftmaxKernel {
+            kind: Kind::LogSoftmax,
+            axis: 1,
+            coerce_2d: false,
+        };
+        let out = SoftmaxKernel::host_log_f64(&[3.0, 3.0, 3.0, -1e4], (1, 4, 1));
+        assert!((out[0] + 3f64.ln()).abs() < 1e-15, "{out:?}");
+        let t = Tensor::new(&[[3.0f64, 3.0, 3.0, -1e4]], &candle_core::Device::Cpu).unwrap();
+        let dev: Vec<f64> = k
+            .candle(&t, (1, 4, 1))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!((dev[1] + 3f64.ln()).abs() < 1e-15, "{dev:?}");
+        // NaN lines stay NaN.
+        assert!(k.host(&[1.0, f32::NAN], (1, 2, 1)).iter().all(|v| v.is_nan()));
     }
 
     #[test]
