@@ -97,6 +97,34 @@ pub(crate) fn ln_pos<const FMA: bool>(x: f64) -> f64 {
     madd::<FMA>(e, LN2, 2.0 * s * p)
 }
 
+/// `log sum exp(x)` as `(m, l)` with the sum `m + l`: `m` the maximum and
+/// `l = ln_1p(s)`, `s` the sum of `exp(x - m)` over every value but one
+/// maximum. `(x_k - m) - l` is then `x_k`'s log-softmax with its digits: the
+/// maximum's own `-l` stays `-4e-18` where `m + ln(1 + s)` rounds it to 0.
+/// `(-inf, 0)` for an empty or all `-inf` input.
+pub(crate) fn log_sum_exp_parts(x: &[f64]) -> (f64, f64) {
+    let m = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return (m, 0.0);
+    }
+    (m, log1p_rest(x.iter().map(|&v| v - m)))
+}
+
+/// `ln_1p` of the sum of `exp(z)` over max-subtracted `z` (one of them 0)
+/// but the first 0.
+pub(crate) fn log1p_rest(z: impl Iterator<Item = f64>) -> f64 {
+    let mut s = 0.0f64;
+    let mut skipped = false;
+    for v in z {
+        if v == 0.0 && !skipped {
+            skipped = true;
+        } else {
+            s += v.exp();
+        }
+    }
+    s.ln_1p()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

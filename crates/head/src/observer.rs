@@ -1,6 +1,7 @@
 //! The observer's action model `g`: how the observer turns the Q-values of
 //! one candidate policy in one state into `P^H(a | pi, s)`.
 
+use super::math::log1p_rest;
 use serde::{Deserialize, Serialize};
 
 use legible_core::{Error, Result};
@@ -86,15 +87,13 @@ impl ObserverModel {
         let m = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         match *self {
             ObserverModel::Boltzmann { tau } => {
-                let mut sum = 0.0f64;
                 for (o, &x) in out.iter_mut().zip(q) {
                     // Clamped: a log-probability below -f64::MAX is not -inf.
-                    let z = ((x as f64 - m as f64) / tau).max(f64::MIN);
-                    *o = z;
-                    sum += z.exp();
+                    *o = ((x as f64 - m as f64) / tau).max(f64::MIN);
                 }
-                // sum >= 1: the argmax contributes exp(0).
-                let lse = sum.ln();
+                // The argmax's z is 0: ln_1p of the others' share, so that
+                // its log-probability keeps its digits (-4e-18, not 0).
+                let lse = log1p_rest(out.iter().copied());
                 for o in out.iter_mut() {
                     *o -= lse;
                 }

@@ -39,8 +39,7 @@ pub(crate) fn run(
     let lp = match model {
         ObserverModel::Boltzmann { tau } => {
             let z = qh.broadcast_sub(&m)?.affine(1.0 / tau, 0.0)?.maximum(lowest)?;
-            let lse = z.exp()?.sum_keepdim(2)?.log()?;
-            z.broadcast_sub(&lse)?
+            z.broadcast_sub(&log_sum_exp_centred(&z, 2)?)?
         }
         ObserverModel::EpsilonGreedy { .. } | ObserverModel::Greedy => {
             let eps = model.eps().unwrap_or(0.0);
@@ -56,14 +55,16 @@ pub(crate) fn run(
         Some(t) => t.to_dtype(dt)?.reshape((b, c, 1))?,
         None => Tensor::zeros((b, c, 1), dt, dev)?.affine(1.0, -(c as f64).ln())?,
     };
-    let lw = lw.broadcast_sub(&logsumexp_keepdim(&lw, 1, lowest)?)?;
+    let (lw_m, lw_l) = logsumexp_parts(&lw, 1, lowest)?;
+    let lw = lw.broadcast_sub(&lw_m)?.broadcast_sub(&lw_l)?;
 
     // Posterior over C for each action; the prior where no policy can act.
     let lj = lp.broadcast_add(&lw)?;
-    let lse = logsumexp_keepdim(&lj, 1, lowest)?; // [B, 1, A]
+    let (lj_m, lj_l) = logsumexp_parts(&lj, 1, lowest)?; // [B, 1, A] each
+    let lse = (&lj_m + &lj_l)?;
     let informative = lse.ge(lowest)?.broadcast_as((b, c, a))?.contiguous()?;
     let log_post = informative.where_cond(
-        &lj.broadcast_sub(&lse)?,
+        &lj.broadcast_sub(&lj_m)?.broadcast_sub(&lj_l)?,
         &lw.broadcast_as((b, c, a))?.contiguous()?,
     )?;
     let posterior = log_post.exp()?.to_dtype(DType::F32)?;
@@ -107,15 +108,35 @@ pub(crate) fn work_dtype(dev: &Device) -> DType {
     }
 }
 
-/// `log sum exp` over `dim`, keeping it; `-inf` where every entry is `-inf`
-/// (`lowest` is the dtype's most negative finite value).
-fn logsumexp_keepdim(x: &Tensor, dim: usize, lowest: f64) -> Result<Tensor> {
+/// `log sum exp` over `dim`, keeping it, as `(m, l)` with the sum `m + l`:
+/// `m` the maximum (at least `lowest`, the dtype's most negative finite
+/// value) and `l` [`log_sum_exp_centred`] of `x - m`; `x - m - l` keeps a
+/// log-probability near 0 that `x - (m + l)` would round away. `m + l` is
+/// `-inf` where every entry is `-inf`.
+fn logsumexp_parts(x: &Tensor, dim: usize, lowest: f64) -> Result<(Tensor, Tensor)> {
     let m = x.max_keepdim(dim)?.maximum(lowest)?;
-    x.broadcast_sub(&m)?
-        .exp()?
-        .sum_keepdim(dim)?
-        .log()?
-        .broadcast_add(&m)
+    let l = log_sum_exp_centred(&x.broadcast_sub(&m)?, dim)?;
+    Ok((m, l))
+}
+
+/// `ln(sum(exp(c)))` over `dim` (kept) of max-subtracted `c`: `ln_1p` of
+/// the sum over all but one maximum (the other maxima count 1 each), and
+/// the plain `ln(sum)` where no entry is 0 (every entry `-inf`).
+fn log_sum_exp_centred(c: &Tensor, dim: usize) -> Result<Tensor> {
+    let at_max = c.eq(0.0)?.to_dtype(c.dtype())?;
+    let e = c.exp()?;
+    let maxima = at_max.sum_keepdim(dim)?;
+    let rest = (e.mul(&(1.0 - &at_max)?)?.sum_keepdim(dim)? + (&maxima - 1.0)?.relu()?)?;
+    let plain = e.sum_keepdim(dim)?.log()?;
+    maxima.gt(0.0)?.where_cond(&log1p(&rest)?, &plain)
+}
+
+/// `ln(1 + s)` accurate for tiny `s` in candle ops (which have no log1p):
+/// `s * ln(u) / (u - 1)` with `u = 1 + s` (Goldberg), `s` where `u` is 1.
+fn log1p(s: &Tensor) -> Result<Tensor> {
+    let u = (s + 1.0)?;
+    let ratio = (s * u.log()?)?.div(&(&u - 1.0)?)?;
+    u.eq(1.0)?.where_cond(s, &ratio)
 }
 
 /// Per row of a `[B, A]` f32 tensor: the lowest index of the maximum, and

@@ -3,6 +3,7 @@
 //! probability is exactly zero. Each is redone exactly in log space.
 
 use super::host::{prior_column, HostInputs, HostPrior, TINY};
+use super::math::log_sum_exp_parts;
 
 /// What the fix-up reads: the kernel's linear-space intermediates.
 pub(crate) struct Rare<'a, 'b> {
@@ -109,7 +110,8 @@ fn log_space_column(
     }
     lj.clear();
     lj.extend((0..c).map(|k| lp[k * a + j] + log_prior(inp.prior, row, c, k)));
-    let lse = logsumexp(lj);
+    let (m, l) = log_sum_exp_parts(lj);
+    let lse = m + l;
     let r = inp.pursued[row];
     if let Some(post) = post_row {
         if lse == f64::NEG_INFINITY {
@@ -128,15 +130,14 @@ fn log_space_column(
     if lj[r] == f64::NEG_INFINITY {
         f64::NEG_INFINITY
     } else {
-        lj[r] - lse
+        (lj[r] - m) - l
     }
 }
 
-/// `log sum exp(x)`, `-inf` for an empty or all `-inf` input.
+/// `log sum exp(x)`, `-inf` for an empty or all `-inf` input
+/// ([`log_sum_exp_parts`] added up; subtract the parts one by one to keep a
+/// tiny log-probability).
 pub(crate) fn logsumexp(x: &[f64]) -> f64 {
-    let m = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    if m == f64::NEG_INFINITY {
-        return m;
-    }
-    m + x.iter().map(|&v| (v - m).exp()).sum::<f64>().ln()
+    let (m, l) = log_sum_exp_parts(x);
+    m + l
 }

@@ -26,7 +26,16 @@ pub(crate) fn log_action_probs(model: ObserverModel, q: &[f64]) -> Vec<f64> {
     match model {
         ObserverModel::Boltzmann { tau } => {
             let z: Vec<f64> = q.iter().map(|&x| ((x - max) / tau).max(f64::MIN)).collect();
-            let lse = z.iter().map(|v| v.exp()).sum::<f64>().ln();
+            // ln_1p of all but the (first) argmax's share: its own
+            // log-probability keeps its digits.
+            let top = z.iter().position(|&v| v == 0.0);
+            let rest: f64 = z
+                .iter()
+                .enumerate()
+                .filter(|&(k, _)| Some(k) != top)
+                .map(|(_, v)| v.exp())
+                .sum();
+            let lse = rest.ln_1p();
             z.iter().map(|v| v - lse).collect()
         }
         ObserverModel::EpsilonGreedy { .. } | ObserverModel::Greedy => {

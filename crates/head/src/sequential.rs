@@ -18,7 +18,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::head::PRIOR_TOLERANCE;
-use super::rare::logsumexp;
+use super::math::log_sum_exp_parts;
 use super::{LegibilityHead, LegibilityInputs, LegibilityOutput, Prior, Pursued};
 use legible_core::{Error, Result};
 
@@ -246,13 +246,14 @@ impl SequentialObserver {
             model.log_probs_into(&q_h[k * n_actions..(k + 1) * n_actions], &mut lp);
             post.push(t + lp[action]);
         }
-        let mut z = logsumexp(&post);
-        if z == f64::NEG_INFINITY {
+        let mut z = log_sum_exp_parts(&post);
+        if z.0 == f64::NEG_INFINITY {
             post = tempered;
-            z = logsumexp(&post);
+            z = log_sum_exp_parts(&post);
         }
+        // (l - m) - ln_1p(..): a belief near 1 keeps its log's digits.
         for (dst, l) in belief.log_p.iter_mut().zip(post) {
-            *dst = l - z;
+            *dst = (l - z.0) - z.1;
         }
     }
 }

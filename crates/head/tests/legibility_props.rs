@@ -662,6 +662,46 @@ fn sequential_belief_update_hand_worked() {
     assert!((vals(&out.posterior)[1] - 0.731_058_6).abs() < 1e-6);
 }
 
+// Extreme logits: the argmax's log-probability is -ln_1p(sum of
+// exp(-gap / tau)), below f64's epsilon for gaps over 37 tau, and must keep
+// its digits (it rounded to 0 when the sum 1 + s was taken first).
+proptest! {
+    #[test]
+    fn tiny_log_probabilities_keep_their_digits(
+        gaps in prop::collection::vec(40.0f32..800.0, 1..6),
+        tau in 0.5f64..1.0,
+        top in 0.0f32..100.0,
+    ) {
+        let q: Vec<f32> = std::iter::once(top).chain(gaps.iter().map(|g| top - g)).collect();
+        let model = ObserverModel::Boltzmann { tau };
+        let mut out = vec![0.0; q.len()];
+        model.log_probs_into(&q, &mut out);
+        let s: f64 = q[1..].iter().map(|&x| ((x as f64 - top as f64) / tau).exp()).sum();
+        let l = s.ln_1p();
+        for (k, &x) in q.iter().enumerate() {
+            let want = (x as f64 - top as f64) / tau - l;
+            prop_assert!(
+                (out[k] - want).abs() <= 1e-12 * want.abs(),
+                "log P(a_{k}) = {}, want {want} (q {q:?}, tau {tau})", out[k]
+            );
+        }
+        prop_assert!(s == 0.0 || out[0] < 0.0, "the argmax's log-probability rounded to 0: {out:?}");
+    }
+}
+
+/// A belief within 1e-22 of certainty keeps its log: pi_0 takes a_0 with
+/// probability 1 / (1 + e^-50), pi_1 with e^-50 / (1 + e^-50); seeing a_0
+/// leaves log P(pi_0) = -ln_1p(e^-50) = -1.9e-22 (it was 0).
+#[test]
+fn sequential_belief_keeps_a_tiny_log_doubt() {
+    let obs = SequentialObserver::new(head(BOLTZ1, 1.0), 1.0).unwrap();
+    let mut b = Belief::uniform(2);
+    obs.observe(&mut b, &[50.0, 0.0, 0.0, 50.0], 2, 0).unwrap();
+    let want = -(-50f64).exp().ln_1p();
+    assert!((b.log_p[0] - want).abs() <= 1e-12 * want.abs(), "{:?}", b.log_p);
+    assert!((b.log_p[1] - (-50.0 + want)).abs() < 1e-12, "{:?}", b.log_p);
+}
+
 /// Greedy observer: pi_0 prefers a_0, pi_1 prefers a_1. Seeing a_1 rules pi_0 out
 /// (belief [0, 1]) for good when lambda > 0; seeing a_0 next is impossible under the only
 /// remaining policy, so the belief stays the (tempered) prior. A belief with a zero
