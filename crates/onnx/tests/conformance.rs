@@ -400,7 +400,7 @@ fn onnx_backend_node_cases() {
         ));
     }
 
-    let report = report(&meta, &cases, &verdicts, &listed);
+    let report = report(&dir.to_string_lossy(), &meta, &cases, &verdicts, &listed);
     let out = std::env::var_os("LEGIBLE_ONNX_REPORT")
         .map(PathBuf::from)
         .unwrap_or_else(|| dir.join("conformance.md"));
@@ -526,6 +526,7 @@ impl Counts {
 }
 
 fn report(
+    dir: &str,
     meta: &serde_json::Value,
     cases: &[Case],
     verdicts: &[Verdict],
@@ -548,7 +549,7 @@ fn report(
         if !matches!(v, Verdict::Pass) {
             // The reason without the case's own names and shapes, so that
             // one reason counts once.
-            let r: String = v.reason().chars().take(140).collect();
+            let r: String = v.reason().replace(dir, "$CASES").chars().take(140).collect();
             *e.2.entry(format!("{}: {r}", v.kind())).or_default() += 1;
         }
     }
@@ -610,7 +611,8 @@ fn report(
     let _ = writeln!(s, "\n## Every case that does not pass\n");
     for (c, v) in cases.iter().zip(verdicts) {
         if !matches!(v, Verdict::Pass) {
-            let _ = writeln!(s, "- `{}` ({}): {}: {}", c.name, c.op, v.kind(), v.reason());
+            let r = v.reason().replace(dir, "$CASES");
+            let _ = writeln!(s, "- `{}` ({}): {}: {r}", c.name, c.op, v.kind());
         }
     }
     s
