@@ -163,6 +163,13 @@ fn mismatch(got: &Tensor, want: &Tensor, rtol: f64, atol: f64) -> Option<String>
         let w = want.flatten_all().and_then(|t| t.to_vec1::<i64>()).unwrap();
         return (g != w).then(|| "integer values differ".to_string());
     }
+    // A half-precision output computed in f32 is what the caller gets
+    // rounded to the declared type: compare that (the case's reference is
+    // computed in f16, so the f32 value can sit one f16 step away).
+    let got = &match (want.dtype(), got.dtype()) {
+        (DType::F16 | DType::BF16, DType::F32) => got.to_dtype(want.dtype()).expect("f32 to f16"),
+        _ => got.clone(),
+    };
     let (g, w) = (f64s(got), f64s(want));
     let mut bad = 0;
     let mut worst = (0.0f64, 0.0, 0.0);
