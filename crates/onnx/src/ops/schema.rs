@@ -25,14 +25,14 @@ pub fn arity(op: &str) -> Option<(RangeInclusive<usize>, RangeInclusive<usize>)>
     Some(match op {
         "Neg" | "Abs" | "Exp" | "Log" | "Sqrt" | "Reciprocal" | "Floor" | "Ceil" | "Round" | "Sign"
         | "Erf" | "Softplus" | "Softsign" | "Elu" | "Selu" | "HardSigmoid" | "HardSwish" | "Gelu"
-        | "Celu" | "Mish" | "Not" | "Sin" | "Cos" | "Tan" | "Relu" | "LeakyRelu" | "Sigmoid" | "Tanh"
-        | "Softmax" | "LogSoftmax" | "Hardmax" | "ArgMax" | "ArgMin" | "Cast" | "Flatten"
-        | "GlobalAveragePool" | "GlobalMaxPool" | "Identity" | "Shape" | "Size" | "Transpose"
-        | "AveragePool" | "ConstantOfShape" => (1..=1, one),
+        | "Celu" | "Mish" | "Not" | "Sin" | "Cos" | "Tan" | "Asin" | "Acos" | "Atan" | "Sinh" | "Cosh"
+        | "Asinh" | "Acosh" | "Atanh" | "Relu" | "LeakyRelu" | "Sigmoid" | "Tanh" | "Softmax"
+        | "LogSoftmax" | "Hardmax" | "ArgMax" | "ArgMin" | "Cast" | "Flatten" | "GlobalAveragePool"
+        | "GlobalMaxPool" | "Identity" | "Shape" | "Size" | "Transpose" | "AveragePool"
+        | "ConstantOfShape" => (1..=1, one),
         "Add" | "Sub" | "Mul" | "Div" | "Pow" | "Equal" | "Less" | "Greater" | "LessOrEqual"
-        | "GreaterOrEqual" | "And" | "Or" | "Xor" | "PRelu" | "CastLike" | "Expand" | "Gather" | "MatMul" => {
-            (2..=2, one)
-        }
+        | "GreaterOrEqual" | "And" | "Or" | "Xor" | "PRelu" | "Mod" | "CastLike" | "Expand" | "Gather"
+        | "MatMul" => (2..=2, one),
         "Sum" | "Mean" | "Max" | "Min" | "Concat" => (1..=ANY, one),
         "Where" | "Range" | "InstanceNormalization" => (3..=3, one),
         "Clip" => (1..=3, one),

@@ -21,6 +21,12 @@ pub(super) enum Bin {
     Or,
     Xor,
     PRelu,
+    /// `Mod` with `fmod = 0`: the result takes the divisor's sign (Python's
+    /// and numpy's `%`).
+    Mod,
+    /// `Mod` with `fmod = 1`: the result takes the dividend's sign (C's
+    /// `fmod`).
+    Fmod,
 }
 
 impl Bin {
@@ -40,6 +46,7 @@ impl Bin {
             "Or" => Bin::Or,
             "Xor" => Bin::Xor,
             "PRelu" => Bin::PRelu,
+            "Mod" => Bin::Mod,
             _ => return None,
         })
     }
@@ -56,6 +63,9 @@ impl Bin {
     }
 
     pub(super) fn is_arith(self) -> bool {
-        matches!(self, Bin::Add | Bin::Sub | Bin::Mul | Bin::Div | Bin::Pow)
+        matches!(
+            self,
+            Bin::Add | Bin::Sub | Bin::Mul | Bin::Div | Bin::Pow | Bin::Mod | Bin::Fmod
+        )
     }
 }

@@ -39,6 +39,7 @@ impl Bin {
             Bin::Xor => a.broadcast_ne(b),
             // max(x, 0) + slope * min(x, 0); the slope broadcasts to x.
             Bin::PRelu => a.relu()?.broadcast_add(&a.minimum(0f64)?.broadcast_mul(b)?),
+            Bin::Mod | Bin::Fmod => modulo(a, b, self == Bin::Fmod),
         }
     }
 }
@@ -150,6 +151,54 @@ fn int_div(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
         })
         .collect::<candle_core::Result<Vec<i64>>>()?;
     Tensor::from_vec(q, shape.as_slice(), a.device())?.to_dtype(a.dtype())
+}
+
+/// ONNX `Mod`: the remainder with the divisor's sign (`fmod = 0`, numpy's
+/// `mod`) or the dividend's (`fmod = 1`, C's `fmod`).
+/// Computed on the host in i64 or f64 (shape-sized tensors in practice);
+/// an integer division by zero is an error.
+fn modulo(a: &Tensor, b: &Tensor, fmod: bool) -> candle_core::Result<Tensor> {
+    if is_float(a.dtype()) {
+        let shape = broadcast_dims(a.dims(), b.dims())?;
+        let host = |t: &Tensor| -> candle_core::Result<Vec<f64>> {
+            t.to_dtype(DType::F64)?
+                .broadcast_as(shape.as_slice())?
+                .flatten_all()?
+                .to_vec1::<f64>()
+        };
+        // fmod = 0 on floats is numpy's `mod` (the divisor's sign): the C
+        // remainder moved by one divisor where the signs differ, so that
+        // `-5 mod inf` is `inf` and `x mod 0` NaN, as numpy has them.
+        let r: Vec<f64> = host(a)?
+            .iter()
+            .zip(host(b)?)
+            .map(|(&x, y)| {
+                let r = x % y;
+                if !fmod && r != 0.0 && (r < 0.0) != (y < 0.0) {
+                    r + y
+                } else {
+                    r
+                }
+            })
+            .collect();
+        return Tensor::from_vec(r, shape.as_slice(), a.device())?.to_dtype(a.dtype());
+    }
+    let (shape, x, y) = host_i64_pair(a, b)?;
+    let r = x
+        .iter()
+        .zip(&y)
+        .map(|(&p, &q)| {
+            let r = p.checked_rem(q).ok_or_else(|| {
+                candle_core::Error::Msg(format!("integer Mod {p} % {q} (by zero or overflowing)"))
+            })?;
+            Ok(if !fmod && r != 0 && (r < 0) != (q < 0) {
+                r + q
+            } else {
+                r
+            })
+        })
+        .collect::<candle_core::Result<Vec<i64>>>()?;
+    Tensor::from_vec(r, shape.as_slice(), a.device())?.to_dtype(a.dtype())
 }
 
 fn int_pow(b: i64, e: i64) -> candle_core::Result<i64> {
@@ -324,9 +373,16 @@ fn scalar_exponent(f: &Fact) -> Option<f64> {
 }
 
 fn build_binary(ctx: &BuildCtx) -> Result<Built> {
-    let op = Bin::of_op(ctx.op).ok_or_else(|| ctx.err("not a binary op"))?;
+    let mut op = Bin::of_op(ctx.op).ok_or_else(|| ctx.err("not a binary op"))?;
     if ctx.n_inputs() != 2 {
         return Err(ctx.err(format!("expects 2 inputs, got {}", ctx.n_inputs())));
+    }
+    if op == Bin::Mod {
+        match ctx.attrs.int_or("fmod", 0)? {
+            0 => {}
+            1 => op = Bin::Fmod,
+            f => return Err(ctx.err(format!("fmod must be 0 or 1, got {f}"))),
+        }
     }
     let (a, b) = (ctx.input(0)?, ctx.input(1)?);
     let dt = if op == Bin::Pow {
@@ -443,6 +499,7 @@ pub(super) fn register(r: &mut Registry) {
         "Or",
         "Xor",
         "PRelu",
+        "Mod",
     ] {
         r.add(op, build_binary);
     }

@@ -45,6 +45,77 @@ pub(super) enum Un {
     Celu(f32),
     Mish,
     Not,
+    Trig(Trig),
+}
+
+/// The trigonometric and hyperbolic ops (positional encodings, window
+/// functions): f32 on the host path, f64 on the host for every other dtype
+/// and device (rare ops, so no candle form), in the input's dtype.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Trig {
+    Sin,
+    Cos,
+    Tan,
+    Asin,
+    Acos,
+    Atan,
+    Sinh,
+    Cosh,
+    Asinh,
+    Acosh,
+    Atanh,
+}
+
+impl Trig {
+    const ALL: [(&'static str, Trig); 11] = [
+        ("Sin", Trig::Sin),
+        ("Cos", Trig::Cos),
+        ("Tan", Trig::Tan),
+        ("Asin", Trig::Asin),
+        ("Acos", Trig::Acos),
+        ("Atan", Trig::Atan),
+        ("Sinh", Trig::Sinh),
+        ("Cosh", Trig::Cosh),
+        ("Asinh", Trig::Asinh),
+        ("Acosh", Trig::Acosh),
+        ("Atanh", Trig::Atanh),
+    ];
+
+    fn name(self) -> &'static str {
+        Trig::ALL.iter().find(|(_, t)| *t == self).map_or("?", |(n, _)| n)
+    }
+
+    fn f32(self, x: f32) -> f32 {
+        self.f64(f64::from(x)) as f32
+    }
+
+    fn f64(self, x: f64) -> f64 {
+        match self {
+            Trig::Sin => x.sin(),
+            Trig::Cos => x.cos(),
+            Trig::Tan => x.tan(),
+            Trig::Asin => x.asin(),
+            Trig::Acos => x.acos(),
+            Trig::Atan => x.atan(),
+            Trig::Sinh => x.sinh(),
+            Trig::Cosh => x.cosh(),
+            Trig::Asinh => x.asinh(),
+            Trig::Acosh => x.acosh(),
+            Trig::Atanh => x.atanh(),
+        }
+    }
+
+    /// Any float dtype, any device: through host f64 and back.
+    fn tensor(self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let v: Vec<f64> = x
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1::<f64>()?
+            .into_iter()
+            .map(|v| self.f64(v))
+            .collect();
+        Tensor::from_vec(v, x.dims(), x.device())?.to_dtype(x.dtype())
+    }
 }
 
 fn softplus(x: f32) -> f32 {
@@ -96,6 +167,7 @@ impl Un {
             Un::Celu(a) => x.max(0.0) + (a * (x / a).exp_m1()).min(0.0),
             Un::Mish => x * softplus(x).tanh(),
             Un::Not => (x == 0.0) as u8 as f32,
+            Un::Trig(t) => t.f32(x),
         }
     }
 
@@ -136,6 +208,7 @@ impl Un {
             }
             Un::Mish => x.mul(&Un::Softplus.tensor(x)?.tanh()?),
             Un::Not => x.eq(0f64),
+            Un::Trig(t) => t.tensor(x),
         }
     }
 
@@ -162,6 +235,7 @@ impl Un {
             Un::Celu(_) => "Celu",
             Un::Mish => "Mish",
             Un::Not => "Not",
+            Un::Trig(t) => t.name(),
         }
     }
 
@@ -209,7 +283,10 @@ impl Un {
             }
             "Mish" => Un::Mish,
             "Not" => Un::Not,
-            _ => return Err(ctx.err("not a unary op")),
+            op => match Trig::ALL.iter().find(|(n, _)| *n == op) {
+                Some(&(_, t)) => Un::Trig(t),
+                None => return Err(ctx.err("not a unary op")),
+            },
         })
     }
 }
@@ -286,6 +363,9 @@ pub(super) fn register(r: &mut Registry) {
     ] {
         r.add(op, build_unary);
     }
+    for (op, _) in Trig::ALL {
+        r.add(op, build_unary);
+    }
 }
 
 #[cfg(test)]
@@ -318,6 +398,34 @@ mod tests {
             &[0., 0.842_700_8, -0.842_700_8],
             1e-6,
         );
+    }
+
+    #[test]
+    fn trigonometric_ops_on_both_paths() {
+        let v = [-0.9f32, -0.5, 0.0, 0.25, 0.9];
+        for (name, t) in Trig::ALL {
+            let host = un(name, vec![], &v);
+            let dev = f32s(&Un::Trig(t).tensor(&t1(&v)).unwrap());
+            // The same f64 computation: bit for bit (NaN outside Acosh's domain).
+            for i in 0..v.len() {
+                assert_eq!(host[i].to_bits(), dev[i].to_bits(), "{name}({})", v[i]);
+            }
+        }
+        assert_close(
+            &un("Sin", vec![], &[0.0, std::f32::consts::FRAC_PI_2]),
+            &[0.0, 1.0],
+            1e-7,
+        );
+        assert_close(
+            &un("Cos", vec![], &[0.0, std::f32::consts::PI]),
+            &[1.0, -1.0],
+            1e-7,
+        );
+        assert_close(&un("Atanh", vec![], &[0.5]), &[0.549_306_1], 1e-6);
+        // f64 stays f64: no trip through f32.
+        let x = Tensor::new(&[1e-10f64], &Device::Cpu).unwrap();
+        let y: Vec<f64> = Un::Trig(Trig::Sin).tensor(&x).unwrap().to_vec1().unwrap();
+        assert_eq!(y, [1e-10f64.sin()]);
     }
 
     #[test]

@@ -245,3 +245,23 @@ fn prelu_slope_broadcast() {
     );
     assert!(bad.is_err());
 }
+
+#[test]
+fn mod_takes_the_divisor_or_the_dividend_sign() {
+    let x = || In::Rt(ti(&[-4, 7, -7, -5], &[4]));
+    let y = || In::Rt(ti(&[3, -3, 3, 2], &[4]));
+    assert_eq!(i64s(&eval("Mod", 13, vec![], &[x(), y()])), [2, -2, 2, 1]);
+    assert_eq!(
+        i64s(&eval("Mod", 13, vec![attr_i("fmod", 1)], &[x(), y()])),
+        [-1, 1, -1, -1]
+    );
+    let xf = || rt(&[-4.5, 7.0, -5.0, 1.0], &[4]);
+    let yf = || rt(&[3.0, -3.0, f32::INFINITY, 0.0], &[4]);
+    let fmod0 = f32s(&eval("Mod", 13, vec![], &[xf(), yf()]));
+    assert_eq!(&fmod0[..3], [1.5, -2.0, f32::INFINITY]);
+    assert!(fmod0[3].is_nan());
+    let fmod1 = f32s(&eval("Mod", 13, vec![attr_i("fmod", 1)], &[xf(), yf()]));
+    assert_eq!(&fmod1[..3], [-1.5, 1.0, -5.0]);
+    let bad = crate::ops::elementwise::test_util::build("Mod", 13, vec![attr_i("fmod", 2)], &[xf(), yf()], 1);
+    assert!(bad.is_err());
+}
