@@ -1,7 +1,8 @@
-//! Reductions over axes (`ReduceMean` & co., `ArgMax`/`ArgMin`), the
-//! softmax family, and normalisations (`LayerNormalization`,
+//! Reductions over axes (`ReduceMean` & co., `ArgMax`/`ArgMin`), running
+//! sums (`CumSum`), the softmax family, and normalisations (`LayerNormalization`,
 //! `InstanceNormalization`).
 
+mod cumsum;
 mod norm;
 mod reductions;
 mod softmax;
@@ -14,6 +15,7 @@ pub(crate) fn register(r: &mut Registry) {
     reductions::register(r);
     softmax::register(r);
     norm::register(r);
+    cumsum::register(r);
 }
 
 /// The shape left after reducing `axes` (sorted, distinct) of `shape`.

@@ -36,6 +36,8 @@ pub fn arity(op: &str) -> Option<(RangeInclusive<usize>, RangeInclusive<usize>)>
         "Sum" | "Mean" | "Max" | "Min" | "Concat" => (1..=ANY, one),
         "Where" | "Range" | "InstanceNormalization" => (3..=3, one),
         "Clip" => (1..=3, one),
+        "Trilu" => (1..=2, one),
+        "GatherElements" | "CumSum" => (2..=2, one),
         "ReduceSum" | "ReduceMean" | "ReduceMax" | "ReduceMin" | "ReduceProd" | "ReduceL1" | "ReduceL2"
         | "ReduceSumSquare" | "ReduceLogSumExp" | "Squeeze" | "Unsqueeze" => (1..=2, one),
         // Before opset 5 the target shape was an attribute.

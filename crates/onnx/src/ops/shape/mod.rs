@@ -19,6 +19,7 @@ use crate::fact::{Dim, Fact, Known};
 use legible_core::error::Result;
 
 mod constant;
+mod elements;
 mod gather;
 mod info;
 mod layout;
@@ -41,6 +42,7 @@ pub(crate) fn register(r: &mut Registry) {
     slice::register(r);
     split::register(r);
     pad::register(r);
+    elements::register(r);
 }
 
 /// Where a kernel finds one operand at run time.
