@@ -190,7 +190,8 @@ impl Plan {
     /// The batch size the inputs imply, after checking dtype and shape:
     /// an error names the input whose count, dtype or shape does not match
     /// the declaration, or whose batch size differs from another's. 1 for
-    /// a model without a batch dimension.
+    /// a model without a batch dimension. A one-element `[1]` array is
+    /// taken for an input declared as a scalar (`[]`).
     pub fn bind(&self, inputs: &[Tensor]) -> Result<usize> {
         if inputs.len() != self.inputs.len() {
             return Err(Error::argument(
@@ -225,6 +226,11 @@ impl Plan {
                     ),
                 )
             };
+            // A declared scalar given as one element (`[1]`, as numpy code
+            // and onnx's own test data hand it over) is that scalar.
+            if spec.shape.is_empty() && dims == [1] {
+                continue;
+            }
             if dims.len() != spec.shape.len() {
                 return Err(mismatch());
             }
@@ -336,6 +342,15 @@ impl Plan {
     /// An input as the plan computes it: widened from half precision, on
     /// the plan's device (its dtype and shape checked by `bind`).
     fn prepare_input(&self, spec: &PlanInput, t: &Tensor) -> Result<Tensor> {
+        let scalar;
+        let t = if spec.shape.is_empty() && t.dims() == [1] {
+            scalar = t
+                .reshape(())
+                .map_err(|e| Error::tensor(format!("input '{}' as the scalar it declares", spec.name), e))?;
+            &scalar
+        } else {
+            t
+        };
         let widened;
         let t = if t.dtype() != spec.dtype {
             widened = t

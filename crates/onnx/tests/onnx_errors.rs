@@ -146,3 +146,25 @@ fn mutated_models_never_panic() {
         }
     }
 }
+
+/// A scalar input given as one element (`[1]`, how numpy code and onnx's
+/// test data hand scalars over) is that scalar; two elements are refused.
+#[test]
+fn a_declared_scalar_takes_a_one_element_array_and_nothing_more() {
+    let m = legible_testing::opset17(GraphProto {
+        node: vec![node("Add", "add", &["x", "s"], &["y"])],
+        input: vec![value("x", &[None, Some(2)]), value("s", &[])],
+        output: vec![value("y", &[None, Some(2)])],
+        ..Default::default()
+    });
+    let p = plan(m).unwrap();
+    let x = Tensor::new(&[[1f32, 2.]], &Device::Cpu).unwrap();
+    let y = p
+        .run(&[x.clone(), Tensor::new(&[10f32], &Device::Cpu).unwrap()])
+        .unwrap();
+    assert_eq!(y[0].to_vec2::<f32>().unwrap(), [[11., 12.]]);
+    let err = p
+        .run(&[x, Tensor::new(&[1f32, 2.], &Device::Cpu).unwrap()])
+        .unwrap_err();
+    assert!(err.to_string().contains("expected shape []"), "{err}");
+}
