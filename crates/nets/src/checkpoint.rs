@@ -15,7 +15,7 @@ use legible_torch::Sb3Info;
 
 use crate::infer::{infer, Inferred};
 use crate::models::{ArchSpec, SafetensorsNetwork, Store};
-use crate::network::{OnnxNetwork, QNetwork};
+use crate::network::{LogitsNetwork, OnnxNetwork, Outputs, QNetwork};
 
 /// What kind of file a model is, found from its first bytes (and, for a
 /// zip, its entries).
@@ -207,14 +207,54 @@ impl Weights {
 
 /// Load any model file as a Q-network on `device`: ONNX as its graph says
 /// (an `arch` is refused), weights with `arch`, or with the architecture
-/// inferred from them when `arch` is None.
+/// inferred from them when `arch` is None. An ONNX graph whose output is
+/// named `logits` (any case, or `action_logits`, ...) is a policy's
+/// logits ([`LogitsNetwork`]); [`load_network_as`] says so for any name.
 pub fn load_network(path: &Path, arch: Option<&ArchSpec>, device: &Device) -> Result<Box<dyn QNetwork>> {
-    match ModelFile::of(path)? {
-        ModelFile::Onnx if arch.is_some() => Err(Error::InvalidModel {
+    load_network_as(path, arch, None, device)
+}
+
+/// [`load_network`], with what the file's output is when the caller knows
+/// (a set file's `output = "logits"`): [`Outputs::LogProbs`] wraps an ONNX
+/// graph's output in [`LogitsNetwork`]; weights say what they are by their
+/// architecture, so an `output` that contradicts it is refused.
+pub fn load_network_as(
+    path: &Path,
+    arch: Option<&ArchSpec>,
+    output: Option<Outputs>,
+    device: &Device,
+) -> Result<Box<dyn QNetwork>> {
+    let net: Box<dyn QNetwork> = match ModelFile::of(path)? {
+        ModelFile::Onnx if arch.is_some() => {
+            return Err(Error::InvalidModel {
+                path: path.to_path_buf(),
+                reason: "an ONNX model carries its own architecture: remove `arch`".into(),
+            })
+        }
+        ModelFile::Onnx => {
+            let net = OnnxNetwork::load(path, device)?;
+            let named = net.model().info.outputs[0]
+                .name
+                .to_ascii_lowercase()
+                .contains("logits");
+            match output {
+                Some(Outputs::LogProbs) => Box::new(LogitsNetwork(Box::new(net))),
+                None if named => Box::new(LogitsNetwork(Box::new(net))),
+                _ => Box::new(net),
+            }
+        }
+        kind => Box::new(Weights::read(path, kind)?.build(path, arch, device)?),
+    };
+    match output {
+        Some(want) if want != net.outputs() => Err(Error::InvalidModel {
             path: path.to_path_buf(),
-            reason: "an ONNX model carries its own architecture: remove `arch`".into(),
+            reason: format!(
+                "`output` says {} but the file's network gives {} (its architecture decides: \
+                 remove `output`)",
+                want.describe(),
+                net.outputs().describe()
+            ),
         }),
-        ModelFile::Onnx => Ok(Box::new(OnnxNetwork::load(path, device)?)),
-        kind => Ok(Box::new(Weights::read(path, kind)?.build(path, arch, device)?)),
+        _ => Ok(net),
     }
 }

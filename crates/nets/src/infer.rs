@@ -6,6 +6,8 @@
 //!
 //! | what | names | spec |
 //! |---|---|---|
+//! | SB3 PPO / A2C MlpPolicy, CnnPolicy | `mlp_extractor.policy_net.*`, `.value_net.*`, `action_net`, `value_net` (`features_extractor.cnn.*`) | `actor_critic`, layout `sb3` |
+//! | CleanRL `ppo.py` / `ppo_atari.py` Agent | `actor.*`, `critic.*` (`network.0/2/4/7`) | `actor_critic`, layout `cleanrl` |
 //! | SB3 DQN / QR-DQN CnnPolicy | `q_net.features_extractor.cnn.0/2/4`, `.linear.0`, `q_net.q_net.*` | `nature_cnn`, layout `sb3` |
 //! | SB3 DQN / QR-DQN MlpPolicy | `q_net.q_net.0/2/...` (`quantile_net.quantile_net.*`) | `mlp` |
 //! | CleanRL `dqn_atari.py` | `network.0/2/4` (conv), `network.7/9` | `nature_cnn` |
@@ -25,6 +27,7 @@ use std::collections::BTreeMap;
 
 use legible_torch::{Sb3Algorithm, Sb3Info};
 
+use crate::models::actor_critic::{ActorCriticConfig, ActorCriticLayout};
 use crate::models::dueling::DuelingConfig;
 use crate::models::mlp::{MlpActivation, MlpConfig};
 use crate::models::nature_cnn::{CnnLayout, NatureCnnConfig};
@@ -164,14 +167,192 @@ fn frame(
     Ok((s, s))
 }
 
+/// The hidden widths of a head whose Linear layers are the Sequential at
+/// `prefix` (possibly empty) followed by the Linear `out` giving `width`
+/// outputs, starting from `features` inputs.
+fn ac_head(
+    shapes: &Shapes,
+    prefix: &str,
+    out: &str,
+    features: usize,
+    width: usize,
+) -> Result<Vec<usize>, String> {
+    let hidden = sequential(shapes, prefix);
+    let mut weights: Vec<&Vec<usize>> = hidden.iter().map(|(_, s)| s).collect();
+    let last = shapes
+        .get(&format!("{out}.weight"))
+        .ok_or_else(|| format!("no `{out}.weight`"))?;
+    weights.push(last);
+    let sizes = chain_sizes(&weights, prefix)?;
+    if sizes[0] != features {
+        return Err(format!(
+            "{prefix} takes {} inputs but the features are {features} wide",
+            sizes[0]
+        ));
+    }
+    if *sizes.last().expect("a chain has sizes") != width {
+        return Err(format!(
+            "`{out}` gives {} outputs, not {width}",
+            sizes.last().unwrap_or(&0)
+        ));
+    }
+    if hidden.iter().enumerate().any(|(i, (idx, _))| *idx != 2 * i) {
+        return Err(format!(
+            "the {prefix} layers are not an SB3 MlpExtractor Sequential"
+        ));
+    }
+    Ok(sizes[1..sizes.len() - 1].to_vec())
+}
+
+/// An SB3 PPO / A2C `ActorCriticPolicy` (MlpPolicy or CnnPolicy).
+fn sb3_actor_critic(shapes: &Shapes, info: &Sb3Info) -> Result<Inferred, String> {
+    let name = info.algorithm.name();
+    let mut notes = Vec::new();
+    let activation = match info.activation.as_deref() {
+        // ActorCriticPolicy's default activation_fn is Tanh.
+        None => MlpActivation::Tanh,
+        Some(_) => activation_of(Some(info))?,
+    };
+    let cnn = sequential(shapes, "features_extractor.cnn");
+    let (cnn_features, separate_trunks, features, kind) = if cnn.is_empty() {
+        if shapes.keys().any(|k| k.starts_with("features_extractor.")) {
+            return Err("its features extractor is neither SB3's FlattenExtractor nor NatureCNN".into());
+        }
+        if info.scale_images {
+            return Err(
+                "an MlpPolicy on uint8 images (scaled by 1/255 before its first layer) is not supported: \
+                 use a CnnPolicy, or normalize_images=False"
+                    .into(),
+            );
+        }
+        let flat: usize = info.observation_shape.iter().product();
+        if info.observation_shape.len() != 1 {
+            notes.push(format!(
+                "observations {:?} are read flattened ({flat} values per row), as SB3's FlattenExtractor reads them",
+                info.observation_shape
+            ));
+        }
+        (None, false, flat, "MlpPolicy")
+    } else {
+        let convs: Vec<&Vec<usize>> = cnn.iter().map(|(_, s)| s).collect();
+        let channels = nature_convs(&convs, "features_extractor.cnn")?;
+        let linear = sequential(shapes, "features_extractor.linear");
+        let [(0, fc)] = linear.as_slice() else {
+            return Err("features_extractor.linear is not NatureCNN's one Linear layer".into());
+        };
+        frame(channels, fc[1], Some(info), &mut notes)?;
+        // share_features_extractor=False: the value head's NatureCNN differs.
+        let separate = !info.shared_features;
+        if separate && !shapes.keys().any(|k| k.starts_with("vf_features_extractor.")) {
+            return Err("share_features_extractor is False but there is no vf_features_extractor".into());
+        }
+        if info.scale_images {
+            notes.push("uint8 frames divided by 255, as SB3's normalize_images does".into());
+        }
+        (Some(fc[0]), separate, fc[0], "CnnPolicy")
+    };
+    let pi_hidden = ac_head(
+        shapes,
+        "mlp_extractor.policy_net",
+        "action_net",
+        features,
+        info.actions,
+    )?;
+    let vf_hidden = ac_head(shapes, "mlp_extractor.value_net", "value_net", features, 1)?;
+    Ok(Inferred {
+        spec: ArchSpec::ActorCritic(ActorCriticConfig {
+            input: info.observation_shape.clone(),
+            actions: info.actions,
+            pi_hidden,
+            vf_hidden,
+            activation,
+            cnn_features,
+            scale: if info.scale_images { 1.0 / 255.0 } else { 1.0 },
+            layout: ActorCriticLayout::Sb3,
+            separate_trunks,
+        }),
+        recognised: format!("an SB3 {name} {kind} (actor-critic: log-probabilities and a value head)"),
+        notes,
+    })
+}
+
+/// CleanRL's `ppo.py` Agent (`actor.*`, `critic.*` Sequentials of Linear
+/// layers) or `ppo_atari.py` Agent (a Nature CNN under `network`, then the
+/// `actor` and `critic` Linear layers), when the tensors are one.
+fn cleanrl_agent(shapes: &Shapes) -> Option<Result<Inferred, String>> {
+    let has = |p: &str| shapes.keys().any(|k| k.starts_with(&format!("{p}.")));
+    if !(has("actor") && has("critic")) {
+        return None;
+    }
+    Some((|| {
+        if shapes.contains_key("actor.weight") {
+            let layers = sequential(shapes, "network");
+            let idx: Vec<usize> = layers.iter().map(|(i, _)| *i).collect();
+            if idx != [0, 2, 4, 7] {
+                return Err(
+                    "an `actor` Linear without ppo_atari.py's `network` trunk (network.0/2/4/7)".into(),
+                );
+            }
+            let convs: Vec<&Vec<usize>> = layers[..3].iter().map(|(_, s)| s).collect();
+            let channels = nature_convs(&convs, "network")?;
+            let fc = &layers[3].1;
+            let mut notes =
+                vec!["frames divided by 255 inside, as CleanRL's ppo_atari.py Agent does".to_string()];
+            let (h, w) = frame(channels, fc[1], None, &mut notes)?;
+            let actor = &shapes["actor.weight"];
+            ac_head(shapes, "actor_hidden", "actor", fc[0], actor[0])?;
+            ac_head(shapes, "critic_hidden", "critic", fc[0], 1)?;
+            return Ok(Inferred {
+                spec: ArchSpec::ActorCritic(ActorCriticConfig {
+                    input: vec![channels, h, w],
+                    actions: actor[0],
+                    pi_hidden: Vec::new(),
+                    vf_hidden: Vec::new(),
+                    activation: MlpActivation::Relu,
+                    cnn_features: Some(fc[0]),
+                    scale: 1.0 / 255.0,
+                    layout: ActorCriticLayout::Cleanrl,
+                    separate_trunks: false,
+                }),
+                recognised: "a CleanRL ppo_atari.py Agent (Nature CNN, actor and critic)".into(),
+                notes,
+            });
+        }
+        let (pi, pi_keys) = mlp_chain(shapes, "actor")?;
+        let (vf, vf_keys) = mlp_chain(shapes, "critic")?;
+        if pi_keys.is_some() || vf_keys.is_some() {
+            return Err("the actor or critic layers are not a Sequential of Linear and activation".into());
+        }
+        if pi[0] != vf[0] || vf.last() != Some(&1) {
+            return Err(format!(
+                "an actor {pi:?} and a critic {vf:?} that do not fit: both take the observation, the critic gives one value"
+            ));
+        }
+        Ok(Inferred {
+            spec: ArchSpec::ActorCritic(ActorCriticConfig {
+                input: vec![pi[0]],
+                actions: *pi.last().expect("a chain has sizes"),
+                pi_hidden: pi[1..pi.len() - 1].to_vec(),
+                vf_hidden: vf[1..vf.len() - 1].to_vec(),
+                activation: MlpActivation::Tanh,
+                cnn_features: None,
+                scale: 1.0,
+                layout: ActorCriticLayout::Cleanrl,
+                separate_trunks: false,
+            }),
+            recognised: "a CleanRL ppo.py Agent (actor and critic MLPs)".into(),
+            notes: vec!["hidden activation taken as Tanh (CleanRL's ppo.py)".into()],
+        })
+    })())
+}
+
 fn sb3_spec(shapes: &Shapes, info: &Sb3Info) -> Result<Inferred, String> {
-    let root = info.algorithm.online_prefix();
+    let Some(root) = info.algorithm.online_prefix() else {
+        return sb3_actor_critic(shapes, info);
+    };
     let head = format!("{root}.{root}");
     let quantiles = info.quantiles.unwrap_or(1);
-    let kind = match info.algorithm {
-        Sb3Algorithm::Dqn => "DQN",
-        Sb3Algorithm::QrDqn => "QR-DQN",
-    };
+    let kind = info.algorithm.name();
     let mut notes = Vec::new();
     let (head_sizes, keys) = mlp_chain(shapes, &head)?;
     if keys.is_some() {
@@ -403,6 +584,9 @@ fn plain_spec(shapes: &Shapes) -> Result<Inferred, String> {
                 .into(),
         );
     }
+    if let Some(r) = cleanrl_agent(shapes) {
+        return r;
+    }
     let prefixes = sequential_prefixes(shapes);
     let online: Vec<&String> = prefixes.iter().filter(|p| !is_target(p)).collect();
     let candidates = if online.is_empty() {
@@ -482,6 +666,7 @@ fn sb3_without_data(shapes: &Shapes, root: &str, algorithm: Sb3Algorithm) -> Res
         net_arch: None,
         activation: None,
         quantiles: None,
+        shared_features: true,
     };
     let mut inferred = sb3_spec(shapes, &info)?;
     inferred.notes.splice(0..0, notes);

@@ -116,8 +116,33 @@ impl StateSpec {
     }
 }
 
+/// What a network's [`QNetwork::forward`] gives per action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outputs {
+    /// Q-values `Q(s, a)`: a Q-network (DQN, QR-DQN, a Q-table).
+    QValues,
+    /// `log pi(a | s)` of an actor-critic policy (PPO, A2C, an ONNX
+    /// export of logits through [`LogitsNetwork`]): the soft-Q view's
+    /// `Q = temperature * log pi` at the policy's own temperature, 1. A
+    /// Boltzmann observer at `tau` over them gives `softmax(logits / tau)`,
+    /// the policy's own distribution at `tau = 1`.
+    LogProbs,
+}
+
+impl Outputs {
+    /// `"Q-values"` or `"log-probabilities"`, for messages.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Outputs::QValues => "Q-values",
+            Outputs::LogProbs => "log-probabilities",
+        }
+    }
+}
+
 /// A Q-network: states `[B, ...]` in, Q-values out (`[B, A]`, or `[B, H, A]`
-/// / `[B, H*A]` for a multi-head network).
+/// / `[B, H*A]` for a multi-head network); for an actor-critic policy, its
+/// log-probabilities in place of Q ([`Outputs::LogProbs`]) and its value
+/// head's `V(s)` ([`Self::values`]).
 pub trait QNetwork: Send + Sync + std::fmt::Debug {
     /// The file it was loaded from, for error messages.
     fn source(&self) -> &Path;
@@ -140,6 +165,63 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     /// a chunk at a time.
     fn chunk_rows(&self) -> usize {
         usize::MAX
+    }
+    /// What [`forward`](Self::forward) gives: Q-values, or an actor-critic
+    /// policy's log-probabilities.
+    fn outputs(&self) -> Outputs {
+        Outputs::QValues
+    }
+    /// The value head's `V(s)`, `[B]`, for states as [`forward`](Self::forward)
+    /// takes them; `None` for a network without one (a Q-network).
+    fn values(&self, _states: &Tensor) -> Result<Option<Tensor>> {
+        Ok(None)
+    }
+}
+
+/// A network whose output is a policy's logits (an ONNX export of an
+/// actor): its [`forward`](QNetwork::forward) gives `log_softmax(logits)`,
+/// [`Outputs::LogProbs`]. No value head.
+#[derive(Debug)]
+pub struct LogitsNetwork(pub Box<dyn QNetwork>);
+
+impl QNetwork for LogitsNetwork {
+    fn source(&self) -> &Path {
+        self.0.source()
+    }
+
+    fn input(&self) -> &StateSpec {
+        self.0.input()
+    }
+
+    fn output_dims(&self) -> Option<Vec<usize>> {
+        self.0.output_dims()
+    }
+
+    fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        let logits = self.0.forward(states)?;
+        if logits.rank() != 2 {
+            return Err(Error::InvalidModel {
+                path: self.source().to_path_buf(),
+                reason: format!(
+                    "a policy's logits are [B, A], this network gives {:?}",
+                    logits.dims()
+                ),
+            });
+        }
+        candle_nn::ops::log_softmax(&logits, candle_core::D::Minus1).map_err(|e| {
+            Error::tensor(
+                format!("log_softmax of the logits of {}", self.source().display()),
+                e,
+            )
+        })
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.0.chunk_rows()
+    }
+
+    fn outputs(&self) -> Outputs {
+        Outputs::LogProbs
     }
 }
 

@@ -25,7 +25,7 @@
 //!
 //! A stable-baselines3 model archive (`model.zip`) is read too ([`sb3`]):
 //! its `policy.pth` state dict, restricted to the online network (`q_net.*`
-//! for DQN, `quantile_net.*` for QR-DQN), with what its `data` says about
+//! for DQN, `quantile_net.*` for QR-DQN; the whole policy for PPO and A2C), with what its `data` says about
 //! the spaces and `policy_kwargs` in [`StateDict::sb3`].
 //!
 //! The entry points are [`convert`] (what `legible convert` runs) and
@@ -108,12 +108,19 @@ pub fn read_state_dict(path: &Path, key: Option<&str>) -> Result<StateDict> {
         let inner = path.join("policy.pth");
         let archive = Archive::from_bytes(&inner, policy)?;
         let mut sd = state_dict_of(archive, path, None)?;
-        let prefix = info.algorithm.online_prefix();
-        sd.tensors = filter_prefix(sd.tensors, prefix, false).map_err(|e| Error::convert(path, e))?;
-        sd.notes.push(format!(
-            "an SB3 {} archive: its online network ({prefix}.*), the target network left out",
-            info.algorithm.name()
-        ));
+        match info.algorithm.online_prefix() {
+            Some(prefix) => {
+                sd.tensors = filter_prefix(sd.tensors, prefix, false).map_err(|e| Error::convert(path, e))?;
+                sd.notes.push(format!(
+                    "an SB3 {} archive: its online network ({prefix}.*), the target network left out",
+                    info.algorithm.name()
+                ));
+            }
+            None => sd.notes.push(format!(
+                "an SB3 {} archive: its actor-critic policy (logits and value head)",
+                info.algorithm.name()
+            )),
+        }
         sd.sb3 = Some(info);
         return Ok(sd);
     }

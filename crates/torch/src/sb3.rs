@@ -9,7 +9,10 @@
 //! fields of the spaces (`":type:"`, `_shape`, `dtype`, `n`, `low`,
 //! `high`) and of `policy_kwargs` (`net_arch`, `activation_fn`,
 //! `normalize_images`, `n_quantiles`). DQN and QR-DQN (sb3-contrib) are
-//! Q-networks; every other algorithm is refused by name.
+//! Q-networks; PPO and A2C (an `ActorCriticPolicy`, told apart by PPO's
+//! `clip_range`) are actor-critic policies over `Discrete` actions (`Box`
+//! and `MultiDiscrete` action spaces are refused by name); every other
+//! algorithm is refused by name.
 
 use std::io::Read;
 use std::path::Path;
@@ -18,7 +21,7 @@ use serde_json::Value as Json;
 
 use legible_core::error::{Error, Result};
 
-/// The Q-learning algorithms whose policies legible serves.
+/// The algorithms whose policies legible serves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sb3Algorithm {
     /// `stable_baselines3.DQN`: the online network under `q_net`.
@@ -26,24 +29,50 @@ pub enum Sb3Algorithm {
     /// `sb3_contrib.QRDQN`: the online network under `quantile_net`, its
     /// output `[N, n_quantiles, A]`, Q-values the mean over quantiles.
     QrDqn,
+    /// `stable_baselines3.PPO`: an `ActorCriticPolicy` (features extractor,
+    /// `mlp_extractor.policy_net` / `.value_net`, `action_net`, `value_net`).
+    Ppo,
+    /// `stable_baselines3.A2C`: the same `ActorCriticPolicy` as PPO.
+    A2c,
 }
 
 impl Sb3Algorithm {
     /// The state-dict prefix of the online network (`q_net`,
-    /// `quantile_net`); the target network (`*_target`) is not read.
-    pub fn online_prefix(self) -> &'static str {
+    /// `quantile_net`); the target network (`*_target`) is not read. None
+    /// for an actor-critic policy, whose whole state dict is the policy.
+    pub fn online_prefix(self) -> Option<&'static str> {
         match self {
-            Sb3Algorithm::Dqn => "q_net",
-            Sb3Algorithm::QrDqn => "quantile_net",
+            Sb3Algorithm::Dqn => Some("q_net"),
+            Sb3Algorithm::QrDqn => Some("quantile_net"),
+            Sb3Algorithm::Ppo | Sb3Algorithm::A2c => None,
         }
     }
 
-    /// The name SB3 users know it by: `DQN`, `QR-DQN`.
+    /// The name SB3 users know it by: `DQN`, `QR-DQN`, `PPO`, `A2C`.
     pub fn name(self) -> &'static str {
         match self {
             Sb3Algorithm::Dqn => "DQN",
             Sb3Algorithm::QrDqn => "QR-DQN",
+            Sb3Algorithm::Ppo => "PPO",
+            Sb3Algorithm::A2c => "A2C",
         }
+    }
+
+    /// Whether its policy is an actor-critic one (logits and a value head)
+    /// rather than a Q-network.
+    pub fn is_actor_critic(self) -> bool {
+        matches!(self, Sb3Algorithm::Ppo | Sb3Algorithm::A2c)
+    }
+
+    fn from_name(name: &str) -> Option<Sb3Algorithm> {
+        [
+            Sb3Algorithm::Dqn,
+            Sb3Algorithm::QrDqn,
+            Sb3Algorithm::Ppo,
+            Sb3Algorithm::A2c,
+        ]
+        .into_iter()
+        .find(|a| a.name() == name)
     }
 }
 
@@ -62,12 +91,16 @@ pub struct Sb3Info {
     pub scale_images: bool,
     /// `n` of the `Discrete` action space.
     pub actions: usize,
-    /// `policy_kwargs.net_arch`, when given.
+    /// `policy_kwargs.net_arch`, when given as a list (an actor-critic
+    /// policy's `dict(pi=[..], vf=[..])` is read from the weights instead).
     pub net_arch: Option<Vec<usize>>,
     /// `policy_kwargs.activation_fn`'s class name (`ReLU`, `Tanh`), when given.
     pub activation: Option<String>,
     /// QR-DQN's quantiles per action (`n_quantiles`, 200 by default).
     pub quantiles: Option<usize>,
+    /// An actor-critic policy's `share_features_extractor` (True by
+    /// default): one features extractor for the policy and the value head.
+    pub shared_features: bool,
 }
 
 /// Whether a zip's entries are an SB3 model archive's.
@@ -76,23 +109,34 @@ pub(crate) fn is_sb3(names: &[String]) -> bool {
 }
 
 /// The algorithm named by `policy_class.__module__`
-/// (`stable_baselines3.dqn.policies`), or the refusal naming it.
-fn algorithm(module: &str) -> std::result::Result<Sb3Algorithm, String> {
+/// (`stable_baselines3.dqn.policies`), or the refusal naming it. SB3's PPO
+/// and A2C share `stable_baselines3.common.policies`; PPO's `data` has a
+/// `clip_range` (`ppo`).
+fn algorithm(module: &str, ppo: bool) -> std::result::Result<Sb3Algorithm, String> {
     match module {
         "stable_baselines3.dqn.policies" => Ok(Sb3Algorithm::Dqn),
         "sb3_contrib.qrdqn.policies" => Ok(Sb3Algorithm::QrDqn),
+        "stable_baselines3.common.policies" if ppo => Ok(Sb3Algorithm::Ppo),
+        "stable_baselines3.common.policies" => Ok(Sb3Algorithm::A2c),
         other => {
             let algo = other.split('.').nth(1).unwrap_or(other);
             let named = match algo {
-                "common" => "PPO or A2C (an ActorCriticPolicy)".to_string(),
+                "ppo_recurrent" => "RecurrentPPO".to_string(),
+                "ppo_mask" => "MaskablePPO".to_string(),
                 a => a.to_ascii_uppercase(),
             };
             Err(format!(
-                "an SB3 {named} model (policy module {other}): legible serves Q-networks, \
-                 the DQN and QR-DQN policies"
+                "an SB3 {named} model (policy module {other}): legible serves the DQN and QR-DQN \
+                 Q-networks and the PPO and A2C actor-critic policies"
             ))
         }
     }
+}
+
+/// The short name of a gymnasium space's `:type:`
+/// (`"<class 'gymnasium.spaces.box.Box'>"` -> `Box`).
+fn space_name(t: &str) -> &str {
+    t.trim_end_matches("'>").rsplit('.').next().unwrap_or(t)
 }
 
 /// A JSON number or a number written as a string (SB3 writes numpy ints
@@ -131,7 +175,8 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
             "its `data` has no policy_class.__module__: which algorithm saved it?",
         )
     })?;
-    let algorithm = algorithm(module).map_err(|e| Error::convert(path, e))?;
+    let algorithm =
+        algorithm(module, data.get("clip_range").is_some()).map_err(|e| Error::convert(path, e))?;
     let obs = field(&data, "observation_space");
     let obs_type = field(&obs, ":type:");
     let obs_type = obs_type.as_str().unwrap_or("an unknown space");
@@ -152,6 +197,26 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
     let act = field(&data, "action_space");
     let act_type = field(&act, ":type:");
     let act_type = act_type.as_str().unwrap_or("an unknown space");
+    if !act_type.contains("spaces.discrete.Discrete") {
+        let named = space_name(act_type);
+        let why = match named {
+            "Box" => {
+                "continuous actions (a Gaussian policy) have no finite set of actions to be legible over"
+            }
+            "MultiDiscrete" | "MultiBinary" => {
+                "a product of discrete choices is not one action among A (flatten it into a Discrete space)"
+            }
+            _ => "legible chooses among the n actions of a Discrete space",
+        };
+        return Err(Error::convert(
+            path,
+            format!(
+                "an SB3 {} model with a {named} action space ({act_type}): {why}; legible serves \
+                 Discrete action spaces only",
+                algorithm.name()
+            ),
+        ));
+    }
     let actions = number(&field(&act, "n"))
         .filter(|_| act_type.contains("spaces.discrete.Discrete"))
         .filter(|&n| n >= 1.0 && n.fract() == 0.0)
@@ -172,6 +237,8 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
                 })?,
         ),
         Json::Null => None,
+        // An actor-critic dict(pi=[..], vf=[..]): read from the weights.
+        Json::Object(_) if algorithm.is_actor_critic() => None,
         other => {
             return Err(Error::convert(
                 path,
@@ -199,7 +266,7 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
             .or_else(|| number(&field(&data, "n_quantiles")))
             .map(|n| n as usize)
             .or(Some(200)),
-        Sb3Algorithm::Dqn => None,
+        Sb3Algorithm::Dqn | Sb3Algorithm::Ppo | Sb3Algorithm::A2c => None,
     };
     Ok(Sb3Info {
         algorithm,
@@ -210,6 +277,9 @@ pub(crate) fn parse_data(path: &Path, text: &[u8]) -> Result<Sb3Info> {
         net_arch,
         activation,
         quantiles,
+        shared_features: field(&kwargs, "share_features_extractor")
+            .as_bool()
+            .unwrap_or(true),
     })
 }
 
@@ -265,6 +335,9 @@ impl Sb3Info {
         if let Some(q) = self.quantiles {
             m.push(("sb3_quantiles".into(), q.to_string()));
         }
+        if !self.shared_features {
+            m.push(("sb3_shared_features".into(), "false".into()));
+        }
         m
     }
 
@@ -277,11 +350,7 @@ impl Sb3Info {
             }
             s.split(',').map(|d| d.parse().ok()).collect()
         };
-        let algorithm = match get("sb3_algorithm")?.as_str() {
-            "DQN" => Sb3Algorithm::Dqn,
-            "QR-DQN" => Sb3Algorithm::QrDqn,
-            _ => return None,
-        };
+        let algorithm = Sb3Algorithm::from_name(&get("sb3_algorithm")?)?;
         Some(Sb3Info {
             algorithm,
             observation_shape: list(get("sb3_observation_shape")?)?,
@@ -291,6 +360,7 @@ impl Sb3Info {
             net_arch: get("sb3_net_arch").and_then(list),
             activation: get("sb3_activation"),
             quantiles: get("sb3_quantiles").and_then(|q| q.parse().ok()),
+            shared_features: get("sb3_shared_features").is_none_or(|v| v != "false"),
         })
     }
 }
@@ -301,11 +371,23 @@ mod tests {
 
     #[test]
     fn other_algorithms_are_refused_by_name() {
-        let e = algorithm("stable_baselines3.common.policies").unwrap_err();
-        assert!(e.contains("PPO or A2C"), "{e}");
-        let e = algorithm("stable_baselines3.sac.policies").unwrap_err();
+        assert_eq!(
+            algorithm("stable_baselines3.common.policies", true),
+            Ok(Sb3Algorithm::Ppo)
+        );
+        assert_eq!(
+            algorithm("stable_baselines3.common.policies", false),
+            Ok(Sb3Algorithm::A2c)
+        );
+        let e = algorithm("stable_baselines3.sac.policies", false).unwrap_err();
         assert!(e.contains("SB3 SAC model"), "{e}");
-        assert_eq!(algorithm("sb3_contrib.qrdqn.policies"), Ok(Sb3Algorithm::QrDqn));
+        let e = algorithm("sb3_contrib.ppo_recurrent.policies", true).unwrap_err();
+        assert!(e.contains("SB3 RecurrentPPO model"), "{e}");
+        assert_eq!(
+            algorithm("sb3_contrib.qrdqn.policies", false),
+            Ok(Sb3Algorithm::QrDqn)
+        );
+        assert_eq!(space_name("<class 'gymnasium.spaces.box.Box'>"), "Box");
     }
 
     #[test]
@@ -329,6 +411,7 @@ mod tests {
             net_arch: Some(vec![]),
             activation: Some("Tanh".into()),
             quantiles: Some(5),
+            shared_features: false,
         };
         let m = info.to_metadata();
         let back = Sb3Info::from_metadata(|k| m.iter().find(|(n, _)| n == k).map(|(_, v)| v.clone()));

@@ -10,6 +10,7 @@
 //! | `mlp` | [`mlp`] | f32 `[N, input]` | `network.0/2/4` (CleanRL), `prefix = "q_net.q_net"` for SB3 |
 //! | `nature_cnn` | [`nature_cnn`] | f32 `[N, 4, 84, 84]` | `network.0/2/4/7/9` (CleanRL) or `layout = "sb3"` |
 //! | `dueling` | [`dueling`] | f32 `[N, input]` | `trunk.0`, `value`, `advantage` |
+//! | `actor_critic` | [`actor_critic`] | f32 `[N, ..input]` | SB3 `ActorCriticPolicy` (`layout = "sb3"`) or CleanRL `ppo.py` / `ppo_atari.py` |
 //! | `tunnel` | [`tunnel`] | i64 `[N, 3, 12, 20]` | `row_emb`, `col_emb`, `type_emb.k`, `phi.*`, `psi.*` |
 //!
 //! Weights may be f32, f16 or bf16 in the file; they are converted to f32
@@ -18,6 +19,7 @@
 //! tensors in the file (an SB3 target network, optimiser state) are
 //! ignored.
 
+pub mod actor_critic;
 pub mod dueling;
 mod header;
 pub(crate) mod layers;
@@ -35,7 +37,7 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::network::{conv_chunk_rows, forward_in_chunks, QNetwork, StateSpec};
+use crate::network::{conv_chunk_rows, forward_in_chunks, Outputs, QNetwork, StateSpec};
 use legible_core::engine::dense::DenseLayer;
 use legible_core::error::{Error, Result};
 
@@ -52,6 +54,9 @@ pub enum ArchSpec {
     NatureCnn(nature_cnn::NatureCnnConfig),
     /// `kind = "dueling"`: a dueling MLP over f32 `[N, input]` ([`dueling`]).
     Dueling(dueling::DuelingConfig),
+    /// `kind = "actor_critic"`: a PPO / A2C policy over f32 `[N, ..input]`,
+    /// its log-probabilities in place of Q and a value head ([`actor_critic`]).
+    ActorCritic(actor_critic::ActorCriticConfig),
     /// `kind = "tunnel"`: the embedding + shared-conv network over i64
     /// `[N, matrices, rows, cols]` cells ([`tunnel`]).
     Tunnel(tunnel::TunnelConfig),
@@ -72,6 +77,11 @@ pub trait Architecture {
     /// Whether the network is convolutional: a set runs it in the
     /// cache-sized chunks of [`conv_chunk_rows`] instead of whole batches.
     fn convolutional(&self) -> bool {
+        false
+    }
+    /// Whether the module's output is `[N, A + 1]`: `A` log-probabilities
+    /// of an actor-critic policy, then its value `V(s)`.
+    fn value_head(&self) -> bool {
         false
     }
     /// The network built from `vb` (PyTorch's key names), frozen onto the
@@ -113,6 +123,7 @@ impl ArchSpec {
             ArchSpec::Mlp(c) => c,
             ArchSpec::NatureCnn(c) => c,
             ArchSpec::Dueling(c) => c,
+            ArchSpec::ActorCritic(c) => c,
             ArchSpec::Tunnel(c) => c,
             ArchSpec::PaperTunnel(c) => c,
         }
@@ -269,6 +280,8 @@ pub struct SafetensorsNetwork {
     /// Multiply-adds per state where known: an MLP's weights (a conv net's
     /// are not counted, so its batch split keeps the row rule).
     macs_per_row: Option<usize>,
+    /// An actor-critic policy: the module's last output column is `V(s)`.
+    value_head: bool,
 }
 
 impl std::fmt::Debug for SafetensorsNetwork {
@@ -325,6 +338,7 @@ impl SafetensorsNetwork {
         let host_kernels = legible_core::engine::host::is_host(device);
         let BuiltNetwork { module, dense } = spec.architecture().build(vb, host_kernels).map_err(bad)?;
         Ok(SafetensorsNetwork {
+            value_head: spec.architecture().value_head(),
             device: device.clone(),
             path: path.to_path_buf(),
             input: spec.input(),
@@ -357,6 +371,46 @@ impl QNetwork for SafetensorsNetwork {
     }
 
     fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        let out = self.run(states)?;
+        if !self.value_head {
+            return Ok(out);
+        }
+        out.narrow(1, 0, self.spec.actions())
+            .and_then(|t| t.contiguous())
+            .map_err(|e| Error::tensor(format!("log-probabilities of {}", self.path.display()), e))
+    }
+
+    fn values(&self, states: &Tensor) -> Result<Option<Tensor>> {
+        if !self.value_head {
+            return Ok(None);
+        }
+        let out = self.run(states)?;
+        out.narrow(1, self.spec.actions(), 1)
+            .and_then(|t| t.squeeze(1))
+            .map(Some)
+            .map_err(|e| Error::tensor(format!("values of {}", self.path.display()), e))
+    }
+
+    fn outputs(&self) -> Outputs {
+        if self.value_head {
+            Outputs::LogProbs
+        } else {
+            Outputs::QValues
+        }
+    }
+
+    fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
+        self.dense.clone()
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.chunk_rows_on(&self.device)
+    }
+}
+
+impl SafetensorsNetwork {
+    /// The module on `states`: `[N, A]`, or `[N, A + 1]` with a value head.
+    fn run(&self, states: &Tensor) -> Result<Tensor> {
         let states = &self.input.adapt(states)?;
         forward_in_chunks(
             states,
@@ -370,16 +424,6 @@ impl QNetwork for SafetensorsNetwork {
         )
     }
 
-    fn dense_layers(&self) -> Option<Vec<DenseLayer>> {
-        self.dense.clone()
-    }
-
-    fn chunk_rows(&self) -> usize {
-        self.chunk_rows_on(&self.device)
-    }
-}
-
-impl SafetensorsNetwork {
     fn chunk_rows_on(&self, device: &Device) -> usize {
         // Convolutions: per-row cost stops falling at a few rows and rises
         // once a batch's activations leave the cache.
