@@ -176,6 +176,11 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     fn values(&self, _states: &Tensor) -> Result<Option<Tensor>> {
         Ok(None)
     }
+    /// Whether [`values`](Self::values) gives `Some`: the network has a
+    /// value head.
+    fn has_values(&self) -> bool {
+        false
+    }
 }
 
 /// A network whose output is a policy's logits (an ONNX export of an

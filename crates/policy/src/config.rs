@@ -94,6 +94,33 @@ pub struct PolicyConfig {
     pub head: Option<usize>,
     /// Form 4: a Q-table `[S, A]` (.npy), indexed by the integer state.
     pub table: Option<PathBuf>,
+    /// What `model`'s output is: `"q_values"` or `"logits"` (an ONNX export
+    /// of a policy network; its log-softmax is used in place of Q). By
+    /// default an ONNX output named `logits` is logits and a checkpoint
+    /// says what it is by its architecture.
+    pub output: Option<OutputKind>,
+}
+
+/// A `[[policy]]`'s `output`: what its model file's output is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputKind {
+    /// Q-values `Q(s, a)`.
+    QValues,
+    /// A policy's logits: `log_softmax(logits) = log pi(a | s)` is used in
+    /// place of Q, and the observer's Boltzmann model gives the policy's
+    /// own distribution.
+    Logits,
+}
+
+impl OutputKind {
+    /// The network's [`Outputs`](legible_nets::Outputs) this means.
+    pub fn outputs(self) -> legible_nets::Outputs {
+        match self {
+            OutputKind::QValues => legible_nets::Outputs::QValues,
+            OutputKind::Logits => legible_nets::Outputs::LogProbs,
+        }
+    }
 }
 
 /// A per-policy view of the state, applied before the shared network.

@@ -61,7 +61,10 @@ impl PolicySet {
             Some(net) => shared_form(&cfg, net, declared, base, path, device)?,
             None => own_form(&cfg, declared, base, path, device)?,
         };
+        let outputs = form.outputs(cfg.policies.len());
+        check_observer(&cfg, &outputs, path)?;
         Ok(PolicySet {
+            outputs,
             name,
             path: path.to_path_buf(),
             policies: cfg.policies.iter().map(|p| p.name.clone()).collect(),
@@ -71,6 +74,28 @@ impl PolicySet {
             device: device.clone(),
             settings,
         })
+    }
+}
+
+/// An actor-critic member's observer is its own distribution, which a
+/// Boltzmann observer over `log pi` gives (`softmax(log pi / tau) =
+/// softmax(logits / tau)`); an epsilon-greedy one would throw it away for
+/// the argmax of its logits, so such a set is refused.
+fn check_observer(cfg: &PolicySetConfig, outputs: &[legible_nets::Outputs], path: &Path) -> Result<()> {
+    let Some(c) = outputs.iter().position(|o| *o == legible_nets::Outputs::LogProbs) else {
+        return Ok(());
+    };
+    match cfg.observer.0 {
+        legible_head::ObserverModel::Boltzmann { .. } => Ok(()),
+        other => Err(Error::config(
+            path,
+            format!(
+                "policy '{}' is an actor-critic policy, whose observer model is its own distribution \
+                 softmax(logits / tau): that is the boltzmann observer, not {other:?}; use \
+                 [observer] kind = \"boltzmann\" (tau = 1 is the policy itself)",
+                cfg.policies[c].name
+            ),
+        )),
     }
 }
 
@@ -144,9 +169,10 @@ pub(crate) fn load_network(
     policy: &str,
     file: &Path,
     arch: Option<&legible_nets::models::ArchSpec>,
+    output: Option<legible_nets::Outputs>,
     device: &Device,
 ) -> Result<Box<dyn QNetwork>> {
-    legible_nets::load_network(file, arch, device).map_err(|e| match e {
+    legible_nets::load_network_as(file, arch, output, device).map_err(|e| match e {
         e @ Error::Policy { .. } => e,
         e => Error::policy(policy, file, format!("{e:#}")),
     })
@@ -170,6 +196,12 @@ fn own_form(
                     "policy '{}' has a view or head but the set has no [network]",
                     p.name
                 ),
+            ));
+        }
+        if p.output.is_some() && p.model.is_none() {
+            return Err(Error::config(
+                path,
+                format!("policy '{}' has an `output` but no `model`", p.name),
             ));
         }
         if p.model.is_some() == p.table.is_some() {
@@ -218,7 +250,13 @@ fn own_form(
     let mut actions = None;
     for p in &cfg.policies {
         let file = base.join(p.model.as_ref().expect("checked above"));
-        let net = load_network(&p.name, &file, p.arch.as_ref(), device)?;
+        let net = load_network(
+            &p.name,
+            &file,
+            p.arch.as_ref(),
+            p.output.map(|o| o.outputs()),
+            device,
+        )?;
         if let Some(first) = networks.first() {
             if first.input() != net.input() {
                 return Err(Error::policy(
@@ -333,7 +371,7 @@ fn shared_form(
             ));
         }
     }
-    let network = load_network("(shared network)", &file, net_cfg.arch.as_ref(), device)?;
+    let network = load_network("(shared network)", &file, net_cfg.arch.as_ref(), None, device)?;
     let out = network.output_dims();
     if heads == c && views == 0 {
         let (n_heads, actions) = match (out.as_deref(), net_cfg.heads) {

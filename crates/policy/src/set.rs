@@ -51,6 +51,19 @@ pub enum SetForm {
 }
 
 impl SetForm {
+    /// What each of the `c` policies' columns of the Q tensor holds.
+    pub(crate) fn outputs(&self, c: usize) -> Vec<legible_nets::Outputs> {
+        match self {
+            SetForm::Stacked { networks, .. } | SetForm::Separate(networks) => {
+                networks.iter().map(|n| n.outputs()).collect()
+            }
+            SetForm::Shared { network, .. } | SetForm::MultiHead { network, .. } => {
+                vec![network.outputs(); c]
+            }
+            SetForm::Tabular(_) => vec![legible_nets::Outputs::QValues; c],
+        }
+    }
+
     /// A short phrase for logs, `legible bench` and the server's model
     /// metadata, e.g. `"one multi-head network"`.
     pub fn describe(&self) -> &'static str {
@@ -83,6 +96,7 @@ pub struct SetSettings {
 /// ([`Self::legibility`]).
 #[derive(Debug)]
 pub struct PolicySet {
+    pub(crate) outputs: Vec<legible_nets::Outputs>,
     pub(crate) name: String,
     pub(crate) path: PathBuf,
     pub(crate) policies: Vec<String>,
@@ -108,6 +122,64 @@ impl PolicySet {
     /// the Q tensor's `C` axis.
     pub fn policies(&self) -> &[String] {
         &self.policies
+    }
+
+    /// What each policy's column of [`Self::q_values`] holds: Q-values, or
+    /// an actor-critic policy's `log pi(a | s)`
+    /// ([`Outputs::LogProbs`](legible_nets::Outputs::LogProbs)).
+    pub fn outputs(&self) -> &[legible_nets::Outputs] {
+        &self.outputs
+    }
+
+    /// Whether any policy has a value head ([`Self::values`] gives `Some`).
+    pub fn has_values(&self) -> bool {
+        match &self.form {
+            SetForm::Stacked { networks, .. } | SetForm::Separate(networks) => {
+                networks.iter().any(|n| n.has_values())
+            }
+            _ => false,
+        }
+    }
+
+    /// The value heads' `V(s)` of every policy, `[B, C]` f32, for states as
+    /// [`Self::q_values`] takes them (a tensor; host f32 states through
+    /// [`States`]); NaN in the columns of policies without a value head (a
+    /// Q-network, an ONNX export of logits). `None` when no policy has one.
+    pub fn values<'a>(&self, states: impl Into<States<'a>>) -> Result<Option<Tensor>> {
+        if !self.has_values() {
+            return Ok(None);
+        }
+        let (SetForm::Stacked { networks, .. } | SetForm::Separate(networks)) = &self.form else {
+            return Ok(None);
+        };
+        let owned;
+        let states = match states.into() {
+            States::Tensor(t) => t,
+            States::F32(x, dims) => {
+                self.check_host(DType::F32, x.len(), dims)?;
+                owned = Tensor::from_slice(x, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
+                &owned
+            }
+            States::I64(x, dims) => {
+                self.check_host(DType::I64, x.len(), dims)?;
+                owned = Tensor::from_slice(x, dims, &Device::Cpu).map_err(|e| Error::tensor("states", e))?;
+                &owned
+            }
+        };
+        let states = self.check(states, self.settings.checks)?;
+        let b = states.dims()[0];
+        let cols = networks
+            .iter()
+            .map(|n| match n.values(&states)? {
+                Some(v) => v
+                    .to_dtype(DType::F32)
+                    .map_err(|e| Error::tensor("values to f32", e)),
+                None => Tensor::full(f32::NAN, b, states.device()).map_err(|e| Error::tensor("values", e)),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::stack(&cols, 1)
+            .map(Some)
+            .map_err(|e| Error::tensor("stacking values", e))
     }
 
     /// `C`, at least 1.

@@ -111,6 +111,7 @@ pub fn load_set(path: &Path, colors: usize, device: &Device) -> Result<PolicySet
             }),
             head: None,
             table: None,
+            output: None,
         })
         .collect();
     cfg.legibility.prior = None;

@@ -391,6 +391,10 @@ impl QNetwork for SafetensorsNetwork {
             .map_err(|e| Error::tensor(format!("values of {}", self.path.display()), e))
     }
 
+    fn has_values(&self) -> bool {
+        self.value_head
+    }
+
     fn outputs(&self) -> Outputs {
         if self.value_head {
             Outputs::LogProbs
