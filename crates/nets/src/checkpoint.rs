@@ -15,7 +15,7 @@ use legible_torch::Sb3Info;
 
 use crate::infer::{infer, Inferred};
 use crate::models::{ArchSpec, SafetensorsNetwork, Store};
-use crate::network::{LogitsNetwork, OnnxNetwork, Outputs, QNetwork};
+use crate::network::{LogitsNetwork, NormalizedNetwork, OnnxNetwork, Outputs, QNetwork};
 
 /// What kind of file a model is, found from its first bytes (and, for a
 /// zip, its entries).
@@ -210,18 +210,30 @@ impl Weights {
 /// inferred from them when `arch` is None. An ONNX graph whose output is
 /// named `logits` (any case, or `action_logits`, ...) is a policy's
 /// logits ([`LogitsNetwork`]); [`load_network_as`] says so for any name.
+///
+/// A `vecnormalize.pkl` beside the model file (SB3's `VecNormalize.save`,
+/// as the RL Zoo keeps it) is applied to the states first
+/// ([`NormalizedNetwork`]): a policy trained inside `VecNormalize` answers
+/// for raw observations as it did in training.
 pub fn load_network(path: &Path, arch: Option<&ArchSpec>, device: &Device) -> Result<Box<dyn QNetwork>> {
-    load_network_as(path, arch, None, device)
+    load_network_as(path, arch, None, None, device)
 }
+
+/// The name SB3's `VecNormalize.save` is given beside a model.
+pub const VECNORMALIZE_FILE: &str = "vecnormalize.pkl";
 
 /// [`load_network`], with what the file's output is when the caller knows
 /// (a set file's `output = "logits"`): [`Outputs::LogProbs`] wraps an ONNX
 /// graph's output in [`LogitsNetwork`]; weights say what they are by their
-/// architecture, so an `output` that contradicts it is refused.
+/// architecture, so an `output` that contradicts it is refused. `normalize`
+/// names the `VecNormalize` statistics the states are normalised with (a
+/// set file's `normalize`); without it, a [`VECNORMALIZE_FILE`] beside
+/// `path` is.
 pub fn load_network_as(
     path: &Path,
     arch: Option<&ArchSpec>,
     output: Option<Outputs>,
+    normalize: Option<&Path>,
     device: &Device,
 ) -> Result<Box<dyn QNetwork>> {
     let net: Box<dyn QNetwork> = match ModelFile::of(path)? {
@@ -244,6 +256,14 @@ pub fn load_network_as(
             }
         }
         kind => Box::new(Weights::read(path, kind)?.build(path, arch, device)?),
+    };
+    let beside = path
+        .parent()
+        .map(|d| d.join(VECNORMALIZE_FILE))
+        .filter(|p| p.is_file());
+    let net: Box<dyn QNetwork> = match normalize.map(Path::to_path_buf).or(beside) {
+        Some(stats) => Box::new(NormalizedNetwork::load(net, &stats)?),
+        None => net,
     };
     match output {
         Some(want) if want != net.outputs() => Err(Error::InvalidModel {

@@ -50,8 +50,8 @@ pub mod infer;
 pub mod models;
 pub mod network;
 
-pub use checkpoint::{load_network, load_network_as, ModelFile, Weights};
+pub use checkpoint::{load_network, load_network_as, ModelFile, Weights, VECNORMALIZE_FILE};
 pub use infer::{infer, inline_toml, Inferred};
 pub use models::paper_tunnel::{PaperTunnel, PaperTunnelConfig};
 pub use models::{ArchSpec, SafetensorsNetwork};
-pub use network::{Layout, LogitsNetwork, OnnxNetwork, Outputs, QNetwork, StateSpec};
+pub use network::{Layout, LogitsNetwork, NormalizedNetwork, OnnxNetwork, Outputs, QNetwork, StateSpec};

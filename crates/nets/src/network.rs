@@ -183,6 +183,99 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     }
 }
 
+/// A network whose states are first normalised as SB3's `VecNormalize`
+/// normalised them in training (`vecnormalize.pkl`: mean, variance,
+/// epsilon, clip), so that raw observations give the answers the policy
+/// was trained to give. Never stacked (its first layer reads normalised
+/// states).
+#[derive(Debug)]
+pub struct NormalizedNetwork {
+    inner: Box<dyn QNetwork>,
+    norm: legible_torch::ObsNormalization,
+    file: PathBuf,
+}
+
+impl NormalizedNetwork {
+    /// `inner` behind the statistics of `file` (a `vecnormalize.pkl`).
+    /// Errors name both files: an unreadable or malformed pickle
+    /// ([`legible_torch::read_vecnormalize`]), statistics whose shape does
+    /// not fit the network's input, or a network that does not take f32
+    /// states.
+    pub fn load(inner: Box<dyn QNetwork>, file: &Path) -> Result<NormalizedNetwork> {
+        let norm = legible_torch::read_vecnormalize(file)?;
+        let input = inner.input();
+        let per_row: usize = input.dims.iter().product();
+        let stats: usize = norm.shape.iter().product();
+        if input.dtype != DType::F32 || stats != per_row {
+            return Err(Error::InvalidModel {
+                path: inner.source().to_path_buf(),
+                reason: format!(
+                    "{} normalises observations of shape {:?} ({stats} values) but the network takes {input}: \
+                     is it the VecNormalize this policy was trained with?",
+                    file.display(),
+                    norm.shape
+                ),
+            });
+        }
+        Ok(NormalizedNetwork {
+            inner,
+            norm,
+            file: file.to_path_buf(),
+        })
+    }
+
+    /// The statistics file.
+    pub fn statistics(&self) -> &Path {
+        &self.file
+    }
+
+    fn normalize(&self, states: &Tensor) -> Result<Tensor> {
+        // In the network's own layout (channel-last frames transposed first).
+        let states = self.inner.input().adapt(states)?;
+        let dims = states.dims().to_vec();
+        let mut x: Vec<f32> = states
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(|e| Error::tensor("states to normalise", e))?;
+        self.norm.apply(&mut x);
+        Tensor::from_vec(x, dims, states.device()).map_err(|e| Error::tensor("normalised states", e))
+    }
+}
+
+impl QNetwork for NormalizedNetwork {
+    fn source(&self) -> &Path {
+        self.inner.source()
+    }
+
+    fn input(&self) -> &StateSpec {
+        self.inner.input()
+    }
+
+    fn output_dims(&self) -> Option<Vec<usize>> {
+        self.inner.output_dims()
+    }
+
+    fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        self.inner.forward(&self.normalize(states)?)
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.inner.chunk_rows()
+    }
+
+    fn outputs(&self) -> Outputs {
+        self.inner.outputs()
+    }
+
+    fn values(&self, states: &Tensor) -> Result<Option<Tensor>> {
+        self.inner.values(&self.normalize(states)?)
+    }
+
+    fn has_values(&self) -> bool {
+        self.inner.has_values()
+    }
+}
+
 /// A network whose output is a policy's logits (an ONNX export of an
 /// actor): its [`forward`](QNetwork::forward) gives `log_softmax(logits)`,
 /// [`Outputs::LogProbs`]. No value head.

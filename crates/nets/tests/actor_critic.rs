@@ -30,7 +30,6 @@ const FILES: &[(&str, bool)] = &[
     ("cleanrl_ppo_cartpole.cleanrl_model", true),
     ("cleanrl_ppo_atari.cleanrl_model", true),
     ("ppo_actor_logits.onnx", false),
-    ("vecnorm/ppo.zip", true),
 ];
 
 fn dir() -> std::path::PathBuf {
@@ -140,6 +139,7 @@ fn an_output_that_contradicts_the_file_is_refused() {
         &dir().join("sb3_ppo_cartpole.zip"),
         None,
         Some(Outputs::QValues),
+        None,
         &Device::Cpu,
     )
     .unwrap_err();
@@ -152,8 +152,48 @@ fn an_output_that_contradicts_the_file_is_refused() {
         &dir().join("ppo_actor_logits.onnx"),
         None,
         Some(Outputs::QValues),
+        None,
         &Device::Cpu,
     )
     .unwrap();
     assert_eq!(net.outputs(), Outputs::QValues);
+}
+
+#[test]
+fn a_vecnormalize_pkl_beside_the_zip_normalises_raw_observations() {
+    let vn = dir().join("vecnorm");
+    let net = load_network(&vn.join("ppo.zip"), None, &Device::Cpu).unwrap();
+    let raw = npy(&vn.join("raw.npy"));
+    let d = max_abs_diff(&net.forward(&raw).unwrap(), &npy(&vn.join("ppo.log_probs.npy")));
+    let dv = max_abs_diff(
+        &net.values(&raw).unwrap().unwrap(),
+        &npy(&vn.join("ppo.values.npy")),
+    );
+    println!("vecnorm/ppo.zip on raw observations: log pi {d:.2e}, V {dv:.2e}");
+    assert!(d < TOL && dv < TOL, "{d} {dv}");
+    // The same policy without its statistics answers differently: what
+    // users hit silently before.
+    let tmp = std::env::temp_dir().join(format!("legible-vn-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    std::fs::copy(vn.join("ppo.zip"), tmp.join("ppo.zip")).unwrap();
+    let bare = load_network(&tmp.join("ppo.zip"), None, &Device::Cpu).unwrap();
+    assert!(max_abs_diff(&bare.forward(&raw).unwrap(), &npy(&vn.join("ppo.log_probs.npy"))) > 1e-3);
+    // Named explicitly; and statistics that do not fit the policy.
+    let stats = vn.join("vecnormalize.pkl");
+    let named =
+        legible_nets::load_network_as(&tmp.join("ppo.zip"), None, None, Some(&stats), &Device::Cpu).unwrap();
+    assert!(max_abs_diff(&named.forward(&raw).unwrap(), &net.forward(&raw).unwrap()) == 0.0);
+    let e = legible_nets::load_network_as(
+        &dir().join("sb3_ppo_cnn.zip"),
+        None,
+        None,
+        Some(&stats),
+        &Device::Cpu,
+    )
+    .unwrap_err();
+    assert!(
+        format!("{e:#}").contains("normalises observations of shape [4]"),
+        "{e:#}"
+    );
+    std::fs::remove_dir_all(&tmp).unwrap();
 }

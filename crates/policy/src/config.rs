@@ -99,6 +99,11 @@ pub struct PolicyConfig {
     /// default an ONNX output named `logits` is logits and a checkpoint
     /// says what it is by its architecture.
     pub output: Option<OutputKind>,
+    /// SB3's `VecNormalize` statistics of `model` (`vecnormalize.pkl`,
+    /// relative to the set file's folder): its observation normalisation is
+    /// applied before the network. Without it, a `vecnormalize.pkl` beside
+    /// the model file is.
+    pub normalize: Option<PathBuf>,
 }
 
 /// A `[[policy]]`'s `output`: what its model file's output is.

@@ -170,9 +170,10 @@ pub(crate) fn load_network(
     file: &Path,
     arch: Option<&legible_nets::models::ArchSpec>,
     output: Option<legible_nets::Outputs>,
+    normalize: Option<&Path>,
     device: &Device,
 ) -> Result<Box<dyn QNetwork>> {
-    legible_nets::load_network_as(file, arch, output, device).map_err(|e| match e {
+    legible_nets::load_network_as(file, arch, output, normalize, device).map_err(|e| match e {
         e @ Error::Policy { .. } => e,
         e => Error::policy(policy, file, format!("{e:#}")),
     })
@@ -198,10 +199,13 @@ fn own_form(
                 ),
             ));
         }
-        if p.output.is_some() && p.model.is_none() {
+        if (p.output.is_some() || p.normalize.is_some()) && p.model.is_none() {
             return Err(Error::config(
                 path,
-                format!("policy '{}' has an `output` but no `model`", p.name),
+                format!(
+                    "policy '{}' has an `output` or `normalize` but no `model`",
+                    p.name
+                ),
             ));
         }
         if p.model.is_some() == p.table.is_some() {
@@ -250,11 +254,13 @@ fn own_form(
     let mut actions = None;
     for p in &cfg.policies {
         let file = base.join(p.model.as_ref().expect("checked above"));
+        let normalize = p.normalize.as_ref().map(|n| base.join(n));
         let net = load_network(
             &p.name,
             &file,
             p.arch.as_ref(),
             p.output.map(|o| o.outputs()),
+            normalize.as_deref(),
             device,
         )?;
         if let Some(first) = networks.first() {
@@ -371,7 +377,14 @@ fn shared_form(
             ));
         }
     }
-    let network = load_network("(shared network)", &file, net_cfg.arch.as_ref(), None, device)?;
+    let network = load_network(
+        "(shared network)",
+        &file,
+        net_cfg.arch.as_ref(),
+        None,
+        None,
+        device,
+    )?;
     let out = network.output_dims();
     if heads == c && views == 0 {
         let (n_heads, actions) = match (out.as_deref(), net_cfg.heads) {

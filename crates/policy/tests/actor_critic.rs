@@ -131,3 +131,34 @@ fn an_epsilon_greedy_observer_over_an_actor_critic_member_is_refused() {
     assert!(e.contains("`output` says Q-values"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_set_files_normalize_applies_vecnormalize_statistics() {
+    let vn = fixtures().join("actor_critic/vecnorm");
+    let dir = std::env::temp_dir().join(format!("legible-ac-norm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(vn.join("ppo.zip"), dir.join("ppo.zip")).unwrap();
+    std::fs::copy(vn.join("vecnormalize.pkl"), dir.join("stats.pkl")).unwrap();
+    let set = dir.join("set.toml");
+    std::fs::write(
+        &set,
+        "[[policy]]\nname = \"ppo\"\nmodel = \"ppo.zip\"\nnormalize = \"stats.pkl\"\n",
+    )
+    .unwrap();
+    let set = PolicySet::load(&set, &Device::Cpu).unwrap();
+    let raw = npy(&vn.join("raw.npy"));
+    let q = set.q_values(&raw).unwrap().squeeze(1).unwrap();
+    let d = max_abs_diff(&q, &npy(&vn.join("ppo.log_probs.npy")));
+    assert!(d < TOL, "{d}");
+    // A statistics file that is not one: the error names it.
+    std::fs::write(dir.join("stats.pkl"), b"not a pickle").unwrap();
+    let e = format!(
+        "{:#}",
+        PolicySet::load(&dir.join("set.toml"), &Device::Cpu).unwrap_err()
+    );
+    assert!(
+        e.contains("stats.pkl") && e.contains("not a VecNormalize statistics file"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

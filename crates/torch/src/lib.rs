@@ -60,6 +60,7 @@ mod scan;
 pub mod select;
 pub mod tensor;
 pub mod value;
+pub mod vecnormalize;
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -69,6 +70,7 @@ pub use archive::{Archive, Format};
 pub use sb3::{Sb3Algorithm, Sb3Info};
 pub use tensor::{parse_float_dtype, RawTensor};
 pub use value::{Key, TensorRef, Value};
+pub use vecnormalize::{read_vecnormalize, ObsNormalization};
 
 use legible_core::error::{Error, Result};
 

@@ -112,6 +112,7 @@ pub fn load_set(path: &Path, colors: usize, device: &Device) -> Result<PolicySet
             head: None,
             table: None,
             output: None,
+            normalize: None,
         })
         .collect();
     cfg.legibility.prior = None;
