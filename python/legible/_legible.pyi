@@ -89,6 +89,11 @@ class PolicySet:
         """How the set runs its policies, as ``legible serve``'s metadata says."""
     def q_values(self, states: npt.NDArray[Any], allow_non_finite: bool = False) -> npt.NDArray[np.float32]:
         """Every policy's Q-values, ``[C, B, A]`` (``[C, A]`` for one state); NaN or infinite states raise unless allowed."""
+    @property
+    def outputs(self) -> List[str]:
+        """Per policy, ``"q_values"`` or ``"log_probs"`` (an actor-critic policy's ``log pi`` in place of Q)."""
+    def values(self, states: npt.NDArray[Any]) -> Optional[npt.NDArray[np.float32]]:
+        """Every policy's value head ``V(s)``, ``[C, B]`` (``[C]`` for one state), NaN without one; ``None`` when no policy has one."""
     def act(
         self,
         states: npt.NDArray[Any],

@@ -159,6 +159,52 @@ impl PyPolicySet {
         arrays::array(py, q, &dims)
     }
 
+    /// What each policy's row of :meth:`q_values` holds, in the set's
+    /// order: ``"q_values"`` for a Q-network, ``"log_probs"`` for an
+    /// actor-critic policy (PPO, A2C, an ONNX export of logits), whose
+    /// ``log pi(a | s)`` stands in for Q.
+    #[getter]
+    fn outputs(&self) -> Vec<&'static str> {
+        self.set
+            .outputs()
+            .iter()
+            .map(|o| match o {
+                legible_nets::Outputs::QValues => "q_values",
+                legible_nets::Outputs::LogProbs => "log_probs",
+            })
+            .collect()
+    }
+
+    /// Every policy's value head ``V(s)`` for ``states``, float32 ``[C, B]``
+    /// (``[C]`` for one state), NaN for a policy without one (a Q-network);
+    /// ``None`` when no policy of the set has a value head.
+    fn values<'py>(
+        &self,
+        py: Python<'py>,
+        states: &Bound<'py, PyAny>,
+    ) -> PyResult<Option<Bound<'py, PyAny>>> {
+        if !self.set.has_values() {
+            return Ok(None);
+        }
+        let s = self.states(states)?;
+        let (b, c) = (s.dims[0], self.set.n_policies());
+        let (view, dims) = (s.data.view()?, &s.dims);
+        let v = engine(py, "PolicySet.values", || {
+            let states = match view {
+                crate::arrays::HostView::F32(x) => legible_policy::States::F32(x, dims),
+                crate::arrays::HostView::I64(x) => legible_policy::States::I64(x, dims),
+            };
+            let v = self
+                .set
+                .values(states)?
+                .ok_or_else(|| legible_core::Error::argument("states", "the set has no value heads"))?;
+            // [B, C] -> [C, B]
+            Ok(arrays::policy_major(&arrays::tensor_f32(&v)?, (b, c, 1)))
+        })?;
+        let dims = if s.single { vec![c] } else { vec![c, b] };
+        arrays::array(py, v, &dims).map(Some)
+    }
+
     /// The legible actions for ``states`` when the agent pursues ``policy``
     /// (a name or an index): ``argmax_a Q_R(pi_R, s, a) + alpha log
     /// P^H(pi_R | s, a)``.

@@ -25,7 +25,8 @@ pub struct Args {
     input: PathBuf,
     /// Write the results, by extension: .npy (the legible actions, int64),
     /// or every array (legible and greedy actions, Q-values [N, C, A],
-    /// Q_leg, the posteriors for both) as .npz, .csv (one row per state) or
+    /// Q_leg, the posteriors for both, and the actor-critic members' values
+    /// [N, C], NaN for the others) as .npz, .csv (one row per state) or
     /// .json.
     #[arg(long, short)]
     output: Option<PathBuf>,
@@ -77,26 +78,39 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         None => out.legible_action.clone(),
     };
     let posterior = Posteriors::of(&out, &actions)?;
+    // The value heads' V(s) of actor-critic members, [N, C] (NaN for the others).
+    let values = set.values(&states)?;
     if let Some(path) = &args.output {
-        write_output(path, &q, &out, &actions, &posterior)?;
+        write_output(path, &q, values.as_ref(), &out, &actions, &posterior)?;
     }
+    let value_rows: Option<Vec<Vec<Option<f32>>>> = values
+        .as_ref()
+        .map(|v| v.to_vec2::<f32>())
+        .transpose()?
+        .map(|rows| {
+            rows.into_iter()
+                .map(|r| r.into_iter().map(|x| x.is_finite().then_some(x)).collect())
+                .collect()
+        });
     let names = set.policies();
     if args.json {
         let (_, c, a) = q.dims3()?;
         let qs = q.flatten_all()?.to_vec1::<f32>()?;
         for (row, &action) in actions.iter().enumerate() {
             let q_row: Vec<&[f32]> = (0..c).map(|pi| &qs[(row * c + pi) * a..][..a]).collect();
-            println!(
-                "{}",
-                serde_json::json!({
-                    "state": row,
-                    "q_values": q_row,
-                    "greedy_action": out.greedy_action[row],
-                    "legible_action": action,
-                    "posterior_greedy": posterior.greedy_row(row),
-                    "posterior_legible": posterior.legible_row(row),
-                })
-            );
+            let mut line = serde_json::json!({
+                "state": row,
+                "q_values": q_row,
+                "greedy_action": out.greedy_action[row],
+                "legible_action": action,
+                "posterior_greedy": posterior.greedy_row(row),
+                "posterior_legible": posterior.legible_row(row),
+            });
+            if let Some(v) = &value_rows {
+                // null for a policy without a value head.
+                line["values"] = serde_json::json!(v[row]);
+            }
+            println!("{line}");
         }
     } else if args.explain {
         println!(
@@ -214,6 +228,7 @@ impl Posteriors {
 fn write_output(
     path: &std::path::Path,
     q: &Tensor,
+    values: Option<&Tensor>,
     out: &LegibilityOutput,
     actions: &[u32],
     post: &Posteriors,
@@ -223,7 +238,7 @@ fn write_output(
     let b = actions.len();
     let as_i64 = |v: &[u32]| Tensor::new(v.iter().map(|&x| x as i64).collect::<Vec<_>>().as_slice(), &dev);
     let legible = as_i64(actions).map_err(ctx)?;
-    let named = vec![
+    let mut named = vec![
         ("legible_action".to_string(), legible),
         (
             "greedy_action".to_string(),
@@ -240,5 +255,8 @@ fn write_output(
             Tensor::from_vec(post.legible.clone(), (b, post.c), &dev).map_err(ctx)?,
         ),
     ];
+    if let Some(v) = values {
+        named.push(("values".to_string(), v.to_device(&dev).map_err(ctx)?));
+    }
     super::output::write(path, &named, true)
 }

@@ -12,7 +12,9 @@ use legible::{arrays, Error};
 pub struct Args {
     /// The model: ONNX, safetensors, a torch.save state dict (.pt, .pth,
     /// CleanRL's .cleanrl_model), a stable-baselines3 .zip, or a policy set
-    /// file (.toml: Q-values [N, C, A] of all its policies).
+    /// file (.toml: Q-values [N, C, A] of all its policies). An actor-critic
+    /// policy (PPO, A2C) gives its log-probabilities in place of Q, and its
+    /// value head's V(s) as `values` ([N], a set's [N, C]; not in a .npy).
     model: PathBuf,
     /// The architecture of a weights file, as a set file's `arch` table
     /// (`{ kind = "mlp", input = 4, hidden = [64], actions = 2 }`); inferred
@@ -50,7 +52,11 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         let mut set = PolicySet::load(&args.model, device)?;
         set.set_state_check(set.state_check().or(check));
         let states = super::act::read_states(&set, &args.input)?;
-        vec![("q_values".to_string(), set.q_values(&states)?)]
+        let mut named = vec![("q_values".to_string(), set.q_values(&states)?)];
+        if let Some(v) = set.values(&states)? {
+            named.push(("values".to_string(), v));
+        }
+        named
     } else if ModelFile::of(&args.model)? == ModelFile::Onnx && arch.is_none() {
         let model = OnnxModel::load(&args.model, device)?;
         let arrays_in = arrays::read(&args.input)?;
@@ -66,9 +72,16 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     } else {
         let net = load_network(&args.model, arch.as_ref(), device)?;
         let states = network_states(net.as_ref(), &args.input, check)?;
-        vec![("q_values".to_string(), net.forward(&states)?)]
+        let mut named = vec![("q_values".to_string(), net.forward(&states)?)];
+        if let Some(v) = net.values(&states)? {
+            named.push(("values".to_string(), v));
+        }
+        named
     };
-    super::output::write(&args.output, &named, false)?;
+    // A .npy holds one array: the Q-values (or log-probabilities) when a
+    // value head added `values`; an ONNX model's several outputs are refused.
+    let values = named.iter().any(|(n, _)| n == "values");
+    super::output::write(&args.output, &named, values)?;
     for (name, t) in &named {
         eprintln!(
             "{name}: {:?} {:?} -> {}",
