@@ -280,7 +280,10 @@ impl QNetwork for NormalizedNetwork {
 /// actor): its [`forward`](QNetwork::forward) gives `log_softmax(logits)`,
 /// [`Outputs::LogProbs`]. No value head.
 #[derive(Debug)]
-pub struct LogitsNetwork(pub Box<dyn QNetwork>);
+pub struct LogitsNetwork(
+    /// The network whose output is the logits `[B, A]`.
+    pub Box<dyn QNetwork>,
+);
 
 impl QNetwork for LogitsNetwork {
     fn source(&self) -> &Path {
