@@ -116,8 +116,33 @@ impl StateSpec {
     }
 }
 
+/// What a network's [`QNetwork::forward`] gives per action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outputs {
+    /// Q-values `Q(s, a)`: a Q-network (DQN, QR-DQN, a Q-table).
+    QValues,
+    /// `log pi(a | s)` of an actor-critic policy (PPO, A2C, an ONNX
+    /// export of logits through [`LogitsNetwork`]): the soft-Q view's
+    /// `Q = temperature * log pi` at the policy's own temperature, 1. A
+    /// Boltzmann observer at `tau` over them gives `softmax(logits / tau)`,
+    /// the policy's own distribution at `tau = 1`.
+    LogProbs,
+}
+
+impl Outputs {
+    /// `"Q-values"` or `"log-probabilities"`, for messages.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Outputs::QValues => "Q-values",
+            Outputs::LogProbs => "log-probabilities",
+        }
+    }
+}
+
 /// A Q-network: states `[B, ...]` in, Q-values out (`[B, A]`, or `[B, H, A]`
-/// / `[B, H*A]` for a multi-head network).
+/// / `[B, H*A]` for a multi-head network); for an actor-critic policy, its
+/// log-probabilities in place of Q ([`Outputs::LogProbs`]) and its value
+/// head's `V(s)` ([`Self::values`]).
 pub trait QNetwork: Send + Sync + std::fmt::Debug {
     /// The file it was loaded from, for error messages.
     fn source(&self) -> &Path;
@@ -140,6 +165,162 @@ pub trait QNetwork: Send + Sync + std::fmt::Debug {
     /// a chunk at a time.
     fn chunk_rows(&self) -> usize {
         usize::MAX
+    }
+    /// What [`forward`](Self::forward) gives: Q-values, or an actor-critic
+    /// policy's log-probabilities.
+    fn outputs(&self) -> Outputs {
+        Outputs::QValues
+    }
+    /// The value head's `V(s)`, `[B]`, for states as [`forward`](Self::forward)
+    /// takes them; `None` for a network without one (a Q-network).
+    fn values(&self, _states: &Tensor) -> Result<Option<Tensor>> {
+        Ok(None)
+    }
+    /// Whether [`values`](Self::values) gives `Some`: the network has a
+    /// value head.
+    fn has_values(&self) -> bool {
+        false
+    }
+}
+
+/// A network whose states are first normalised as SB3's `VecNormalize`
+/// normalised them in training (`vecnormalize.pkl`: mean, variance,
+/// epsilon, clip), so that raw observations give the answers the policy
+/// was trained to give. Never stacked (its first layer reads normalised
+/// states).
+#[derive(Debug)]
+pub struct NormalizedNetwork {
+    inner: Box<dyn QNetwork>,
+    norm: legible_torch::ObsNormalization,
+    file: PathBuf,
+}
+
+impl NormalizedNetwork {
+    /// `inner` behind the statistics of `file` (a `vecnormalize.pkl`).
+    /// Errors name both files: an unreadable or malformed pickle
+    /// ([`legible_torch::read_vecnormalize`]), statistics whose shape does
+    /// not fit the network's input, or a network that does not take f32
+    /// states.
+    pub fn load(inner: Box<dyn QNetwork>, file: &Path) -> Result<NormalizedNetwork> {
+        let norm = legible_torch::read_vecnormalize(file)?;
+        let input = inner.input();
+        let per_row: usize = input.dims.iter().product();
+        let stats: usize = norm.shape.iter().product();
+        if input.dtype != DType::F32 || stats != per_row {
+            return Err(Error::invalid_model(inner.source(), format!(
+                    "{} normalises observations of shape {:?} ({stats} values) but the network takes {input}: \
+                     is it the VecNormalize this policy was trained with?",
+                    file.display(),
+                    norm.shape
+                ),
+            ));
+        }
+        Ok(NormalizedNetwork {
+            inner,
+            norm,
+            file: file.to_path_buf(),
+        })
+    }
+
+    /// The statistics file.
+    pub fn statistics(&self) -> &Path {
+        &self.file
+    }
+
+    fn normalize(&self, states: &Tensor) -> Result<Tensor> {
+        // In the network's own layout (channel-last frames transposed first).
+        let states = self.inner.input().adapt(states)?;
+        let dims = states.dims().to_vec();
+        let mut x: Vec<f32> = states
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(|e| Error::tensor("states to normalise", e))?;
+        self.norm.apply(&mut x);
+        Tensor::from_vec(x, dims, states.device()).map_err(|e| Error::tensor("normalised states", e))
+    }
+}
+
+impl QNetwork for NormalizedNetwork {
+    fn source(&self) -> &Path {
+        self.inner.source()
+    }
+
+    fn input(&self) -> &StateSpec {
+        self.inner.input()
+    }
+
+    fn output_dims(&self) -> Option<Vec<usize>> {
+        self.inner.output_dims()
+    }
+
+    fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        self.inner.forward(&self.normalize(states)?)
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.inner.chunk_rows()
+    }
+
+    fn outputs(&self) -> Outputs {
+        self.inner.outputs()
+    }
+
+    fn values(&self, states: &Tensor) -> Result<Option<Tensor>> {
+        self.inner.values(&self.normalize(states)?)
+    }
+
+    fn has_values(&self) -> bool {
+        self.inner.has_values()
+    }
+}
+
+/// A network whose output is a policy's logits (an ONNX export of an
+/// actor): its [`forward`](QNetwork::forward) gives `log_softmax(logits)`,
+/// [`Outputs::LogProbs`]. No value head.
+#[derive(Debug)]
+pub struct LogitsNetwork(
+    /// The network whose output is the logits `[B, A]`.
+    pub Box<dyn QNetwork>,
+);
+
+impl QNetwork for LogitsNetwork {
+    fn source(&self) -> &Path {
+        self.0.source()
+    }
+
+    fn input(&self) -> &StateSpec {
+        self.0.input()
+    }
+
+    fn output_dims(&self) -> Option<Vec<usize>> {
+        self.0.output_dims()
+    }
+
+    fn forward(&self, states: &Tensor) -> Result<Tensor> {
+        let logits = self.0.forward(states)?;
+        if logits.rank() != 2 {
+            return Err(Error::invalid_model(
+                self.source(),
+                format!(
+                    "a policy's logits are [B, A], this network gives {:?}",
+                    logits.dims()
+                ),
+            ));
+        }
+        candle_nn::ops::log_softmax(&logits, candle_core::D::Minus1).map_err(|e| {
+            Error::tensor(
+                format!("log_softmax of the logits of {}", self.source().display()),
+                e,
+            )
+        })
+    }
+
+    fn chunk_rows(&self) -> usize {
+        self.0.chunk_rows()
+    }
+
+    fn outputs(&self) -> Outputs {
+        Outputs::LogProbs
     }
 }
 

@@ -5,10 +5,10 @@
 use candle_core::{DType, Tensor};
 
 use super::like;
+use crate::error::Result;
 use crate::ops::elementwise::is_float;
 use crate::ops::shape::{is_int, Operands, Src};
 use crate::ops::{normalize_axis, BuildCtx, Built, Kernel, Registry, RunCtx};
-use crate::error::Result;
 
 #[derive(Debug)]
 struct CumSum {

@@ -5,9 +5,9 @@
 use candle_core::{DType, Tensor};
 
 use super::{Operands, Src};
+use crate::error::Result;
 use crate::fact::{Fact, Known};
 use crate::ops::{BuildCtx, Built, Kernel, Registry, RunCtx};
-use crate::error::Result;
 
 #[derive(Debug)]
 struct Trilu {
