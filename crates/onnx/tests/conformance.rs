@@ -322,7 +322,13 @@ fn cases_dir() -> PathBuf {
              --test conformance -- --ignored` (scripts/test does both)"
         )
     });
+    // cargo runs tests in the crate's folder: a relative path is read from
+    // the workspace root, where scripts/test writes the cases.
     let dir = PathBuf::from(dir);
+    let dir = match dir.is_relative() {
+        true => Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(dir),
+        false => dir,
+    };
     assert!(
         dir.is_dir(),
         "LEGIBLE_ONNX_CASES={} is not a folder",
