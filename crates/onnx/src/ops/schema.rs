@@ -26,10 +26,10 @@ pub fn arity(op: &str) -> Option<(RangeInclusive<usize>, RangeInclusive<usize>)>
         "Neg" | "Abs" | "Exp" | "Log" | "Sqrt" | "Reciprocal" | "Floor" | "Ceil" | "Round" | "Sign"
         | "Erf" | "Softplus" | "Softsign" | "Elu" | "Selu" | "HardSigmoid" | "HardSwish" | "Gelu"
         | "Celu" | "Mish" | "Not" | "Sin" | "Cos" | "Tan" | "Asin" | "Acos" | "Atan" | "Sinh" | "Cosh"
-        | "Asinh" | "Acosh" | "Atanh" | "Relu" | "LeakyRelu" | "Sigmoid" | "Tanh" | "Softmax"
-        | "LogSoftmax" | "Hardmax" | "ArgMax" | "ArgMin" | "Cast" | "Flatten" | "GlobalAveragePool"
-        | "GlobalMaxPool" | "Identity" | "Shape" | "Size" | "Transpose" | "AveragePool"
-        | "ConstantOfShape" => (1..=1, one),
+        | "Asinh" | "Acosh" | "Atanh" | "IsNaN" | "IsInf" | "Relu" | "LeakyRelu" | "Sigmoid" | "Tanh"
+        | "Softmax" | "LogSoftmax" | "Hardmax" | "ArgMax" | "ArgMin" | "Cast" | "Flatten"
+        | "GlobalAveragePool" | "GlobalMaxPool" | "Identity" | "Shape" | "Size" | "Transpose"
+        | "AveragePool" | "ConstantOfShape" => (1..=1, one),
         "Add" | "Sub" | "Mul" | "Div" | "Pow" | "Equal" | "Less" | "Greater" | "LessOrEqual"
         | "GreaterOrEqual" | "And" | "Or" | "Xor" | "PRelu" | "Mod" | "CastLike" | "Expand" | "Gather"
         | "MatMul" => (2..=2, one),

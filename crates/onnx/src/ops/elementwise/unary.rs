@@ -337,7 +337,74 @@ fn build_unary(ctx: &BuildCtx) -> Result<Built> {
     Ok(Built::kernel(UnaryKernel(op), vec![0], vec![out]))
 }
 
+/// `IsNaN` and `IsInf` (`detect_positive`, `detect_negative`): a bool
+/// per element of any float input.
+#[derive(Debug)]
+struct Classify {
+    nan: bool,
+    pos_inf: bool,
+    neg_inf: bool,
+}
+
+impl Kernel for Classify {
+    fn run(&self, inputs: &[Tensor], _ctx: &RunCtx) -> candle_core::Result<Vec<Tensor>> {
+        let x = &inputs[0];
+        let v: Vec<u8> = x
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1::<f64>()?
+            .into_iter()
+            .map(|v| {
+                u8::from(
+                    (self.nan && v.is_nan())
+                        || (self.pos_inf && v == f64::INFINITY)
+                        || (self.neg_inf && v == f64::NEG_INFINITY),
+                )
+            })
+            .collect();
+        Ok(vec![Tensor::from_vec(v, x.dims(), x.device())?])
+    }
+
+    fn label(&self) -> String {
+        if self.nan { "IsNaN" } else { "IsInf" }.to_string()
+    }
+}
+
+fn build_classify(ctx: &BuildCtx) -> Result<Built> {
+    let x = ctx.input(0)?;
+    if !is_float(x.dtype) {
+        return Err(ctx.err(format!("expects a float input, got {:?}", x.dtype)));
+    }
+    let flag = |name: &str| -> Result<bool> {
+        match ctx.attrs.int_or(name, 1)? {
+            0 => Ok(false),
+            1 => Ok(true),
+            v => Err(ctx.err(format!("{name} must be 0 or 1, got {v}"))),
+        }
+    };
+    let kernel = match ctx.op {
+        "IsNaN" => Classify {
+            nan: true,
+            pos_inf: false,
+            neg_inf: false,
+        },
+        _ => Classify {
+            nan: false,
+            pos_inf: flag("detect_positive")?,
+            neg_inf: flag("detect_negative")?,
+        },
+    };
+    let out = Fact {
+        dtype: DType::U8,
+        known: Known::Nothing,
+        ..x.clone()
+    };
+    Ok(Built::kernel(kernel, vec![0], vec![out]))
+}
+
 pub(super) fn register(r: &mut Registry) {
+    r.add("IsNaN", build_classify);
+    r.add("IsInf", build_classify);
     for op in [
         "Neg",
         "Abs",
@@ -426,6 +493,32 @@ mod tests {
         let x = Tensor::new(&[1e-10f64], &Device::Cpu).unwrap();
         let y: Vec<f64> = Un::Trig(Trig::Sin).tensor(&x).unwrap().to_vec1().unwrap();
         assert_eq!(y, [1e-10f64.sin()]);
+    }
+
+    #[test]
+    fn is_nan_and_is_inf() {
+        let v = [1.0f32, f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
+        let bools = |t: Tensor| t.to_vec1::<u8>().unwrap();
+        assert_eq!(bools(eval("IsNaN", 20, vec![], &[In::Rt(t1(&v))])), [0, 1, 0, 0]);
+        assert_eq!(bools(eval("IsInf", 20, vec![], &[In::Rt(t1(&v))])), [0, 0, 1, 1]);
+        assert_eq!(
+            bools(eval(
+                "IsInf",
+                20,
+                vec![attr_i("detect_negative", 0)],
+                &[In::Rt(t1(&v))]
+            )),
+            [0, 0, 1, 0]
+        );
+        assert_eq!(
+            bools(eval(
+                "IsInf",
+                20,
+                vec![attr_i("detect_positive", 0)],
+                &[In::Rt(t1(&v))]
+            )),
+            [0, 0, 0, 1]
+        );
     }
 
     #[test]
