@@ -12,7 +12,7 @@ use std::cell::RefCell;
 
 use legible_core::engine::simd::{self, Simd, WithSimd};
 
-use super::host::{linear_ok, prior_column, zeros_are_exact, HostInputs, HostOutputs};
+use super::host::{linear_ok, prior_column, zeros_are_exact, HostInputs, LegibilityRows};
 use super::math::{ln_pos, madd};
 use super::probs::{fill_weights, observer_probs};
 use super::rare::Rare;
@@ -52,10 +52,18 @@ thread_local! {
 /// Runs the head. The caller has validated everything: slice lengths match
 /// `dims`, Q-values finite, `pursued < C`, prior rows non-negative and
 /// normalised, model and alpha valid.
-pub(crate) fn run(inp: &HostInputs<'_>) -> HostOutputs {
+pub(crate) fn run(inp: &HostInputs<'_>) -> LegibilityRows {
+    let mut out = LegibilityRows::default();
+    run_into(inp, &mut out);
+    out
+}
+
+/// [`run`] into the caller's buffers (cleared and refilled; no allocation
+/// once they, and this thread's scratch, have grown to the batch).
+pub(crate) fn run_into(inp: &HostInputs<'_>, out: &mut LegibilityRows) {
     SCRATCH.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut s) => dispatch(inp, &mut s),
-        Err(_) => dispatch(inp, &mut Scratch::default()),
+        Ok(mut s) => dispatch(inp, &mut s, out),
+        Err(_) => dispatch(inp, &mut Scratch::default(), out),
     })
 }
 
@@ -87,52 +95,62 @@ fn all_finite_generic(q: &[f32]) -> bool {
 /// as every engine kernel: flat loops of `exp` / `ln` vectorize at the
 /// level's width, with fused multiply-adds where it has them
 /// ([`Simd::HAS_FMA`]).
-fn dispatch(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
-    struct Head<'a, 'b>(&'a HostInputs<'b>, &'a mut Scratch);
+fn dispatch(inp: &HostInputs<'_>, s: &mut Scratch, out: &mut LegibilityRows) {
+    struct Head<'a, 'b>(&'a HostInputs<'b>, &'a mut Scratch, &'a mut LegibilityRows);
     impl WithSimd for Head<'_, '_> {
-        type Output = HostOutputs;
+        type Output = ();
         #[inline(always)]
-        fn with_simd<S: Simd>(self, _: S) -> HostOutputs {
+        fn with_simd<S: Simd>(self, _: S) {
             if S::HAS_FMA {
-                by_actions::<true>(self.0, self.1)
+                by_actions::<true>(self.0, self.1, self.2)
             } else {
-                by_actions::<false>(self.0, self.1)
+                by_actions::<false>(self.0, self.1, self.2)
             }
         }
     }
-    simd::dispatch(Head(inp, s))
+    simd::dispatch(Head(inp, s, out))
 }
 
 /// Two actions (CartPole, most classic-control tasks) get a build with the
 /// action count known at compile time, so that the short per-row loops unroll.
 #[inline(always)]
-fn by_actions<const FMA: bool>(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+fn by_actions<const FMA: bool>(inp: &HostInputs<'_>, s: &mut Scratch, out: &mut LegibilityRows) {
     if inp.dims.2 == 2 {
-        run_with::<FMA, 2>(inp, s)
+        run_with::<FMA, 2>(inp, s, out)
     } else {
-        run_with::<FMA, 0>(inp, s)
+        run_with::<FMA, 0>(inp, s, out)
     }
 }
 
 /// `A_FIXED`: the action count if known at compile time, 0 otherwise.
 #[inline(always)]
-fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut Scratch) -> HostOutputs {
+fn run_with<const FMA: bool, const A_FIXED: usize>(
+    inp: &HostInputs<'_>,
+    s: &mut Scratch,
+    out: &mut LegibilityRows,
+) {
     let (b, c, _) = inp.dims;
     let a = if A_FIXED == 0 { inp.dims.2 } else { A_FIXED };
     let n = b * c * a;
-    let mut action_probs = vec![0f32; n];
-    let mut posterior = vec![0f32; n];
-    let mut q_leg = vec![0f32; b * a];
-    let mut legible = Vec::with_capacity(b);
-    let mut greedy = Vec::with_capacity(b);
+    let LegibilityRows {
+        action_probs,
+        posterior,
+        q_leg,
+        legible_action: legible,
+        greedy_action: greedy,
+    } = out;
+    for (v, len) in [
+        (&mut *action_probs, n),
+        (&mut *posterior, n),
+        (&mut *q_leg, b * a),
+    ] {
+        v.clear();
+        v.resize(len, 0.0);
+    }
+    legible.clear();
+    greedy.clear();
     if n == 0 {
-        return HostOutputs {
-            action_probs,
-            posterior,
-            q_leg,
-            legible,
-            greedy,
-        };
+        return;
     }
 
     // Scratch buffers only grow; every element used is written before it is read.
@@ -147,7 +165,7 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
         }
     }
     s.side.clear();
-    observer_probs::<FMA>(inp, a, &mut s.p[..n], &mut s.e, &mut action_probs);
+    observer_probs::<FMA>(inp, a, &mut s.p[..n], &mut s.e, action_probs);
     let p = &s.p[..n];
     let weighted = fill_weights::<FMA>(inp.prior, b, c, &mut s.w);
 
@@ -232,7 +250,7 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
         };
         ctx.fix(
             &s.rare,
-            &mut posterior,
+            posterior,
             &mut s.lpost[..b * a],
             &mut s.side,
             &mut s.lp,
@@ -286,14 +304,6 @@ fn run_with<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>, s: &mut
         };
         greedy.push(g as u32);
         legible.push(l as u32);
-    }
-
-    HostOutputs {
-        action_probs,
-        posterior,
-        q_leg,
-        legible,
-        greedy,
     }
 }
 

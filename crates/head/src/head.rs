@@ -138,8 +138,8 @@ impl LegibilityHead {
             action_probs: t(out.action_probs, &[b, c, a], "action_probs")?,
             posterior: t(out.posterior, &[b, c, a], "posterior")?,
             q_leg: t(out.q_leg, &[b, a], "q_leg")?,
-            legible_action: out.legible,
-            greedy_action: out.greedy,
+            legible_action: out.legible_action,
+            greedy_action: out.greedy_action,
             pursued: chk.pursued.clone(),
         })
     }
@@ -252,7 +252,7 @@ fn q_dims(t: &Tensor, name: &str) -> Result<(usize, usize, usize)> {
     Ok((b, c, a))
 }
 
-fn check_finite_slice(q: &[f32], name: &str) -> Result<()> {
+pub(crate) fn check_finite_slice(q: &[f32], name: &str) -> Result<()> {
     if fused::all_finite(q) {
         return Ok(());
     }

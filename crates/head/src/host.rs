@@ -8,9 +8,11 @@ use super::observer::ObserverModel;
 /// Linear-space values below this are recomputed in log space.
 pub(crate) const TINY: f64 = 1e-250;
 
-/// The prior as the kernel reads it (already validated).
-#[derive(Clone, Copy)]
-pub(crate) enum HostPrior<'a> {
+/// The observer's prior as host rows, for [`LegibilityHead::compute_rows`](crate::LegibilityHead::compute_rows)
+/// (which checks it) and the fused kernel (which reads it checked).
+#[derive(Debug, Clone, Copy)]
+pub enum HostPrior<'a> {
+    /// `1 / C` for every policy.
     Uniform,
     /// `[B, C]` probabilities.
     Probs(&'a [f32]),
@@ -28,12 +30,22 @@ pub(crate) struct HostInputs<'a> {
     pub alpha: f64,
 }
 
-pub(crate) struct HostOutputs {
+/// The head's outputs for `B` rows on the host, in buffers the caller
+/// owns and [`LegibilityHead::compute_rows`](crate::LegibilityHead::compute_rows)
+/// reuses: once they have grown to a batch's size, a call of that size or
+/// less allocates nothing. The same values as [`LegibilityOutput`](crate::LegibilityOutput).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LegibilityRows {
+    /// `P^H(a | pi, s)`, `[B, C, A]` row-major.
     pub action_probs: Vec<f32>,
+    /// `P^H(pi | s, a)`, `[B, C, A]` row-major.
     pub posterior: Vec<f32>,
+    /// `Q_leg`, `[B, A]`.
     pub q_leg: Vec<f32>,
-    pub legible: Vec<u32>,
-    pub greedy: Vec<u32>,
+    /// `argmax_a Q_leg` per row, `[B]`.
+    pub legible_action: Vec<u32>,
+    /// `argmax_a Q_R(pi_R)` per row, `[B]`.
+    pub greedy_action: Vec<u32>,
 }
 
 /// Writes the prior (`w` normalised, uniform if empty) into column `j` of

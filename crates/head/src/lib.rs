@@ -85,12 +85,14 @@ mod ops;
 mod probs;
 mod rare;
 pub mod reference;
+mod rows;
 mod select;
 pub mod sequential;
 
 use candle_core::Tensor;
 
 pub use head::{LegibilityHead, PRIOR_TOLERANCE};
+pub use host::{HostPrior, LegibilityRows};
 pub use metrics::{legibility_gain, LegibilityAccumulator};
 pub use observer::ObserverModel;
 pub use select::argmax_lowest;

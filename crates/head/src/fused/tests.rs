@@ -7,6 +7,13 @@ use crate::host::HostPrior;
 use crate::observer::ObserverModel;
 use crate::reference::reference;
 
+/// One build of the kernel on fresh scratch and buffers.
+fn rows<const FMA: bool, const A_FIXED: usize>(inp: &HostInputs<'_>) -> LegibilityRows {
+    let mut out = LegibilityRows::default();
+    run_with::<FMA, A_FIXED>(inp, &mut Scratch::default(), &mut out);
+    out
+}
+
 fn lcg(seed: &mut u64) -> f64 {
     *seed = seed
         .wrapping_mul(6364136223846793005)
@@ -18,7 +25,7 @@ fn close(x: f32, y: f32) -> bool {
     x == y || (x - y).abs() as f64 <= 1e-6 * (y.abs() as f64).max(1.0)
 }
 
-fn same(a: &HostOutputs, b: &HostOutputs, what: &str) {
+fn same(a: &LegibilityRows, b: &LegibilityRows, what: &str) {
     for (name, x, y) in [
         ("action_probs", &a.action_probs, &b.action_probs),
         ("posterior", &a.posterior, &b.posterior),
@@ -29,8 +36,8 @@ fn same(a: &HostOutputs, b: &HostOutputs, what: &str) {
             assert!(close(u, v), "{what} {name}[{i}]: {u} vs {v}");
         }
     }
-    assert_eq!(a.greedy, b.greedy, "{what} greedy");
-    assert_eq!(a.legible, b.legible, "{what} legible");
+    assert_eq!(a.greedy_action, b.greedy_action, "{what} greedy");
+    assert_eq!(a.legible_action, b.legible_action, "{what} legible");
 }
 
 #[test]
@@ -85,14 +92,14 @@ fn every_build_agrees() {
                     alpha: 1.5,
                 };
                 let what = format!("{model:?} dims {:?} prior {prior_kind}", (b, c, a));
-                let base = run_with::<false, 0>(&inp, &mut Scratch::default());
-                same(&base, &run_with::<true, 0>(&inp, &mut Scratch::default()), &what);
+                let base = rows::<false, 0>(&inp);
+                same(&base, &rows::<true, 0>(&inp), &what);
                 legible_core::engine::simd::for_each_level(|level| {
                     same(&base, &run(&inp), &format!("{what} at {level}"));
                 });
                 if a == 2 {
-                    same(&base, &run_with::<false, 2>(&inp, &mut Scratch::default()), &what);
-                    same(&base, &run_with::<true, 2>(&inp, &mut Scratch::default()), &what);
+                    same(&base, &rows::<false, 2>(&inp), &what);
+                    same(&base, &rows::<true, 2>(&inp), &what);
                 }
                 // Scratch reused across shapes gives the same results.
                 same(&base, &run(&inp), &what);
