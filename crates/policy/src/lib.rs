@@ -40,6 +40,7 @@
 
 #![warn(missing_docs)]
 
+mod act;
 mod checks;
 pub mod config;
 pub mod error;
@@ -49,6 +50,7 @@ mod stacked;
 mod tabular;
 mod view;
 
+pub use act::{ActRows, RowPrior};
 pub use checks::{StateCheck, F32_EXACT_INT};
 pub use config::{
     LegibilityConfig, NetworkConfig, ObserverConfig, PolicyConfig, PolicySetConfig, StateConfig, ViewConfig,

@@ -284,7 +284,7 @@ impl PolicySet {
 
     /// [`Self::check_shape`] for host states of `dtype`, whose `len`
     /// values must fill `dims`.
-    fn check_host(&self, dtype: DType, len: usize, dims: &[usize]) -> Result<()> {
+    pub(crate) fn check_host(&self, dtype: DType, len: usize, dims: &[usize]) -> Result<()> {
         let count = dims.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
         if count != Some(len) {
             return Err(Error::input(

@@ -9,12 +9,20 @@
 //! on another device, one matmul for the first layer and a batched matmul
 //! `[C, B, M] x [C, M, M']` for each later one.
 
+use std::cell::RefCell;
+
 use candle_core::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
 use legible_core::engine::dense::{DenseLayer, Input, Output, PackedDense};
 use legible_core::engine::{host, threads};
 use legible_onnx::ops::activation::Activation;
+
+thread_local! {
+    /// [`StackedMlp::forward_host_into`]'s hidden layers, per thread: every
+    /// set this thread runs shares them (they grow to the widest).
+    static SCRATCH: RefCell<[Vec<f32>; 2]> = RefCell::default();
+}
 
 /// The MLPs of a [`SetForm::Stacked`](crate::SetForm::Stacked) set: `C`
 /// chains of dense layers of one shape, run as one pass from shared states
@@ -191,22 +199,50 @@ impl StackedMlp {
     }
 
     fn run_host(&self, h: &HostLayers, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut out = Vec::new();
+        self.run_host_into(h, x, rows, &mut Default::default(), &mut out);
+        out
+    }
+
+    /// Q-values `[rows, C, A]` of host states into `out` on this thread,
+    /// the hidden layers in `scratch` (two buffers taking turns): with
+    /// buffers that have grown to the batch, no allocation. Each layer
+    /// writes straight into the buffer the next one reads, the last one
+    /// into `out`.
+    fn run_host_into(
+        &self,
+        h: &HostLayers,
+        x: &[f32],
+        rows: usize,
+        scratch: &mut [Vec<f32>; 2],
+        out: &mut Vec<f32>,
+    ) {
         let c = self.policies;
-        let mut width = h.first.m();
-        let mut cur = Vec::new();
+        let [even, odd] = scratch;
+        let last = h.rest.len();
+        let first_out = if last == 0 { &mut *out } else { &mut *even };
         h.first
-            .run(Input::strided(x, h.first.k(), rows), Output::vec(&mut cur));
+            .run(Input::strided(x, h.first.k(), rows), Output::vec(first_out));
+        let mut width = h.first.m();
         let mut per_policy = width / c;
-        for layer in &h.rest {
+        for (l, layer) in h.rest.iter().enumerate() {
             let m = layer[0].m();
             assert!(
                 layer.len() == c && layer.iter().all(|d| d.m() == m),
                 "stacked policies' layers share one shape"
             );
+            // Layer `l` of `rest` reads `even` for even `l`, `odd` for odd.
+            let (cur, next): (&[f32], &mut Vec<f32>) = match (l + 1 == last, l % 2 == 0) {
+                (true, true) => (&even[..], &mut *out),
+                (true, false) => (&odd[..], &mut *out),
+                (false, true) => (&even[..], &mut *odd),
+                (false, false) => (&odd[..], &mut *even),
+            };
             let n = rows * c * m;
             // Policy `p` writes columns `p * m..(p + 1) * m` of every row:
             // together the whole buffer, which is not zero-filled first.
-            let mut next = Vec::with_capacity(n);
+            next.clear();
+            next.reserve(n);
             let spare = &mut next.spare_capacity_mut()[..n];
             for (p, dense) in layer.iter().enumerate() {
                 dense.run(
@@ -219,11 +255,38 @@ impl StackedMlp {
             // `p < c` (each policy's layer `m` wide, asserted above): all
             // `n` floats.
             unsafe { next.set_len(n) };
-            cur = next;
             width = c * m;
             per_policy = m;
         }
-        cur
+    }
+
+    /// Q-values `[rows, C, A]` of host states `[rows, K]` (checked by the
+    /// set) into `out`, on the calling thread with its own scratch (no
+    /// allocation once warm, no lock: each thread has its buffers), or
+    /// `false` when the set has no host layers (another device). For the
+    /// few rows of a policy step; a batch large enough to split over
+    /// threads takes the batched path.
+    pub(crate) fn forward_host_into(
+        &self,
+        states: &[f32],
+        rows: usize,
+        device: &Device,
+        out: &mut Vec<f32>,
+    ) -> bool {
+        let Some(h) = &self.host else { return false };
+        if !host::is_host(device) {
+            return false;
+        }
+        if rows >= 12 && threads::max_threads() > 1 {
+            // Enough rows to split over threads: the batched path.
+            *out = self.run_host_split(h, states, rows);
+            return true;
+        }
+        SCRATCH.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut s) => self.run_host_into(h, states, rows, &mut s, out),
+            Err(_) => self.run_host_into(h, states, rows, &mut Default::default(), out),
+        });
+        true
     }
 
     fn run_device(&self, states: &Tensor) -> candle_core::Result<Tensor> {
