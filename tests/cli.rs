@@ -417,7 +417,12 @@ fn bench_policies_json_reports_batched_and_sequential() {
     for (v, b) in lines.iter().zip([1, 8]) {
         assert_eq!(v["batch"], b);
         assert_eq!(v["n_policies"], 4);
-        for key in ["median_us", "sequential_median_us", "head_median_us"] {
+        for key in [
+            "median_us",
+            "sequential_median_us",
+            "head_median_us",
+            "act_median_us",
+        ] {
             assert!(v[key].as_f64().unwrap() > 0.0, "{v}");
         }
     }

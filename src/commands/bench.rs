@@ -7,7 +7,7 @@ use legible::bench::{measure, measure_pair, BenchConfig};
 use legible::experiments::progress::Progress;
 use legible::onnx::plan::StepTime;
 use legible::onnx::OnnxModel;
-use legible::policy::PolicySet;
+use legible::policy::{ActRows, PolicySet, RowPrior, States};
 use legible::Error;
 
 #[derive(clap::Args, Debug)]
@@ -280,8 +280,16 @@ fn run_set(
             set.form().describe()
         );
         println!(
-            "{:>6} {:>12} {:>12} {:>14} {:>15} {:>8} {:>9} {:>7}",
-            "batch", "median_us", "p99_us", "rows_per_s", "sequential_us", "speedup", "head_us", "head_%"
+            "{:>6} {:>12} {:>12} {:>14} {:>15} {:>8} {:>9} {:>7} {:>9}",
+            "batch",
+            "median_us",
+            "p99_us",
+            "rows_per_s",
+            "sequential_us",
+            "speedup",
+            "head_us",
+            "head_%",
+            "act_us"
         );
     }
     let bar = Progress::new("bench", args.batch.len() as u64, "batch sizes", quiet);
@@ -312,6 +320,22 @@ fn run_set(
         let head = set.head(None)?;
         let pursued = vec![0usize; batch];
         let head_stats = measure(cfg, || set.legibility(&q, &pursued, &head).map(|_| ()))?;
+        // Both in one call on host states, the path of a policy step
+        // (`PolicySet::act_rows`: no allocation once warm).
+        let host_states = match states.dtype() {
+            DType::F32 => {
+                Some(legible::engine::host::to_f32_vec(&states).map_err(|e| Error::tensor("states", e))?)
+            }
+            _ => None,
+        };
+        let mut acted = ActRows::default();
+        let act_stats = measure(cfg, || {
+            let x = match &host_states {
+                Some(x) => States::F32(x, states.dims()),
+                None => States::Tensor(&states),
+            };
+            set.act_rows(x, &pursued, RowPrior::Set, &head, &mut acted)
+        })?;
         let rows_per_s = batch as f64 / (batched.median_us * 1e-6);
         let speedup = sequential.median_us / batched.median_us;
         let head_pct = 100.0 * head_stats.median_us / batched.median_us;
@@ -336,6 +360,8 @@ fn run_set(
                         "speedup_vs_sequential": round3(speedup),
                         "head_median_us": round3(head_stats.median_us),
                         "head_pct_of_q": round3(head_pct),
+                        "act_median_us": round3(act_stats.median_us),
+                        "act_p99_us": round3(act_stats.p99_us),
                         "threads": legible::engine::threads::max_threads(),
                         "simd": legible::engine::simd::level().name(),
                         "cpu": legible::engine::machine::cpu_model(),
@@ -343,14 +369,15 @@ fn run_set(
                 );
             } else {
                 println!(
-                    "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>15.2} {:>7.2}x {:>9.2} {:>6.1}%",
+                    "{batch:>6} {:>12.2} {:>12.2} {:>14.0} {:>15.2} {:>7.2}x {:>9.2} {:>6.1}% {:>9.2}",
                     batched.median_us,
                     batched.p99_us,
                     rows_per_s,
                     sequential.median_us,
                     speedup,
                     head_stats.median_us,
-                    head_pct
+                    head_pct,
+                    act_stats.median_us
                 );
             }
         });
