@@ -2,7 +2,8 @@
 //! what the observer makes of it. Arrays are made when read, so a loop that
 //! only reads `actions` pays for one small array per step.
 
-use legible_head::LegibilityOutput;
+use legible_head::{LegibilityOutput, LegibilityRows};
+use legible_policy::ActRows;
 use pyo3::prelude::*;
 
 use crate::arrays::array;
@@ -49,10 +50,58 @@ impl ActResult {
     ) -> legible_policy::Result<ActResult> {
         let post = crate::arrays::tensor_f32(&out.posterior)?;
         let q_leg = crate::arrays::tensor_f32(&out.q_leg)?;
-        let (b, c, a) = out
+        let dims = out
             .posterior
             .dims3()
             .map_err(|e| legible_policy::Error::tensor("posterior", e))?;
+        let greedy = out.greedy_action.clone();
+        Ok(Self::from_parts(
+            single,
+            dims,
+            q,
+            post,
+            q_leg,
+            greedy,
+            &out.pursued,
+            actions,
+        ))
+    }
+
+    /// From a [`PolicySet::act_rows`](legible_policy::PolicySet::act_rows)
+    /// call's buffers, taken over as they are (no copy, no tensor): the
+    /// legible actions are the ones taken.
+    pub fn from_rows(single: bool, rows: ActRows, pursued: &[usize]) -> ActResult {
+        let ActRows { dims, q_values, head } = rows;
+        let LegibilityRows {
+            posterior,
+            q_leg,
+            legible_action,
+            greedy_action,
+            ..
+        } = head;
+        Self::from_parts(
+            single,
+            dims,
+            q_values,
+            posterior,
+            q_leg,
+            greedy_action,
+            pursued,
+            legible_action,
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn from_parts(
+        single: bool,
+        (b, c, a): (usize, usize, usize),
+        q: Vec<f32>,
+        post: Vec<f32>,
+        q_leg: Vec<f32>,
+        greedy: Vec<u32>,
+        pursued: &[usize],
+        actions: Vec<u32>,
+    ) -> ActResult {
         let pick = |acts: &[u32]| -> Vec<f32> {
             let mut v = Vec::with_capacity(b * c);
             for (row, &act) in acts.iter().enumerate() {
@@ -63,27 +112,26 @@ impl ActResult {
             v
         };
         let posterior = pick(&actions);
-        let posterior_greedy = pick(&out.greedy_action);
-        let legibility = out
-            .pursued
+        let posterior_greedy = pick(&greedy);
+        let legibility = pursued
             .iter()
             .enumerate()
             .map(|(row, &pi)| posterior[row * c + pi])
             .collect();
-        Ok(ActResult {
+        ActResult {
             single,
             b,
             c,
             a,
             actions,
-            greedy: out.greedy_action.clone(),
+            greedy,
             posterior,
             posterior_greedy,
             legibility,
             q,
             q_leg,
             posteriors: post,
-        })
+        }
     }
 
     /// The actions taken, for the caller's own bookkeeping.

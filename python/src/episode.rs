@@ -4,6 +4,7 @@
 use std::sync::Mutex;
 
 use legible_head::{Belief, SequentialObserver};
+use legible_policy::{ActRows, RowPrior, States};
 use pyo3::prelude::*;
 
 use crate::act::ActResult;
@@ -77,6 +78,27 @@ impl Episode {
         let (single, view, dims) = (s.single, s.data.view()?, &s.dims);
         engine(py, "Episode.step", || {
             let mut beliefs = self.lock();
+            if let arrays::HostView::F32(x) = view {
+                // The act on host slices (PolicySet::act_rows) against the
+                // beliefs, then each belief's update on its row of Q-values.
+                let (c, a) = (self.set.set.n_policies(), self.set.set.n_actions());
+                let log: Vec<f64> = beliefs.iter().flat_map(|b| b.log_p.iter().copied()).collect();
+                let pursued = vec![self.pursued; n];
+                let mut rows = ActRows::default();
+                self.set.set.act_rows(
+                    States::F32(x, dims),
+                    &pursued,
+                    RowPrior::Log(&log),
+                    self.observer.head(),
+                    &mut rows,
+                )?;
+                for (row, belief) in beliefs.iter_mut().enumerate() {
+                    let q = &rows.q_values[row * c * a..(row + 1) * c * a];
+                    let act = rows.head.legible_action[row] as usize;
+                    self.observer.observe(belief, q, a, act)?;
+                }
+                return Ok(ActResult::from_rows(single, rows, &pursued));
+            }
             let q = self.set.q_tensor(view, dims, false)?;
             let pursued = vec![self.pursued; n];
             let out = self.observer.legibility(&q, None, &pursued, &beliefs)?;

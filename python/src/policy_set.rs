@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use legible_head::{LegibilityInputs, ObserverModel, Prior};
-use legible_policy::PolicySet;
+use legible_policy::{ActRows, PolicySet, RowPrior, States};
 use numpy::PyUntypedArrayMethods;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
@@ -196,6 +196,18 @@ impl PyPolicySet {
             .transpose()?;
         let (single, view, dims) = (s.single, s.data.view()?, &s.dims);
         engine(py, "PolicySet.act", || {
+            if let (arrays::HostView::F32(x), None, false) = (view, sample, allow_non_finite) {
+                // One call for the Q-values and the head, on host slices
+                // (PolicySet::act_rows), its buffers handed to the result.
+                let log: Option<Vec<f64>> = priors
+                    .as_ref()
+                    .map(|bs| bs.iter().flat_map(|b| b.log_p.iter().copied()).collect());
+                let prior = log.as_deref().map_or(RowPrior::Set, RowPrior::Log);
+                let mut rows = ActRows::default();
+                self.set
+                    .act_rows(States::F32(x, dims), &pursued, prior, &head, &mut rows)?;
+                return Ok(ActResult::from_rows(single, rows, &pursued));
+            }
             let q = self.q_tensor(view, dims, allow_non_finite)?;
             let out = match &priors {
                 None => self.set.legibility(&q, &pursued, &head)?,
