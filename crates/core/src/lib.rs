@@ -51,6 +51,7 @@ pub mod engine;
 pub mod error;
 pub mod files;
 pub mod limits;
+pub mod logspace;
 
 pub use activation::Activation;
 #[doc(hidden)]

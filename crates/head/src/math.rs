@@ -110,20 +110,7 @@ pub(crate) fn log_sum_exp_parts(x: &[f64]) -> (f64, f64) {
     (m, log1p_rest(x.iter().map(|&v| v - m)))
 }
 
-/// `ln_1p` of the sum of `exp(z)` over max-subtracted `z` (one of them 0)
-/// but the first 0.
-pub(crate) fn log1p_rest(z: impl Iterator<Item = f64>) -> f64 {
-    let mut s = 0.0f64;
-    let mut skipped = false;
-    for v in z {
-        if v == 0.0 && !skipped {
-            skipped = true;
-        } else {
-            s += v.exp();
-        }
-    }
-    s.ln_1p()
-}
+pub(crate) use legible_core::logspace::log1p_rest;
 
 #[cfg(test)]
 mod tests {

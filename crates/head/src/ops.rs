@@ -5,6 +5,7 @@
 use candle_core::{DType, Device, Result, Tensor};
 
 use super::observer::ObserverModel;
+use legible_core::logspace::log_sum_exp_centred;
 
 pub(crate) struct OpsOutputs {
     pub action_probs: Tensor,
@@ -110,33 +111,13 @@ pub(crate) fn work_dtype(dev: &Device) -> DType {
 
 /// `log sum exp` over `dim`, keeping it, as `(m, l)` with the sum `m + l`:
 /// `m` the maximum (at least `lowest`, the dtype's most negative finite
-/// value) and `l` [`log_sum_exp_centred`] of `x - m`; `x - m - l` keeps a
+/// value) and `l` [`log_sum_exp_centred`](legible_core::logspace::log_sum_exp_centred) of `x - m`; `x - m - l` keeps a
 /// log-probability near 0 that `x - (m + l)` would round away. `m + l` is
 /// `-inf` where every entry is `-inf`.
 fn logsumexp_parts(x: &Tensor, dim: usize, lowest: f64) -> Result<(Tensor, Tensor)> {
     let m = x.max_keepdim(dim)?.maximum(lowest)?;
     let l = log_sum_exp_centred(&x.broadcast_sub(&m)?, dim)?;
     Ok((m, l))
-}
-
-/// `ln(sum(exp(c)))` over `dim` (kept) of max-subtracted `c`: `ln_1p` of
-/// the sum over all but one maximum (the other maxima count 1 each), and
-/// the plain `ln(sum)` where no entry is 0 (every entry `-inf`).
-fn log_sum_exp_centred(c: &Tensor, dim: usize) -> Result<Tensor> {
-    let at_max = c.eq(0.0)?.to_dtype(c.dtype())?;
-    let e = c.exp()?;
-    let maxima = at_max.sum_keepdim(dim)?;
-    let rest = (e.mul(&(1.0 - &at_max)?)?.sum_keepdim(dim)? + (&maxima - 1.0)?.relu()?)?;
-    let plain = e.sum_keepdim(dim)?.log()?;
-    maxima.gt(0.0)?.where_cond(&log1p(&rest)?, &plain)
-}
-
-/// `ln(1 + s)` accurate for tiny `s` in candle ops (which have no log1p):
-/// `s * ln(u) / (u - 1)` with `u = 1 + s` (Goldberg), `s` where `u` is 1.
-fn log1p(s: &Tensor) -> Result<Tensor> {
-    let u = (s + 1.0)?;
-    let ratio = (s * u.log()?)?.div(&(&u - 1.0)?)?;
-    u.eq(1.0)?.where_cond(s, &ratio)
 }
 
 /// Per row of a `[B, A]` f32 tensor: the lowest index of the maximum, and

@@ -115,6 +115,23 @@ impl Node {
         let size = 1 + children.iter().map(|c| c.size).sum::<u64>();
         Ok(Node { v, depth, size })
     }
+
+    /// Account for `items` about to be appended to this list or dict: its
+    /// depth and count of values, refused past `MAX_DEPTH`.
+    fn grow(&mut self, items: &[Node]) -> std::result::Result<(), String> {
+        let depth = items
+            .iter()
+            .map(|i| i.depth + 1)
+            .max()
+            .unwrap_or(0)
+            .max(self.depth);
+        if depth > MAX_DEPTH {
+            return Err(format!("values nested deeper than {MAX_DEPTH}"));
+        }
+        self.size += items.iter().map(|i| i.size).sum::<u64>();
+        self.depth = depth;
+        Ok(())
+    }
 }
 
 struct Vm<'a> {
@@ -329,22 +346,12 @@ impl<'a> Vm<'a> {
                         self.pop_mark()?
                     };
                     let top = self.top_mut()?;
-                    let depth = items
-                        .iter()
-                        .map(|i| i.depth + 1)
-                        .max()
-                        .unwrap_or(0)
-                        .max(top.depth);
-                    if depth > MAX_DEPTH {
-                        return Err(format!("values nested deeper than {MAX_DEPTH}"));
-                    }
+                    top.grow(&items)?;
                     let Py::List(l) = &mut top.v else {
                         return Err(format!(
                             "APPEND(S) at byte {at} onto something that is not a list"
                         ));
                     };
-                    top.size += items.iter().map(|i| i.size).sum::<u64>();
-                    top.depth = depth;
                     l.extend(items);
                 }
                 b's' | b'u' => {
@@ -359,22 +366,12 @@ impl<'a> Vm<'a> {
                         return Err(format!("SETITEMS at byte {at} with an odd number of values"));
                     }
                     let top = self.top_mut()?;
-                    let depth = items
-                        .iter()
-                        .map(|i| i.depth + 1)
-                        .max()
-                        .unwrap_or(0)
-                        .max(top.depth);
-                    if depth > MAX_DEPTH {
-                        return Err(format!("values nested deeper than {MAX_DEPTH}"));
-                    }
+                    top.grow(&items)?;
                     let Py::Dict(d) = &mut top.v else {
                         return Err(format!(
                             "SETITEM(S) at byte {at} onto something that is not a dict"
                         ));
                     };
-                    top.size += items.iter().map(|i| i.size).sum::<u64>();
-                    top.depth = depth;
                     let mut it = items.into_iter();
                     while let (Some(k), Some(v)) = (it.next(), it.next()) {
                         d.push((k, v));

@@ -26,7 +26,7 @@
 //! logits and the value none.
 
 use candle_core::{Module, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{ConvLayer, DenseStack};
@@ -91,9 +91,6 @@ pub enum ActorCriticLayout {
     Cleanrl,
 }
 
-/// Kernel size and stride of the Nature CNN's three convolutions, and their widths.
-const CONVS: [(usize, usize, usize); 3] = [(32, 8, 4), (64, 4, 2), (64, 3, 1)];
-
 impl ActorCriticConfig {
     /// Key prefixes of a trunk's three convolutions and its Linear.
     fn trunk_keys(&self, which: &str) -> [String; 4] {
@@ -149,18 +146,7 @@ impl ActorCriticConfig {
                 self.input
             );
         };
-        let (mut h, mut w) = (h, w);
-        for (i, &(_, k, s)) in CONVS.iter().enumerate() {
-            if h < k || w < k {
-                candle_core::bail!(
-                    "a {:?} input is too small for the Nature CNN: conv {} ({k}x{k}) sees {h}x{w}",
-                    self.input,
-                    i + 1
-                );
-            }
-            (h, w) = ((h - k) / s + 1, (w - k) / s + 1);
-        }
-        Ok([CONVS[2].0, h, w])
+        super::nature_cnn::conv_output(h, w)
     }
 }
 
@@ -182,26 +168,10 @@ impl Trunk {
             candle_core::bail!("scale must be finite, got {}", cfg.scale);
         }
         let flat: usize = cfg.conv_output()?.iter().product();
-        let mut convs = Vec::with_capacity(3);
-        let mut c_in = cfg.input[0];
-        for (key, &(c_out, k, stride)) in keys.iter().zip(&CONVS) {
-            let conv_cfg = Conv2dConfig {
-                stride,
-                ..Default::default()
-            };
-            convs.push(candle_nn::conv2d(c_in, c_out, k, conv_cfg, vb.pp(key))?);
-            c_in = c_out;
-        }
-        // conv(x * s) = conv_{w * s}(x): the scale folded into the weights.
-        let first = &convs[0];
-        let scaled = (first.weight() * cfg.scale)?;
-        convs[0] = Conv2d::new(scaled, first.bias().cloned(), *first.config());
+        let convs = super::nature_cnn::convolutions(cfg.input[0], cfg.scale, &keys[..3], vb)?;
         let fc = candle_nn::linear(flat, features, vb.pp(&keys[3]))?;
         Ok(Trunk {
-            convs: convs
-                .into_iter()
-                .map(|c| ConvLayer::new(c, Some(Activation::Relu)))
-                .collect(),
+            convs,
             fc: DenseStack::new(vec![fc], Activation::Relu, true),
         })
     }

@@ -100,6 +100,51 @@ pub enum CnnLayout {
 /// Kernel size and stride of the three convolutions, and their widths.
 const CONVS: [(usize, usize, usize); 3] = [(32, 8, 4), (64, 4, 2), (64, 3, 1)];
 
+/// `[channels, height, width]` after the three convolutions on a
+/// `height x width` frame; an error when a kernel would not fit.
+pub(crate) fn conv_output(height: usize, width: usize) -> candle_core::Result<[usize; 3]> {
+    let (mut h, mut w) = (height, width);
+    for (i, &(_, k, s)) in CONVS.iter().enumerate() {
+        if h < k || w < k {
+            candle_core::bail!(
+                "a {height}x{width} input is too small for the Nature CNN: conv {} ({k}x{k}) sees {h}x{w}",
+                i + 1
+            );
+        }
+        (h, w) = ((h - k) / s + 1, (w - k) / s + 1);
+    }
+    Ok([CONVS[2].0, h, w])
+}
+
+/// The three convolutions (ReLU) of a Nature CNN on `c_in` channels, from
+/// the state-dict prefixes `keys`, with the input scale folded into the
+/// first one's weights: conv(x * s) = conv_{w * s}(x), no pass over the
+/// input for it. Shared by the Q-network and the actor-critic trunk.
+pub(crate) fn convolutions(
+    c_in: usize,
+    scale: f64,
+    keys: &[String],
+    vb: &VarBuilder,
+) -> candle_core::Result<Vec<ConvLayer>> {
+    let mut convs = Vec::with_capacity(3);
+    let mut c_in = c_in;
+    for (key, &(c_out, k, stride)) in keys.iter().zip(&CONVS) {
+        let conv_cfg = Conv2dConfig {
+            stride,
+            ..Default::default()
+        };
+        convs.push(candle_nn::conv2d(c_in, c_out, k, conv_cfg, vb.pp(key))?);
+        c_in = c_out;
+    }
+    let first = &convs[0];
+    let scaled = (first.weight() * scale)?;
+    convs[0] = Conv2d::new(scaled, first.bias().cloned(), *first.config());
+    Ok(convs
+        .into_iter()
+        .map(|c| ConvLayer::new(c, Some(Activation::Relu)))
+        .collect())
+}
+
 impl NatureCnnConfig {
     /// The key prefixes of conv 1-3, the feature Linear, then the head's
     /// Linear layers (the `hidden` ones, then the output).
@@ -146,19 +191,7 @@ impl NatureCnnConfig {
 
     /// `[channels, height, width]` after the three convolutions.
     pub fn conv_output(&self) -> candle_core::Result<[usize; 3]> {
-        let (mut h, mut w) = (self.height, self.width);
-        for (i, &(_, k, s)) in CONVS.iter().enumerate() {
-            if h < k || w < k {
-                candle_core::bail!(
-                    "a {}x{} input is too small for the Nature CNN: conv {} ({k}x{k}) sees {h}x{w}",
-                    self.height,
-                    self.width,
-                    i + 1
-                );
-            }
-            (h, w) = ((h - k) / s + 1, (w - k) / s + 1);
-        }
-        Ok([CONVS[2].0, h, w])
+        conv_output(self.height, self.width)
     }
 }
 
@@ -178,20 +211,7 @@ impl NatureCnn {
         }
         let flat: usize = cfg.conv_output()?.iter().product();
         let keys = cfg.keys();
-        let mut convs = Vec::with_capacity(3);
-        let mut c_in = cfg.channels;
-        for (key, &(c_out, k, stride)) in keys.iter().zip(&CONVS) {
-            let conv_cfg = Conv2dConfig {
-                stride,
-                ..Default::default()
-            };
-            convs.push(candle_nn::conv2d(c_in, c_out, k, conv_cfg, vb.pp(key))?);
-            c_in = c_out;
-        }
-        // conv(x * s) = conv_{w * s}(x): no pass over the input for the scale.
-        let first = &convs[0];
-        let scaled = (first.weight() * cfg.scale)?;
-        convs[0] = Conv2d::new(scaled, first.bias().cloned(), *first.config());
+        let convs = convolutions(cfg.channels, cfg.scale, &keys[..3], &vb)?;
         let mut head = vec![candle_nn::linear(flat, cfg.features, vb.pp(&keys[3]))?];
         let head_keys = cfg.head_keys();
         let mut sizes = vec![cfg.features];
@@ -205,10 +225,7 @@ impl NatureCnn {
             vb.pp(&head_keys[n - 1]),
         )?);
         Ok(NatureCnn {
-            convs: convs
-                .into_iter()
-                .map(|c| ConvLayer::new(c, Some(Activation::Relu)))
-                .collect(),
+            convs,
             head: DenseStack::new(head, Activation::Relu, false),
         })
     }

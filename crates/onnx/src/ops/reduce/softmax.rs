@@ -104,7 +104,7 @@ impl SoftmaxKernel {
             }
             Kind::LogSoftmax => {
                 let c = x3.broadcast_sub(&x3.max_keepdim(1)?)?;
-                c.broadcast_sub(&log_sum_exp_centred(&c, &[1])?)?
+                c.broadcast_sub(&log_sum_exp_centred(&c, 1usize)?)?
             }
             Kind::Hardmax => {
                 let idx = x3.argmax_keepdim(1)?;
