@@ -10,6 +10,11 @@ measured interleaved (round-robin rounds), and the medians compared.
 
     python scripts/bench_serve.py --rounds 20 --per-round 200 --clients 64
 
+`--baseline OTHER_BINARY` adds a fifth server, `legible serve` from that
+binary (say, a build of the previous commit), measured in the same rounds:
+a before/after comparison on one noisy machine. Triton itself is
+`scripts/bench_triton.py`.
+
 Needs tritonclient[http,grpc] and numpy (scripts/test installs them into
 target/py-venv).
 """
@@ -150,6 +155,7 @@ def main():
     ap.add_argument("--procs", type=int, default=4)
     ap.add_argument("--load-secs", type=float, default=3.0)
     ap.add_argument("--load-rounds", type=int, default=3)
+    ap.add_argument("--baseline", help="another legible binary, served as 'baseline' in the same rounds")
     ap.add_argument("--grpc", action="store_true", help="also the gRPC lone client (servers get --grpc-addr)")
     a = ap.parse_args()
 
@@ -162,6 +168,8 @@ def main():
         # too: the design before the inline path.
         start(a.binary, "queue only", ["--bench-no-inline", *grpc]),
     ]
+    if a.baseline:
+        servers.append(start(a.baseline, "baseline", grpc))
     try:
         lone = {s["name"]: [] for s in servers}
         lone_g = {s["name"]: [] for s in servers}
