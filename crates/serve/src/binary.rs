@@ -170,14 +170,6 @@ pub enum OutputData {
 }
 
 impl OutputData {
-    /// The values as a JSON array (`data`).
-    pub fn to_json(&self) -> Value {
-        match self {
-            OutputData::F32(v) => Value::from(v.iter().map(|&x| x as f64).collect::<Vec<f64>>()),
-            OutputData::I64(v) => Value::from(v.clone()),
-        }
-    }
-
     /// Appends the values as little-endian bytes; returns how many.
     pub fn write_le(&self, out: &mut Vec<u8>) -> usize {
         let start = out.len();
@@ -186,6 +178,18 @@ impl OutputData {
             OutputData::I64(v) => v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes())),
         }
         out.len() - start
+    }
+}
+
+/// The values as a JSON array (`data`), written straight from the
+/// vector: FP32 as the f64 numbers they widen to (a non-finite one as
+/// `null`, as `serde_json::Value` gives), with no `Value` in between.
+impl serde::Serialize for OutputData {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            OutputData::F32(v) => s.collect_seq(v.iter().map(|&x| x as f64)),
+            OutputData::I64(v) => s.collect_seq(v),
+        }
     }
 }
 
@@ -260,6 +264,15 @@ mod tests {
             .unwrap_err()
             .message
             .contains("2 BYTES"));
+    }
+
+    #[test]
+    fn output_data_serializes_as_the_json_values_it_stands_for() {
+        let f = OutputData::F32(vec![0.1, -2.5, f32::NAN]);
+        let as_values = Value::from(vec![Value::from(0.1f32 as f64), Value::from(-2.5), Value::Null]);
+        assert_eq!(serde_json::to_string(&f).unwrap(), as_values.to_string());
+        let i = OutputData::I64(vec![3, -1]);
+        assert_eq!(serde_json::to_string(&i).unwrap(), "[3,-1]");
     }
 
     #[test]

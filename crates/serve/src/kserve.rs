@@ -89,7 +89,44 @@ struct ResponseHeader<'a> {
     model_version: &'a str,
     #[serde(skip_serializing_if = "Option::is_none")]
     id: Option<String>,
-    outputs: Vec<Value>,
+    outputs: Vec<OutputHeader<'a>>,
+}
+
+/// One output in the answer's JSON: its values in `data`, or where they
+/// lie in the binary part (`parameters.binary_data_size`). Serialized as
+/// it stands, with no `serde_json::Value` built for it (a lone request's
+/// answer is on its critical path).
+#[derive(Debug, Serialize)]
+struct OutputHeader<'a> {
+    name: &'a str,
+    datatype: &'a str,
+    shape: &'a [usize],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    parameters: Option<BinaryParameters>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    data: Option<&'a OutputData>,
+}
+
+#[derive(Debug, Serialize)]
+struct BinaryParameters {
+    binary_data_size: usize,
+}
+
+/// The request's JSON. Parsed plainly first; only a body that fails is
+/// parsed again with its path tracked, so the 400 names the field
+/// (`inputs[0].shape: ...`) while a good body pays no tracking.
+fn parse_request(json_part: &[u8]) -> Result<InferRequest, ApiError> {
+    if let Ok(req) = serde_json::from_slice(json_part) {
+        return Ok(req);
+    }
+    let de = &mut serde_json::Deserializer::from_slice(json_part);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let at = e.path().to_string();
+        match at.as_str() {
+            "." | "" => ApiError::bad_request(format!("malformed request body: {}", e.inner())),
+            _ => ApiError::bad_request(format!("malformed request body: {at}: {}", e.inner())),
+        }
+    })
 }
 
 fn datatype(dtype: candle_core::DType) -> &'static str {
@@ -159,25 +196,24 @@ impl OutputTensor {
 /// JSON when it is there).
 pub async fn infer(app: &AppState, header: Option<&str>, body: &[u8]) -> Result<EncodedReply, ApiError> {
     let (json_part, binary_part) = binary::split(header, body)?;
-    let de = &mut serde_json::Deserializer::from_slice(json_part);
-    let mut req: InferRequest = serde_path_to_error::deserialize(de).map_err(|e| {
-        let at = e.path().to_string();
-        match at.as_str() {
-            "." | "" => ApiError::bad_request(format!("malformed request body: {}", e.inner())),
-            _ => ApiError::bad_request(format!("malformed request body: {at}: {}", e.inner())),
-        }
-    })?;
+    let mut req = parse_request(json_part)?;
     resolve(&mut req.inputs, binary_part)?;
     let tensors = run(app, &req).await?;
     let mut outputs = Vec::with_capacity(tensors.len());
     let mut tail = Vec::new();
     for t in &tensors {
-        let (name, datatype, shape) = (t.name, t.datatype(), &t.shape);
-        outputs.push(if t.binary {
-            let size = t.data.write_le(&mut tail);
-            json!({"name": name, "datatype": datatype, "shape": shape, "parameters": {"binary_data_size": size}})
+        let (parameters, data) = if t.binary {
+            let binary_data_size = t.data.write_le(&mut tail);
+            (Some(BinaryParameters { binary_data_size }), None)
         } else {
-            json!({"name": name, "datatype": datatype, "shape": shape, "data": t.data.to_json()})
+            (None, Some(&t.data))
+        };
+        outputs.push(OutputHeader {
+            name: t.name,
+            datatype: t.datatype(),
+            shape: &t.shape,
+            parameters,
+            data,
         });
     }
     let head = ResponseHeader {
