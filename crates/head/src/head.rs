@@ -282,21 +282,27 @@ fn check_finite_tensor(t: &Tensor, name: &str) -> Result<()> {
     Ok(())
 }
 
+/// `ix` names one pursued policy per row (`b` of them), each below `c`.
+pub(crate) fn check_pursued(ix: &[usize], b: usize, c: usize) -> Result<()> {
+    if ix.len() != b {
+        return Err(Error::argument(
+            "pi_r",
+            format!("expected one pursued policy per row ({b}), got {}", ix.len()),
+        ));
+    }
+    if let Some((row, i)) = ix.iter().enumerate().find(|(_, &i)| i >= c) {
+        return Err(Error::argument(
+            "pi_r",
+            format!("row {row}: policy {i} out of range for {c} policies"),
+        ));
+    }
+    Ok(())
+}
+
 fn pursued_indices(p: Pursued<'_>, b: usize, c: usize) -> Result<Vec<usize>> {
     let v: Vec<i64> = match p {
         Pursued::Indices(ix) => {
-            if ix.len() != b {
-                return Err(Error::argument(
-                    "pi_r",
-                    format!("expected one pursued policy per row ({b}), got {}", ix.len()),
-                ));
-            }
-            if let Some((row, i)) = ix.iter().enumerate().find(|(_, &i)| i >= c) {
-                return Err(Error::argument(
-                    "pi_r",
-                    format!("row {row}: policy {i} out of range for {c} policies"),
-                ));
-            }
+            check_pursued(ix, b, c)?;
             return Ok(ix.to_vec());
         }
         Pursued::Tensor(t) => {

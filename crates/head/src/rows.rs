@@ -3,7 +3,7 @@
 //! tensors, no allocation once warm).
 
 use super::fused;
-use super::head::{check_finite_slice, LegibilityHead, PRIOR_TOLERANCE};
+use super::head::{check_finite_slice, check_pursued, LegibilityHead, PRIOR_TOLERANCE};
 use super::host::{HostInputs, HostPrior, LegibilityRows};
 use legible_core::{Error, Result};
 
@@ -36,18 +36,7 @@ impl LegibilityHead {
                 ),
             ));
         }
-        if pursued.len() != b {
-            return Err(Error::argument(
-                "pi_r",
-                format!("expected one pursued policy per row ({b}), got {}", pursued.len()),
-            ));
-        }
-        if let Some((row, i)) = pursued.iter().enumerate().find(|(_, &i)| i >= c) {
-            return Err(Error::argument(
-                "pi_r",
-                format!("row {row}: policy {i} out of range for {c} policies"),
-            ));
-        }
+        check_pursued(pursued, b, c)?;
         check_finite_slice(q, "q_r")?;
         check_prior(prior, b, c)?;
         fused::run_into(
